@@ -1,0 +1,116 @@
+"""Checks of public inputs, run once at the door (never inside the EM loop).
+
+Each check raises an :class:`~artiseg.errors.InputError` whose message says what was expected, what came,
+and how to fix the call.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from .errors import InputError, InputTypeError
+
+__all__ = ["check_volumes", "check_vector3", "check_parts", "is_occupancy"]
+
+
+def is_occupancy(volumes: Tensor) -> bool:
+    """True for occupancy input (bool or integer dtype), False for float distance fields."""
+    return volumes.dtype == torch.bool or not (volumes.is_floating_point() or volumes.is_complex())
+
+
+def check_volumes(volumes: object) -> Tensor:
+    """Check a volume sequence ``(T, D, H, W)``: occupancy (bool/uint8) or non-negative float distances.
+
+    Returns the input as a tensor. Raises :class:`InputError` for a wrong number of dimensions, fewer than two
+    frames, NaN/inf, negative distances, or a frame that is empty or completely full.
+    """
+    if isinstance(volumes, (list, tuple)):
+        shapes = {tuple(getattr(v, "shape", ())) for v in volumes}
+        if len(shapes) > 1:
+            raise InputError(
+                f"frames have different shapes {sorted(shapes)}; every frame must be the same (D, H, W) grid"
+            )
+        volumes = torch.stack([torch.as_tensor(v) for v in volumes])
+    if not isinstance(volumes, Tensor):
+        try:
+            volumes = torch.as_tensor(volumes)
+        except (TypeError, ValueError, RuntimeError):
+            raise InputTypeError(
+                f"volumes must be a tensor or array (T, D, H, W), got {type(volumes).__name__}"
+            ) from None
+    if volumes.ndim != 4:
+        hint = " (a single volume: stack at least two frames)" if volumes.ndim == 3 else ""
+        raise InputError(f"volumes must have 4 dimensions (T, D, H, W), got shape {tuple(volumes.shape)}{hint}")
+    if volumes.shape[0] < 2:
+        raise InputError(f"need at least 2 frames to see any motion, got T={volumes.shape[0]}")
+    if min(volumes.shape[1:]) < 3:
+        raise InputError(f"each frame must be at least 3 voxels along every axis, got {tuple(volumes.shape[1:])}")
+    if volumes.is_complex():
+        raise InputError("volumes must be real (occupancy or distances), got a complex tensor")
+    if volumes.is_floating_point():
+        finite = torch.isfinite(volumes)
+        if not bool(finite.all()):
+            bad = int((~finite).sum())
+            raise InputError(f"volumes hold {bad} NaN or infinite values; replace them (0 = outside the object)")
+        if bool((volumes < 0).any()):
+            raise InputError(
+                "float volumes are read as distances to the hull surface (0 outside) and must be >= 0, "
+                f"but the minimum is {float(volumes.min()):.4g}; pass occupancy (bool) or clamp the distances"
+            )
+        occupied = volumes > 0
+    else:
+        if bool((volumes < 0).any()) or bool((volumes > 1).any()):
+            raise InputError(
+                "integer volumes are read as occupancy and must hold only 0 and 1; "
+                "threshold them (volumes > level) or pass float distances"
+            )
+        occupied = volumes != 0
+    counts = occupied.flatten(1).sum(1)
+    empty = torch.nonzero(counts == 0).flatten().tolist()
+    if empty:
+        raise InputError(f"frame(s) {_short(empty)} hold no object voxel; drop them or check the threshold")
+    full = torch.nonzero(counts == occupied[0].numel()).flatten().tolist()
+    if full:
+        raise InputError(
+            f"frame(s) {_short(full)} are completely full, so there is no surface to measure distances from; "
+            "pad the grid with empty voxels around the object"
+        )
+    return volumes
+
+
+def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor:
+    """Check a ``(3,)`` vector of finite numbers (a scalar is repeated); float64 on the CPU."""
+    try:
+        out = torch.as_tensor(value, dtype=torch.float64).cpu()
+    except (TypeError, ValueError, RuntimeError):
+        raise InputTypeError(f"{name} must be 3 numbers, got {value!r}") from None
+    if out.ndim == 0:
+        out = out.expand(3).clone()
+    if out.shape != (3,):
+        raise InputError(f"{name} must be 3 numbers (one per array axis), got shape {tuple(out.shape)}")
+    if not bool(torch.isfinite(out).all()):
+        raise InputError(f"{name} must be finite, got {out.tolist()}")
+    if positive and not bool((out > 0).all()):
+        raise InputError(f"{name} must be positive along every axis, got {out.tolist()}")
+    return out
+
+
+def check_parts(parts: object, n_voxels: int, *, min_voxels: int = 8) -> int:
+    """Check the number of parts R: an integer >= 1 that the object's ``n_voxels`` frame-0 voxels can hold."""
+    if isinstance(parts, bool) or not isinstance(parts, int):
+        raise InputTypeError(f"parts must be an integer >= 1, got {parts!r}")
+    if parts < 1:
+        raise InputError(f"parts must be >= 1, got {parts}")
+    if parts * min_voxels > n_voxels:
+        raise InputError(
+            f"{parts} parts need at least {parts * min_voxels} object voxels in frame 0 "
+            f"({min_voxels} each), but it has {n_voxels}; use fewer parts or a finer grid"
+        )
+    return parts
+
+
+def _short(items: Sequence[int]) -> str:
+    return ", ".join(map(str, items[:8])) + (", ..." if len(items) > 8 else "")

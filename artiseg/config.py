@@ -1,0 +1,301 @@
+"""Options of a fit, as frozen dataclasses (one per stage of the data flow).
+
+The library never reads files of options: scripts and the command line load ``configs/*.toml`` with
+:func:`config_from_dict` (or :func:`load_config`) and pass a :class:`FitConfig`. Unknown names are an error that
+lists the valid ones, so a typo never silently falls back to a default.
+
+Lengths are in **voxels** (multiples of the smallest spacing) unless a name says otherwise, so one
+configuration works for any grid spacing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import sys
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+if sys.version_info >= (3, 11):  # pragma: no cover - depends on the interpreter
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = [
+    "PoseOptimizer",
+    "InitMethod",
+    "DistanceOptions",
+    "ModelOptions",
+    "EMOptions",
+    "PoseOptions",
+    "InitOptions",
+    "FitConfig",
+    "config_from_dict",
+    "config_to_dict",
+    "load_config",
+    "replace_option",
+]
+
+
+class PoseOptimizer(str, enum.Enum):
+    """How the M-step maximises over the part motions."""
+
+    GAUSS_NEWTON = "gauss_newton"  #: batched Levenberg-Marquardt on the 6 pose parameters of each (frame, part)
+    LBFGS = "lbfgs"  #: torch.optim.LBFGS on all pose parameters together
+    ADAM = "adam"  #: torch.optim.Adam on all pose parameters together
+
+
+class InitMethod(str, enum.Enum):
+    """How the parts are started apart before EM (all parts at the identity would stay identical)."""
+
+    STAGED = "staged"  #: add one part at a time where the current parts leave voxels unexplained
+    KMEANS = "kmeans"  #: k-means split of the frame-0 voxels, then tracking of each cluster
+
+
+def _enum(kind: type[enum.Enum], value: Any, name: str) -> Any:
+    if isinstance(value, kind):
+        return value
+    try:
+        return kind(value)
+    except ValueError:
+        valid = ", ".join(repr(m.value) for m in kind)
+        raise ConfigError(f"option {name}={value!r} is not valid; choose one of {valid}") from None
+
+
+@dataclasses.dataclass(frozen=True)
+class DistanceOptions:
+    """From occupancy (or the paper's unsigned distances) to signed distance fields.
+
+    Attributes:
+        band: outside the hull, distances are computed up to this many voxels and clamped beyond.
+        smooth: standard deviation, in voxels, of a Gaussian applied to the signed distance (0: none). A little
+            smoothing removes the staircase of binary hulls and steadies the motion estimate.
+    """
+
+    band: float = 6.0
+    smooth: float = 0.6
+
+    def __post_init__(self) -> None:
+        if not self.band > 0:
+            raise ConfigError(f"distance.band must be > 0 voxels, got {self.band}")
+        if not self.smooth >= 0:
+            raise ConfigError(f"distance.smooth must be >= 0 voxels, got {self.smooth}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelOptions:
+    """The probabilistic model: likelihoods and the MRF prior.
+
+    Attributes:
+        outlier_width: label 0 ("no part") has a uniform likelihood over a range of this many voxels of
+            distance: a voxel whose residual under every part stays above roughly
+            ``sigma * sqrt(2 log(outlier_width / (sigma sqrt(2 pi))))`` goes to label 0.
+        frame_outlier: fraction epsilon of (voxel, frame) pairs that may misfit their part in the final EM (joint
+            regions, where the hull is not a rigid copy of frame 0's); 0 is the paper's plain Gaussian. The staged
+            start always uses the plain Gaussian, so that a part's wrong motion shows.
+        sigma_min: floor of every part's noise level, in voxels.
+        evidence_frames: the evidence of all frames is summed and rescaled to weigh as this many independent
+            frames (consecutive frames are strongly correlated, so their raw sum would swamp the prior). 0 means
+            no rescaling.
+        beta_max: upper bound of the MRF coupling beta (estimated in the M-step).
+        mrf_sweeps: mean-field sweeps of the E-step (prior recomputed from the new posterior each sweep).
+    """
+
+    outlier_width: float = 24.0
+    frame_outlier: float = 0.05
+    sigma_min: float = 0.05
+    evidence_frames: float = 0.0
+    beta_max: float = 2.0
+    mrf_sweeps: int = 2
+
+    def __post_init__(self) -> None:
+        if not self.outlier_width > 0:
+            raise ConfigError(f"model.outlier_width must be > 0, got {self.outlier_width}")
+        if not 0 <= self.frame_outlier < 1:
+            raise ConfigError(f"model.frame_outlier must be in [0, 1), got {self.frame_outlier}")
+        if not self.sigma_min > 0:
+            raise ConfigError(f"model.sigma_min must be > 0, got {self.sigma_min}")
+        if self.evidence_frames < 0:
+            raise ConfigError(f"model.evidence_frames must be >= 0, got {self.evidence_frames}")
+        if self.beta_max < 0:
+            raise ConfigError(f"model.beta_max must be >= 0, got {self.beta_max}")
+        if self.mrf_sweeps < 1:
+            raise ConfigError(f"model.mrf_sweeps must be >= 1, got {self.mrf_sweeps}")
+
+
+@dataclasses.dataclass(frozen=True)
+class EMOptions:
+    """The EM loop.
+
+    Attributes:
+        iterations: most EM iterations once all parts are in.
+        stage_iterations: EM iterations after each part is added (staged start).
+        tol: stop when fewer than this fraction of voxels change label between iterations.
+        frame_stride: EM runs on every ``frame_stride``-th frame (and the last); the poses of all frames are then
+            refined with the final posterior. 1 uses every frame throughout.
+    """
+
+    iterations: int = 12
+    stage_iterations: int = 4
+    tol: float = 1e-4
+    frame_stride: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "stage_iterations", "frame_stride"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"em.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.tol >= 0:
+            raise ConfigError(f"em.tol must be >= 0, got {self.tol}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseOptions:
+    """The M-step over the part motions.
+
+    Attributes:
+        optimizer: ``"gauss_newton"``, ``"lbfgs"`` or ``"adam"``.
+        iterations: optimizer iterations per M-step.
+        final_iterations: iterations of the last refinement of every frame's poses.
+        lr: learning rate of Adam (rotation in radians, translation in units of the object's radius).
+        damping: initial Levenberg-Marquardt damping of Gauss-Newton.
+        tol: a (frame, part) has converged when its step moves no point by more than this many voxels.
+        min_weight: points whose posterior for a part is below this are left out of that part's M-step.
+    """
+
+    optimizer: PoseOptimizer = PoseOptimizer.GAUSS_NEWTON
+    iterations: int = 3
+    final_iterations: int = 8
+    lr: float = 0.01
+    damping: float = 1e-3
+    tol: float = 1e-3
+    min_weight: float = 1e-3
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "optimizer", _enum(PoseOptimizer, self.optimizer, "pose.optimizer"))
+        for name in ("iterations", "final_iterations"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"pose.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("lr", "damping", "tol"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"pose.{name} must be > 0, got {getattr(self, name)}")
+        if not 0 <= self.min_weight < 1:
+            raise ConfigError(f"pose.min_weight must be in [0, 1), got {self.min_weight}")
+
+
+@dataclasses.dataclass(frozen=True)
+class InitOptions:
+    """How the parts are started apart.
+
+    Attributes:
+        method: ``"staged"`` (default) or ``"kmeans"``.
+        track_stride: initial motions are tracked frame to frame on every ``track_stride``-th frame, each
+            warm-started from the last, and interpolated in between.
+        track_iterations: Gauss-Newton iterations per tracked frame.
+        robust_scale: scale, in voxels, of the Cauchy weights that let tracking lock onto the dominant motion.
+        inlier_threshold: after tracking, a voxel starts in the tracked part if its RMS residual is below this many
+            robust noise levels; the others start at label 0.
+        seed_radius: a new part starts from the ball around the deepest voxel of the region it is seeded in, of
+            this radius in multiples of that voxel's depth (compact seeds lie within one part).
+        min_part_voxels: smallest seed of a new part, as a fraction of the object's voxels.
+        seed: random seed (k-means).
+    """
+
+    method: InitMethod = InitMethod.STAGED
+    track_stride: int = 4
+    track_iterations: int = 6
+    robust_scale: float = 1.0
+    inlier_threshold: float = 3.0
+    seed_radius: float = 1.5
+    min_part_voxels: float = 0.01
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "method", _enum(InitMethod, self.method, "init.method"))
+        for name in ("track_stride", "track_iterations"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"init.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.robust_scale > 0:
+            raise ConfigError(f"init.robust_scale must be > 0, got {self.robust_scale}")
+        if not self.inlier_threshold > 0:
+            raise ConfigError(f"init.inlier_threshold must be > 0, got {self.inlier_threshold}")
+        if not self.seed_radius > 0:
+            raise ConfigError(f"init.seed_radius must be > 0, got {self.seed_radius}")
+        if not 0 < self.min_part_voxels < 1:
+            raise ConfigError(f"init.min_part_voxels must be in (0, 1), got {self.min_part_voxels}")
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """Every option of a fit, grouped by stage. ``FitConfig()`` is the tested default."""
+
+    distance: DistanceOptions = dataclasses.field(default_factory=DistanceOptions)
+    model: ModelOptions = dataclasses.field(default_factory=ModelOptions)
+    em: EMOptions = dataclasses.field(default_factory=EMOptions)
+    pose: PoseOptions = dataclasses.field(default_factory=PoseOptions)
+    init: InitOptions = dataclasses.field(default_factory=InitOptions)
+
+
+def _section_types() -> dict[str, type]:
+    return {f.name: f.default_factory for f in dataclasses.fields(FitConfig)}  # type: ignore[misc]
+
+
+def config_from_dict(data: Mapping[str, Any]) -> FitConfig:
+    """Build a :class:`FitConfig` from nested mappings ``{"em": {"iterations": 10}, ...}``.
+
+    Raises:
+        ConfigError: for an unknown section or option (the message lists the valid names) or a bad value.
+    """
+    sections = _section_types()
+    kwargs: dict[str, Any] = {}
+    for section, values in data.items():
+        if section not in sections:
+            raise ConfigError(f"unknown config section [{section}]; valid sections: {', '.join(sections)}")
+        if not isinstance(values, Mapping):
+            raise ConfigError(f"config section [{section}] must be a table of options, got {values!r}")
+        cls = sections[section]
+        valid = {f.name for f in dataclasses.fields(cls)}
+        for key in values:
+            if key not in valid:
+                raise ConfigError(
+                    f"unknown option {section}.{key}; valid options of [{section}]: {', '.join(sorted(valid))}"
+                )
+        try:
+            kwargs[section] = cls(**values)
+        except TypeError as err:  # pragma: no cover - dataclass signature errors
+            raise ConfigError(f"config section [{section}]: {err}") from None
+    return FitConfig(**kwargs)
+
+
+def config_to_dict(config: FitConfig) -> dict[str, dict[str, Any]]:
+    """The inverse of :func:`config_from_dict` (enums as their string values)."""
+    out: dict[str, dict[str, Any]] = {}
+    for f in dataclasses.fields(config):
+        section = getattr(config, f.name)
+        out[f.name] = {
+            k: (v.value if isinstance(v, enum.Enum) else v) for k, v in dataclasses.asdict(section).items()
+        }
+    return out
+
+
+def load_config(path: str | Path) -> FitConfig:
+    """Read a TOML file of options (see ``configs/default.toml``)."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"config file {path} is not valid TOML: {err}") from None
+    return config_from_dict(data)
+
+
+def replace_option(config: FitConfig, dotted: str, value: Any) -> FitConfig:
+    """Return a copy of ``config`` with one option ``"section.name"`` set (used for command-line overrides)."""
+    section, _, name = dotted.partition(".")
+    data = config_to_dict(config)
+    data.setdefault(section, {})[name] = value
+    return config_from_dict(data)

@@ -1,0 +1,89 @@
+"""Distance fields: the first step of the data flow.
+
+The paper stores in every voxel its distance to the hull surface, 0 outside. artiseg works with the *signed*
+distance ``S`` (positive inside, negative outside, world units): a point that a wrong motion carries out of the
+hull then still has a gradient that leads back in. The paper's field is ``S.clamp(min=0)``.
+
+For occupancy the surface lies half a voxel outside the outermost occupied centres, so
+``S = edt(inside) - h`` inside and ``S = -(edt(outside) - h)`` outside, with ``h`` half the smallest spacing.
+Float input is read as the paper's unsigned distance ``V`` (``V > 0`` inside) and becomes ``V - h`` inside.
+Outside the hull, distances are computed within a band and clamped beyond it: only points near the surface
+ever sample there.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import torch
+from scipy import ndimage
+from torch import Tensor
+
+from .checks import check_vector3, check_volumes, is_occupancy
+
+__all__ = ["signed_distance"]
+
+
+def _frame_sdf(frame: np.ndarray, occupancy: bool, spacing: np.ndarray, band: float, smooth: float) -> np.ndarray:
+    inside = frame > 0 if not occupancy else frame.astype(bool)
+    h = 0.5 * float(spacing.min())
+    band_world = band * float(spacing.min())
+    out = np.full(frame.shape, -band_world, dtype=np.float32)
+    # Crop to the object's box plus the band (and the smoothing support): the rest is clamped anyway.
+    margin = int(np.ceil(band + 3 * smooth)) + 2
+    nz = np.nonzero(inside.any(axis=(1, 2)))[0], np.nonzero(inside.any(axis=(0, 2)))[0], np.nonzero(
+        inside.any(axis=(0, 1))
+    )[0]
+    box = tuple(slice(max(int(a[0]) - margin, 0), min(int(a[-1]) + margin + 1, n)) for a, n in zip(nz, frame.shape))
+    crop = inside[box]
+    sampling = tuple(float(s) for s in spacing)
+    if occupancy:
+        d_in = ndimage.distance_transform_edt(crop, sampling=sampling)
+    else:
+        d_in = frame[box].astype(np.float64)
+    d_out = ndimage.distance_transform_edt(~crop, sampling=sampling)
+    sdf = np.where(crop, d_in - h, -(d_out - h))
+    np.clip(sdf, -band_world, None, out=sdf)
+    if smooth > 0:
+        sdf = ndimage.gaussian_filter(sdf, sigma=[smooth * float(spacing.min()) / s for s in spacing], mode="nearest")
+    out[box] = sdf
+    return out
+
+
+def signed_distance(
+    volumes: Tensor,
+    spacing: Tensor | tuple[float, float, float] | float = 1.0,
+    *,
+    band: float = 6.0,
+    smooth: float = 0.0,
+    workers: int | None = None,
+) -> Tensor:
+    """Signed distance fields of a volume sequence.
+
+    Args:
+        volumes: ``(T, D, H, W)`` occupancy (bool or 0/1 integers) or the paper's distances (float, ``>= 0``,
+            0 outside).
+        spacing: ``(3,)`` voxel size in world units, array-axis order.
+        band: outside distances are computed up to ``band`` voxels and clamped there.
+        smooth: Gaussian smoothing of the result, standard deviation in voxels (0: none).
+        workers: threads used over frames (default: the number of CPUs).
+
+    Returns:
+        ``(T, D, H, W)`` float32 signed distance in world units, positive inside, on the input's device.
+
+    Example:
+        >>> occ = torch.zeros(2, 9, 9, 9, dtype=torch.bool); occ[:, 2:7, 2:7, 2:7] = True
+        >>> sdf = signed_distance(occ)
+        >>> float(sdf[0, 4, 4, 4]), float(sdf[0, 1, 4, 4])
+        (2.5, -0.5)
+    """
+    volumes = check_volumes(volumes)
+    spacing_np = check_vector3(spacing, "spacing", positive=True).numpy()
+    occupancy = is_occupancy(volumes)
+    frames = volumes.detach().cpu().numpy()
+    workers = workers or min(os.cpu_count() or 1, len(frames))
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        out = list(pool.map(lambda f: _frame_sdf(f, occupancy, spacing_np, band, smooth), frames))
+    return torch.from_numpy(np.stack(out)).to(volumes.device)

@@ -1,0 +1,408 @@
+r"""The EM algorithm over a whole sequence: staged start, joint EM, final refinement.
+
+The paper solves pairs (frame 0, frame n) and integrates their evidence into one segmentation of frame 0.
+artiseg does this integration inside every E-step: the labels live on frame 0's voxels, each frame ``t``
+contributes the evidence of its pair (frame 0, frame t), and the posterior combines all pairs with the MRF
+prior (:mod:`artiseg.likelihood`, :mod:`artiseg.estep`). Given the posterior the frames decouple, so the
+M-step solves every (frame, part) motion at once, batched (:mod:`artiseg.mstep`).
+
+With every part at the identity EM cannot tell the parts apart, so the parts are started one at a time
+(``InitMethod.STAGED``):
+
+1. One part for the whole object is tracked frame to frame (each tracked frame warm-started from the last,
+   with Cauchy weights so it locks onto the dominant motion); a few EM iterations follow, in which label 0
+   takes the voxels that this one motion does not explain.
+2. The largest 26-connected set of unexplained voxels seeds the next part (when too few voxels are
+   unexplained, the worst-fitting ones do). Its motion is tracked the same way, each frame warm-started by
+   carrying its last pose along with the motion of the part it is attached to; a few EM iterations follow.
+3. Repeat until there are R parts; then EM to convergence, and a last refinement of every frame's poses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from scipy import ndimage
+from torch import Tensor
+
+from .config import FitConfig, InitMethod
+from .estep import e_step
+from .likelihood import frame_weights, integrate_frames, outlier_loglik, robust_loglik
+from .mrf import NeighbourCounts
+from .mstep import PoseProblem, PoseStepInfo, optimize_poses, update_mrf, update_sigma
+from .poses import identity_poses, interpolate_poses
+
+__all__ = ["EMState", "run_em", "select_frames"]
+
+log = logging.getLogger("artiseg")
+
+
+@dataclasses.dataclass
+class EMState:
+    """Everything EM estimates.
+
+    Attributes:
+        rotation: ``(T, K, 3, 3)``; translation: ``(T, K, 3)``: ``frame_from_ref`` of every part.
+        sigma: ``(T, K)`` noise levels (world units).
+        alpha: ``(K + 1,)``; beta: scalar: MRF parameters.
+        posterior: ``(K + 1, P)`` over label 0 and the parts.
+        history: one dict per EM iteration (stage, parts, label changes, beta, expected log-likelihood).
+        frame_info: the last pose solve over all frames.
+        loglik: ``(T,)`` expected log-likelihood of each frame's evidence under the final posterior.
+        converged: EM stopped because labels stopped changing.
+        inlier: ``(F, K, P)`` inlier responsibilities of the EM frames (robust likelihood), or None.
+    """
+
+    rotation: Tensor
+    translation: Tensor
+    sigma: Tensor
+    alpha: Tensor
+    beta: Tensor
+    posterior: Tensor
+    history: list[dict[str, float]] = dataclasses.field(default_factory=list)
+    frame_info: PoseStepInfo | None = None
+    loglik: Tensor | None = None
+    converged: bool = False
+    inlier: Tensor | None = None
+
+
+def select_frames(frames: int, stride: int, *, device: torch.device | None = None) -> Tensor:
+    """Frames ``1..T-1`` every ``stride``-th, the last always included: ``(F,)`` long."""
+    idx = list(range(stride, frames, stride))
+    if not idx or idx[-1] != frames - 1:
+        idx.append(frames - 1)
+    return torch.tensor(idx, dtype=torch.long, device=device)
+
+
+class _Engine:
+    """One fit's fixed data and the steps of EM over it."""
+
+    def __init__(
+        self,
+        problem: PoseProblem,
+        flat: Tensor,
+        shape: tuple[int, int, int],
+        parts: int,
+        config: FitConfig,
+        voxel: float,
+        progress: Callable[[str], None] | None,
+    ) -> None:
+        self.problem = problem
+        self.flat, self.shape = flat, shape
+        self.parts = parts
+        self.config = config
+        self.voxel = voxel
+        self.frames = int(problem.fields.shape[0])
+        self.counts = NeighbourCounts(flat, shape).to(problem.points.device)
+        self.outlier = outlier_loglik(config.model.outlier_width, voxel)
+        self.sigma_min = config.model.sigma_min * voxel
+        self.progress = progress or (lambda _: None)
+        dev = problem.points.device
+        self.em_frames = select_frames(self.frames, config.em.frame_stride, device=dev)
+        self.em_problem = self._subproblem(self.em_frames)
+
+    def _subproblem(self, frames: Tensor) -> PoseProblem:
+        p = self.problem
+        if len(frames) == self.frames - 1:  # all frames but 0: a view, no copy
+            fields = p.fields[1:]
+        else:
+            fields = p.fields[frames]
+        return PoseProblem(fields, p.points, p.ref_values, p.spacing, p.origin)
+
+    # -- one EM iteration on the EM frames ---------------------------------------------------------------
+    def iterate(self, state: EMState, *, robust: bool = True) -> EMState:
+        """One EM iteration; ``robust=False`` uses the plain Gaussian (the staged start)."""
+        cfg = self.config
+        fr = self.em_frames
+        eps = cfg.model.frame_outlier if robust else 0.0
+        rot, trans = state.rotation[fr], state.translation[fr]
+        with torch.no_grad():
+            res = self.em_problem.residuals(rot, trans)
+            inlier = state.inlier if state.inlier is not None and eps > 0 else None
+            w_sigma = state.posterior[1:] if inlier is None else state.posterior[1:] * inlier
+            sigma = update_sigma(res, w_sigma, self.sigma_min)
+            ll, inlier = robust_loglik(res, sigma, eps, self.outlier)
+            evidence = self._integrate(ll)
+            lam, kappa = e_step(
+                evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
+            )
+        alpha, beta = update_mrf(lam, kappa, state.alpha, state.beta, beta_max=cfg.model.beta_max)
+        new_rot, new_trans, _ = optimize_poses(
+            self.em_problem, rot, trans, lam[1:],
+            optimizer=cfg.pose.optimizer, iterations=cfg.pose.iterations,
+            min_weight=cfg.pose.min_weight, damping=cfg.pose.damping, lr=cfg.pose.lr,
+            tol=cfg.pose.tol * self.voxel, frame_weights=inlier if eps > 0 else None,
+        )  # fmt: skip
+        rotation, translation = state.rotation.clone(), state.translation.clone()
+        rotation[fr], translation[fr] = new_rot, new_trans
+        full_sigma = state.sigma.clone()
+        full_sigma[fr] = sigma
+        change = float((lam.argmax(0) != state.posterior.argmax(0)).float().mean())
+        expected = float((lam[1:] * evidence[1:]).sum() + (lam[0] * evidence[0]).sum())
+        history = [*state.history, {"parts": float(lam.shape[0] - 1), "label_change": change,
+                                    "beta": float(beta), "expected_loglik": expected}]  # fmt: skip
+        return dataclasses.replace(
+            state, rotation=rotation, translation=translation, sigma=full_sigma, alpha=alpha, beta=beta,
+            posterior=lam, history=history, inlier=inlier if eps > 0 else None,
+        )  # fmt: skip
+
+    def _integrate(self, ll: Tensor) -> Tensor:
+        weights = frame_weights(ll.shape[0], self.config.model.evidence_frames, like=ll)
+        return integrate_frames(ll, self.outlier, weights)
+
+    # -- tracking one part through the frames ------------------------------------------------------------
+    def track(self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None) -> tuple[Tensor, Tensor]:
+        """Track a new part ``(T, 3, 3)``, ``(T, 3)`` over every ``track_stride``-th frame; ``rotation`` holds
+        all parts ``(T, K, 3, 3)`` so far, ``parent`` the part whose motion carries the warm start."""
+        cfg = self.config.init
+        p = self.problem
+        frames = select_frames(self.frames, cfg.track_stride, device=p.points.device)
+        dt = rotation.dtype
+        eye = torch.eye(3, dtype=dt, device=rotation.device)
+        rot_k = [eye]
+        trans_k = [rotation.new_zeros(3)]
+        prev = 0
+        for t in frames.tolist():
+            r0, t0 = rot_k[-1], trans_k[-1]
+            if parent is not None:  # carry the last pose along with the parent's motion since the last frame
+                pr1, pt1 = rotation[t, parent], translation[t, parent]
+                pr0, pt0 = rotation[prev, parent], translation[prev, parent]
+                step_r = pr1 @ pr0.T
+                step_t = pt1 - step_r @ pt0
+                r0, t0 = step_r @ r0, step_r @ t0 + step_t
+            sub = PoseProblem(p.fields[t : t + 1], p.points, p.ref_values, p.spacing, p.origin)
+            r, tr, _ = optimize_poses(
+                sub, r0.reshape(1, 1, 3, 3), t0.reshape(1, 1, 3), weights.reshape(1, -1),
+                iterations=cfg.track_iterations, min_weight=self.config.pose.min_weight,
+                damping=self.config.pose.damping, tol=self.config.pose.tol * self.voxel,
+                robust_scale=cfg.robust_scale * self.voxel,
+            )  # fmt: skip
+            rot_k.append(r[0, 0])
+            trans_k.append(tr[0, 0])
+            prev = t
+        known = torch.cat([frames.new_zeros(1), frames])
+        r_all, t_all = interpolate_poses(known, torch.stack(rot_k)[:, None], torch.stack(trans_k)[:, None], self.frames)
+        return r_all[:, 0], t_all[:, 0]
+
+    def inliers(self, rotation: Tensor, translation: Tensor, weights: Tensor) -> Tensor:
+        """Voxels ``(P,)`` bool that a tracked motion ``(T, 3, 3)``, ``(T, 3)`` explains: their RMS residual over
+        the EM frames, in units of each frame's robust noise level (1.4826 MAD over ``weights > 0``), is below 3.
+        """
+        fr = self.em_frames
+        res = self.em_problem.residuals(rotation[fr, None], translation[fr, None])[:, 0]  # (F, P)
+        mask = weights > 0
+        mad = res[:, mask].abs().median(dim=1).values
+        sigma = (1.4826 * mad).clamp(min=self.sigma_min)
+        z = ((res / sigma[:, None]) ** 2).mean(0).sqrt()
+        return mask & (z < self.config.init.inlier_threshold)
+
+    def _compact(self, region: Tensor) -> Tensor:
+        """A compact seed inside ``region`` ``(P,)`` bool: the ball around its deepest voxel (farthest from the
+        region's boundary), of radius ``seed_radius`` times that depth."""
+        grid = np.zeros(self.shape[0] * self.shape[1] * self.shape[2], dtype=bool)
+        flat = self.flat.cpu().numpy()
+        grid[flat] = region.cpu().numpy()
+        depth = ndimage.distance_transform_edt(grid.reshape(self.shape)).ravel()[flat]
+        centre = int(np.argmax(depth))
+        points = self.problem.points
+        dist = (points - points[centre]).norm(dim=-1) / self.voxel
+        return region & (dist <= self.config.init.seed_radius * float(depth[centre]))
+
+    def seed(self, state: EMState) -> tuple[Tensor, int | None]:
+        """Voxels ``(P,)`` bool that seed the next part, and the part it is attached to (None for the first)."""
+        p = state.posterior
+        n = p.shape[1]
+        if p.shape[0] == 1:
+            return self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None
+        min_voxels = max(8, int(self.config.init.min_part_voxels * n))
+        unexplained = (p[0] > 0.5).cpu().numpy()
+        grid = np.zeros(self.shape[0] * self.shape[1] * self.shape[2], dtype=bool)
+        flat = self.flat.cpu().numpy()
+        grid[flat] = unexplained
+        comp, count = ndimage.label(grid.reshape(self.shape), structure=np.ones((3, 3, 3), dtype=bool))
+        region = None
+        if count:
+            sizes = np.bincount(comp.ravel())[1:]
+            best = int(sizes.argmax()) + 1
+            log.info("largest unexplained region: %d of %d unexplained voxels", int(sizes[best - 1]), int(unexplained.sum()))
+            if sizes[best - 1] >= min_voxels:
+                region = torch.from_numpy(comp.ravel()[flat] == best).to(p.device)
+        if region is None:  # too little is unexplained: take the worst-fitting voxels of the worst part
+            with torch.no_grad():
+                fr = self.em_frames
+                res = self.em_problem.residuals(state.rotation[fr], state.translation[fr])
+                err = (res**2).mean(0)  # (K, P)
+                own = p[1:].argmax(0)
+                mine = err.gather(0, own[None])[0]
+                worst = int(torch.bincount(own, weights=mine, minlength=p.shape[0] - 1).argmax())
+                score = torch.where(own == worst, mine, torch.full_like(mine, -1.0))
+                k = max(min_voxels, int((own == worst).sum()) // 3)
+                region = torch.zeros(n, dtype=torch.bool, device=p.device)
+                region[torch.topk(score, k).indices] = True
+        seed = self._compact(region)
+        touching = self.counts(region.to(p.dtype)[None])[0] > 0
+        mass = (p[1:] * (touching & ~region).to(p.dtype)).sum(1)
+        return seed, int(mass.argmax())
+
+    def add_part(self, state: EMState) -> EMState:
+        seed, parent = self.seed(state)
+        weights = seed.to(state.posterior.dtype)
+        rot, trans = self.track(state.rotation, state.translation, weights, parent)
+        fits = self.inliers(rot, trans, weights)
+        lam = state.posterior.clone()
+        lam[0] = torch.where(fits, torch.zeros_like(lam[0]), lam[0])
+        lam[1:] = torch.where(fits, torch.zeros_like(lam[1:]), lam[1:])
+        lam = torch.cat([lam, fits.to(lam.dtype)[None]], dim=0)
+        lam = lam / lam.sum(0, keepdim=True).clamp(min=1e-12)
+        log.info("part %d seeded with %d voxels (attached to part %s)", lam.shape[0] - 1, int(seed.sum()),
+                 None if parent is None else parent + 1)  # fmt: skip
+        return dataclasses.replace(
+            state,
+            rotation=torch.cat([state.rotation, rot[:, None]], dim=1),
+            translation=torch.cat([state.translation, trans[:, None]], dim=1),
+            sigma=torch.cat([state.sigma, state.sigma.new_full((self.frames, 1), self.voxel)], dim=1),
+            alpha=torch.cat([state.alpha, state.alpha.new_zeros(1)]),
+            posterior=lam,
+        )
+
+    def start(self) -> EMState:
+        p = self.problem
+        n = p.points.shape[0]
+        dt = p.points.dtype
+        rot, trans = identity_poses(self.frames, 0, like=p.points)
+        state = EMState(
+            rotation=rot, translation=trans, sigma=p.points.new_zeros(self.frames, 0),
+            alpha=p.points.new_zeros(1), beta=p.points.new_zeros(()),
+            posterior=p.points.new_ones(1, n),
+        )  # fmt: skip
+        if self.config.init.method is InitMethod.KMEANS:
+            return self._kmeans_start(state)
+        for k in range(self.parts):
+            if k == 0:
+                seed, _ = self.seed(state)
+                r, t = self.track(state.rotation, state.translation, seed.to(dt), None)
+                fits = self.inliers(r, t, torch.ones(n, dtype=dt, device=p.points.device)).to(dt)
+                state = dataclasses.replace(
+                    state, rotation=r[:, None], translation=t[:, None],
+                    sigma=state.sigma.new_full((self.frames, 1), self.voxel),
+                    alpha=state.alpha.new_zeros(2), posterior=torch.stack([1 - fits, fits]),
+                )  # fmt: skip
+            else:
+                state = self.add_part(state)
+            self.progress(f"part {k + 1}/{self.parts}")
+            for _ in range(self.config.em.stage_iterations):
+                state = self.iterate(state, robust=False)
+        return state
+
+    def _kmeans_start(self, state: EMState) -> EMState:
+        p = self.problem
+        pts = p.points
+        gen = torch.Generator(device="cpu").manual_seed(self.config.init.seed)
+        centres = pts[torch.randperm(len(pts), generator=gen)[: self.parts].to(pts.device)]
+        for _ in range(50):
+            assign = torch.cdist(pts, centres).argmin(1)
+            centres = torch.stack([pts[assign == k].mean(0) if bool((assign == k).any()) else centres[k]
+                                   for k in range(self.parts)])  # fmt: skip
+        rots, trans = [], []
+        for k in range(self.parts):
+            r, t = self.track(state.rotation, state.translation, (assign == k).to(pts.dtype), None)
+            rots.append(r)
+            trans.append(t)
+        lam = torch.cat([torch.zeros_like(pts[:, 0])[None], torch.nn.functional.one_hot(assign, self.parts).T.to(pts.dtype)])
+        return dataclasses.replace(
+            state, rotation=torch.stack(rots, 1), translation=torch.stack(trans, 1),
+            sigma=pts.new_full((self.frames, self.parts), self.voxel), alpha=pts.new_zeros(self.parts + 1),
+            posterior=lam,
+        )  # fmt: skip
+
+    def finish(self, state: EMState) -> EMState:
+        """Refine every frame's poses with the final posterior and integrate the evidence of all frames."""
+        cfg = self.config
+        p = self.problem
+        rot, trans = state.rotation, state.translation
+        if len(self.em_frames) != self.frames - 1:
+            known = torch.cat([self.em_frames.new_zeros(1), self.em_frames])
+            rot, trans = interpolate_poses(known, rot[known], trans[known], self.frames)
+        every = select_frames(self.frames, 1, device=p.points.device)
+        sub = self._subproblem(every)
+        eps = cfg.model.frame_outlier
+        with torch.no_grad():
+            res = sub.residuals(rot[1:], trans[1:])
+            sigma = update_sigma(res, state.posterior[1:], self.sigma_min)
+            _, inlier = robust_loglik(res, sigma, eps, self.outlier)
+        r, t, info = optimize_poses(
+            sub, rot[1:], trans[1:], state.posterior[1:],
+            optimizer=cfg.pose.optimizer, iterations=cfg.pose.final_iterations, min_weight=cfg.pose.min_weight,
+            damping=cfg.pose.damping, lr=cfg.pose.lr, tol=cfg.pose.tol * self.voxel,
+            frame_weights=inlier if eps > 0 else None,
+        )  # fmt: skip
+        rot, trans = rot.clone(), trans.clone()
+        rot[1:], trans[1:] = r, t
+        with torch.no_grad():
+            res = sub.residuals(r, t)
+            sigma = update_sigma(res, state.posterior[1:] * inlier, self.sigma_min)
+            ll, _ = robust_loglik(res, sigma, eps, self.outlier)
+            evidence = self._integrate(ll)
+            lam, _ = e_step(evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps)
+            per_frame = torch.einsum("rp,trp->t", lam[1:], ll) + lam[0].sum() * self.outlier
+        full_sigma = torch.cat([sigma.new_full((1, sigma.shape[1]), self.sigma_min), sigma])
+        zeros = info.iterations.new_zeros(1, info.iterations.shape[1])
+        frame_info = PoseStepInfo(
+            torch.cat([zeros, info.iterations]), torch.cat([zeros.bool() | True, info.converged]),
+            torch.cat([info.cost.new_zeros(1, info.cost.shape[1]), info.cost]),
+        )
+        return dataclasses.replace(
+            state, rotation=rot, translation=trans, sigma=full_sigma, posterior=lam, frame_info=frame_info,
+            loglik=torch.cat([per_frame.new_zeros(1), per_frame]),
+        )  # fmt: skip
+
+
+def run_em(
+    problem: PoseProblem,
+    flat: Tensor,
+    shape: tuple[int, int, int],
+    parts: int,
+    config: FitConfig,
+    *,
+    voxel: float,
+    progress: Callable[[str], None] | None = None,
+    timings: dict[str, float] | None = None,
+) -> EMState:
+    """Run the whole EM fit.
+
+    Args:
+        problem: signed distance of all frames ``(T, D, H, W)`` and the frame-0 object voxels ``(P, 3)``.
+        flat: ``(P,)`` flat grid indices of those voxels; shape: ``(D, H, W)``.
+        parts: R.
+        config: options.
+        voxel: the smallest spacing (lengths in the options are multiples of it).
+        progress: called with a short status after each stage and iteration.
+        timings: filled with seconds per stage (``start``, ``em``, ``finish``).
+
+    Returns:
+        The final :class:`EMState` with ``R`` parts.
+    """
+    timings = timings if timings is not None else {}
+    engine = _Engine(problem, flat, shape, parts, config, voxel, progress)
+    tic = time.perf_counter()
+    state = engine.start()
+    timings["start"] = time.perf_counter() - tic
+    tic = time.perf_counter()
+    for it in range(config.em.iterations):
+        state = engine.iterate(state)
+        change = state.history[-1]["label_change"]
+        engine.progress(f"EM {it + 1}: {change:.2e} of labels changed")
+        log.debug("EM iteration %d: %s", it + 1, state.history[-1])
+        if change < config.em.tol:
+            state.converged = True
+            break
+    timings["em"] = time.perf_counter() - tic
+    tic = time.perf_counter()
+    state = engine.finish(state)
+    timings["finish"] = time.perf_counter() - tic
+    return state

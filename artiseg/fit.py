@@ -1,0 +1,168 @@
+"""The top of the library: fit a volume sequence, as a function and as an ``nn.Module``.
+
+Data flow: volumes -> signed distance fields (:mod:`artiseg.distance`) -> frame-0 object voxels ->
+EM (:mod:`artiseg.em`: warp, likelihood + MRF prior, E-step, M-step, integration over frames) ->
+:class:`~artiseg.result.FitResult`.
+
+Internally points are world points relative to ``origin`` (float32 stays exact for large origins); the
+result is in plain world coordinates.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from .checks import check_parts, check_vector3, check_volumes, is_occupancy
+from .config import FitConfig
+from .distance import signed_distance
+from .em import run_em
+from .grid import voxel_centres
+from .mstep import PoseProblem
+from .poses import to_matrix
+from .result import FitResult, FrameDiagnostics
+from .volumes import VolumeSequence
+
+__all__ = ["fit", "ArticulatedSegmenter"]
+
+log = logging.getLogger("artiseg")
+
+
+def fit(
+    volumes: Tensor | VolumeSequence,
+    parts: int,
+    *,
+    spacing: Tensor | Sequence[float] | float | None = None,
+    origin: Tensor | Sequence[float] | float | None = None,
+    config: FitConfig | None = None,
+    progress: bool = False,
+) -> FitResult:
+    """Segment frame 0 of a volume sequence into ``parts`` rigid parts and recover every part's motion.
+
+    Args:
+        volumes: ``(T, D, H, W)`` occupancy (bool / 0-1 integers) or the paper's distances (float, 0 outside),
+            or a :class:`~artiseg.volumes.VolumeSequence`. The fit runs on the tensor's device.
+        parts: R, the number of rigid parts.
+        spacing: ``(3,)`` voxel size (default 1, or the sequence's).
+        origin: ``(3,)`` world point of voxel ``(0, 0, 0)`` (default 0, or the sequence's).
+        config: options (default :class:`~artiseg.config.FitConfig`).
+        progress: show a progress bar on stderr.
+
+    Returns:
+        A :class:`~artiseg.result.FitResult`.
+
+    Example:
+        >>> from artiseg.synthetic import make_arm
+        >>> arm = make_arm(frames=9, grid=24)
+        >>> result = fit(arm.volumes, 3)
+        >>> result.labels.shape, result.poses.shape
+        (torch.Size([24, 24, 24]), torch.Size([9, 3, 4, 4]))
+    """
+    config = config or FitConfig()
+    if isinstance(volumes, VolumeSequence):
+        spacing = volumes.spacing if spacing is None else spacing
+        origin = volumes.origin if origin is None else origin
+        volumes = volumes.volumes
+    volumes = check_volumes(volumes)
+    spacing64 = check_vector3(1.0 if spacing is None else spacing, "spacing", positive=True)
+    origin64 = check_vector3(0.0 if origin is None else origin, "origin")
+    device = volumes.device
+    occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
+    n_voxels = int(occupied0.sum())
+    check_parts(parts, n_voxels)
+    timings: dict[str, float] = {}
+    tic = time.perf_counter()
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=parts + config.em.iterations + 1, desc="artiseg fit", unit="step", leave=False)
+
+    def report(message: str) -> None:
+        log.info(message)
+        if bar is not None:
+            bar.set_postfix_str(message)
+            bar.update(1)
+
+    try:
+        fields = signed_distance(
+            volumes, spacing64, band=config.distance.band, smooth=config.distance.smooth
+        ).to(device)
+        timings["distance"] = time.perf_counter() - tic
+        spacing32 = spacing64.to(device=device, dtype=torch.float32)
+        zero = torch.zeros(3, dtype=torch.float32, device=device)
+        points, flat = voxel_centres(occupied0.to(device), spacing32, zero)
+        problem = PoseProblem(fields, points, fields[0].flatten()[flat], spacing32, zero)
+        shape = tuple(int(s) for s in volumes.shape[1:])
+        with torch.no_grad():
+            state = run_em(
+                problem, flat, shape, parts, config,  # type: ignore[arg-type]
+                voxel=float(spacing64.min()), progress=report, timings=timings,
+            )  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+
+    lam = state.posterior.float()
+    grid = lam.new_zeros(parts + 1, occupied0.numel())
+    grid[0] = 1.0
+    grid[:, flat] = lam
+    posterior = grid.reshape(parts + 1, *volumes.shape[1:])
+    labels = posterior.argmax(0)
+    # Back to plain world coordinates: x = y + origin, so t_world = t + o - R o.
+    rot, trans = state.rotation.double(), state.translation.double()
+    o = origin64.to(device)
+    trans = trans + o - (rot @ o)
+    poses = to_matrix(rot, trans)
+    info = state.frame_info
+    assert info is not None and state.loglik is not None  # set by EM's last stage, not user input
+    diagnostics = FrameDiagnostics(
+        loglik=state.loglik.double(),
+        sigma=state.sigma.double(),
+        iterations=info.iterations.amax(1),
+        converged=info.converged.all(1),
+    )
+    timings["total"] = time.perf_counter() - tic
+    return FitResult(
+        labels=labels,
+        posterior=posterior,
+        poses=poses,
+        spacing=spacing64,
+        origin=origin64,
+        diagnostics=diagnostics,
+        alpha=state.alpha.double(),
+        beta=float(state.beta),
+        history=state.history,
+        converged=state.converged,
+        timings=timings,
+    )
+
+
+class ArticulatedSegmenter(nn.Module):
+    """:func:`fit` as a module, for torch workflows: it holds the options; ``forward`` fits a sequence.
+
+    Args:
+        parts: R.
+        config: options.
+
+    Shape:
+        - Input: ``(T, D, H, W)`` volumes (occupancy or distances), on any device.
+        - Output: a :class:`~artiseg.result.FitResult` whose ``labels`` is ``(D, H, W)`` and ``poses``
+          ``(T, R, 4, 4)``.
+    """
+
+    def __init__(self, parts: int, *, config: FitConfig | None = None) -> None:
+        super().__init__()
+        self.parts = parts
+        self.config = config or FitConfig()
+
+    def forward(
+        self, volumes: Tensor, spacing: Tensor | Sequence[float] | float | None = None,
+        origin: Tensor | Sequence[float] | float | None = None,
+    ) -> FitResult:  # fmt: skip
+        return fit(volumes, self.parts, spacing=spacing, origin=origin, config=self.config)

@@ -1,0 +1,99 @@
+"""Coordinate conventions of artiseg, written down once.
+
+Everything in artiseg that maps between array indices, world points and ``grid_sample`` coordinates goes
+through the functions of this module, and ``tests/test_grid.py`` checks each statement below.
+
+Arrays
+    A volume sequence is a tensor ``(T, D, H, W)``: frame, then array axes 0, 1, 2. A single volume is
+    ``(D, H, W)``. Where a channel is needed (``conv3d``, ``grid_sample``) it is ``(B, C, D, H, W)``.
+
+Voxel indices and world points
+    A voxel index is ``(i, j, k)`` in array-axis order (``i`` along axis 0 / D, ``k`` along axis 2 / W).
+    A world point is a ``(..., 3)`` tensor **in the same axis order**, in world units:
+    ``world = origin + spacing * (i, j, k)``. ``spacing`` and ``origin`` are ``(3,)``, also in array-axis
+    order. Voxel centres sit on integer indices; there is no half-voxel shift.
+
+``grid_sample``
+    PyTorch's ``grid_sample`` reads ``grid[..., 0]`` as x along the *last* axis (W), ``grid[..., 1]`` as y
+    along H and ``grid[..., 2]`` as z along D, each normalised to ``[-1, 1]``. artiseg always uses
+    ``align_corners=True``, so ``-1`` and ``+1`` are the centres of the first and last voxel:
+    ``normalised = 2 * index / (size - 1) - 1``, and then the three components are reversed to
+    ``(k, j, i)`` order. :func:`grid_from_world` does both.
+
+Transforms
+    A rigid transform is a 4x4 matrix named by its frames: ``frame_from_ref`` maps a world point of a part in
+    the reference frame (frame 0) to its world point in frame ``t``: ``x_t = R @ x_0 + t``. The paper writes the
+    inverse, ``T_in`` (frame n to frame 0). artiseg stores and returns ``frame_from_ref`` everywhere: a fit's
+    ``poses[t, i]`` is ``frame_from_ref`` of part ``i`` at frame ``t`` and ``poses[0]`` is the identity.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "world_from_voxel",
+    "voxel_from_world",
+    "grid_from_world",
+    "voxel_centres",
+    "as_vector3",
+]
+
+
+def as_vector3(value: Tensor | Sequence[float] | float, *, like: Tensor) -> Tensor:
+    """Return ``value`` as a ``(3,)`` tensor on ``like``'s device and dtype (a scalar is repeated)."""
+    out = torch.as_tensor(value, dtype=like.dtype, device=like.device)
+    if out.ndim == 0:
+        out = out.expand(3)
+    return out.reshape(3)
+
+
+def world_from_voxel(index: Tensor, spacing: Tensor, origin: Tensor) -> Tensor:
+    """Map voxel indices ``(..., 3)`` (array-axis order, may be fractional) to world points ``(..., 3)``."""
+    return origin + spacing * index
+
+
+def voxel_from_world(points: Tensor, spacing: Tensor, origin: Tensor) -> Tensor:
+    """Map world points ``(..., 3)`` to fractional voxel indices ``(..., 3)``, the inverse of
+    :func:`world_from_voxel`."""
+    return (points - origin) / spacing
+
+
+def grid_from_world(points: Tensor, shape: Sequence[int], spacing: Tensor, origin: Tensor) -> Tensor:
+    """Map world points ``(..., 3)`` to ``grid_sample`` coordinates ``(..., 3)`` in ``(x, y, z)`` order.
+
+    Args:
+        points: world points, ``(..., 3)`` in array-axis order.
+        shape: the grid size ``(D, H, W)``.
+        spacing: ``(3,)`` voxel size.
+        origin: ``(3,)`` world point of voxel ``(0, 0, 0)``.
+
+    Returns:
+        ``(..., 3)`` normalised coordinates for ``grid_sample(..., align_corners=True)``.
+    """
+    size = torch.as_tensor(shape, dtype=points.dtype, device=points.device)
+    # A grid axis of size 1 has one voxel: map it to 0 rather than divide by zero.
+    scale = 2.0 / (size - 1).clamp(min=1)
+    normalised = voxel_from_world(points, spacing, origin) * scale - 1.0
+    normalised = torch.where(size > 1, normalised, torch.zeros_like(normalised))
+    return normalised.flip(-1)
+
+
+def voxel_centres(mask: Tensor, spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor]:
+    """World points of the voxels set in ``mask``.
+
+    Args:
+        mask: ``(D, H, W)`` bool.
+        spacing: ``(3,)``.
+        origin: ``(3,)``.
+
+    Returns:
+        ``points`` ``(P, 3)`` in ``spacing``'s dtype, and ``flat`` ``(P,)`` long indices into ``mask.flatten()``,
+        both in C order.
+    """
+    flat = torch.nonzero(mask.flatten(), as_tuple=False).squeeze(1)
+    index = torch.stack(torch.unravel_index(flat, mask.shape), dim=-1).to(spacing.dtype)
+    return world_from_voxel(index, spacing, origin), flat

@@ -1,0 +1,92 @@
+r"""The data term: how well each part's motion explains each voxel, and its integration over frames.
+
+For a frame-0 voxel :math:`y` of part :math:`i`, the part's motion :math:`F_{ti}` (``frame_from_ref``) carries it
+to :math:`F_{ti} y` in frame :math:`t`. Rigid motion keeps distances to the surface, so
+
+.. math::  r_{ti}(y) = S_t(F_{ti}\,y) - S_0(y), \qquad
+           \log p(S_t \mid z_i(y) = 1) = -\tfrac12 \log(2\pi\sigma_{ti}^2) - \frac{r_{ti}(y)^2}{2\sigma_{ti}^2}
+
+(the paper's eq. 2, written with ``frame_from_ref`` instead of its inverse). Near joints the hull of frame
+``t`` is not a rigid copy of frame 0's (a bent elbow covers, or uncovers, the surface of the other part), so a
+voxel of a part can misfit in some frames. With ``frame_outlier`` :math:`\epsilon > 0` each part's per-frame
+likelihood is the mixture :math:`(1-\epsilon)\,\mathcal N(r; 0, \sigma^2) + \epsilon / w`: a voxel that misfits in
+a few frames stays with its part and those frames stop pulling on the part's motion (their weight in the
+M-step is the mixture's inlier responsibility :math:`\gamma_{ti}(y)`). Label 0, "no part", has a
+uniform likelihood :math:`1 / w` over a range of :math:`w` voxels of distance: voxels that no part explains
+(phantom volume, noise) go there instead of bending a part's motion.
+
+Integration over frames: frames are independent given the labels of frame 0, so the evidence of label
+:math:`i` is the weighted sum :math:`E_i(y) = \sum_t w_t \log p(S_t \mid z_i(y) = 1)`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+__all__ = ["gaussian_loglik", "robust_loglik", "outlier_loglik", "integrate_frames", "frame_weights"]
+
+
+def gaussian_loglik(residual: Tensor, sigma: Tensor) -> Tensor:
+    """Per-voxel Gaussian log-likelihood.
+
+    Args:
+        residual: ``(T, R, P)``.
+        sigma: ``(T, R)`` noise level, world units.
+
+    Returns:
+        ``(T, R, P)``.
+    """
+    s = sigma.unsqueeze(-1)
+    return -0.5 * math.log(2 * math.pi) - torch.log(s) - 0.5 * (residual / s) ** 2
+
+
+def robust_loglik(residual: Tensor, sigma: Tensor, epsilon: float, outlier: float) -> tuple[Tensor, Tensor]:
+    """Per-frame mixture of the Gaussian and a uniform outlier, and the inlier responsibility.
+
+    Args:
+        residual: ``(T, R, P)``; sigma: ``(T, R)``.
+        epsilon: outlier fraction in ``[0, 1)``; 0 gives the plain Gaussian and responsibility 1.
+        outlier: log-density of the uniform outlier (:func:`outlier_loglik`).
+
+    Returns:
+        ``loglik`` ``(T, R, P)`` and ``inlier`` ``(T, R, P)`` responsibilities in ``[0, 1]``.
+    """
+    gauss = gaussian_loglik(residual, sigma)
+    if epsilon <= 0:
+        return gauss, torch.ones_like(gauss)
+    a = gauss + math.log1p(-epsilon)
+    b = torch.full_like(gauss, math.log(epsilon) + outlier)
+    total = torch.logaddexp(a, b)
+    return total, torch.exp(a - total)
+
+
+def outlier_loglik(width: float, voxel: float) -> float:
+    """Log-likelihood of label 0 per voxel and frame: uniform over ``width`` voxels of size ``voxel``."""
+    return -math.log(width * voxel)
+
+
+def frame_weights(frames: int, evidence_frames: float, *, like: Tensor) -> Tensor:
+    """Weights ``(T,)`` of the frames used as evidence: 1 each, or rescaled to sum to ``evidence_frames``."""
+    w = like.new_ones(frames)
+    if evidence_frames > 0:
+        w = w * (evidence_frames / frames)
+    return w
+
+
+def integrate_frames(loglik: Tensor, outlier: float, weights: Tensor) -> Tensor:
+    """Sum the evidence of all frames for every label.
+
+    Args:
+        loglik: ``(T, R, P)`` part log-likelihoods.
+        outlier: label 0's log-likelihood per voxel and frame.
+        weights: ``(T,)`` frame weights.
+
+    Returns:
+        ``(R + 1, P)``: row 0 is label 0, rows 1..R the parts.
+    """
+    parts = torch.einsum("t,trp->rp", weights, loglik)
+    background = (weights.sum() * outlier).expand(1, loglik.shape[-1])
+    return torch.cat([background.to(parts.dtype), parts], dim=0)

@@ -1,0 +1,161 @@
+"""Accuracy of a segmentation and of the recovered motions against ground truth.
+
+Predicted parts carry arbitrary numbers, so they are first matched one-to-one to the true parts by the
+Hungarian algorithm on the overlap counts (``scipy.optimize.linear_sum_assignment``). Scores are computed over
+the voxels that either labelling puts in the object (label > 0); a predicted label 0 on an object voxel counts
+as an error. EPE is in voxels: the displacement is divided by the spacing, axis by axis, before its norm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import torch
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor
+
+from .errors import InputError
+from .grid import voxel_centres
+from .poses import transform_points
+
+__all__ = ["SegmentationScores", "match_parts", "segmentation_scores", "end_point_error", "evaluate"]
+
+
+@dataclasses.dataclass
+class SegmentationScores:
+    """Scores of a fit against ground truth.
+
+    Attributes:
+        accuracy: fraction of object voxels with the right (matched) label.
+        mean_iou: mean over true parts of the intersection over union with the matched predicted part.
+        rand_index: Rand index of the two labellings over the object voxels (label 0 is a cluster too).
+        epe: mean end-point error in voxels over all true-part voxels and frames 1..T-1 (NaN without poses).
+        epe_per_part: ``(R,)`` the same per true part.
+        epe_max: largest end-point error of any voxel in any frame.
+        matching: ``matching[j]`` is the predicted label matched to true part ``j + 1``.
+    """
+
+    accuracy: float
+    mean_iou: float
+    rand_index: float
+    epe: float
+    epe_per_part: list[float]
+    epe_max: float
+    matching: list[int]
+
+    def as_dict(self) -> dict[str, object]:
+        return dataclasses.asdict(self)
+
+
+def _contingency(pred: np.ndarray, true: np.ndarray, parts: int) -> np.ndarray:
+    table = np.zeros((parts + 1, parts + 1), dtype=np.int64)
+    np.add.at(table, (true, pred), 1)
+    return table
+
+
+def match_parts(pred: Tensor, true: Tensor, parts: int) -> list[int]:
+    """Hungarian matching: ``out[j]`` is the predicted label (1..R) of true part ``j + 1``."""
+    table = _contingency(pred.flatten().cpu().numpy(), true.flatten().cpu().numpy(), parts)[1:, 1:]
+    rows, cols = linear_sum_assignment(-table)
+    out = [0] * parts
+    for r, c in zip(rows, cols):
+        out[r] = int(c) + 1
+    return out
+
+
+def _rand_index(table: np.ndarray) -> float:
+    n = table.sum()
+    if n < 2:
+        return 1.0
+
+    def pairs(x: np.ndarray) -> float:
+        return float((x * (x - 1)).sum() / 2)
+
+    total = n * (n - 1) / 2
+    same_both = pairs(table)
+    same_true = pairs(table.sum(1))
+    same_pred = pairs(table.sum(0))
+    return float((total + 2 * same_both - same_true - same_pred) / total)
+
+
+def segmentation_scores(pred: Tensor, true: Tensor, parts: int) -> tuple[float, float, float, list[int]]:
+    """Accuracy, mean IoU, Rand index and the matching of two ``(D, H, W)`` labellings with labels 0..R."""
+    if pred.shape != true.shape:
+        raise InputError(f"labels of shape {tuple(pred.shape)} and {tuple(true.shape)} do not match")
+    p = pred.flatten().cpu().long().numpy()
+    t = true.flatten().cpu().long().numpy()
+    if p.min() < 0 or t.min() < 0 or p.max() > parts or t.max() > parts:
+        raise InputError(f"labels must lie in 0..{parts}")
+    matching = match_parts(pred, true, parts)
+    relabel = np.zeros(parts + 1, dtype=np.int64)
+    for j, m in enumerate(matching):
+        relabel[m] = j + 1
+    p = relabel[p]
+    fg = (p > 0) | (t > 0)
+    p, t = p[fg], t[fg]
+    accuracy = float((p == t).mean()) if len(t) else 1.0
+    ious = []
+    for j in range(1, parts + 1):
+        inter = np.sum((p == j) & (t == j))
+        union = np.sum((p == j) | (t == j))
+        ious.append(inter / union if union else 1.0)
+    return accuracy, float(np.mean(ious)), _rand_index(_contingency(p, t, parts)), matching
+
+
+def end_point_error(
+    pred_poses: Tensor, true_poses: Tensor, true_labels: Tensor, matching: list[int], spacing: Tensor, origin: Tensor
+) -> tuple[float, list[float], float]:
+    """Mean end-point error in voxels.
+
+    Args:
+        pred_poses, true_poses: ``(T, R, 4, 4)`` ``frame_from_ref`` in world units.
+        true_labels: ``(D, H, W)``.
+        matching: from :func:`match_parts`.
+        spacing, origin: ``(3,)``.
+
+    Returns:
+        The mean over every true-part voxel and frame ``1..T-1``, the per-part means and the maximum.
+    """
+    if pred_poses.shape != true_poses.shape:
+        raise InputError(f"poses of shape {tuple(pred_poses.shape)} and {tuple(true_poses.shape)} do not match")
+    pred_poses, true_poses = pred_poses.double().cpu(), true_poses.double().cpu()
+    spacing, origin = spacing.double().cpu(), origin.double().cpu()
+    total, count, worst, per_part = 0.0, 0, 0.0, []
+    for j, m in enumerate(matching):
+        pts, _ = voxel_centres(true_labels.cpu() == j + 1, spacing, origin)
+        if len(pts) == 0:
+            per_part.append(float("nan"))
+            continue
+        est = transform_points(pred_poses[1:, m - 1, :3, :3], pred_poses[1:, m - 1, :3, 3], pts)
+        ref = transform_points(true_poses[1:, j, :3, :3], true_poses[1:, j, :3, 3], pts)
+        err = ((est - ref) / spacing).norm(dim=-1)
+        per_part.append(float(err.mean()))
+        total += float(err.sum())
+        count += err.numel()
+        worst = max(worst, float(err.max()))
+    return (total / count if count else float("nan")), per_part, worst
+
+
+def evaluate(
+    labels: Tensor,
+    true_labels: Tensor,
+    *,
+    poses: Tensor | None = None,
+    true_poses: Tensor | None = None,
+    spacing: Tensor | None = None,
+    origin: Tensor | None = None,
+) -> SegmentationScores:
+    """All scores of a fit (see :class:`SegmentationScores`); EPE needs both pose sets."""
+    parts = int(max(int(true_labels.max()), int(labels.max()), 1))
+    if true_poses is not None:
+        parts = max(parts, int(true_poses.shape[1]))
+    acc, miou, ri, matching = segmentation_scores(labels, true_labels, parts)
+    epe, per_part, worst = float("nan"), [], float("nan")
+    if poses is not None and true_poses is not None:
+        spacing = spacing if spacing is not None else torch.ones(3, dtype=torch.float64)
+        origin = origin if origin is not None else torch.zeros(3, dtype=torch.float64)
+        if poses.shape[1] < parts:
+            raise InputError(f"the fit has {poses.shape[1]} parts but the ground truth has {parts}")
+        epe, per_part, worst = end_point_error(poses, true_poses, true_labels, matching, spacing, origin)
+    return SegmentationScores(acc, miou, ri, epe, per_part, worst, matching)

@@ -1,0 +1,342 @@
+r"""The M-step: maximise the expected complete-data log-likelihood (the paper's eq. 6) over the parameters.
+
+.. math::
+    Q = \sum_{y,i} \lambda_i(y) \Big[ \sum_t w_t \log \mathcal N\big(r_{ti}(y); 0, \sigma_{ti}^2\big)
+        + \log \pi_i(y) \Big]
+
+splits into independent pieces:
+
+* **motions** -- for each frame ``t`` and part ``i``, a weighted non-linear least squares
+  :math:`\min \sum_y \lambda_i(y)\, r_{ti}(y)^2` over the 6 parameters of :math:`F_{ti}`. The default solver is
+  Levenberg-Marquardt, batched over every (frame, part): with the spatial gradient :math:`g` of :math:`S_t` at
+  the moved point :math:`q` (from autograd through ``grid_sample``) and a left twist
+  :math:`(\omega, v)` about the pivot :math:`c`, the Jacobian row is :math:`[(q - c) \times g,\; g]` and the step
+  solves :math:`(H + \mu\,\mathrm{diag} H)\,\delta = -J^\top W r`. A step that raises the cost is refused and
+  :math:`\mu` grows tenfold. Adam and LBFGS on the same objective are selectable (:class:`~artiseg.config.
+  PoseOptimizer`).
+* **noise** -- closed form, :math:`\sigma_{ti}^2 = \sum_y \lambda_i r_{ti}^2 / \sum_y \lambda_i`, floored.
+* **MRF** -- :math:`\alpha, \beta` maximise :math:`\sum_{y,i} \lambda_i \log \pi_i`, a concave multinomial
+  logistic likelihood, solved by LBFGS with :math:`0 \le \beta \le \beta_{max}` and :math:`\alpha_0 = 0`.
+
+For tracking (no posterior yet) the pose solver takes Cauchy weights
+:math:`1 / (1 + (r / c)^2)` (iteratively reweighted least squares), so it locks onto the dominant motion.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import Tensor
+
+from .config import PoseOptimizer
+from .mrf import mrf_log_prior
+from .poses import PoseField, apply_twist, transform_points
+from .warp import sample_points
+
+__all__ = [
+    "PoseProblem",
+    "PoseStepInfo",
+    "pack_points",
+    "optimize_poses",
+    "update_sigma",
+    "update_mrf",
+]
+
+
+@dataclasses.dataclass
+class PoseProblem:
+    """The fixed data of a motion estimate.
+
+    Attributes:
+        fields: ``(T, D, H, W)`` signed distance of the frames whose poses are sought.
+        points: ``(P, 3)`` frame-0 world points of the object voxels.
+        ref_values: ``(P,)`` frame-0 signed distance at those points.
+        spacing, origin: ``(3,)`` of the grid.
+    """
+
+    fields: Tensor
+    points: Tensor
+    ref_values: Tensor
+    spacing: Tensor
+    origin: Tensor
+
+    def residuals(self, rotation: Tensor, translation: Tensor, index: Tensor | None = None) -> Tensor:
+        """``r = S_t(F y) - S_0(y)``: ``(T, K, P')`` for poses ``(T, K, 3, 3)``, ``(T, K, 3)`` and point indices
+        ``(K, P')`` (default: all points for every part)."""
+        pts, ref = self._points(index, rotation.shape[1])
+        moved = transform_points(rotation, translation, pts)
+        return sample_points(self.fields, moved, self.spacing, self.origin) - ref
+
+    def _points(self, index: Tensor | None, parts: int) -> tuple[Tensor, Tensor]:
+        if index is None:
+            return self.points.expand(parts, -1, -1), self.ref_values.expand(parts, -1)
+        return self.points[index], self.ref_values[index]
+
+
+@dataclasses.dataclass
+class PoseStepInfo:
+    """What the pose solver did for each (frame, part): ``iterations``, ``converged`` (bool) and the final
+    weighted ``cost``, each ``(T, K)``."""
+
+    iterations: Tensor
+    converged: Tensor
+    cost: Tensor
+
+
+def pack_points(weights: Tensor, min_weight: float) -> tuple[Tensor, Tensor]:
+    """For each part, the points whose weight reaches ``min_weight`` (times the part's largest weight).
+
+    Args:
+        weights: ``(K, P)`` non-negative.
+
+    Returns:
+        ``index`` ``(K, P')`` long and ``w`` ``(K, P')``: each part's points padded to the longest list; the
+        padding repeats point 0 with weight 0.
+    """
+    keep = weights >= min_weight * weights.amax(dim=1, keepdim=True).clamp(min=1e-12)
+    keep &= weights > 0
+    n = int(keep.sum(1).max().clamp(min=1))
+    order = torch.argsort(keep.to(torch.int8), dim=1, descending=True, stable=True)[:, :n]
+    valid = torch.gather(keep, 1, order)
+    w = torch.where(valid, torch.gather(weights, 1, order), torch.zeros((), dtype=weights.dtype, device=weights.device))
+    return torch.where(valid, order, torch.zeros_like(order)), w
+
+
+def _rho(r: Tensor, scale: float | None) -> Tensor:
+    if scale is None:
+        return 0.5 * r * r
+    return 0.5 * scale * scale * torch.log1p((r / scale) ** 2)
+
+
+def _irls(r: Tensor, scale: float | None) -> Tensor:
+    if scale is None:
+        return torch.ones_like(r)
+    return 1.0 / (1.0 + (r / scale) ** 2)
+
+
+def _evaluate(problem: PoseProblem, rot: Tensor, trans: Tensor, pts: Tensor, ref: Tensor) -> tuple[Tensor, ...]:
+    """Residuals ``(T, K, P')``, moved points and the gradient of the field there, both ``(T, K, P', 3)``."""
+    with torch.enable_grad():
+        moved = transform_points(rot, trans, pts).detach().requires_grad_(True)
+        values = sample_points(problem.fields, moved, problem.spacing, problem.origin)
+        (grad,) = torch.autograd.grad(values.sum(), moved)
+    return values.detach() - ref, moved.detach(), grad
+
+
+def _gauss_newton(
+    problem: PoseProblem,
+    rot: Tensor,
+    trans: Tensor,
+    index: Tensor,
+    weights: Tensor,
+    *,
+    iterations: int,
+    damping: float,
+    tol: float,
+    robust_scale: float | None,
+) -> tuple[Tensor, Tensor, PoseStepInfo]:
+    pts, ref = problem.points[index], problem.ref_values[index]
+    w = weights.expand(rot.shape[0], -1, -1) if weights.ndim == 2 else weights
+    r, q, g = _evaluate(problem, rot, trans, pts, ref)
+    cost = (w * _rho(r, robust_scale)).sum(-1)
+    mu = torch.full_like(cost, damping)
+    done = torch.zeros_like(cost, dtype=torch.bool)
+    its = torch.zeros_like(cost, dtype=torch.long)
+    eye = torch.eye(6, dtype=rot.dtype, device=rot.device)
+    for _ in range(iterations):
+        we = w * _irls(r, robust_scale)
+        norm = we.sum(-1, keepdim=True).clamp(min=1e-12)
+        pivot = (we.unsqueeze(-1) * q).sum(-2) / norm
+        arm = q - pivot.unsqueeze(-2)
+        jac = torch.cat([torch.cross(arm, g, dim=-1), g], dim=-1)
+        hess = torch.einsum("tkpa,tkp,tkpb->tkab", jac, we, jac)
+        grad = torch.einsum("tkpa,tkp->tka", jac, we * r)
+        diag = torch.diagonal(hess, dim1=-2, dim2=-1)
+        lm = hess + (mu.unsqueeze(-1) * diag + 1e-9 * diag.sum(-1, keepdim=True) + 1e-12).diag_embed()
+        step = -torch.linalg.solve(lm, grad.unsqueeze(-1)).squeeze(-1)
+        step = torch.where(done.unsqueeze(-1), torch.zeros_like(step), step)
+        new_rot, new_trans = apply_twist(rot, trans, step, pivot)
+        new_r, new_q, new_g = _evaluate(problem, new_rot, new_trans, pts, ref)
+        new_cost = (w * _rho(new_r, robust_scale)).sum(-1)
+        accept = (new_cost <= cost) & ~done
+        radius = arm.norm(dim=-1).amax(-1)
+        moved_by = step[..., :3].norm(dim=-1) * radius + step[..., 3:].norm(dim=-1)
+        its = its + (~done).long()
+        rot = torch.where(accept[..., None, None], new_rot, rot)
+        trans = torch.where(accept[..., None], new_trans, trans)
+        r = torch.where(accept[..., None], new_r, r)
+        q = torch.where(accept[..., None, None], new_q, q)
+        g = torch.where(accept[..., None, None], new_g, g)
+        cost = torch.where(accept, new_cost, cost)
+        mu = torch.where(accept, mu * 0.3, mu * 10).clamp(1e-8, 1e8)
+        done = done | (accept & (moved_by < tol)) | (mu >= 1e8)
+        if bool(done.all()):
+            break
+    return rot, trans, PoseStepInfo(its, done, cost)
+
+
+def _torch_optimizer(
+    problem: PoseProblem,
+    rot: Tensor,
+    trans: Tensor,
+    index: Tensor,
+    weights: Tensor,
+    *,
+    optimizer: PoseOptimizer,
+    iterations: int,
+    lr: float,
+    tol: float,
+    robust_scale: float | None,
+) -> tuple[Tensor, Tensor, PoseStepInfo]:
+    pts, ref = problem.points[index], problem.ref_values[index]
+    w = weights.expand(rot.shape[0], -1, -1) if weights.ndim == 2 else weights
+    with torch.no_grad():
+        q = transform_points(rot, trans, pts)
+        pivot = (w.unsqueeze(-1) * q).sum(-2) / w.sum(-1, keepdim=True).clamp(min=1e-12)
+        scale = float((q - pivot.unsqueeze(-2)).norm(dim=-1).max().clamp(min=1e-6))
+    field = PoseField(rot, trans, pivot, scale)
+    norm = w.sum().clamp(min=1e-12)
+
+    def loss() -> Tensor:
+        new_rot, new_trans = field()
+        moved = transform_points(new_rot, new_trans, pts)
+        r = sample_points(problem.fields, moved, problem.spacing, problem.origin) - ref
+        return (w * _rho(r, robust_scale)).sum() / norm
+
+    with torch.enable_grad():
+        if optimizer is PoseOptimizer.LBFGS:
+            opt = torch.optim.LBFGS(
+                field.parameters(), lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe", tolerance_change=1e-12
+            )
+
+            def closure() -> Tensor:
+                opt.zero_grad()
+                value = loss()
+                value.backward()
+                return value
+
+            opt.step(closure)
+        else:
+            opt = torch.optim.Adam(field.parameters(), lr=lr)
+            for _ in range(iterations):
+                opt.zero_grad()
+                value = loss()
+                value.backward()
+                opt.step()
+    with torch.no_grad():
+        new_rot, new_trans = field()
+        r = problem.residuals(new_rot, new_trans, index)
+        cost = (w * _rho(r, robust_scale)).sum(-1)
+        moved_by = field.twist[..., :3].norm(dim=-1) * scale + field.twist[..., 3:].norm(dim=-1) * scale
+    frames, parts = rot.shape[:2]
+    its = torch.full((frames, parts), iterations, dtype=torch.long, device=rot.device)
+    return new_rot.detach(), new_trans.detach(), PoseStepInfo(its, moved_by < tol * max(iterations, 1), cost)
+
+
+def optimize_poses(
+    problem: PoseProblem,
+    rotation: Tensor,
+    translation: Tensor,
+    weights: Tensor,
+    *,
+    optimizer: PoseOptimizer = PoseOptimizer.GAUSS_NEWTON,
+    iterations: int = 5,
+    min_weight: float = 1e-3,
+    damping: float = 1e-3,
+    lr: float = 0.01,
+    tol: float = 1e-3,
+    robust_scale: float | None = None,
+    frame_weights: Tensor | None = None,
+) -> tuple[Tensor, Tensor, PoseStepInfo]:
+    """Maximise over the motions: ``min sum_y w_i(y) rho(r_ti(y))`` for every frame ``t`` and part ``i``.
+
+    Args:
+        problem: the fields and points.
+        rotation: ``(T, K, 3, 3)``; translation: ``(T, K, 3)``: the start.
+        weights: ``(K, P)`` per-point weight of each part (the posterior), shared by all frames.
+        optimizer: Gauss-Newton (Levenberg-Marquardt), LBFGS or Adam.
+        iterations: solver iterations.
+        min_weight: points below this weight (relative to the part's largest) are left out.
+        damping: initial Levenberg-Marquardt damping.
+        lr: Adam's learning rate.
+        tol: world-unit step below which a (frame, part) has converged.
+        robust_scale: Cauchy scale (world units) of reweighting, or None for plain least squares.
+        frame_weights: optional ``(T, K, P)`` per-frame factors of the weights (inlier responsibilities).
+
+    Returns:
+        The new rotation ``(T, K, 3, 3)``, translation ``(T, K, 3)`` and a :class:`PoseStepInfo`.
+    """
+    index, w = pack_points(weights, min_weight)
+    if frame_weights is not None:
+        w = w * torch.gather(frame_weights, 2, index.expand(frame_weights.shape[0], -1, -1))
+    if optimizer is PoseOptimizer.GAUSS_NEWTON:
+        return _gauss_newton(
+            problem, rotation, translation, index, w,
+            iterations=iterations, damping=damping, tol=tol, robust_scale=robust_scale,
+        )  # fmt: skip
+    return _torch_optimizer(
+        problem, rotation, translation, index, w,
+        optimizer=optimizer, iterations=iterations, lr=lr, tol=tol, robust_scale=robust_scale,
+    )  # fmt: skip
+
+
+def update_sigma(residual: Tensor, weights: Tensor, sigma_min: float) -> Tensor:
+    """Closed-form noise levels.
+
+    Args:
+        residual: ``(T, R, P)``; weights: ``(R, P)`` posteriors of the parts, or ``(T, R, P)`` (posterior times
+            inlier responsibility).
+        sigma_min: floor, world units.
+
+    Returns:
+        ``(T, R)``: ``sqrt(sum_y w r^2 / sum_y w)``, at least ``sigma_min``.
+    """
+    w = weights.expand_as(residual)
+    num = (w * residual * residual).sum(-1)
+    den = w.sum(-1).clamp(min=1e-12)
+    return (num / den).sqrt().clamp(min=sigma_min)
+
+
+def update_mrf(
+    posterior: Tensor, counts: Tensor, alpha: Tensor, beta: Tensor, *, beta_max: float, iterations: int = 25
+) -> tuple[Tensor, Tensor]:
+    """Maximise ``sum_y sum_i lambda_i log pi_i(alpha, beta)`` with ``alpha_0 = 0`` and ``0 <= beta <= beta_max``.
+
+    Args:
+        posterior: ``(C, P)``; counts: ``(C, P)`` the neighbour counts the prior is computed from.
+        alpha: ``(C,)`` start; beta: scalar start.
+
+    Returns:
+        The new ``alpha`` ``(C,)`` and ``beta`` (scalar tensor).
+    """
+    if beta_max <= 0:
+        b0 = torch.zeros((), dtype=torch.float64)
+    else:
+        frac = (beta.double() / beta_max).clamp(1e-4, 1 - 1e-4)
+        b0 = torch.log(frac / (1 - frac))
+    lam, kappa = posterior.detach().double(), counts.detach().double()
+    a = alpha[1:].detach().double().clone().requires_grad_(True)
+    u = b0.detach().clone().to(lam.device).requires_grad_(beta_max > 0)
+    n = lam.shape[1]
+
+    def objective() -> Tensor:
+        full = torch.cat([a.new_zeros(1), a])
+        b = beta_max * torch.sigmoid(u) if beta_max > 0 else u * 0
+        return -(lam * mrf_log_prior(full, b, kappa)).sum() / n + 1e-6 * (a * a).sum()
+
+    params = [a, u] if beta_max > 0 else [a]
+    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe")
+    with torch.enable_grad():
+
+        def closure() -> Tensor:
+            opt.zero_grad()
+            value = objective()
+            value.backward()
+            return value
+
+        opt.step(closure)
+    with torch.no_grad():
+        new_alpha = torch.cat([a.new_zeros(1), a]).to(alpha.dtype)
+        new_beta = (beta_max * torch.sigmoid(u) if beta_max > 0 else u * 0).to(alpha.dtype)
+    return new_alpha.detach(), new_beta.detach()

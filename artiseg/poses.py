@@ -1,0 +1,129 @@
+"""Rigid motions of the parts: SE(3) as rotation matrices and translations.
+
+A pose batch is a pair ``rotation (..., 3, 3)``, ``translation (..., 3)`` for ``frame_from_ref``
+(see :mod:`artiseg.grid`): ``x_t = rotation @ x_0 + translation``. Updates are small twists applied on the
+left about a pivot ``c`` (the centre of the moving points), which keeps rotation and translation well
+conditioned: ``x' = exp(omega) (x - c) + c + v``. The exponential map is kornia's.
+
+:class:`PoseField` is the one ``nn.Module`` that owns pose parameters (for the Adam / LBFGS M-step).
+"""
+
+from __future__ import annotations
+
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+from torch import Tensor, nn
+
+__all__ = [
+    "identity_poses",
+    "transform_points",
+    "apply_twist",
+    "to_matrix",
+    "from_matrix",
+    "interpolate_poses",
+    "PoseField",
+]
+
+
+def identity_poses(frames: int, parts: int, *, like: Tensor) -> tuple[Tensor, Tensor]:
+    """Identity poses: rotation ``(T, R, 3, 3)`` and translation ``(T, R, 3)`` on ``like``'s device/dtype."""
+    rot = torch.eye(3, dtype=like.dtype, device=like.device).expand(frames, parts, 3, 3).clone()
+    return rot, like.new_zeros(frames, parts, 3)
+
+
+def transform_points(rotation: Tensor, translation: Tensor, points: Tensor) -> Tensor:
+    """Apply poses to points.
+
+    Args:
+        rotation: ``(..., 3, 3)``.
+        translation: ``(..., 3)``.
+        points: ``(..., P, 3)``, broadcast against the pose batch.
+
+    Returns:
+        ``(..., P, 3)``: ``rotation @ p + translation`` for every point.
+    """
+    return torch.matmul(points, rotation.transpose(-1, -2)) + translation.unsqueeze(-2)
+
+
+def apply_twist(rotation: Tensor, translation: Tensor, twist: Tensor, pivot: Tensor) -> tuple[Tensor, Tensor]:
+    """Left-multiply poses by a small motion about ``pivot``.
+
+    Args:
+        rotation: ``(..., 3, 3)``; translation: ``(..., 3)``.
+        twist: ``(..., 6)``: axis-angle ``omega`` then translation ``v``.
+        pivot: ``(..., 3)`` world point the rotation turns about.
+
+    Returns:
+        The new ``rotation``, ``translation`` so that ``x' = exp(omega) (x - c) + c + v`` for ``x`` the old image.
+    """
+    rot = axis_angle_to_rotation_matrix(twist[..., :3].reshape(-1, 3)).reshape(twist.shape[:-1] + (3, 3))
+    new_rot = rot @ rotation
+    new_trans = (rot @ (translation - pivot).unsqueeze(-1)).squeeze(-1) + pivot + twist[..., 3:]
+    return new_rot, new_trans
+
+
+def to_matrix(rotation: Tensor, translation: Tensor) -> Tensor:
+    """Pack ``(..., 3, 3)`` and ``(..., 3)`` into homogeneous ``(..., 4, 4)``."""
+    out = torch.zeros(rotation.shape[:-2] + (4, 4), dtype=rotation.dtype, device=rotation.device)
+    out[..., :3, :3] = rotation
+    out[..., :3, 3] = translation
+    out[..., 3, 3] = 1
+    return out
+
+
+def from_matrix(matrix: Tensor) -> tuple[Tensor, Tensor]:
+    """Split homogeneous ``(..., 4, 4)`` into rotation ``(..., 3, 3)`` and translation ``(..., 3)``."""
+    return matrix[..., :3, :3].clone(), matrix[..., :3, 3].clone()
+
+
+def interpolate_poses(
+    known: Tensor, rotation: Tensor, translation: Tensor, frames: int
+) -> tuple[Tensor, Tensor]:
+    """Fill in poses between known frames (used to warm-start frames that were not tracked).
+
+    Args:
+        known: ``(K,)`` increasing frame indices, the first 0 and the last ``frames - 1``.
+        rotation: ``(K, R, 3, 3)`` and translation ``(K, R, 3)`` at those frames.
+        frames: T.
+
+    Returns:
+        ``(T, R, 3, 3)`` and ``(T, R, 3)``: rotations interpolated along the geodesic (axis-angle of the
+        relative rotation), translations linearly.
+    """
+    from kornia.geometry.conversions import rotation_matrix_to_axis_angle
+
+    t = torch.arange(frames, device=known.device)
+    hi = torch.searchsorted(known, t, right=False).clamp(1, len(known) - 1)
+    lo = hi - 1
+    w = ((t - known[lo]).to(rotation.dtype) / (known[hi] - known[lo]).to(rotation.dtype)).clamp(0, 1)
+    r0, r1 = rotation[lo], rotation[hi]
+    rel = r1 @ r0.transpose(-1, -2)
+    aa = rotation_matrix_to_axis_angle(rel.reshape(-1, 3, 3)).reshape(rel.shape[:-2] + (3,))
+    step = axis_angle_to_rotation_matrix((aa * w[:, None, None]).reshape(-1, 3)).reshape(rel.shape)
+    rot = step @ r0
+    trans = translation[lo] + (translation[hi] - translation[lo]) * w[:, None, None]
+    return rot, trans
+
+
+class PoseField(nn.Module):
+    """Poses ``(T, R)`` as a fixed base times learnable twists, for gradient-based M-steps.
+
+    The twist ``xi = (omega, v / scale)`` of each (frame, part) is an ``nn.Parameter`` ``(T, R, 6)`` initialised
+    at zero; :meth:`forward` returns the current rotation and translation. Dividing translations by ``scale``
+    (the object's radius) gives rotation and translation steps the same effect on points.
+
+    Shape:
+        - rotation: ``(T, R, 3, 3)``, translation: ``(T, R, 3)``, pivot: ``(T, R, 3)``.
+    """
+
+    def __init__(self, rotation: Tensor, translation: Tensor, pivot: Tensor, scale: float) -> None:
+        super().__init__()
+        self.register_buffer("base_rotation", rotation.detach().clone())
+        self.register_buffer("base_translation", translation.detach().clone())
+        self.register_buffer("pivot", pivot.detach().clone())
+        self.scale = float(scale)
+        self.twist = nn.Parameter(rotation.new_zeros(rotation.shape[:-2] + (6,)))
+
+    def forward(self) -> tuple[Tensor, Tensor]:
+        twist = torch.cat([self.twist[..., :3], self.twist[..., 3:] * self.scale], dim=-1)
+        return apply_twist(self.base_rotation, self.base_translation, twist, self.pivot)

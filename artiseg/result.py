@@ -1,0 +1,150 @@
+"""The typed result of a fit, and its ``.npz`` file.
+
+File keys (``artiseg fit --out``): ``labels`` (D, H, W) int, 0 = none, 1..R; ``posterior`` (R+1, D, H, W)
+float32; ``poses`` (T, R, 4, 4) float64 ``frame_from_ref`` in world units (``poses[0]`` is the identity);
+``spacing`` (3,); ``origin`` (3,); and the diagnostics ``frame_loglik`` (T,), ``sigma`` (T, R),
+``iterations`` (T,), ``converged`` (T,), ``alpha`` (R+1,), ``beta`` (), ``format_version`` () and
+``timings_json`` / ``history_json`` (JSON text).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from .errors import ResultFileError
+from .io import save_npz_atomic
+from .volumes import read_npz
+
+__all__ = ["FrameDiagnostics", "FitResult", "FORMAT_VERSION"]
+
+FORMAT_VERSION = 1
+_REQUIRED = ("labels", "posterior", "poses", "spacing", "origin")
+
+
+@dataclasses.dataclass
+class FrameDiagnostics:
+    """Per-frame diagnostics of the last pose refinement.
+
+    Attributes:
+        loglik: ``(T,)`` expected log-likelihood of each frame's evidence (frame 0: 0).
+        sigma: ``(T, R)`` noise level of every part in every frame (world units).
+        iterations: ``(T,)`` pose-solver iterations (the most over parts).
+        converged: ``(T,)`` bool, every part's pose converged.
+    """
+
+    loglik: Tensor
+    sigma: Tensor
+    iterations: Tensor
+    converged: Tensor
+
+
+@dataclasses.dataclass
+class FitResult:
+    """A segmentation of frame 0 into parts and the motion of every part.
+
+    Attributes:
+        labels: ``(D, H, W)`` int64, 0 = no part, 1..R.
+        posterior: ``(R + 1, D, H, W)`` float32, the probability of each label (outside the object: label 0).
+        poses: ``(T, R, 4, 4)`` float64 ``frame_from_ref`` in world units; ``poses[0]`` is the identity.
+        spacing, origin: ``(3,)`` float64 of the grid.
+        diagnostics: :class:`FrameDiagnostics`.
+        alpha: ``(R + 1,)``, beta: float: the estimated MRF parameters.
+        history: one dict per EM iteration.
+        converged: EM stopped because labels stopped changing.
+        timings: seconds per stage.
+    """
+
+    labels: Tensor
+    posterior: Tensor
+    poses: Tensor
+    spacing: Tensor
+    origin: Tensor
+    diagnostics: FrameDiagnostics
+    alpha: Tensor
+    beta: float
+    history: list[dict[str, float]]
+    converged: bool
+    timings: dict[str, float]
+
+    @property
+    def parts(self) -> int:
+        """R."""
+        return int(self.poses.shape[1])
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays of the result file."""
+        d = self.diagnostics
+        return {
+            "labels": self.labels.cpu().numpy().astype(np.int64),
+            "posterior": self.posterior.cpu().numpy().astype(np.float32),
+            "poses": self.poses.cpu().numpy().astype(np.float64),
+            "spacing": self.spacing.cpu().numpy(),
+            "origin": self.origin.cpu().numpy(),
+            "frame_loglik": d.loglik.cpu().numpy(),
+            "sigma": d.sigma.cpu().numpy(),
+            "iterations": d.iterations.cpu().numpy(),
+            "converged": d.converged.cpu().numpy(),
+            "alpha": self.alpha.cpu().numpy(),
+            "beta": np.asarray(self.beta),
+            "em_converged": np.asarray(self.converged),
+            "format_version": np.asarray(FORMAT_VERSION),
+            "timings_json": np.asarray(json.dumps(self.timings)),
+            "history_json": np.asarray(json.dumps(self.history)),
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write the result to ``.npz`` atomically (never a half file)."""
+        return save_npz_atomic(path, self.arrays())
+
+    @classmethod
+    def load(cls, path: str | Path) -> FitResult:
+        """Read a result file written by :meth:`save` (or any file with the required keys)."""
+        arrays = read_npz(path)
+        missing = [k for k in _REQUIRED if k not in arrays]
+        if missing:
+            raise ResultFileError(
+                f"{path} is not an artiseg result: missing key(s) {', '.join(missing)} (found {', '.join(sorted(arrays))})"
+            )
+        version = int(arrays.get("format_version", FORMAT_VERSION))
+        if version > FORMAT_VERSION:
+            raise ResultFileError(f"{path} has result format {version}, newer than this artiseg ({FORMAT_VERSION}); upgrade artiseg")
+        poses = torch.from_numpy(arrays["poses"]).double()
+        labels = torch.from_numpy(arrays["labels"]).long()
+        posterior = torch.from_numpy(arrays["posterior"]).float()
+        if poses.ndim != 4 or poses.shape[-2:] != (4, 4):
+            raise ResultFileError(f"{path}: poses must be (T, R, 4, 4), got {tuple(poses.shape)}")
+        if labels.ndim != 3 or posterior.shape != (poses.shape[1] + 1, *labels.shape):
+            raise ResultFileError(
+                f"{path}: labels {tuple(labels.shape)} and posterior {tuple(posterior.shape)} do not fit "
+                f"{poses.shape[1]} parts"
+            )
+        t, r = poses.shape[:2]
+
+        def get(key: str, default: np.ndarray) -> Tensor:
+            return torch.from_numpy(np.asarray(arrays.get(key, default)))
+
+        diagnostics = FrameDiagnostics(
+            loglik=get("frame_loglik", np.zeros(t)),
+            sigma=get("sigma", np.zeros((t, r))),
+            iterations=get("iterations", np.zeros(t, dtype=np.int64)),
+            converged=get("converged", np.ones(t, dtype=bool)),
+        )
+        return cls(
+            labels=labels,
+            posterior=posterior,
+            poses=poses,
+            spacing=torch.from_numpy(arrays["spacing"]).double(),
+            origin=torch.from_numpy(arrays["origin"]).double(),
+            diagnostics=diagnostics,
+            alpha=get("alpha", np.zeros(r + 1)),
+            beta=float(arrays.get("beta", 0.0)),
+            history=json.loads(str(arrays["history_json"])) if "history_json" in arrays else [],
+            converged=bool(arrays.get("em_converged", True)),
+            timings=json.loads(str(arrays["timings_json"])) if "timings_json" in arrays else {},
+        )

@@ -1,0 +1,184 @@
+"""Synthetic articulated objects with ground truth: the paper's 3-part arm.
+
+The arm (upper arm, forearm, hand) lies straight along array axis 2 in frame 0 and bends at the shoulder,
+elbow and wrist about three non-parallel axes, following a smooth ease-in/ease-out profile from frame 0 to
+the last frame. Every part is a union of superellipsoids with elliptical cross-sections and off-axis bumps
+(biceps, forearm muscle, thumb), so no part is a body of revolution and every motion is observable.
+
+Each frame is voxelised from the parts' analytic signed distances; the ground-truth label of a frame-0
+voxel is the part it lies deepest in. ``noise`` adds Gaussian noise (in voxels) to the signed distance before
+thresholding, which flips voxels near the surface as a noisy visual hull would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+from torch import Tensor
+
+from .errors import InputError
+from .poses import to_matrix
+
+__all__ = ["SyntheticSequence", "make_arm", "ARM_PARTS"]
+
+ARM_PARTS = ("upper_arm", "forearm", "hand")
+
+# Primitives per part, on the 64^3 design grid: centre (3,), semi-axes (3,), exponent along the long axis.
+# Axis order is the array order (D, H, W); the arm runs along W.
+_ARM = (
+    (((18.0, 40.0, 18.0), (6.5, 5.0, 11.0), 4.0), ((22.0, 40.0, 17.0), (3.5, 3.5, 6.5), 2.0)),
+    (((18.0, 40.0, 38.5), (4.5, 5.5, 10.0), 4.0), ((18.0, 36.0, 35.0), (3.0, 3.0, 5.5), 2.0)),
+    (((18.0, 40.0, 54.0), (2.6, 6.0, 6.0), 3.0), ((18.0, 46.5, 51.0), (2.0, 2.2, 3.5), 2.0)),
+)
+_JOINTS = ((18.0, 40.0, 7.5), (18.0, 40.0, 28.5), (18.0, 40.0, 48.5))  # shoulder, elbow, wrist
+_AXES = ((1.0, 0.15, 0.1), (0.2, 1.0, 0.3), (0.9, 0.2, -0.5))  # non-parallel joint axes
+_ANGLES = (35.0, 65.0, 50.0)  # degrees at full motion
+
+
+@dataclasses.dataclass
+class SyntheticSequence:
+    """A synthetic sequence and its ground truth.
+
+    Attributes:
+        volumes: ``(T, D, H, W)`` bool occupancy.
+        spacing, origin: ``(3,)`` float64.
+        labels: ``(D, H, W)`` int64 ground-truth labels of frame 0 (0 outside, 1..R).
+        poses: ``(T, R, 4, 4)`` float64 ground-truth ``frame_from_ref`` in world units.
+        part_names: names of parts 1..R.
+    """
+
+    volumes: Tensor
+    spacing: Tensor
+    origin: Tensor
+    labels: Tensor
+    poses: Tensor
+    part_names: tuple[str, ...]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The arrays of an input file with ground truth (``volumes``, ``spacing``, ``origin``, ``gt_labels``,
+        ``gt_poses``)."""
+        return {
+            "volumes": self.volumes.numpy(),
+            "spacing": self.spacing.numpy(),
+            "origin": self.origin.numpy(),
+            "gt_labels": self.labels.numpy(),
+            "gt_poses": self.poses.numpy(),
+        }
+
+
+def _primitive_sdf(p: Tensor, centre: Tensor, semi: Tensor, exponent: float) -> Tensor:
+    d = (p - centre) / semi
+    radial = (d[..., 0] ** 2 + d[..., 1] ** 2).clamp(min=1e-12)
+    f = (d[..., 2].abs() ** exponent + radial ** (exponent / 2)) ** (1.0 / exponent)
+    return (f - 1.0) * semi.min()
+
+
+def _rotation(axis: tuple[float, float, float], angle: float) -> Tensor:
+    a = torch.tensor(axis, dtype=torch.float64)
+    a = a / a.norm()
+    return axis_angle_to_rotation_matrix((a * angle).reshape(1, 3))[0]
+
+
+def _about(rot: Tensor, point: Tensor) -> Tensor:
+    """4x4 rotation about a point."""
+    return to_matrix(rot, point - rot @ point)
+
+
+def make_arm(
+    *,
+    frames: int = 201,
+    grid: int = 64,
+    amplitude: float = 1.0,
+    noise: float = 0.0,
+    spacing: float = 1.0,
+    seed: int = 0,
+) -> SyntheticSequence:
+    """Generate the 3-part arm moving from straight to bent.
+
+    Args:
+        frames: T, frame 0 (straight) included.
+        grid: grid size N (the volumes are ``N^3``); the arm scales with it. At least 16.
+        amplitude: scale of the joint angles (1: shoulder 35, elbow 65, wrist 50 degrees at the last frame).
+        noise: standard deviation, in voxels, of Gaussian noise on the signed distance before thresholding.
+        spacing: isotropic voxel size in world units.
+        seed: random seed of the noise.
+
+    Returns:
+        A :class:`SyntheticSequence` with bool volumes ``(T, N, N, N)``.
+
+    Example:
+        >>> arm = make_arm(frames=5, grid=24)
+        >>> arm.volumes.shape, arm.poses.shape
+        (torch.Size([5, 24, 24, 24]), torch.Size([5, 3, 4, 4]))
+    """
+    if frames < 2:
+        raise InputError(f"frames must be >= 2, got {frames}")
+    if grid < 16:
+        raise InputError(f"grid must be >= 16 voxels, got {grid}")
+    if not spacing > 0:
+        raise InputError(f"spacing must be > 0, got {spacing}")
+    if noise < 0:
+        raise InputError(f"noise must be >= 0 voxels, got {noise}")
+    scale = grid / 64.0
+    dt = torch.float64
+    joints = [torch.tensor(j, dtype=dt) * scale for j in _JOINTS]
+    s = torch.linspace(0, 1, frames, dtype=dt)
+    ease = 0.5 - 0.5 * torch.cos(math.pi * s)
+    poses = torch.empty(frames, 3, 4, 4, dtype=dt)
+    for t in range(frames):
+        chain = torch.eye(4, dtype=dt)
+        for i in range(3):
+            angle = math.radians(_ANGLES[i]) * amplitude * float(ease[t])
+            chain = chain @ _about(_rotation(_AXES[i], angle), joints[i])
+            poses[t, i] = chain
+    # Voxelise each frame: a voxel x is inside part i at frame t if sdf_i(F_ti^-1 x) < 0.
+    prims = [
+        [(torch.tensor(c, dtype=dt) * scale, torch.tensor(a, dtype=dt) * scale, e) for c, a, e in part]
+        for part in _ARM
+    ]
+    gen = torch.Generator().manual_seed(seed)
+    volumes = torch.zeros(frames, grid, grid, grid, dtype=torch.bool)
+    labels = torch.zeros(grid, grid, grid, dtype=torch.long)
+    corners = torch.tensor([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=dt)
+    boxes = [torch.cat([c + corners * a for c, a, _ in part]) for part in prims]
+    for t in range(frames):
+        # Evaluate only inside the box that holds the moved parts (plus a margin for the noise).
+        pts = torch.cat([b @ poses[t, i, :3, :3].T + poses[t, i, :3, 3] for i, b in enumerate(boxes)])
+        pad = 2 + int(math.ceil(4 * noise))
+        lo = (pts.amin(0).floor().long() - pad).clamp(0, grid - 1)
+        hi = (pts.amax(0).ceil().long() + pad).clamp(0, grid - 1)
+        sub = [torch.arange(int(lo[k]), int(hi[k]) + 1, dtype=dt) for k in range(3)]
+        index = torch.stack(torch.meshgrid(*sub, indexing="ij"), dim=-1)
+        sdf = torch.stack(
+            [
+                torch.stack(
+                    [_primitive_sdf((index - poses[t, i, :3, 3]) @ poses[t, i, :3, :3], c, a, e) for c, a, e in prims[i]]
+                ).amin(0)
+                for i in range(3)
+            ]
+        )
+        best, arg = sdf.min(0)
+        if noise > 0:
+            best = best + noise * torch.randn(best.shape, generator=gen, dtype=dt)
+        occ = best < 0
+        box = tuple(slice(int(lo[k]), int(hi[k]) + 1) for k in range(3))
+        volumes[t][box] = occ
+        if t == 0:
+            labels[box] = torch.where(occ, arg + 1, torch.zeros_like(arg))
+    occupied = torch.nonzero(volumes.any(0))
+    if int(occupied.min()) == 0 or int(occupied.max()) == grid - 1:
+        raise InputError(f"amplitude {amplitude} moves the arm out of the {grid}^3 grid; use a smaller amplitude")
+    world = poses.clone()
+    world[..., :3, 3] *= spacing
+    return SyntheticSequence(
+        volumes=volumes,
+        spacing=torch.full((3,), float(spacing), dtype=dt),
+        origin=torch.zeros(3, dtype=dt),
+        labels=labels,
+        poses=world,
+        part_names=ARM_PARTS,
+    )
