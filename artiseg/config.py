@@ -105,9 +105,9 @@ class ModelOptions:
     """
 
     outlier_width: float = 24.0
-    frame_outlier: float = 0.05
+    frame_outlier: float = 0.2
     sigma_min: float = 0.05
-    evidence_frames: float = 0.0
+    evidence_frames: float = 5.0
     beta_max: float = 2.0
     mrf_sweeps: int = 2
 
@@ -144,9 +144,11 @@ class EMOptions:
     frame_stride: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "stage_iterations", "frame_stride"):
+        for name in ("iterations", "frame_stride"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"em.{name} must be >= 1, got {getattr(self, name)}")
+        if self.stage_iterations < 0:
+            raise ConfigError(f"em.stage_iterations must be >= 0, got {self.stage_iterations}")
         if not self.tol >= 0:
             raise ConfigError(f"em.tol must be >= 0, got {self.tol}")
 
@@ -199,6 +201,8 @@ class InitOptions:
             robust noise levels; the others start at label 0.
         seed_radius: a new part starts from the ball around the deepest voxel of the region it is seeded in, of
             this radius in multiples of that voxel's depth (compact seeds lie within one part).
+        split_fraction: when no voxels are left unexplained, the worst-fitting part is split: the new part starts
+            from the ball around its end farthest from the other parts, of this fraction of the part's length.
         min_part_voxels: smallest seed of a new part, as a fraction of the object's voxels.
         seed: random seed (k-means).
     """
@@ -209,7 +213,8 @@ class InitOptions:
     robust_scale: float = 1.0
     inlier_threshold: float = 3.0
     seed_radius: float = 1.5
-    min_part_voxels: float = 0.01
+    split_fraction: float = 0.3
+    min_part_voxels: float = 0.03
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -221,6 +226,8 @@ class InitOptions:
             raise ConfigError(f"init.robust_scale must be > 0, got {self.robust_scale}")
         if not self.inlier_threshold > 0:
             raise ConfigError(f"init.inlier_threshold must be > 0, got {self.inlier_threshold}")
+        if not 0 < self.split_fraction < 1:
+            raise ConfigError(f"init.split_fraction must be in (0, 1), got {self.split_fraction}")
         if not self.seed_radius > 0:
             raise ConfigError(f"init.seed_radius must be > 0, got {self.seed_radius}")
         if not 0 < self.min_part_voxels < 1:

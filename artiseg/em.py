@@ -124,8 +124,11 @@ class _Engine:
         with torch.no_grad():
             res = self.em_problem.residuals(rot, trans)
             inlier = state.inlier if state.inlier is not None and eps > 0 else None
-            w_sigma = state.posterior[1:] if inlier is None else state.posterior[1:] * inlier
-            sigma = update_sigma(res, w_sigma, self.sigma_min)
+            if robust:
+                w_sigma = state.posterior[1:] if inlier is None else state.posterior[1:] * inlier
+                sigma = update_sigma(res, w_sigma, self.sigma_min)
+            else:  # staged start: a robust noise level, so that a part does not creep into its neighbours
+                sigma = self._robust_sigma(res, state.posterior)
             ll, inlier = robust_loglik(res, sigma, eps, self.outlier)
             evidence = self._integrate(ll)
             lam, kappa = e_step(
@@ -150,6 +153,15 @@ class _Engine:
             state, rotation=rotation, translation=translation, sigma=full_sigma, alpha=alpha, beta=beta,
             posterior=lam, history=history, inlier=inlier if eps > 0 else None,
         )  # fmt: skip
+
+    def _robust_sigma(self, res: Tensor, posterior: Tensor) -> Tensor:
+        """``(F, K)``: 1.4826 times the median absolute residual over each part's voxels (posterior > 0.5)."""
+        own = posterior[1:] > 0.5
+        out = []
+        for k in range(res.shape[1]):
+            r = res[:, k, own[k]] if bool(own[k].any()) else res[:, k]
+            out.append(1.4826 * r.abs().median(dim=1).values)
+        return torch.stack(out, dim=1).clamp(min=self.sigma_min)
 
     def _integrate(self, ll: Tensor) -> Tensor:
         weights = frame_weights(ll.shape[0], self.config.model.evidence_frames, like=ll)
@@ -189,17 +201,16 @@ class _Engine:
         r_all, t_all = interpolate_poses(known, torch.stack(rot_k)[:, None], torch.stack(trans_k)[:, None], self.frames)
         return r_all[:, 0], t_all[:, 0]
 
-    def inliers(self, rotation: Tensor, translation: Tensor, weights: Tensor) -> Tensor:
-        """Voxels ``(P,)`` bool that a tracked motion ``(T, 3, 3)``, ``(T, 3)`` explains: their RMS residual over
-        the EM frames, in units of each frame's robust noise level (1.4826 MAD over ``weights > 0``), is below 3.
-        """
+    def zscore(self, rotation: Tensor, translation: Tensor, weights: Tensor) -> Tensor:
+        """How badly a tracked motion ``(T, 3, 3)``, ``(T, 3)`` explains each voxel: the RMS over the EM frames of
+        its residual in units of each frame's robust noise level (1.4826 MAD over the voxels with
+        ``weights > 0``), ``(P,)``."""
         fr = self.em_frames
         res = self.em_problem.residuals(rotation[fr, None], translation[fr, None])[:, 0]  # (F, P)
         mask = weights > 0
         mad = res[:, mask].abs().median(dim=1).values
         sigma = (1.4826 * mad).clamp(min=self.sigma_min)
-        z = ((res / sigma[:, None]) ** 2).mean(0).sqrt()
-        return mask & (z < self.config.init.inlier_threshold)
+        return ((res / sigma[:, None]) ** 2).mean(0).sqrt()
 
     def _compact(self, region: Tensor) -> Tensor:
         """A compact seed inside ``region`` ``(P,)`` bool: the ball around its deepest voxel (farthest from the
@@ -213,6 +224,21 @@ class _Engine:
         dist = (points - points[centre]).norm(dim=-1) / self.voxel
         return region & (dist <= self.config.init.seed_radius * float(depth[centre]))
 
+    def _largest_component(self, mask: Tensor, min_voxels: int) -> Tensor | None:
+        """The largest 26-connected component ``(P,)`` bool of ``mask``, or None if it is under ``min_voxels``."""
+        grid = np.zeros(self.shape[0] * self.shape[1] * self.shape[2], dtype=bool)
+        flat = self.flat.cpu().numpy()
+        grid[flat] = mask.cpu().numpy()
+        comp, count = ndimage.label(grid.reshape(self.shape), structure=np.ones((3, 3, 3), dtype=bool))
+        if not count:
+            return None
+        sizes = np.bincount(comp.ravel())[1:]
+        best = int(sizes.argmax()) + 1
+        log.debug("largest region: %d of %d voxels", int(sizes[best - 1]), int(mask.sum()))
+        if sizes[best - 1] < min_voxels:
+            return None
+        return torch.from_numpy(comp.ravel()[flat] == best).to(mask.device)
+
     def seed(self, state: EMState) -> tuple[Tensor, int | None]:
         """Voxels ``(P,)`` bool that seed the next part, and the part it is attached to (None for the first)."""
         p = state.posterior
@@ -220,30 +246,31 @@ class _Engine:
         if p.shape[0] == 1:
             return self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None
         min_voxels = max(8, int(self.config.init.min_part_voxels * n))
-        unexplained = (p[0] > 0.5).cpu().numpy()
-        grid = np.zeros(self.shape[0] * self.shape[1] * self.shape[2], dtype=bool)
-        flat = self.flat.cpu().numpy()
-        grid[flat] = unexplained
-        comp, count = ndimage.label(grid.reshape(self.shape), structure=np.ones((3, 3, 3), dtype=bool))
-        region = None
-        if count:
-            sizes = np.bincount(comp.ravel())[1:]
-            best = int(sizes.argmax()) + 1
-            log.info("largest unexplained region: %d of %d unexplained voxels", int(sizes[best - 1]), int(unexplained.sum()))
-            if sizes[best - 1] >= min_voxels:
-                region = torch.from_numpy(comp.ravel()[flat] == best).to(p.device)
-        if region is None:  # too little is unexplained: take the worst-fitting voxels of the worst part
+        region = self._largest_component(p[0] > 0.5, min_voxels)
+        if region is None:
+            # Too little is unexplained: split the part that fits worst, at its end farthest from the other parts
+            # (a chain of two rigid links under one compromise motion fits worst at its far end).
             with torch.no_grad():
                 fr = self.em_frames
                 res = self.em_problem.residuals(state.rotation[fr], state.translation[fr])
                 err = (res**2).mean(0)  # (K, P)
                 own = p[1:].argmax(0)
                 mine = err.gather(0, own[None])[0]
-                worst = int(torch.bincount(own, weights=mine, minlength=p.shape[0] - 1).argmax())
-                score = torch.where(own == worst, mine, torch.full_like(mine, -1.0))
-                k = max(min_voxels, int((own == worst).sum()) // 3)
-                region = torch.zeros(n, dtype=torch.bool, device=p.device)
-                region[torch.topk(score, k).indices] = True
+                count = torch.bincount(own, minlength=p.shape[0] - 1).clamp(min=1)
+                worst = int((torch.bincount(own, weights=mine, minlength=p.shape[0] - 1) / count).argmax())
+                inside = own == worst
+                pts = self.problem.points
+                others = pts[~inside]
+                mine_pts = pts[inside]
+                if len(others):
+                    far = torch.cdist(mine_pts, others).amin(1)
+                else:
+                    far = (mine_pts - mine_pts.mean(0)).norm(dim=-1)
+                tip = mine_pts[int(far.argmax())]
+                extent = float((mine_pts - tip).norm(dim=-1).max())
+                ball = (pts - tip).norm(dim=-1) <= self.config.init.split_fraction * extent
+            log.info("nothing left unexplained: splitting part %d at its far end", worst + 1)
+            return inside & ball, worst
         seed = self._compact(region)
         touching = self.counts(region.to(p.dtype)[None])[0] > 0
         mass = (p[1:] * (touching & ~region).to(p.dtype)).sum(1)
@@ -253,11 +280,16 @@ class _Engine:
         seed, parent = self.seed(state)
         weights = seed.to(state.posterior.dtype)
         rot, trans = self.track(state.rotation, state.translation, weights, parent)
-        fits = self.inliers(rot, trans, weights)
+        # The new part takes the voxels it explains that are unexplained or that it explains better.
+        current = state.posterior.argmax(0)
+        z_current = torch.stack(self.zscores).gather(0, (current - 1).clamp(min=0)[None])[0]
+        z = self.zscore(rot, trans, weights)
+        take = (z < self.config.init.inlier_threshold) & ((current == 0) | (z < z_current))
+        self.zscores.append(z)
         lam = state.posterior.clone()
-        lam[0] = torch.where(fits, torch.zeros_like(lam[0]), lam[0])
-        lam[1:] = torch.where(fits, torch.zeros_like(lam[1:]), lam[1:])
-        lam = torch.cat([lam, fits.to(lam.dtype)[None]], dim=0)
+        lam[0] = torch.where(take, torch.zeros_like(lam[0]), lam[0])
+        lam[1:] = torch.where(take, torch.zeros_like(lam[1:]), lam[1:])
+        lam = torch.cat([lam, take.to(lam.dtype)[None]], dim=0)
         lam = lam / lam.sum(0, keepdim=True).clamp(min=1e-12)
         log.info("part %d seeded with %d voxels (attached to part %s)", lam.shape[0] - 1, int(seed.sum()),
                  None if parent is None else parent + 1)  # fmt: skip
@@ -286,7 +318,9 @@ class _Engine:
             if k == 0:
                 seed, _ = self.seed(state)
                 r, t = self.track(state.rotation, state.translation, seed.to(dt), None)
-                fits = self.inliers(r, t, torch.ones(n, dtype=dt, device=p.points.device)).to(dt)
+                z = self.zscore(r, t, seed.to(dt))
+                self.zscores = [z]
+                fits = (z < self.config.init.inlier_threshold).to(dt)
                 state = dataclasses.replace(
                     state, rotation=r[:, None], translation=t[:, None],
                     sigma=state.sigma.new_full((self.frames, 1), self.voxel),

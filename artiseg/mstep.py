@@ -138,10 +138,12 @@ def _gauss_newton(
 ) -> tuple[Tensor, Tensor, PoseStepInfo]:
     pts, ref = problem.points[index], problem.ref_values[index]
     w = weights.expand(rot.shape[0], -1, -1) if weights.ndim == 2 else weights
+    max_step = 4.0 * float(problem.spacing.min())
     r, q, g = _evaluate(problem, rot, trans, pts, ref)
     cost = (w * _rho(r, robust_scale)).sum(-1)
     mu = torch.full_like(cost, damping)
-    done = torch.zeros_like(cost, dtype=torch.bool)
+    # A (frame, part) without weight has nothing to fit: leave it where it is.
+    done = w.sum(-1) <= 1e-6
     its = torch.zeros_like(cost, dtype=torch.long)
     eye = torch.eye(6, dtype=rot.dtype, device=rot.device)
     for _ in range(iterations):
@@ -155,13 +157,16 @@ def _gauss_newton(
         diag = torch.diagonal(hess, dim1=-2, dim2=-1)
         lm = hess + (mu.unsqueeze(-1) * diag + 1e-9 * diag.sum(-1, keepdim=True) + 1e-12).diag_embed()
         step = -torch.linalg.solve(lm, grad.unsqueeze(-1)).squeeze(-1)
-        step = torch.where(done.unsqueeze(-1), torch.zeros_like(step), step)
+        step = torch.where(done.unsqueeze(-1) | ~torch.isfinite(step), torch.zeros_like(step), step)
+        # Trust region: no step moves a point by more than `max_step` (a few voxels).
+        radius = arm.norm(dim=-1).amax(-1)
+        moved_by = step[..., :3].norm(dim=-1) * radius + step[..., 3:].norm(dim=-1)
+        step = step * (max_step / moved_by.clamp(min=max_step)).unsqueeze(-1)
         new_rot, new_trans = apply_twist(rot, trans, step, pivot)
         new_r, new_q, new_g = _evaluate(problem, new_rot, new_trans, pts, ref)
         new_cost = (w * _rho(new_r, robust_scale)).sum(-1)
         accept = (new_cost <= cost) & ~done
-        radius = arm.norm(dim=-1).amax(-1)
-        moved_by = step[..., :3].norm(dim=-1) * radius + step[..., 3:].norm(dim=-1)
+        moved_by = moved_by.clamp(max=max_step)
         its = its + (~done).long()
         rot = torch.where(accept[..., None, None], new_rot, rot)
         trans = torch.where(accept[..., None], new_trans, trans)

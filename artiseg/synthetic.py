@@ -35,7 +35,7 @@ _ARM = (
     (((18.0, 40.0, 54.0), (2.6, 6.0, 6.0), 3.0), ((18.0, 46.5, 51.0), (2.0, 2.2, 3.5), 2.0)),
 )
 _JOINTS = ((18.0, 40.0, 7.5), (18.0, 40.0, 28.5), (18.0, 40.0, 48.5))  # shoulder, elbow, wrist
-_AXES = ((1.0, 0.15, 0.1), (0.2, 1.0, 0.3), (0.9, 0.2, -0.5))  # non-parallel joint axes
+_AXES = ((0.3, 1.0, 0.2), (1.0, 0.2, 0.3), (-0.3, 1.0, 0.4))  # swing, bend, flex: pairwise non-parallel
 _ANGLES = (35.0, 65.0, 50.0)  # degrees at full motion
 
 
@@ -142,6 +142,7 @@ def make_arm(
     ]
     gen = torch.Generator().manual_seed(seed)
     volumes = torch.zeros(frames, grid, grid, grid, dtype=torch.bool)
+    clean = torch.zeros(grid, grid, grid, dtype=torch.bool)
     labels = torch.zeros(grid, grid, grid, dtype=torch.long)
     corners = torch.tensor([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=dt)
     boxes = [torch.cat([c + corners * a for c, a, _ in part]) for part in prims]
@@ -162,14 +163,16 @@ def make_arm(
             ]
         )
         best, arg = sdf.min(0)
-        if noise > 0:
-            best = best + noise * torch.randn(best.shape, generator=gen, dtype=dt)
-        occ = best < 0
         box = tuple(slice(int(lo[k]), int(hi[k]) + 1) for k in range(3))
+        clean[box] |= best < 0
+        if noise > 0:  # perturb the surface band only, so that no speck appears far from the object
+            near = best.abs() < 3 * noise + 1
+            best = best + near * noise * torch.randn(best.shape, generator=gen, dtype=dt)
+        occ = best < 0
         volumes[t][box] = occ
         if t == 0:
             labels[box] = torch.where(occ, arg + 1, torch.zeros_like(arg))
-    occupied = torch.nonzero(volumes.any(0))
+    occupied = torch.nonzero(clean)
     if int(occupied.min()) == 0 or int(occupied.max()) == grid - 1:
         raise InputError(f"amplitude {amplitude} moves the arm out of the {grid}^3 grid; use a smaller amplitude")
     world = poses.clone()
