@@ -1,0 +1,228 @@
+"""The ``artiseg`` command line: thin, it parses, loads, calls the library and saves.
+
+Every user error prints one line ``artiseg: error: ...`` on stderr and exits with code 2; nothing is written
+(results go through atomic writes). Progress goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+import torch
+
+from . import __version__
+from .config import FitConfig, config_from_dict, config_to_dict, load_config
+from .errors import ArtisegError, ConfigError, InputError
+
+log = logging.getLogger("artiseg")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:  # one line, exit 2 (argparse prints the usage too)
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def _device(name: str) -> torch.device:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda was asked for but CUDA is not available here; use --device cpu")
+    try:
+        return torch.device(name)
+    except RuntimeError:
+        raise InputError(f"unknown device {name!r}; use cpu or cuda") from None
+
+
+def _parse_value(text: str) -> Any:
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    return text
+
+
+def _config(args: argparse.Namespace) -> FitConfig:
+    data = config_to_dict(load_config(args.config) if args.config else FitConfig())
+    for item in args.set or []:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot:
+            raise ConfigError(f"--set expects section.option=value, got {item!r}")
+        data.setdefault(section, {})[name] = _parse_value(value)
+    return config_from_dict(data)
+
+
+def _load_input(path: str, device: torch.device) -> Any:
+    from .volumes import load_volumes
+
+    seq = load_volumes(path)
+    seq.volumes = seq.volumes.to(device)
+    return seq
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from .fit import fit
+
+    config = _config(args)
+    device = _device(args.device)
+    seq = _load_input(args.input, device)
+    result = fit(seq, args.parts, config=config, progress=not args.quiet)
+    out = result.save(args.out)
+    t = result.timings
+    print(f"wrote {out}: {result.parts} parts, {result.poses.shape[0]} frames, fit in {t['total']:.1f} s")
+    return 0
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from .io import save_npz_atomic
+    from .synthetic import make_arm
+
+    arm = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise,
+                   spacing=args.spacing, seed=args.seed)  # fmt: skip
+    out = save_npz_atomic(args.out, arm.arrays())
+    print(f"wrote {out}: arm, {args.frames} frames of {args.grid}^3, parts {', '.join(arm.part_names)}")
+    return 0
+
+
+def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
+    from .metrics import evaluate
+    from .result import FitResult
+    from .volumes import read_npz
+
+    result = FitResult.load(result_path)
+    truth = read_npz(truth_path)
+    if "gt_labels" not in truth:
+        raise InputError(f"{truth_path} has no key 'gt_labels' (found: {', '.join(sorted(truth))})")
+    gt_labels = torch.from_numpy(truth["gt_labels"]).long()
+    gt_poses = torch.from_numpy(truth["gt_poses"]).double() if "gt_poses" in truth else None
+    if gt_labels.shape != result.labels.shape:
+        raise InputError(f"ground truth grid {tuple(gt_labels.shape)} differs from the result's {tuple(result.labels.shape)}")
+    if gt_poses is not None and gt_poses.shape != result.poses.shape:
+        raise InputError(f"ground-truth poses {tuple(gt_poses.shape)} differ in shape from the result's {tuple(result.poses.shape)}")
+    scores = evaluate(result.labels, gt_labels, poses=result.poses, true_poses=gt_poses,
+                      spacing=result.spacing, origin=result.origin)  # fmt: skip
+    return scores.as_dict()
+
+
+def _print_scores(scores: dict[str, Any]) -> None:
+    print(f"voxel accuracy  {scores['accuracy']:.4f}")
+    print(f"mean IoU        {scores['mean_iou']:.4f}")
+    print(f"Rand index      {scores['rand_index']:.4f}")
+    print(f"mean EPE        {scores['epe']:.3f} voxel (per part: {', '.join(f'{e:.3f}' for e in scores['epe_per_part'])};"
+          f" max {scores['epe_max']:.2f})")  # fmt: skip
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    scores = _scores(args.result, args.truth)
+    if args.json:
+        print(json.dumps(scores, indent=2))
+    else:
+        _print_scores(scores)
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .fit import fit
+    from .meshes import part_meshes, save_meshes
+    from .metrics import evaluate
+    from .render import save_png, segmentation_figure
+    from .synthetic import make_arm
+
+    device = _device(args.device)
+    config = _config(args)
+    out = Path(args.out)
+    print(f"artiseg {__version__} demo: the paper's 3-part arm, {args.frames} frames of {args.grid}^3, on {device}")
+    tic = time.perf_counter()
+    arm = make_arm(frames=args.frames, grid=args.grid, seed=args.seed, noise=args.noise)
+    print(f"generated in {time.perf_counter() - tic:.1f} s ({int(arm.volumes[0].sum())} object voxels in frame 0)")
+    result = fit(arm.volumes.to(device), 3, spacing=arm.spacing, origin=arm.origin, config=config,
+                 progress=not args.quiet)  # fmt: skip
+    scores = evaluate(result.labels.cpu(), arm.labels, poses=result.poses.cpu(), true_poses=arm.poses,
+                      spacing=arm.spacing, origin=arm.origin)  # fmt: skip
+    _print_scores(scores.as_dict())
+    t = result.timings
+    print("timings         " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
+    print(f"machine         {platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
+    from .io import save_npz_atomic
+
+    paths = [result.save(out / "result.npz"), save_npz_atomic(out / "input.npz", arm.arrays())]
+    paths.append(save_png(segmentation_figure(result.labels.cpu(), result.poses.cpu(), result.spacing, result.origin),
+                          out / "segmentation.png"))  # fmt: skip
+    paths += save_meshes(part_meshes(result.posterior.cpu(), result.spacing, result.origin), out)
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="artiseg", description="Rigid parts and their motions from a time series of 3D volumes.")
+    parser.add_argument("--version", action="version", version=f"artiseg {__version__}")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    def add_fit_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--config", help="TOML file of options (see configs/default.toml)")
+        p.add_argument("--set", action="append", metavar="SECTION.OPTION=VALUE", help="override one option")
+        p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
+        p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    p = sub.add_parser("fit", help="segment frame 0 into parts and recover their motions")
+    p.add_argument("input", help="volumes: .npz (key 'volumes', optional 'spacing', 'origin') or .npy (T, D, H, W)")
+    p.add_argument("--parts", "-R", type=int, required=True, help="number of rigid parts R")
+    p.add_argument("--out", "-o", required=True, help="result .npz")
+    add_fit_options(p)
+    p.set_defaults(run=_cmd_fit)
+
+    p = sub.add_parser("synth", help="generate a synthetic sequence with ground truth")
+    p.add_argument("kind", choices=["arm"], help="what to generate")
+    p.add_argument("--out", "-o", required=True)
+    p.add_argument("--frames", type=int, default=201)
+    p.add_argument("--grid", type=int, default=64)
+    p.add_argument("--amplitude", type=float, default=1.0, help="scale of the joint angles")
+    p.add_argument("--noise", type=float, default=0.0, help="surface noise, voxels")
+    p.add_argument("--spacing", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(run=_cmd_synth)
+
+    p = sub.add_parser("eval", help="score a result against ground truth")
+    p.add_argument("result", help="result .npz from 'artiseg fit'")
+    p.add_argument("truth", help=".npz with gt_labels (and gt_poses), e.g. from 'artiseg synth'")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(run=_cmd_eval)
+
+    p = sub.add_parser("demo", help="generate the arm, fit it, print the scores, write result, picture and meshes")
+    p.add_argument("--out", "-o", default="demo_out", help="output folder (default demo_out)")
+    p.add_argument("--frames", type=int, default=201)
+    p.add_argument("--grid", type=int, default=64)
+    p.add_argument("--noise", type=float, default=0.0)
+    p.add_argument("--seed", type=int, default=0)
+    add_fit_options(p)
+    p.set_defaults(run=_cmd_demo)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
+                        format="%(name)s: %(message)s", stream=sys.stderr)  # fmt: skip
+    try:
+        return int(args.run(args))
+    except ArtisegError as err:
+        print(f"artiseg: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("artiseg: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

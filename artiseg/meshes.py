@@ -1,0 +1,50 @@
+"""One surface mesh per part, from the frame-0 posterior (marching cubes at the 0.5 level).
+
+Meshes are in world units (``origin + spacing * index``). The posterior is padded with zeros so that every
+mesh is closed.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from skimage.measure import marching_cubes
+from torch import Tensor
+
+from .io import atomic_write
+
+__all__ = ["part_meshes", "save_meshes"]
+
+
+def part_meshes(posterior: Tensor, spacing: Tensor, origin: Tensor, *, level: float = 0.5) -> list[trimesh.Trimesh | None]:
+    """Meshes of parts 1..R from a posterior ``(R + 1, D, H, W)``; None for a part without voxels."""
+    out: list[trimesh.Trimesh | None] = []
+    sp = spacing.cpu().double().numpy()
+    org = origin.cpu().double().numpy()
+    for i in range(1, posterior.shape[0]):
+        vol = np.pad(posterior[i].detach().cpu().float().numpy(), 1)
+        if vol.max() <= level:
+            out.append(None)
+            continue
+        verts, faces, _, _ = marching_cubes(vol, level=level, spacing=tuple(sp))
+        verts = verts - sp + org  # undo the padding, then to world
+        mesh = trimesh.Trimesh(vertices=verts, faces=faces[:, ::-1], process=True)
+        out.append(mesh)
+    return out
+
+
+def save_meshes(meshes: list[trimesh.Trimesh | None], folder: str | Path, *, stem: str = "part", file_type: str = "ply") -> list[Path]:
+    """Write ``{stem}_{i}.{file_type}`` for every part that has a mesh, each atomically."""
+    folder = Path(folder)
+    paths = []
+    for i, mesh in enumerate(meshes, start=1):
+        if mesh is None:
+            continue
+        path = folder / f"{stem}_{i}.{file_type}"
+        data = mesh.export(file_type=file_type)
+        with atomic_write(path) as fh:
+            fh.write(data if isinstance(data, bytes) else data.encode())
+        paths.append(path)
+    return paths

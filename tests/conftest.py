@@ -1,0 +1,25 @@
+import pytest
+import torch
+
+from artiseg.synthetic import make_arm
+
+torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.fixture(scope="session")
+def small_arm():
+    """The arm on a 32^3 grid, 41 frames (about 2 s to fit)."""
+    return make_arm(frames=41, grid=32)
+
+
+@pytest.fixture(params=DEVICES)
+def device(request):
+    return torch.device(request.param)
+
+
+def box_sequence(frames=3, size=16, lo=4, hi=12):
+    occ = torch.zeros(frames, size, size, size, dtype=torch.bool)
+    occ[:, lo:hi, lo:hi, lo:hi] = True
+    return occ

@@ -1,0 +1,115 @@
+"""The command line: a synth -> fit -> eval round trip, and every bad input exits 2 with one line."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from artiseg.cli import main
+
+
+def run(*args):
+    return subprocess.run([sys.executable, "-m", "artiseg.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def arm_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cli") / "arm.npz"
+    assert main(["synth", "arm", "--out", str(path), "--frames", "21", "--grid", "32"]) == 0
+    return path
+
+
+def test_round_trip(arm_file, tmp_path, capsys):
+    out = tmp_path / "result.npz"
+    assert main(["fit", str(arm_file), "--parts", "3", "--out", str(out), "--quiet"]) == 0
+    with np.load(out) as r:
+        assert r["labels"].shape == (32, 32, 32) and r["labels"].dtype == np.int64
+        assert r["posterior"].shape == (4, 32, 32, 32) and r["posterior"].dtype == np.float32
+        assert r["poses"].shape == (21, 3, 4, 4) and r["poses"].dtype == np.float64
+        assert np.allclose(r["poses"][0], np.eye(4))
+        assert r["spacing"].shape == (3,) and r["origin"].shape == (3,)
+    capsys.readouterr()
+    assert main(["eval", str(out), str(arm_file), "--json"]) == 0
+    scores = json.loads(capsys.readouterr().out)
+    assert scores["accuracy"] > 0.8 and scores["epe"] < 1.5
+
+
+def test_progress_bar_goes_to_stderr(arm_file, tmp_path):
+    p = run("fit", str(arm_file), "-R", "3", "--out", str(tmp_path / "r.npz"), "--set", "em.iterations=1")
+    assert p.returncode == 0, p.stderr
+    assert "artiseg fit" in p.stderr and "wrote" in p.stdout
+
+
+def _write(path, **arrays):
+    np.savez(path, **arrays)
+    return str(path)
+
+
+def _bad_cases(tmp, arm):
+    vol = np.load(arm)["volumes"][:5]
+    return {
+        "missing key": (_write(tmp / "a.npz", volume=vol), "has no key 'volumes'.*did you mean 'volume'"),
+        "wrong ndim": (_write(tmp / "b.npz", volumes=vol[0]), "4 dimensions"),
+        "NaN": (_write(tmp / "c.npz", volumes=np.where(vol, np.nan, 0.0)), "NaN"),
+        "negative": (_write(tmp / "d.npz", volumes=-vol.astype(float)), ">= 0"),
+        "empty": (_write(tmp / "e.npz", volumes=np.zeros_like(vol)), "no object voxel"),
+        "full": (_write(tmp / "f.npz", volumes=np.ones_like(vol)), "completely full"),
+        "spacing": (_write(tmp / "g.npz", volumes=vol, spacing=np.array([1.0, -1.0, 1.0])), "positive"),
+        "unreadable": (str((tmp / "h.npz").write_bytes(b"not a zip") and tmp / "h.npz"), "not a readable"),
+        "absent": (str(tmp / "none.npz"), "does not exist"),
+    }
+
+
+@pytest.mark.parametrize("case", ["missing key", "wrong ndim", "NaN", "negative", "empty", "full", "spacing", "unreadable", "absent"])
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, arm_file, tmp_path):
+    path, pattern = _bad_cases(tmp_path, arm_file)[case]
+    out = tmp_path / "out" / "result.npz"
+    p = run("fit", path, "--parts", "3", "--out", str(out), "--quiet")
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("artiseg: error:"), p.stderr
+    import re
+
+    assert re.search(pattern, lines[0]), lines[0]
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "extra, pattern",
+    [
+        (["--parts", "0"], "parts must be >= 1"),
+        (["--parts", "5000"], "use fewer parts"),
+        (["--parts", "3", "--set", "em.iteratons=3"], "unknown option em.iteratons"),
+        (["--parts", "3", "--set", "pose.optimizer=sgd"], "choose one of"),
+        (["--parts", "3", "--config", "missing.toml"], "does not exist"),
+        (["--parts", "3", "--device", "cuda:99"], "cuda|CUDA"),
+        (["--parts", "x"], "invalid int value"),
+    ],
+)
+def test_bad_options_exit_2(extra, pattern, arm_file, tmp_path):
+    out = tmp_path / "r.npz"
+    p = run("fit", str(arm_file), "--out", str(out), "--quiet", *extra)
+    if "cuda:99" in extra and p.returncode == 0:
+        pytest.skip("a GPU is present")
+    assert p.returncode == 2
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1, p.stderr
+    import re
+
+    assert re.search(pattern, lines[0]), lines[0]
+    assert not out.exists()
+
+
+def test_eval_rejects_a_file_without_ground_truth(arm_file, tmp_path):
+    p = run("eval", str(arm_file), str(arm_file))
+    assert p.returncode == 2 and "not an artiseg result" in p.stderr
+
+
+def test_demo_writes_result_picture_and_meshes(tmp_path):
+    p = run("demo", "--out", str(tmp_path / "demo"), "--frames", "21", "--grid", "32", "--quiet")
+    assert p.returncode == 0, p.stderr
+    names = sorted(x.name for x in (tmp_path / "demo").iterdir())
+    assert names == ["input.npz", "part_1.ply", "part_2.ply", "part_3.ply", "result.npz", "segmentation.png"]
+    assert "voxel accuracy" in p.stdout

@@ -1,0 +1,44 @@
+from pathlib import Path
+
+import pytest
+
+from artiseg.config import FitConfig, PoseOptimizer, config_from_dict, config_to_dict, load_config, replace_option
+from artiseg.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_default_toml_is_the_library_default():
+    assert load_config(ROOT / "configs" / "default.toml") == FitConfig()
+
+
+def test_round_trip_and_override():
+    cfg = replace_option(FitConfig(), "pose.optimizer", "adam")
+    assert cfg.pose.optimizer is PoseOptimizer.ADAM
+    assert config_from_dict(config_to_dict(cfg)) == cfg
+
+
+def test_unknown_option_lists_valid_ones():
+    with pytest.raises(ConfigError, match="unknown option em.iteratons.*iterations"):
+        config_from_dict({"em": {"iteratons": 3}})
+    with pytest.raises(ConfigError, match="unknown config section"):
+        config_from_dict({"emm": {}})
+
+
+def test_bad_enum_lists_choices():
+    with pytest.raises(ConfigError, match="'gauss_newton', 'lbfgs', 'adam'"):
+        config_from_dict({"pose": {"optimizer": "sgd"}})
+
+
+def test_bad_values():
+    with pytest.raises(ConfigError, match="em.iterations"):
+        config_from_dict({"em": {"iterations": 0}})
+    with pytest.raises(ConfigError, match="frame_outlier"):
+        config_from_dict({"model": {"frame_outlier": 1.5}})
+
+
+def test_invalid_toml(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[em\niterations = 3")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)

@@ -1,0 +1,37 @@
+import pytest
+import torch
+
+from artiseg.distance import signed_distance
+from artiseg.errors import InputError
+
+from conftest import box_sequence
+
+
+def test_box_signed_distance_values():
+    sdf = signed_distance(box_sequence(size=16, lo=4, hi=12))
+    assert sdf.shape == (3, 16, 16, 16) and sdf.dtype == torch.float32
+    assert sdf[0, 4, 8, 8] == pytest.approx(0.5)  # surface voxel: half a voxel inside
+    assert sdf[0, 3, 8, 8] == pytest.approx(-0.5)
+    assert sdf[0, 7, 7, 7] == pytest.approx(3.5)
+    assert sdf[0, 0, 8, 8] == pytest.approx(-3.5)
+
+
+def test_band_clamps_outside_and_spacing_scales():
+    sdf = signed_distance(box_sequence(size=24, lo=10, hi=14), band=2.0)
+    assert float(sdf.min()) == pytest.approx(-2.0)
+    sdf2 = signed_distance(box_sequence(), spacing=2.0)
+    assert sdf2[0, 4, 8, 8] == pytest.approx(1.0)
+
+
+def test_float_distances_are_read_as_the_papers_field():
+    occ = box_sequence()
+    sdf_occ = signed_distance(occ)
+    v = sdf_occ.clamp(min=0) + 0.5 * occ  # the paper's V: distance inside, 0 outside
+    sdf_v = signed_distance(v)
+    assert torch.allclose(sdf_v[occ], sdf_occ[occ], atol=1e-5)
+    assert bool((sdf_v[~occ] < 0).all())
+
+
+def test_rejects_negative_distances():
+    with pytest.raises(InputError, match=">= 0"):
+        signed_distance(-torch.ones(2, 8, 8, 8))

@@ -1,0 +1,111 @@
+"""End to end: the small arm, the module form, devices, and bad input."""
+
+import pytest
+import torch
+
+import artiseg
+from artiseg.errors import InputError, InputTypeError
+from artiseg.metrics import evaluate
+
+
+@pytest.fixture(scope="module")
+def small_fit(small_arm):
+    return artiseg.fit(small_arm.volumes, 3)
+
+
+def test_small_arm_reaches_stated_accuracy(small_arm, small_fit):
+    # 32^3 is half the benchmark's grid: the hand is 61 voxels, 3-4 voxels thick. Stated floor: 0.85 accuracy,
+    # 1 voxel EPE (the 64^3 benchmark reaches 0.998 and 0.1; see scripts/bench.py).
+    s = evaluate(small_fit.labels, small_arm.labels, poses=small_fit.poses, true_poses=small_arm.poses)
+    assert s.accuracy >= 0.85, s
+    assert s.epe <= 1.0, s
+
+
+def test_result_shapes_and_conventions(small_arm, small_fit):
+    r = small_fit
+    t, n = small_arm.volumes.shape[:2]
+    assert r.labels.shape == (n, n, n) and r.labels.dtype == torch.long
+    assert r.posterior.shape == (4, n, n, n)
+    assert torch.allclose(r.posterior.sum(0), torch.ones(n, n, n))
+    assert r.poses.shape == (t, 3, 4, 4) and r.poses.dtype == torch.float64
+    assert torch.allclose(r.poses[0], torch.eye(4, dtype=torch.float64).expand(3, 4, 4))
+    assert bool((r.labels[~small_arm.volumes[0]] == 0).all())
+    assert r.diagnostics.sigma.shape == (t, 3) and r.diagnostics.converged.shape == (t,)
+    assert set(r.timings) >= {"distance", "start", "em", "finish", "total"}
+
+
+def test_origin_is_honoured_exactly(small_arm, small_fit):
+    # Internally points are relative to the origin, so a shifted origin changes nothing but the poses' frame.
+    origin = torch.tensor([100.0, -50.0, 7.0], dtype=torch.float64)
+    r = artiseg.fit(small_arm.volumes, 3, origin=origin)
+    assert torch.equal(r.labels, small_fit.labels)
+    x = torch.tensor([10.0, 12.0, 14.0], dtype=torch.float64)
+    for i in range(3):
+        mv = small_fit.poses[-1, i, :3, :3] @ x + small_fit.poses[-1, i, :3, 3]
+        mw = r.poses[-1, i, :3, :3] @ (x + origin) + r.poses[-1, i, :3, 3]
+        assert torch.allclose(mw - origin, mv, atol=1e-4)
+
+
+def test_spacing_scales_the_world(small_arm, small_fit):
+    # Every length option is in voxels, so spacing 2 is the same problem up to float rounding.
+    r = artiseg.fit(small_arm.volumes, 3, spacing=2.0)
+    fg = small_arm.volumes[0]
+    assert (r.labels == small_fit.labels)[fg].float().mean() > 0.95
+    world = small_arm.poses.clone()
+    world[..., :3, 3] *= 2.0
+    s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=world, spacing=torch.full((3,), 2.0))
+    assert s.epe <= 1.0
+
+
+def test_module_form_and_device(small_arm, device):
+    seg = artiseg.ArticulatedSegmenter(3)
+    r = seg(small_arm.volumes[::4].to(device))
+    assert r.labels.device.type == device.type and r.poses.shape[1] == 3
+
+
+def test_one_part():
+    arm = artiseg.make_arm(frames=9, grid=24)
+    r = artiseg.fit(arm.volumes, 1)
+    assert r.poses.shape == (9, 1, 4, 4) and int(r.labels.max()) == 1
+
+
+def test_save_and_load_round_trip(small_fit, tmp_path):
+    path = small_fit.save(tmp_path / "r.npz")
+    back = artiseg.FitResult.load(path)
+    assert torch.equal(back.labels, small_fit.labels)
+    assert torch.allclose(back.poses, small_fit.poses)
+    assert back.history == small_fit.history and back.timings == small_fit.timings
+    assert [p.name for p in tmp_path.iterdir()] == ["r.npz"]  # no temporary left behind
+
+
+@pytest.mark.parametrize(
+    "make, error, match",
+    [
+        (lambda: torch.zeros(8, 8, 8, dtype=torch.bool), InputError, "4 dimensions"),
+        (lambda: torch.ones(1, 8, 8, 8, dtype=torch.bool), InputError, "at least 2 frames"),
+        (lambda: torch.zeros(2, 8, 8, 8, dtype=torch.bool), InputError, "no object voxel"),
+        (lambda: torch.ones(2, 8, 8, 8, dtype=torch.bool), InputError, "completely full"),
+        (lambda: torch.full((2, 8, 8, 8), float("nan")), InputError, "NaN"),
+        (lambda: -torch.ones(2, 8, 8, 8), InputError, ">= 0"),
+        (lambda: torch.full((2, 8, 8, 8), 3, dtype=torch.uint8), InputError, "only 0 and 1"),
+        (lambda: [torch.zeros(8, 8, 8), torch.zeros(8, 8, 9)], InputError, "different shapes"),
+        (lambda: "volumes", InputTypeError, "tensor or array"),
+    ],
+)
+def test_bad_volumes(make, error, match):
+    with pytest.raises(error, match=match):
+        artiseg.fit(make(), 2)
+
+
+def test_bad_parts_and_spacing(small_arm):
+    vol = small_arm.volumes[:3]
+    with pytest.raises(InputError, match="parts must be >= 1"):
+        artiseg.fit(vol, 0)
+    with pytest.raises(InputError, match="use fewer parts"):
+        artiseg.fit(vol, 400)
+    with pytest.raises(InputTypeError, match="integer"):
+        artiseg.fit(vol, 2.5)
+    with pytest.raises(InputError, match="positive"):
+        artiseg.fit(vol, 3, spacing=(1.0, 0.0, 1.0))
+    with pytest.raises(InputError, match="3 numbers"):
+        artiseg.fit(vol, 3, spacing=(1.0, 1.0))

@@ -1,0 +1,36 @@
+import pytest
+import torch
+
+from artiseg.metrics import evaluate, segmentation_scores
+
+
+def test_permuted_labels_score_perfectly():
+    true = torch.zeros(4, 4, 4, dtype=torch.long)
+    true[0:2] = 1
+    true[2:3] = 2
+    true[3, :2] = 3
+    pred = torch.tensor([0, 3, 1, 2])[true]  # parts renumbered
+    acc, miou, ri, matching = segmentation_scores(pred, true, 3)
+    assert acc == 1.0 and miou == 1.0 and ri == 1.0
+    assert matching == [3, 1, 2]
+
+
+def test_known_errors_and_rand_index():
+    true = torch.tensor([1, 1, 2, 2]).reshape(1, 1, 4)
+    pred = torch.tensor([1, 1, 1, 2]).reshape(1, 1, 4)
+    acc, miou, ri, _ = segmentation_scores(pred, true, 2)
+    assert acc == 0.75
+    assert miou == pytest.approx((2 / 3 + 1 / 2) / 2)
+    assert ri == pytest.approx(3 / 6)  # pairs: 6; agreements: (0,1) same/same, (0,3),(1,3) diff/diff
+
+
+def test_epe_of_a_known_translation():
+    labels = torch.zeros(3, 3, 3, dtype=torch.long)
+    labels[1, 1, 1] = 1
+    true_poses = torch.eye(4, dtype=torch.float64).expand(3, 1, 4, 4).clone()
+    pred = true_poses.clone()
+    pred[1:, 0, 0, 3] = 2.0  # 2 world units along axis 0 = 1 voxel at spacing 2
+    s = evaluate(labels, labels, poses=pred, true_poses=true_poses, spacing=torch.tensor([2.0, 1.0, 1.0]))
+    assert s.epe == pytest.approx(1.0) and s.epe_max == pytest.approx(1.0)
+    s0 = evaluate(labels, labels, poses=true_poses, true_poses=true_poses)
+    assert s0.epe == 0.0

@@ -1,0 +1,65 @@
+import itertools
+
+import torch
+
+from artiseg.estep import e_step, posterior
+from artiseg.mrf import NeighbourCounts, mrf_log_prior, neighbour_counts, neighbour_kernel
+
+
+def brute_force_counts(prob_grid, mask):
+    c, d, h, w = prob_grid.shape
+    out = torch.zeros_like(prob_grid)
+    for i, j, k in itertools.product(range(d), range(h), range(w)):
+        if not mask[i, j, k]:
+            continue
+        for di, dj, dk in itertools.product((-1, 0, 1), repeat=3):
+            if (di, dj, dk) == (0, 0, 0):
+                continue
+            a, b, e = i + di, j + dj, k + dk
+            if 0 <= a < d and 0 <= b < h and 0 <= e < w and mask[a, b, e]:
+                out[:, i, j, k] += prob_grid[:, a, b, e]
+    return out
+
+
+def test_neighbour_counts_match_brute_force():
+    torch.manual_seed(0)
+    shape = (5, 6, 4)
+    mask = torch.rand(shape) > 0.4
+    flat = torch.nonzero(mask.flatten()).squeeze(1)
+    prob = torch.softmax(torch.randn(3, len(flat), dtype=torch.float64), 0)
+    grid = torch.zeros(3, *shape, dtype=torch.float64)
+    grid.reshape(3, -1)[:, flat] = prob
+    expected = brute_force_counts(grid, mask).reshape(3, -1)[:, flat]
+    got = neighbour_counts(prob, flat, shape, neighbour_kernel(dtype=torch.float64))
+    assert torch.allclose(got, expected)
+    module = NeighbourCounts(flat, shape)
+    assert "kernel" in dict(module.named_buffers())
+    assert torch.allclose(module(prob.float()), expected.float(), atol=1e-5)
+
+
+def test_prior_and_posterior_normalise():
+    torch.manual_seed(0)
+    counts = torch.rand(4, 50) * 26
+    lp = mrf_log_prior(torch.randn(4), torch.tensor(0.7), counts)
+    assert torch.allclose(lp.exp().sum(0), torch.ones(50))
+    evidence = torch.randn(4, 50) * 300  # huge evidence: still exact, no NaN
+    lam = posterior(evidence, lp)
+    assert torch.isfinite(lam).all() and torch.allclose(lam.sum(0), torch.ones(50))
+
+
+def test_beta_zero_gives_softmax_of_evidence_plus_alpha():
+    evidence = torch.randn(3, 20)
+    alpha = torch.tensor([0.0, 1.0, -1.0])
+    lam, _ = e_step(evidence, alpha, torch.tensor(0.0), lambda p: torch.rand_like(p), torch.full((3, 20), 1 / 3))
+    assert torch.allclose(lam, torch.softmax(evidence + alpha[:, None], 0), atol=1e-6)
+
+
+def test_mrf_smooths_an_isolated_voxel():
+    shape = (3, 3, 3)
+    flat = torch.arange(27)
+    counts = NeighbourCounts(flat, shape)
+    evidence = torch.zeros(2, 27)
+    evidence[0] = 1.0  # everything weakly prefers label 0 ...
+    evidence[:, 13] = torch.tensor([0.0, 1.0])  # ... but the centre weakly prefers label 1
+    lam, _ = e_step(evidence, torch.zeros(2), torch.tensor(1.0), counts, torch.softmax(evidence, 0), sweeps=3)
+    assert lam[0, 13] > 0.5

@@ -1,0 +1,84 @@
+"""The M-step recovers a known motion of a two-part phantom; sigma and MRF updates are the closed forms."""
+
+import math
+
+import pytest
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+from artiseg.config import PoseOptimizer
+from artiseg.distance import signed_distance
+from artiseg.grid import voxel_centres
+from artiseg.mstep import PoseProblem, optimize_poses, update_mrf, update_sigma
+from artiseg.mrf import mrf_log_prior
+from artiseg.poses import identity_poses, transform_points
+
+N = 32
+
+
+def _ellipsoid(idx, centre, semi):
+    return (((idx - torch.tensor(centre)) / torch.tensor(semi)) ** 2).sum(-1) <= 1
+
+
+def phantom():
+    """Two asymmetric blobs; blob 2 turns by 8 degrees about a skew axis and shifts by (1, -1.5, 0.5)."""
+    idx = torch.stack(torch.meshgrid(*[torch.arange(N, dtype=torch.float64)] * 3, indexing="ij"), -1)
+    rot = axis_angle_to_rotation_matrix(
+        (torch.tensor([[0.3, 1.0, 0.5]], dtype=torch.float64) / math.sqrt(1.34)) * math.radians(8)
+    )[0]
+    centre = torch.tensor([16.0, 16.0, 20.0], dtype=torch.float64)
+    trans = centre - rot @ centre + torch.tensor([1.0, -1.5, 0.5], dtype=torch.float64)
+
+    def blobs(points):
+        return _ellipsoid(points, (16.0, 16.0, 20.0), (5.0, 3.0, 6.0)) | _ellipsoid(points, (19.0, 16.0, 24.0), (2.0, 2.0, 3.0))
+
+    a0 = _ellipsoid(idx, (16.0, 14.0, 9.0), (4.0, 6.0, 3.0)) | _ellipsoid(idx, (12.0, 14.0, 8.0), (2.0, 2.0, 2.0))
+    b0 = blobs(idx) & ~a0
+    back = (idx - trans) @ rot  # ref_from_frame applied to frame-1 voxels
+    b1 = blobs(back)
+    occ = torch.stack([a0 | b0, a0 | b1])
+    return occ, a0, b0, rot, trans
+
+
+@pytest.mark.parametrize("optimizer,iterations", [("gauss_newton", 15), ("lbfgs", 60), ("adam", 300)])
+def test_recovers_known_motion_of_two_part_phantom(optimizer, iterations):
+    occ, a0, b0, rot_true, trans_true = phantom()
+    sdf = signed_distance(occ, smooth=0.6)
+    spacing, origin = torch.ones(3), torch.zeros(3)
+    pts, flat = voxel_centres(occ[0], spacing, origin)
+    problem = PoseProblem(sdf[1:], pts, sdf[0].flatten()[flat], spacing, origin)
+    weights = torch.stack([a0.flatten()[flat], b0.flatten()[flat]]).float()
+    rot, trans = identity_poses(1, 2, like=pts)
+    r, t, info = optimize_poses(problem, rot, trans, weights, optimizer=PoseOptimizer(optimizer), iterations=iterations, lr=0.01)
+    b_pts = pts[weights[1] > 0].double()
+    est = transform_points(r[0, 1].double(), t[0, 1].double(), b_pts)
+    ref = transform_points(rot_true, trans_true, b_pts)
+    epe_b = (est - ref).norm(dim=-1).mean()
+    a_pts = pts[weights[0] > 0]
+    epe_a = (transform_points(r[0, 0], t[0, 0], a_pts) - a_pts).norm(dim=-1).mean()
+    start = (ref - b_pts).norm(dim=-1).mean()
+    assert start > 1.5  # the motion to recover is real
+    assert epe_b < 0.25, f"moving part end-point error {epe_b:.3f} voxel"
+    assert epe_a < 0.1, f"fixed part end-point error {epe_a:.3f} voxel"
+    assert info.cost.shape == (1, 2)
+
+
+def test_update_sigma_is_weighted_rms():
+    res = torch.tensor([[[1.0, 3.0, 100.0]]])
+    w = torch.tensor([[1.0, 1.0, 0.0]])
+    assert update_sigma(res, w, 0.01)[0, 0] == pytest.approx(math.sqrt(5.0))
+    assert update_sigma(torch.zeros(1, 1, 3), w, 0.05)[0, 0] == pytest.approx(0.05)
+
+
+def test_update_mrf_increases_objective_and_respects_bounds():
+    torch.manual_seed(0)
+    lam = torch.softmax(torch.randn(3, 200) * 3, 0)
+    counts = lam * 20 + torch.rand(3, 200)  # neighbours agree with the voxel: beta should be positive
+    alpha0, beta0 = torch.zeros(3), torch.tensor(0.1)
+
+    def q(a, b):
+        return (lam * mrf_log_prior(a, b, counts)).sum()
+
+    alpha, beta = update_mrf(lam, counts, alpha0, beta0, beta_max=2.0)
+    assert q(alpha, beta) > q(alpha0, beta0)
+    assert 0 < float(beta) <= 2.0 and alpha[0] == 0
