@@ -1,0 +1,171 @@
+#!/usr/bin/env python
+"""Benchmark of the core fit on the paper's arm: accuracy, EPE, time, peak memory, and the raw warp cost.
+
+    python scripts/bench.py                       # 64^3, 201 frames, default options
+    python scripts/bench.py --compare             # also the alternatives (optimizers, start, model choices)
+    python scripts/bench.py --grid 32 --frames 51 --json bench.json
+
+Each fit runs in a fresh child process, so its peak memory (ru_maxrss) is its own. Targets (issue 2, 2-core
+CPU): accuracy >= 0.98, mean EPE <= 0.5 voxel, fit <= 30 s, peak memory <= 2 GB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+VARIANTS = {
+    "default": [],
+    "pose.optimizer=lbfgs": ["pose.optimizer=lbfgs"],
+    "pose.optimizer=adam": ["pose.optimizer=adam", "pose.iterations=10", "pose.final_iterations=30"],
+    "init.method=kmeans": ["init.method=kmeans"],
+    "model.frame_outlier=0 (paper's plain Gaussian)": ["model.frame_outlier=0"],
+    "model.evidence_frames=0 (raw sum over frames)": ["model.evidence_frames=0"],
+    "em.frame_stride=4": ["em.frame_stride=4"],
+}
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    import torch
+
+    return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), Python {platform.python_version()}"
+
+
+def child(path: str, overrides: list[str], device: str) -> dict:
+    import numpy as np
+    import torch
+
+    import artiseg
+    from artiseg.cli import _parse_value
+    from artiseg.config import config_from_dict, config_to_dict
+    from artiseg.distance import signed_distance
+    from artiseg.grid import voxel_centres
+    from artiseg.warp import sample_points, warp_volume
+
+    data = dict(np.load(path))
+    vol = torch.from_numpy(data["volumes"]).to(device)
+    cfg = config_to_dict(artiseg.FitConfig())
+    for item in overrides:
+        key, _, value = item.partition("=")
+        section, _, name = key.partition(".")
+        cfg[section][name] = _parse_value(value)
+    config = config_from_dict(cfg)
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    tic = time.perf_counter()
+    result = artiseg.fit(vol, 3, config=config)
+    if device == "cuda":
+        torch.cuda.synchronize()
+    wall = time.perf_counter() - tic
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    scores = artiseg.evaluate(result.labels.cpu(), torch.from_numpy(data["gt_labels"]), poses=result.poses.cpu(),
+                              true_poses=torch.from_numpy(data["gt_poses"]))  # fmt: skip
+    out = {"wall_s": wall, "peak_rss_mb": peak / 1024, "peak_rss_over_start_mb": (peak - base) / 1024,
+           "timings": result.timings, "em_iterations": len(result.history), **scores.as_dict()}  # fmt: skip
+    if device == "cuda":
+        out["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    # The raw work: one grid_sample pass over every (frame, part, frame-0 voxel), as one fit iteration needs.
+    fields = signed_distance(vol, 1.0, smooth=config.distance.smooth).to(device)
+    pts, _ = voxel_centres(vol[0].bool(), torch.ones(3, device=device), torch.zeros(3, device=device))
+    moved = pts.expand(vol.shape[0], 3, -1, -1).contiguous()
+    one, grad = [], []
+    for _ in range(5):
+        tic = time.perf_counter()
+        sample_points(fields, moved, torch.ones(3, device=device), torch.zeros(3, device=device))
+        if device == "cuda":
+            torch.cuda.synchronize()
+        one.append(time.perf_counter() - tic)
+        m = moved.clone().requires_grad_(True)
+        tic = time.perf_counter()
+        sample_points(fields, m, torch.ones(3, device=device), torch.zeros(3, device=device)).sum().backward()
+        if device == "cuda":
+            torch.cuda.synchronize()
+        grad.append(time.perf_counter() - tic)
+    # The alternative: warping the whole grid of every frame for every part.
+    eye = torch.eye(3, device=device).expand(vol.shape[0], 3, 3)
+    tic = time.perf_counter()
+    for _ in range(3):
+        warp_volume(fields, eye, torch.zeros(vol.shape[0], 3, device=device), torch.ones(3, device=device),
+                    torch.zeros(3, device=device))  # fmt: skip
+    whole = (time.perf_counter() - tic) / 3 * 3  # three parts
+    out.update(samples=int(moved.shape[0] * moved.shape[1] * moved.shape[2]), grid_sample_s=sorted(one)[2],
+               grid_sample_fwd_bwd_s=sorted(grad)[2], whole_grid_warp_s=whole)  # fmt: skip
+    return out
+
+
+def run_child(path: Path, overrides: list[str], device: str) -> dict:
+    cmd = [sys.executable, __file__, "--child", str(path), "--device", device]
+    for item in overrides:
+        cmd += ["--set", item]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"benchmark child failed:\n{proc.stderr}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--grid", type=int, default=64)
+    parser.add_argument("--frames", type=int, default=201)
+    parser.add_argument("--noise", type=float, default=0.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--compare", action="store_true", help="also run the alternatives")
+    parser.add_argument("--set", action="append", default=[], help="option override for the default run")
+    parser.add_argument("--json", help="write all figures here")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.child:
+        print(json.dumps(child(args.child, args.set, args.device)))
+        return 0
+
+    import numpy as np
+
+    from artiseg.synthetic import make_arm
+
+    arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed)
+    print(f"machine: {machine()}")
+    print(f"case: arm, {args.frames} frames of {args.grid}^3, noise {args.noise}, "
+          f"{int(arm.volumes[0].sum())} object voxels in frame 0, device {args.device}")  # fmt: skip
+    variants = VARIANTS if args.compare else {"default": []}
+    rows = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "arm.npz"
+        np.savez(path, **arm.arrays())
+        for name, overrides in variants.items():
+            rows[name] = run_child(path, overrides + (args.set if name == "default" else []), args.device)
+            r = rows[name]
+            print(f"{name:48s} acc {r['accuracy']:.4f}  mIoU {r['mean_iou']:.4f}  RI {r['rand_index']:.4f}  "
+                  f"EPE {r['epe']:.3f} (max {r['epe_max']:.2f})  fit {r['wall_s']:.1f} s  "
+                  f"peak {r['peak_rss_mb']:.0f} MB", flush=True)  # fmt: skip
+    d = rows["default"]
+    print(f"timings (default): " + ", ".join(f"{k} {v:.2f} s" for k, v in d["timings"].items()))
+    print(f"raw work: one grid_sample pass over {d['samples']:,} samples (T x R x P) takes {d['grid_sample_s']:.3f} s "
+          f"({d['grid_sample_fwd_bwd_s']:.3f} s with its backward); the fit costs {d['wall_s'] / d['grid_sample_s']:.0f} "
+          f"such passes. Warping the whole grid instead would take {d['whole_grid_warp_s']:.2f} s a pass.")  # fmt: skip
+    targets = {"accuracy >= 0.98": d["accuracy"] >= 0.98, "EPE <= 0.5 voxel": d["epe"] <= 0.5,
+               "fit <= 30 s": d["wall_s"] <= 30, "peak memory <= 2 GB": d["peak_rss_mb"] <= 2048}  # fmt: skip
+    print("targets: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in targets.items()))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"machine": machine(), "args": vars(args), "runs": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
