@@ -105,9 +105,13 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
     gt_labels = torch.from_numpy(truth["gt_labels"]).long()
     gt_poses = torch.from_numpy(truth["gt_poses"]).double() if "gt_poses" in truth else None
     if gt_labels.shape != result.labels.shape:
-        raise InputError(f"ground truth grid {tuple(gt_labels.shape)} differs from the result's {tuple(result.labels.shape)}")
+        raise InputError(
+            f"ground truth grid {tuple(gt_labels.shape)} differs from the result's {tuple(result.labels.shape)}"
+        )
     if gt_poses is not None and gt_poses.shape != result.poses.shape:
-        raise InputError(f"ground-truth poses {tuple(gt_poses.shape)} differ in shape from the result's {tuple(result.poses.shape)}")
+        raise InputError(
+            f"ground-truth poses {tuple(gt_poses.shape)} differ in shape from the result's {tuple(result.poses.shape)}"
+        )
     scores = evaluate(result.labels, gt_labels, poses=result.poses, true_poses=gt_poses,
                       spacing=result.spacing, origin=result.origin)  # fmt: skip
     return scores.as_dict()

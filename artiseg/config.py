@@ -141,7 +141,7 @@ class EMOptions:
     iterations: int = 12
     stage_iterations: int = 4
     tol: float = 1e-4
-    frame_stride: int = 1
+    frame_stride: int = 4
 
     def __post_init__(self) -> None:
         for name in ("iterations", "frame_stride"):
@@ -281,9 +281,7 @@ def config_to_dict(config: FitConfig) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
     for f in dataclasses.fields(config):
         section = getattr(config, f.name)
-        out[f.name] = {
-            k: (v.value if isinstance(v, enum.Enum) else v) for k, v in dataclasses.asdict(section).items()
-        }
+        out[f.name] = {k: (v.value if isinstance(v, enum.Enum) else v) for k, v in dataclasses.asdict(section).items()}
     return out
 
 

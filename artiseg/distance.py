@@ -33,10 +33,14 @@ def _frame_sdf(frame: np.ndarray, occupancy: bool, spacing: np.ndarray, band: fl
     out = np.full(frame.shape, -band_world, dtype=np.float32)
     # Crop to the object's box plus the band (and the smoothing support): the rest is clamped anyway.
     margin = int(np.ceil(band + 3 * smooth)) + 2
-    nz = np.nonzero(inside.any(axis=(1, 2)))[0], np.nonzero(inside.any(axis=(0, 2)))[0], np.nonzero(
-        inside.any(axis=(0, 1))
-    )[0]
-    box = tuple(slice(max(int(a[0]) - margin, 0), min(int(a[-1]) + margin + 1, n)) for a, n in zip(nz, frame.shape))
+    nz = (
+        np.nonzero(inside.any(axis=(1, 2)))[0],
+        np.nonzero(inside.any(axis=(0, 2)))[0],
+        np.nonzero(inside.any(axis=(0, 1)))[0],
+    )
+    box = tuple(
+        slice(max(int(a[0]) - margin, 0), min(int(a[-1]) + margin + 1, n)) for a, n in zip(nz, frame.shape, strict=True)
+    )
     crop = inside[box]
     sampling = tuple(float(s) for s in spacing)
     if occupancy:

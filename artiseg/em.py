@@ -168,7 +168,9 @@ class _Engine:
         return integrate_frames(ll, self.outlier, weights)
 
     # -- tracking one part through the frames ------------------------------------------------------------
-    def track(self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None) -> tuple[Tensor, Tensor]:
+    def track(
+        self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None
+    ) -> tuple[Tensor, Tensor]:
         """Track a new part ``(T, 3, 3)``, ``(T, 3)`` over every ``track_stride``-th frame; ``rotation`` holds
         all parts ``(T, K, 3, 3)`` so far, ``parent`` the part whose motion carries the warm start."""
         cfg = self.config.init
@@ -347,7 +349,9 @@ class _Engine:
             r, t = self.track(state.rotation, state.translation, (assign == k).to(pts.dtype), None)
             rots.append(r)
             trans.append(t)
-        lam = torch.cat([torch.zeros_like(pts[:, 0])[None], torch.nn.functional.one_hot(assign, self.parts).T.to(pts.dtype)])
+        lam = torch.cat(
+            [torch.zeros_like(pts[:, 0])[None], torch.nn.functional.one_hot(assign, self.parts).T.to(pts.dtype)]
+        )
         return dataclasses.replace(
             state, rotation=torch.stack(rots, 1), translation=torch.stack(trans, 1),
             sigma=pts.new_full((self.frames, self.parts), self.voxel), alpha=pts.new_zeros(self.parts + 1),
@@ -382,12 +386,15 @@ class _Engine:
             sigma = update_sigma(res, state.posterior[1:] * inlier, self.sigma_min)
             ll, _ = robust_loglik(res, sigma, eps, self.outlier)
             evidence = self._integrate(ll)
-            lam, _ = e_step(evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps)
+            lam, _ = e_step(
+                evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
+            )
             per_frame = torch.einsum("rp,trp->t", lam[1:], ll) + lam[0].sum() * self.outlier
         full_sigma = torch.cat([sigma.new_full((1, sigma.shape[1]), self.sigma_min), sigma])
         zeros = info.iterations.new_zeros(1, info.iterations.shape[1])
         frame_info = PoseStepInfo(
-            torch.cat([zeros, info.iterations]), torch.cat([zeros.bool() | True, info.converged]),
+            torch.cat([zeros, info.iterations]),
+            torch.cat([zeros.bool() | True, info.converged]),
             torch.cat([info.cost.new_zeros(1, info.cost.shape[1]), info.cost]),
         )
         return dataclasses.replace(

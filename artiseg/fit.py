@@ -90,9 +90,9 @@ def fit(
             bar.update(1)
 
     try:
-        fields = signed_distance(
-            volumes, spacing64, band=config.distance.band, smooth=config.distance.smooth
-        ).to(device)
+        fields = signed_distance(volumes, spacing64, band=config.distance.band, smooth=config.distance.smooth).to(
+            device
+        )
         timings["distance"] = time.perf_counter() - tic
         spacing32 = spacing64.to(device=device, dtype=torch.float32)
         zero = torch.zeros(3, dtype=torch.float32, device=device)

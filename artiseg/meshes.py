@@ -18,7 +18,9 @@ from .io import atomic_write
 __all__ = ["part_meshes", "save_meshes"]
 
 
-def part_meshes(posterior: Tensor, spacing: Tensor, origin: Tensor, *, level: float = 0.5) -> list[trimesh.Trimesh | None]:
+def part_meshes(
+    posterior: Tensor, spacing: Tensor, origin: Tensor, *, level: float = 0.5
+) -> list[trimesh.Trimesh | None]:
     """Meshes of parts 1..R from a posterior ``(R + 1, D, H, W)``; None for a part without voxels."""
     out: list[trimesh.Trimesh | None] = []
     sp = spacing.cpu().double().numpy()
@@ -35,7 +37,9 @@ def part_meshes(posterior: Tensor, spacing: Tensor, origin: Tensor, *, level: fl
     return out
 
 
-def save_meshes(meshes: list[trimesh.Trimesh | None], folder: str | Path, *, stem: str = "part", file_type: str = "ply") -> list[Path]:
+def save_meshes(
+    meshes: list[trimesh.Trimesh | None], folder: str | Path, *, stem: str = "part", file_type: str = "ply"
+) -> list[Path]:
     """Write ``{stem}_{i}.{file_type}`` for every part that has a mesh, each atomically."""
     folder = Path(folder)
     paths = []

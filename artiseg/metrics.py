@@ -59,7 +59,7 @@ def match_parts(pred: Tensor, true: Tensor, parts: int) -> list[int]:
     table = _contingency(pred.flatten().cpu().numpy(), true.flatten().cpu().numpy(), parts)[1:, 1:]
     rows, cols = linear_sum_assignment(-table)
     out = [0] * parts
-    for r, c in zip(rows, cols):
+    for r, c in zip(rows, cols, strict=True):
         out[r] = int(c) + 1
     return out
 

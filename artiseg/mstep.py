@@ -145,7 +145,6 @@ def _gauss_newton(
     # A (frame, part) without weight has nothing to fit: leave it where it is.
     done = w.sum(-1) <= 1e-6
     its = torch.zeros_like(cost, dtype=torch.long)
-    eye = torch.eye(6, dtype=rot.dtype, device=rot.device)
     for _ in range(iterations):
         we = w * _irls(r, robust_scale)
         norm = we.sum(-1, keepdim=True).clamp(min=1e-12)

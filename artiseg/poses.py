@@ -76,9 +76,7 @@ def from_matrix(matrix: Tensor) -> tuple[Tensor, Tensor]:
     return matrix[..., :3, :3].clone(), matrix[..., :3, 3].clone()
 
 
-def interpolate_poses(
-    known: Tensor, rotation: Tensor, translation: Tensor, frames: int
-) -> tuple[Tensor, Tensor]:
+def interpolate_poses(known: Tensor, rotation: Tensor, translation: Tensor, frames: int) -> tuple[Tensor, Tensor]:
     """Fill in poses between known frames (used to warm-start frames that were not tracked).
 
     Args:

@@ -61,14 +61,17 @@ def segmentation_figure(
     """A figure of two rows (frame 0 and ``frame``) and three columns (views along axes 0, 1, 2)."""
     frames = poses.shape[0]
     frame = frame % frames
-    rows = [("frame 0", labels.cpu()), (f"frame {frame}", move_labels(labels.cpu(), poses[frame].cpu(), spacing, origin))]
+    rows = [
+        ("frame 0", labels.cpu()),
+        (f"frame {frame}", move_labels(labels.cpu(), poses[frame].cpu(), spacing, origin)),
+    ]
     tiles = [[projection(lab.numpy(), a) for a in range(3)] for _, lab in rows]
     th = max(t.shape[0] for row in tiles for t in row) * scale
     tw = max(t.shape[1] for row in tiles for t in row) * scale
     pad, top = 8, 18
     image = Image.new("RGB", (3 * tw + 4 * pad, 2 * (th + top) + 3 * pad), "white")
     draw = ImageDraw.Draw(image)
-    for r, ((name, _), row) in enumerate(zip(rows, tiles)):
+    for r, ((name, _), row) in enumerate(zip(rows, tiles, strict=True)):
         y = pad + r * (th + top + pad)
         for c, tile in enumerate(row):
             x = pad + c * (tw + pad)

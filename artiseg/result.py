@@ -113,7 +113,9 @@ class FitResult:
             )
         version = int(arrays.get("format_version", FORMAT_VERSION))
         if version > FORMAT_VERSION:
-            raise ResultFileError(f"{path} has result format {version}, newer than this artiseg ({FORMAT_VERSION}); upgrade artiseg")
+            raise ResultFileError(
+                f"{path} has result format {version}, newer than this artiseg ({FORMAT_VERSION}); upgrade artiseg"
+            )
         poses = torch.from_numpy(arrays["poses"]).double()
         labels = torch.from_numpy(arrays["labels"]).long()
         posterior = torch.from_numpy(arrays["posterior"]).float()

@@ -137,8 +137,7 @@ def make_arm(
             poses[t, i] = chain
     # Voxelise each frame: a voxel x is inside part i at frame t if sdf_i(F_ti^-1 x) < 0.
     prims = [
-        [(torch.tensor(c, dtype=dt) * scale, torch.tensor(a, dtype=dt) * scale, e) for c, a, e in part]
-        for part in _ARM
+        [(torch.tensor(c, dtype=dt) * scale, torch.tensor(a, dtype=dt) * scale, e) for c, a, e in part] for part in _ARM
     ]
     gen = torch.Generator().manual_seed(seed)
     volumes = torch.zeros(frames, grid, grid, grid, dtype=torch.bool)
@@ -157,7 +156,10 @@ def make_arm(
         sdf = torch.stack(
             [
                 torch.stack(
-                    [_primitive_sdf((index - poses[t, i, :3, 3]) @ poses[t, i, :3, :3], c, a, e) for c, a, e in prims[i]]
+                    [
+                        _primitive_sdf((index - poses[t, i, :3, 3]) @ poses[t, i, :3, :3], c, a, e)
+                        for c, a, e in prims[i]
+                    ]
                 ).amin(0)
                 for i in range(3)
             ]

@@ -155,7 +155,7 @@ def main() -> int:
                   f"EPE {r['epe']:.3f} (max {r['epe_max']:.2f})  fit {r['wall_s']:.1f} s  "
                   f"peak {r['peak_rss_mb']:.0f} MB", flush=True)  # fmt: skip
     d = rows["default"]
-    print(f"timings (default): " + ", ".join(f"{k} {v:.2f} s" for k, v in d["timings"].items()))
+    print("timings (default): " + ", ".join(f"{k} {v:.2f} s" for k, v in d["timings"].items()))
     print(f"raw work: one grid_sample pass over {d['samples']:,} samples (T x R x P) takes {d['grid_sample_s']:.3f} s "
           f"({d['grid_sample_fwd_bwd_s']:.3f} s with its backward); the fit costs {d['wall_s'] / d['grid_sample_s']:.0f} "
           f"such passes. Warping the whole grid instead would take {d['whole_grid_warp_s']:.2f} s a pass.")  # fmt: skip

@@ -62,7 +62,9 @@ def _bad_cases(tmp, arm):
     }
 
 
-@pytest.mark.parametrize("case", ["missing key", "wrong ndim", "NaN", "negative", "empty", "full", "spacing", "unreadable", "absent"])
+@pytest.mark.parametrize(
+    "case", ["missing key", "wrong ndim", "NaN", "negative", "empty", "full", "spacing", "unreadable", "absent"]
+)
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, arm_file, tmp_path):
     path, pattern = _bad_cases(tmp_path, arm_file)[case]
     out = tmp_path / "out" / "result.npz"

@@ -1,10 +1,9 @@
 import pytest
 import torch
+from conftest import box_sequence
 
 from artiseg.distance import signed_distance
 from artiseg.errors import InputError
-
-from conftest import box_sequence
 
 
 def test_box_signed_distance_values():

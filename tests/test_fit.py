@@ -109,3 +109,13 @@ def test_bad_parts_and_spacing(small_arm):
         artiseg.fit(vol, 3, spacing=(1.0, 0.0, 1.0))
     with pytest.raises(InputError, match="3 numbers"):
         artiseg.fit(vol, 3, spacing=(1.0, 1.0))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_gpu_fit_matches_cpu(small_arm, small_fit):
+    r = artiseg.fit(small_arm.volumes.cuda(), 3)
+    assert r.labels.is_cuda and r.poses.is_cuda
+    agree = (r.labels.cpu() == small_fit.labels)[small_arm.volumes[0]].float().mean()
+    assert agree > 0.95
+    s = evaluate(r.labels.cpu(), small_arm.labels, poses=r.poses.cpu(), true_poses=small_arm.poses)
+    assert s.accuracy >= 0.85 and s.epe <= 1.0

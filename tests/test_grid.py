@@ -25,7 +25,9 @@ def test_grid_corners_are_plus_minus_one_in_xyz_order():
     assert torch.allclose(grid_from_world(last, shape, SPACING, ORIGIN), torch.ones(3, dtype=torch.float64))
     # Voxel (0, 0, 8): only axis 2 (W) is at its end, and grid_sample's x (component 0) reads W.
     p = world_from_voxel(torch.tensor([0.0, 0.0, 8.0], dtype=torch.float64), SPACING, ORIGIN)
-    assert torch.allclose(grid_from_world(p, shape, SPACING, ORIGIN), torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64))
+    assert torch.allclose(
+        grid_from_world(p, shape, SPACING, ORIGIN), torch.tensor([1.0, -1.0, -1.0], dtype=torch.float64)
+    )
 
 
 def test_sampling_at_voxel_centres_reads_the_array():

@@ -9,8 +9,8 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from artiseg.config import PoseOptimizer
 from artiseg.distance import signed_distance
 from artiseg.grid import voxel_centres
-from artiseg.mstep import PoseProblem, optimize_poses, update_mrf, update_sigma
 from artiseg.mrf import mrf_log_prior
+from artiseg.mstep import PoseProblem, optimize_poses, update_mrf, update_sigma
 from artiseg.poses import identity_poses, transform_points
 
 N = 32
@@ -30,7 +30,9 @@ def phantom():
     trans = centre - rot @ centre + torch.tensor([1.0, -1.5, 0.5], dtype=torch.float64)
 
     def blobs(points):
-        return _ellipsoid(points, (16.0, 16.0, 20.0), (5.0, 3.0, 6.0)) | _ellipsoid(points, (19.0, 16.0, 24.0), (2.0, 2.0, 3.0))
+        return _ellipsoid(points, (16.0, 16.0, 20.0), (5.0, 3.0, 6.0)) | _ellipsoid(
+            points, (19.0, 16.0, 24.0), (2.0, 2.0, 3.0)
+        )
 
     a0 = _ellipsoid(idx, (16.0, 14.0, 9.0), (4.0, 6.0, 3.0)) | _ellipsoid(idx, (12.0, 14.0, 8.0), (2.0, 2.0, 2.0))
     b0 = blobs(idx) & ~a0
@@ -49,7 +51,9 @@ def test_recovers_known_motion_of_two_part_phantom(optimizer, iterations):
     problem = PoseProblem(sdf[1:], pts, sdf[0].flatten()[flat], spacing, origin)
     weights = torch.stack([a0.flatten()[flat], b0.flatten()[flat]]).float()
     rot, trans = identity_poses(1, 2, like=pts)
-    r, t, info = optimize_poses(problem, rot, trans, weights, optimizer=PoseOptimizer(optimizer), iterations=iterations, lr=0.01)
+    r, t, info = optimize_poses(
+        problem, rot, trans, weights, optimizer=PoseOptimizer(optimizer), iterations=iterations, lr=0.01
+    )
     b_pts = pts[weights[1] > 0].double()
     est = transform_points(r[0, 1].double(), t[0, 1].double(), b_pts)
     ref = transform_points(rot_true, trans_true, b_pts)

@@ -8,7 +8,7 @@ from artiseg.warp import sample_points
 
 def test_arm_shapes_and_ground_truth(small_arm):
     arm = small_arm
-    t, n = arm.volumes.shape[0], arm.volumes.shape[1]
+    t = arm.volumes.shape[0]
     assert arm.volumes.dtype == torch.bool and arm.poses.shape == (t, 3, 4, 4)
     assert torch.allclose(arm.poses[0], torch.eye(4, dtype=torch.float64).expand(3, 4, 4))
     assert torch.equal(arm.labels > 0, arm.volumes[0])

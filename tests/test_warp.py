@@ -1,7 +1,6 @@
-import pytest
 import torch
 
-from artiseg.poses import apply_twist, identity_poses, interpolate_poses, transform_points, PoseField
+from artiseg.poses import PoseField, apply_twist, identity_poses, interpolate_poses, transform_points
 from artiseg.warp import sample_points
 
 
