@@ -104,6 +104,8 @@ def fit(
                 problem, flat, shape, parts, config,  # type: ignore[arg-type]
                 voxel=float(spacing64.min()), progress=report, timings=timings,
             )  # fmt: skip
+        if bar is not None:
+            bar.update(bar.total - bar.n)
     finally:
         if bar is not None:
             bar.close()

@@ -119,3 +119,14 @@ def test_gpu_fit_matches_cpu(small_arm, small_fit):
     assert agree > 0.95
     s = evaluate(r.labels.cpu(), small_arm.labels, poses=r.poses.cpu(), true_poses=small_arm.poses)
     assert s.accuracy >= 0.85 and s.epe <= 1.0
+
+
+def test_saved_files_get_normal_permissions(small_fit, tmp_path):
+    import os
+
+    umask = os.umask(0o022)
+    try:
+        path = small_fit.save(tmp_path / "perm.npz")
+    finally:
+        os.umask(umask)
+    assert (path.stat().st_mode & 0o777) == 0o644
