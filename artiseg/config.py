@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +65,34 @@ def _enum(kind: type[enum.Enum], value: Any, name: str) -> Any:
         raise ConfigError(f"option {name}={value!r} is not valid; choose one of {valid}") from None
 
 
+def _check(section: str, options: object, **rules: tuple[Callable[[Any], bool], str]) -> None:
+    """Raise a :class:`ConfigError` naming the first option of ``options`` that breaks its rule."""
+    for name, (ok, what) in rules.items():
+        value = getattr(options, name)
+        if not ok(value):
+            raise ConfigError(f"{section}.{name} must be {what}, got {value!r}")
+
+
+def _positive(v: Any) -> bool:
+    return v > 0
+
+
+def _non_negative(v: Any) -> bool:
+    return v >= 0
+
+
+def _at_least_one(v: Any) -> bool:
+    return v >= 1
+
+
+def _fraction(v: Any) -> bool:
+    return 0 <= v < 1
+
+
+def _open_fraction(v: Any) -> bool:
+    return 0 < v < 1
+
+
 @dataclasses.dataclass(frozen=True)
 class DistanceOptions:
     """From occupancy (or the paper's unsigned distances) to signed distance fields.
@@ -79,10 +107,7 @@ class DistanceOptions:
     smooth: float = 0.6
 
     def __post_init__(self) -> None:
-        if not self.band > 0:
-            raise ConfigError(f"distance.band must be > 0 voxels, got {self.band}")
-        if not self.smooth >= 0:
-            raise ConfigError(f"distance.smooth must be >= 0 voxels, got {self.smooth}")
+        _check("distance", self, band=(_positive, "> 0 voxels"), smooth=(_non_negative, ">= 0 voxels"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,18 +137,11 @@ class ModelOptions:
     mrf_sweeps: int = 2
 
     def __post_init__(self) -> None:
-        if not self.outlier_width > 0:
-            raise ConfigError(f"model.outlier_width must be > 0, got {self.outlier_width}")
-        if not 0 <= self.frame_outlier < 1:
-            raise ConfigError(f"model.frame_outlier must be in [0, 1), got {self.frame_outlier}")
-        if not self.sigma_min > 0:
-            raise ConfigError(f"model.sigma_min must be > 0, got {self.sigma_min}")
-        if self.evidence_frames < 0:
-            raise ConfigError(f"model.evidence_frames must be >= 0, got {self.evidence_frames}")
-        if self.beta_max < 0:
-            raise ConfigError(f"model.beta_max must be >= 0, got {self.beta_max}")
-        if self.mrf_sweeps < 1:
-            raise ConfigError(f"model.mrf_sweeps must be >= 1, got {self.mrf_sweeps}")
+        _check(
+            "model", self,
+            outlier_width=(_positive, "> 0"), frame_outlier=(_fraction, "in [0, 1)"), sigma_min=(_positive, "> 0"),
+            evidence_frames=(_non_negative, ">= 0"), beta_max=(_non_negative, ">= 0"), mrf_sweeps=(_at_least_one, ">= 1"),
+        )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,13 +162,11 @@ class EMOptions:
     frame_stride: int = 4
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "frame_stride"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"em.{name} must be >= 1, got {getattr(self, name)}")
-        if self.stage_iterations < 0:
-            raise ConfigError(f"em.stage_iterations must be >= 0, got {self.stage_iterations}")
-        if not self.tol >= 0:
-            raise ConfigError(f"em.tol must be >= 0, got {self.tol}")
+        _check(
+            "em", self,
+            iterations=(_at_least_one, ">= 1"), frame_stride=(_at_least_one, ">= 1"),
+            stage_iterations=(_non_negative, ">= 0"), tol=(_non_negative, ">= 0"),
+        )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,14 +193,11 @@ class PoseOptions:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "optimizer", _enum(PoseOptimizer, self.optimizer, "pose.optimizer"))
-        for name in ("iterations", "final_iterations"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"pose.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("lr", "damping", "tol"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"pose.{name} must be > 0, got {getattr(self, name)}")
-        if not 0 <= self.min_weight < 1:
-            raise ConfigError(f"pose.min_weight must be in [0, 1), got {self.min_weight}")
+        _check(
+            "pose", self,
+            iterations=(_at_least_one, ">= 1"), final_iterations=(_at_least_one, ">= 1"), lr=(_positive, "> 0"),
+            damping=(_positive, "> 0"), tol=(_positive, "> 0"), min_weight=(_fraction, "in [0, 1)"),
+        )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,19 +232,12 @@ class InitOptions:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "method", _enum(InitMethod, self.method, "init.method"))
-        for name in ("track_stride", "track_iterations"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"init.{name} must be >= 1, got {getattr(self, name)}")
-        if not self.robust_scale > 0:
-            raise ConfigError(f"init.robust_scale must be > 0, got {self.robust_scale}")
-        if not self.inlier_threshold > 0:
-            raise ConfigError(f"init.inlier_threshold must be > 0, got {self.inlier_threshold}")
-        if not 0 < self.split_fraction < 1:
-            raise ConfigError(f"init.split_fraction must be in (0, 1), got {self.split_fraction}")
-        if not self.seed_radius > 0:
-            raise ConfigError(f"init.seed_radius must be > 0, got {self.seed_radius}")
-        if not 0 < self.min_part_voxels < 1:
-            raise ConfigError(f"init.min_part_voxels must be in (0, 1), got {self.min_part_voxels}")
+        _check(
+            "init", self,
+            track_stride=(_at_least_one, ">= 1"), track_iterations=(_at_least_one, ">= 1"),
+            robust_scale=(_positive, "> 0"), inlier_threshold=(_positive, "> 0"), seed_radius=(_positive, "> 0"),
+            split_fraction=(_open_fraction, "in (0, 1)"), min_part_voxels=(_open_fraction, "in (0, 1)"),
+        )  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
