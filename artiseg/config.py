@@ -104,7 +104,7 @@ class DistanceOptions:
     """
 
     band: float = 6.0
-    smooth: float = 0.6
+    smooth: float = 1.0
 
     def __post_init__(self) -> None:
         _check("distance", self, band=(_positive, "> 0 voxels"), smooth=(_non_negative, ">= 0 voxels"))

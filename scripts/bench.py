@@ -29,7 +29,7 @@ VARIANTS = {
     "init.method=kmeans": ["init.method=kmeans"],
     "model.frame_outlier=0 (paper's plain Gaussian)": ["model.frame_outlier=0"],
     "model.evidence_frames=0 (raw sum over frames)": ["model.evidence_frames=0"],
-    "em.frame_stride=4": ["em.frame_stride=4"],
+    "em.frame_stride=1 (EM on every frame)": ["em.frame_stride=1"],
 }
 
 
