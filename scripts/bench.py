@@ -124,6 +124,7 @@ def main() -> int:
     parser.add_argument("--grid", type=int, default=64)
     parser.add_argument("--frames", type=int, default=201)
     parser.add_argument("--noise", type=float, default=0.0)
+    parser.add_argument("--amplitude", type=float, default=1.0)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--compare", action="store_true", help="also run the alternatives")
@@ -139,9 +140,9 @@ def main() -> int:
 
     from artiseg.synthetic import make_arm
 
-    arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed)
+    arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed, amplitude=args.amplitude)
     print(f"machine: {machine()}")
-    print(f"case: arm, {args.frames} frames of {args.grid}^3, noise {args.noise}, "
+    print(f"case: arm, {args.frames} frames of {args.grid}^3, noise {args.noise}, amplitude {args.amplitude}, "
           f"{int(arm.volumes[0].sum())} object voxels in frame 0, device {args.device}")  # fmt: skip
     variants = VARIANTS if args.compare else {"default": []}
     rows = {}

@@ -115,3 +115,11 @@ def test_demo_writes_result_picture_and_meshes(tmp_path):
     names = sorted(x.name for x in (tmp_path / "demo").iterdir())
     assert names == ["input.npz", "part_1.ply", "part_2.ply", "part_3.ply", "result.npz", "segmentation.png"]
     assert "voxel accuracy" in p.stdout
+
+
+def test_fit_reads_a_npy_stack(arm_file, tmp_path):
+    np.save(tmp_path / "v.npy", np.load(arm_file)["volumes"][::4])
+    out = tmp_path / "r.npz"
+    assert main(["fit", str(tmp_path / "v.npy"), "-R", "2", "--out", str(out), "--quiet"]) == 0
+    with np.load(out) as r:
+        assert r["poses"].shape == (6, 2, 4, 4)

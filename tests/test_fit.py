@@ -130,3 +130,14 @@ def test_saved_files_get_normal_permissions(small_fit, tmp_path):
     finally:
         os.umask(umask)
     assert (path.stat().st_mode & 0o777) == 0o644
+
+
+def test_float_distance_input_fits_like_occupancy(small_arm, small_fit):
+    # The paper's input: distance to the hull surface inside, 0 outside.
+    import numpy as np
+    from scipy import ndimage
+
+    v = torch.from_numpy(np.stack([ndimage.distance_transform_edt(f) for f in small_arm.volumes.numpy()])).float()
+    r = artiseg.fit(v, 3)
+    s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=small_arm.poses)
+    assert s.accuracy >= 0.85 and s.epe <= 1.0
