@@ -61,9 +61,40 @@ def _config(args: argparse.Namespace) -> FitConfig:
     return config_from_dict(data)
 
 
-def _load_input(path: str, device: torch.device) -> Any:
+def _is_silhouettes(path: str) -> bool:
+    p = Path(path)
+    if p.is_dir():
+        return True
+    if p.suffix == ".npz" and p.is_file():
+        import zipfile
+
+        try:
+            with zipfile.ZipFile(p) as z:
+                return "masks.npy" in z.namelist()
+        except zipfile.BadZipFile:
+            return False
+    return False
+
+
+def _carve_options(args: argparse.Namespace) -> Any:
+    from .hull import CarveOptions
+
+    return CarveOptions(unseen=args.unseen, outside_image=args.outside_image, tolerance=args.tolerance,
+                        subsamples=args.subsamples)  # fmt: skip
+
+
+def _carve(path: str, args: argparse.Namespace, device: torch.device) -> Any:
+    from .hull import carve, load_silhouettes
+
+    masks, cameras, bounds, resolution = load_silhouettes(path)
+    return carve(masks.to(device), cameras, bounds, resolution, options=_carve_options(args))
+
+
+def _load_input(path: str, args: argparse.Namespace, device: torch.device) -> Any:
     from .volumes import load_volumes
 
+    if _is_silhouettes(path):
+        return _carve(path, args, device)
     seq = load_volumes(path)
     seq.volumes = seq.volumes.to(device)
     return seq
@@ -74,7 +105,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
     config = _config(args)
     device = _device(args.device)
-    seq = _load_input(args.input, device)
+    seq = _load_input(args.input, args, device)
     result = fit(seq, args.parts, config=config, progress=not args.quiet)
     out = result.save(args.out)
     t = result.timings
@@ -88,8 +119,28 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
     arm = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise,
                    spacing=args.spacing, seed=args.seed)  # fmt: skip
-    out = save_npz_atomic(args.out, arm.arrays())
-    print(f"wrote {out}: arm, {args.frames} frames of {args.grid}^3, parts {', '.join(arm.part_names)}")
+    arrays = arm.arrays()
+    what = "volumes"
+    if args.cameras:
+        from .hull import arm_cameras, grid_box, render_silhouettes
+
+        cams = arm_cameras(arm, args.cameras, args.image_size)
+        bounds, resolution = grid_box(tuple(arm.labels.shape), arm.spacing, arm.origin)
+        masks = render_silhouettes(arm.volumes, arm.spacing, arm.origin, cams)
+        arrays.update(masks=masks.numpy(), K=cams.K.numpy(), Rt=cams.Rt.numpy(), bounds=bounds.numpy(),
+                      resolution=resolution.numpy())  # fmt: skip
+        what = f"volumes and silhouettes from {args.cameras} cameras"
+    out = save_npz_atomic(args.out, arrays)
+    print(f"wrote {out}: arm {what}, {args.frames} frames of {args.grid}^3, parts {', '.join(arm.part_names)}")
+    return 0
+
+
+def _cmd_carve(args: argparse.Namespace) -> int:
+    from .volumes import save_volumes
+
+    seq = _carve(args.silhouettes, args, torch.device("cpu"))
+    out = save_volumes(args.out, seq)
+    print(f"wrote {out}: {seq.frames} visual hulls of {'x'.join(map(str, seq.shape))} voxels")
     return 0
 
 
@@ -172,6 +223,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
+    def add_carve_options(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--tolerance", type=int, default=0, help="cameras that may disagree (noisy silhouettes)")
+        p.add_argument("--unseen", default="carve", choices=["carve", "keep"], help="voxels no camera sees")
+        p.add_argument("--outside-image", default="ignore", choices=["ignore", "carve"],
+                       help="how a camera votes on voxels outside its image")  # fmt: skip
+        p.add_argument("--subsamples", type=int, default=1, help="test s^3 points per voxel (thin parts)")
+
     def add_fit_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("--config", help="TOML file of options (see configs/default.toml)")
         p.add_argument("--set", action="append", metavar="SECTION.OPTION=VALUE", help="override one option")
@@ -179,10 +237,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     p = sub.add_parser("fit", help="segment frame 0 into parts and recover their motions")
-    p.add_argument("input", help="volumes: .npz (key 'volumes', optional 'spacing', 'origin') or .npy (T, D, H, W)")
+    p.add_argument("input", help="volumes: .npz (key 'volumes', optional 'spacing', 'origin') or .npy (T, D, H, W); "
+                   "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first")  # fmt: skip
     p.add_argument("--parts", "-R", type=int, required=True, help="number of rigid parts R")
     p.add_argument("--out", "-o", required=True, help="result .npz")
     add_fit_options(p)
+    add_carve_options(p)
     p.set_defaults(run=_cmd_fit)
 
     p = sub.add_parser("synth", help="generate a synthetic sequence with ground truth")
@@ -194,7 +254,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", type=float, default=0.0, help="surface noise, voxels")
     p.add_argument("--spacing", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cameras", type=int, default=0, help="also render silhouettes from a ring of this many cameras")
+    p.add_argument("--image-size", type=int, default=128, help="camera images are this many pixels square")
     p.set_defaults(run=_cmd_synth)
+
+    p = sub.add_parser("carve", help="carve visual hulls from calibrated silhouettes")
+    p.add_argument("silhouettes", help=".npz with masks, K, Rt, bounds, resolution; or a folder with cameras.json")
+    p.add_argument("--out", "-o", required=True, help="volumes .npz")
+    add_carve_options(p)
+    p.set_defaults(run=_cmd_carve)
 
     p = sub.add_parser("eval", help="score a result against ground truth")
     p.add_argument("result", help="result .npz from 'artiseg fit'")

@@ -123,3 +123,22 @@ def test_fit_reads_a_npy_stack(arm_file, tmp_path):
     assert main(["fit", str(tmp_path / "v.npy"), "-R", "2", "--out", str(out), "--quiet"]) == 0
     with np.load(out) as r:
         assert r["poses"].shape == (6, 2, 4, 4)
+
+
+def test_carve_and_fit_from_silhouettes(tmp_path):
+    sil = tmp_path / "sil.npz"
+    assert (
+        main(
+            ["synth", "arm", "--out", str(sil), "--frames", "9", "--grid", "24", "--cameras", "6", "--image-size", "64"]
+        )
+        == 0
+    )
+    vol = tmp_path / "hull.npz"
+    assert main(["carve", str(sil), "--out", str(vol)]) == 0
+    with np.load(vol) as v, np.load(sil) as s:
+        assert v["volumes"].shape == (9, 24, 24, 24)
+        assert bool((v["volumes"] >= s["volumes"]).all())  # the hull contains the object
+    out = tmp_path / "r.npz"
+    assert main(["fit", str(sil), "-R", "3", "--out", str(out), "--quiet"]) == 0
+    with np.load(out) as r:
+        assert r["poses"].shape == (9, 3, 4, 4)

@@ -1,0 +1,431 @@
+"""Visual hulls: volumes carved from calibrated silhouettes (volume intersection, Martin & Aggarwal 1983).
+
+Cameras follow OpenCV: ``K`` ``(C, 3, 3)`` intrinsics and ``Rt`` ``(C, 3, 4)`` world-to-camera extrinsics, so a
+world point ``X`` (array-axis order, see :mod:`artiseg.grid`) lands in camera ``c`` at
+``x = K_c (R_c X + t_c)``, pixel column ``u = x_0 / x_2`` and row ``v = x_1 / x_2`` (x right, y down, z forward);
+pixel ``(row, col)`` covers ``[row - 0.5, row + 0.5) x [col - 0.5, col + 0.5)`` of the image plane.
+
+The grid of a carve is given by a world box ``bounds`` ``(2, 3)`` (low and high corner) and ``resolution``
+``(3,)`` voxels: ``spacing = (high - low) / resolution`` and voxel centres at ``low + (index + 0.5) * spacing``.
+A voxel stays when its centre (or, with ``subsamples`` s, any of its s^3 sub-points) projects inside the
+silhouette of every camera that sees it, allowing ``tolerance`` cameras to disagree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from .errors import InputError
+from .grid import voxel_centres, world_from_voxel
+from .volumes import VolumeSequence
+
+__all__ = [
+    "Cameras", "Unseen", "OutsideImage", "CarveOptions", "camera_ring", "project", "render_silhouettes", "carve",
+    "grid_box", "load_silhouettes", "arm_cameras",
+]  # fmt: skip
+
+
+class Unseen(str, enum.Enum):
+    """What becomes of a voxel that no camera sees."""
+
+    CARVE = "carve"  #: removed (nothing vouches for it)
+    KEEP = "keep"  #: kept (nothing rules it out)
+
+
+class OutsideImage(str, enum.Enum):
+    """How a camera votes on a voxel that projects outside its image (or behind it)."""
+
+    IGNORE = "ignore"  #: it does not vote
+    CARVE = "carve"  #: it votes to remove the voxel
+
+
+@dataclasses.dataclass(frozen=True)
+class CarveOptions:
+    """Options of :func:`carve`.
+
+    Attributes:
+        unseen: voxels that no camera sees are carved (default) or kept.
+        outside_image: a camera whose image a voxel falls outside of ignores it (default) or carves it.
+        tolerance: a voxel stays if at most this many of the cameras that see it put it outside their silhouette
+            (noisy silhouettes).
+        subsamples: s >= 1: each voxel is tested at s^3 sub-points and kept if any stays (thin parts).
+    """
+
+    unseen: Unseen = Unseen.CARVE
+    outside_image: OutsideImage = OutsideImage.IGNORE
+    tolerance: int = 0
+    subsamples: int = 1
+
+    def __post_init__(self) -> None:
+        for name, kind in (("unseen", Unseen), ("outside_image", OutsideImage)):
+            value = getattr(self, name)
+            try:
+                object.__setattr__(self, name, kind(value))
+            except ValueError:
+                valid = ", ".join(repr(m.value) for m in kind)
+                raise InputError(f"{name}={value!r} is not valid; choose one of {valid}") from None
+        if self.tolerance < 0:
+            raise InputError(f"tolerance must be >= 0 cameras, got {self.tolerance}")
+        if self.subsamples < 1:
+            raise InputError(f"subsamples must be >= 1, got {self.subsamples}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Cameras:
+    """A calibrated camera set.
+
+    Attributes:
+        K: ``(C, 3, 3)`` intrinsics. Rt: ``(C, 3, 4)`` world-to-camera ``[R | t]``.
+        image_size: ``(H, W)`` pixels of every image.
+    """
+
+    K: Tensor
+    Rt: Tensor
+    image_size: tuple[int, int]
+
+    def __post_init__(self) -> None:
+        k = torch.as_tensor(self.K, dtype=torch.float64)
+        rt = torch.as_tensor(self.Rt, dtype=torch.float64)
+        if k.ndim != 3 or k.shape[1:] != (3, 3):
+            raise InputError(f"K must be (C, 3, 3) camera intrinsics, got shape {tuple(k.shape)}")
+        if rt.ndim != 3 or rt.shape[1:] != (3, 4):
+            raise InputError(f"Rt must be (C, 3, 4) world-to-camera extrinsics, got shape {tuple(rt.shape)}")
+        if k.shape[0] != rt.shape[0]:
+            raise InputError(
+                f"{k.shape[0]} intrinsics (K) but {rt.shape[0]} extrinsics (Rt): give one of each per camera"
+            )
+        if not bool(torch.isfinite(k).all() and torch.isfinite(rt).all()):
+            raise InputError("camera matrices must be finite")
+        det = torch.linalg.det(k)
+        bad = torch.nonzero(det.abs() < 1e-9).flatten().tolist()
+        if bad:
+            raise InputError(f"K of camera(s) {bad} is not invertible (determinant 0); check the focal lengths")
+        rot = rt[:, :, :3]
+        err = (rot @ rot.transpose(1, 2) - torch.eye(3, dtype=torch.float64)).abs().amax((1, 2))
+        bad = torch.nonzero((err > 1e-4) | (torch.linalg.det(rot) < 0)).flatten().tolist()
+        if bad:
+            raise InputError(f"R of camera(s) {bad} is not a rotation (orthonormal, determinant +1)")
+        h, w = (int(s) for s in self.image_size)
+        if h < 1 or w < 1:
+            raise InputError(f"image_size must be positive (H, W), got {self.image_size}")
+        object.__setattr__(self, "K", k)
+        object.__setattr__(self, "Rt", rt)
+        object.__setattr__(self, "image_size", (h, w))
+
+    @property
+    def count(self) -> int:
+        """C."""
+        return int(self.K.shape[0])
+
+
+def grid_box(shape: tuple[int, int, int], spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor]:
+    """The ``bounds`` ``(2, 3)`` and ``resolution`` ``(3,)`` whose carve grid is the grid ``(shape, spacing, origin)``."""
+    size = torch.tensor(shape, dtype=torch.float64)
+    low = origin.double() - 0.5 * spacing.double()
+    return torch.stack([low, low + size * spacing.double()]), size.long()
+
+
+def camera_ring(
+    count: int, *, centre: Tensor, radius: float, image_size: tuple[int, int], focal: float, elevation: float = 20.0,
+    up_axis: int = 0,
+) -> Cameras:  # fmt: skip
+    """``count`` cameras evenly on a ring around ``centre``, each looking at it, alternately above and below.
+
+    Args:
+        count: C.
+        centre: ``(3,)`` world point the cameras look at.
+        radius: distance of each camera from ``centre``.
+        image_size: ``(H, W)``.
+        focal: focal length in pixels.
+        elevation: degrees above (even cameras) or below (odd) the ring's plane.
+        up_axis: the world axis the ring turns about.
+    """
+    if count < 1:
+        raise InputError(f"need at least one camera, got {count}")
+    centre = torch.as_tensor(centre, dtype=torch.float64)
+    h, w = image_size
+    k = torch.tensor([[focal, 0.0, (w - 1) / 2], [0.0, focal, (h - 1) / 2], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    a, b = [i for i in range(3) if i != up_axis]
+    rts = []
+    for c in range(count):
+        phi = 2 * math.pi * c / count
+        el = math.radians(elevation if c % 2 == 0 else -elevation)
+        pos = centre.clone()
+        pos[a] += radius * math.cos(phi) * math.cos(el)
+        pos[b] += radius * math.sin(phi) * math.cos(el)
+        pos[up_axis] += radius * math.sin(el)
+        z = centre - pos
+        z = z / z.norm()
+        up = torch.zeros(3, dtype=torch.float64)
+        up[up_axis] = 1.0
+        x = torch.linalg.cross(z, up)
+        x = x / x.norm()
+        y = torch.linalg.cross(z, x)  # x right, y down, z forward
+        rot = torch.stack([x, y, z])
+        rts.append(torch.cat([rot, (-rot @ pos)[:, None]], dim=1))
+    return Cameras(k.expand(count, 3, 3).clone(), torch.stack(rts), (int(h), int(w)))
+
+
+def arm_cameras(sequence: object, count: int, image_size: int = 128) -> Cameras:
+    """A ring of ``count`` cameras around a synthetic sequence's grid (square images of ``image_size`` pixels)
+    that frames the whole grid, ring about axis 0."""
+    shape = torch.tensor(sequence.labels.shape, dtype=torch.float64)  # type: ignore[attr-defined]
+    spacing = sequence.spacing.double()  # type: ignore[attr-defined]
+    centre = sequence.origin.double() + spacing * (shape - 1) / 2  # type: ignore[attr-defined]
+    extent = float((shape * spacing).norm())
+    radius = 2.0 * extent
+    focal = 0.9 * image_size * radius / extent
+    return camera_ring(count, centre=centre, radius=radius, image_size=(image_size, image_size), focal=focal)
+
+
+def project(points: Tensor, cameras: Cameras) -> tuple[Tensor, Tensor, Tensor]:
+    """Project world points ``(N, 3)`` into every camera.
+
+    Returns:
+        ``row`` and ``col`` ``(C, N)`` long pixel indices, and ``visible`` ``(C, N)`` bool (in front of the camera
+        and inside its image).
+    """
+    k = cameras.K.to(points.device)
+    rt = cameras.Rt.to(points.device)
+    cam = torch.einsum("cij,nj->cni", rt[:, :, :3], points.double()) + rt[:, None, :, 3]
+    pix = torch.einsum("cij,cnj->cni", k, cam)
+    z = pix[..., 2]
+    safe = torch.where(z.abs() > 1e-12, z, torch.ones_like(z))
+    col = torch.round(pix[..., 0] / safe)
+    row = torch.round(pix[..., 1] / safe)
+    h, w = cameras.image_size
+    visible = (z > 1e-9) & (row >= 0) & (row < h) & (col >= 0) & (col < w)
+    return row.clamp(0, h - 1).long(), col.clamp(0, w - 1).long(), visible
+
+
+def _subpoints(points: Tensor, spacing: Tensor, s: int) -> Tensor:
+    """``(N, s^3, 3)`` sub-points of each voxel ``(N, 3)``, evenly inside it."""
+    if s == 1:
+        return points[:, None]
+    off = (torch.arange(s, dtype=points.dtype, device=points.device) + 0.5) / s - 0.5
+    grid = torch.stack(torch.meshgrid(off, off, off, indexing="ij"), -1).reshape(-1, 3)
+    return points[:, None] + grid * spacing.to(points.dtype)
+
+
+def render_silhouettes(
+    volumes: Tensor, spacing: Tensor, origin: Tensor, cameras: Cameras, *, subsamples: int = 4
+) -> Tensor:
+    """Silhouettes ``(T, C, H, W)`` bool of occupancy volumes ``(T, D, H, W)``, by splatting sub-voxel points.
+
+    With ``subsamples`` s, each occupied voxel is drawn as s^3 points; choose s so that a sub-voxel spans less
+    than a pixel (no holes).
+    """
+    t = volumes.shape[0]
+    h, w = cameras.image_size
+    out = torch.zeros(t, cameras.count, h * w, dtype=torch.bool)
+    spacing, origin = spacing.double(), origin.double()
+    for f in range(t):
+        pts, _ = voxel_centres(volumes[f].bool().cpu(), spacing, origin)
+        sub = _subpoints(pts, spacing, subsamples).reshape(-1, 3)
+        row, col, vis = project(sub, cameras)
+        for c in range(cameras.count):
+            out[f, c, (row[c] * w + col[c])[vis[c]]] = True
+    return out.reshape(t, cameras.count, h, w)
+
+
+def carve(
+    masks: Tensor,
+    cameras: Cameras,
+    bounds: Tensor,
+    resolution: Tensor,
+    *,
+    options: CarveOptions | None = None,
+    chunk: int = 65536,
+) -> VolumeSequence:
+    """Carve the visual hull of every frame.
+
+    Args:
+        masks: ``(T, C, H, W)`` bool silhouettes (True = object), on any device.
+        cameras: C calibrated cameras whose images are ``(H, W)``.
+        bounds: ``(2, 3)`` world box (low corner, high corner); resolution: ``(3,)`` voxels ``(D, H, W)``.
+        options: :class:`CarveOptions`.
+        chunk: voxels per batch (memory: T x C x chunk booleans).
+
+    Returns:
+        A :class:`~artiseg.volumes.VolumeSequence` of bool occupancy ``(T, D, H, W)`` on the masks' device.
+
+    Raises:
+        InputError: masks and cameras that disagree, an empty or inverted box, silhouettes all empty or all full,
+            an object that no camera sees.
+    """
+    options = options or CarveOptions()
+    masks = torch.as_tensor(masks)
+    if masks.ndim != 4:
+        raise InputError(f"masks must be (T, C, H, W), got shape {tuple(masks.shape)}")
+    if masks.dtype != torch.bool:
+        if masks.is_floating_point() or bool(((masks != 0) & (masks != 1)).any()):
+            raise InputError("masks must be binary (bool or 0/1); threshold grey images first (e.g. image > 127)")
+        masks = masks.bool()
+    t, c, h, w = masks.shape
+    if c != cameras.count:
+        raise InputError(f"masks hold {c} cameras but {cameras.count} cameras are calibrated")
+    if (h, w) != cameras.image_size:
+        raise InputError(
+            f"masks are {h}x{w} pixels but the cameras' images are {cameras.image_size[0]}x{cameras.image_size[1]}"
+        )
+    per = masks.flatten(2).sum(-1)
+    if bool((per == 0).all(1).any()):
+        f = int(torch.nonzero((per == 0).all(1))[0])
+        raise InputError(f"every silhouette of frame {f} is empty: there is no object to carve")
+    if bool((per == h * w).all(1).any()):
+        f = int(torch.nonzero((per == h * w).all(1))[0])
+        raise InputError(
+            f"every silhouette of frame {f} is full: nothing constrains the object; check the masks' polarity"
+        )
+    bounds = torch.as_tensor(bounds, dtype=torch.float64).cpu()
+    resolution = torch.as_tensor(resolution).cpu()
+    if bounds.shape != (2, 3) or not bool(torch.isfinite(bounds).all()):
+        raise InputError(f"bounds must be a finite (2, 3) box [low, high], got {bounds.tolist()}")
+    if not bool((bounds[1] > bounds[0]).all()):
+        raise InputError(f"bounds {bounds.tolist()} is empty or inverted: every high corner must exceed the low one")
+    if (
+        resolution.shape != (3,)
+        or resolution.is_floating_point()
+        and not bool((resolution == resolution.round()).all())
+    ):
+        raise InputError(f"resolution must be 3 whole numbers of voxels, got {resolution.tolist()}")
+    resolution = resolution.long()
+    if bool((resolution < 3).any()):
+        raise InputError(f"resolution must be at least 3 voxels along every axis, got {resolution.tolist()}")
+    spacing = (bounds[1] - bounds[0]) / resolution.double()
+    origin = bounds[0] + 0.5 * spacing
+    shape = tuple(int(r) for r in resolution)
+    dev = masks.device
+    index = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float64) for n in shape], indexing="ij"), -1)
+    centres = world_from_voxel(index.reshape(-1, 3), spacing, origin)
+    flat_masks = masks.reshape(t, c, h * w)
+    occupancy = torch.zeros(t, centres.shape[0], dtype=torch.bool, device=dev)
+    seen_any = torch.zeros(centres.shape[0], dtype=torch.bool)
+    for start in range(0, centres.shape[0], chunk):
+        sub = _subpoints(centres[start : start + chunk], spacing, options.subsamples)  # (n, s, 3)
+        n, s = sub.shape[:2]
+        row, col, vis = project(sub.reshape(-1, 3), cameras)  # (C, n*s)
+        pix = (row * w + col).to(dev)
+        inside = torch.gather(flat_masks, 2, pix.expand(t, -1, -1))  # (T, C, n*s)
+        vis_d = vis.to(dev)
+        veto = vis_d & ~inside
+        if options.outside_image is OutsideImage.CARVE:
+            veto = veto | ~vis_d
+        keep = veto.sum(1) <= options.tolerance  # (T, n*s)
+        seen = vis_d.any(0)
+        if options.unseen is Unseen.CARVE:
+            keep = keep & seen
+        occupancy[:, start : start + n] = keep.reshape(t, n, s).any(-1)
+        seen_any[start : start + n] = seen.reshape(n, s).any(-1).cpu()
+    if not bool(seen_any.any()):
+        raise InputError("no camera sees any voxel of the bounds box; check the cameras' poses and the bounds")
+    volumes = occupancy.reshape(t, *shape)
+    empty = torch.nonzero(volumes.flatten(1).sum(1) == 0).flatten().tolist()
+    if empty:
+        raise InputError(
+            f"the carved hull of frame(s) {empty[:8]} is empty: no voxel of the box lies in every silhouette; check the calibration"
+        )
+    return VolumeSequence(volumes, spacing, origin)
+
+
+def load_silhouettes(path: str | Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
+    """Read silhouettes and calibration from an ``.npz`` or a folder.
+
+    ``.npz``: ``masks`` ``(T, C, H, W)``, ``K`` ``(C, 3, 3)``, ``Rt`` ``(C, 3, 4)``, ``bounds`` ``(2, 3)``,
+    ``resolution`` ``(3,)``.
+
+    Folder: ``cameras.json`` and one subfolder per camera (named as in the JSON) holding one binary mask image
+    per frame (PNG, sorted by name; the same names in every folder)::
+
+        {"bounds": [[x0, y0, z0], [x1, y1, z1]], "resolution": [D, H, W],
+         "cameras": [{"name": "cam0", "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+                      "R": [[...], [...], [...]], "t": [tx, ty, tz]}, ...]}
+
+    Images must be binary (0/1 or 0/255, any channel count); anything else is refused with the fix.
+
+    Returns:
+        ``masks`` ``(T, C, H, W)`` bool, the :class:`Cameras`, ``bounds`` and ``resolution``.
+    """
+    from .volumes import read_npz
+
+    path = Path(path)
+    if path.is_dir():
+        return _load_folder(path)
+    arrays = read_npz(path)
+    missing = [k for k in ("masks", "K", "Rt", "bounds", "resolution") if k not in arrays]
+    if missing:
+        raise InputError(
+            f"{path} lacks key(s) {', '.join(missing)} of a silhouette file (found {', '.join(sorted(arrays))})"
+        )
+    masks = torch.from_numpy(arrays["masks"])
+    if masks.ndim != 4:
+        raise InputError(f"{path}: masks must be (T, C, H, W), got shape {tuple(masks.shape)}")
+    cameras = Cameras(torch.from_numpy(arrays["K"]), torch.from_numpy(arrays["Rt"]), tuple(masks.shape[-2:]))
+    return masks, cameras, torch.from_numpy(arrays["bounds"]), torch.from_numpy(arrays["resolution"])
+
+
+def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
+    import json
+
+    import numpy as np
+    from PIL import Image
+
+    meta_path = folder / "cameras.json"
+    if not meta_path.is_file():
+        raise InputError(f"{folder} has no cameras.json (see the README for its format)")
+    try:
+        meta = json.loads(meta_path.read_text())
+        cams = meta["cameras"]
+        k = torch.tensor([c["K"] for c in cams], dtype=torch.float64)
+        rt = torch.tensor(
+            [[list(r) + [t] for r, t in zip(c["R"], c["t"], strict=True)] for c in cams], dtype=torch.float64
+        )
+        names = [str(c["name"]) for c in cams]
+        bounds, resolution = torch.tensor(meta["bounds"], dtype=torch.float64), torch.tensor(meta["resolution"])
+    except (ValueError, KeyError, TypeError) as err:
+        raise InputError(
+            f"{meta_path} is not a valid camera file ({err.__class__.__name__}: {err}); see the README"
+        ) from None
+    frames: list[list[Path]] = []
+    for name in names:
+        sub = folder / name
+        if not sub.is_dir():
+            raise InputError(f"camera {name!r} of cameras.json has no folder {sub}")
+        frames.append(sorted(p for p in sub.iterdir() if p.suffix.lower() in (".png", ".bmp", ".tif", ".tiff", ".pgm")))
+    stems = [[p.name for p in f] for f in frames]
+    for name, s in zip(names, stems, strict=True):
+        if s != stems[0]:
+            lacking = sorted(set(stems[0]) ^ set(s))
+            raise InputError(
+                f"camera {name!r} and camera {names[0]!r} differ in frames: {', '.join(lacking[:5])}; every camera needs one mask per frame"
+            )
+    if not stems[0]:
+        raise InputError(f"{folder / names[0]} holds no mask images")
+    images = []
+    for f in frames:
+        row = []
+        for p in f:
+            try:
+                a = np.asarray(Image.open(p))
+            except OSError as err:
+                raise InputError(f"{p} is not a readable image ({err})") from None
+            if a.ndim == 3:
+                a = a[..., :3].max(-1) if a.shape[-1] >= 3 else a[..., 0]
+            values = np.unique(a)
+            if not set(values.tolist()) <= {0, 1, 255}:
+                raise InputError(
+                    f"{p} is not binary (values {values[:6].tolist()}...); threshold it first, e.g. (image > 127) * 255"
+                )
+            row.append(a > 0)
+        images.append(np.stack(row))
+    shapes = {im.shape[1:] for im in images}
+    if len(shapes) > 1:
+        raise InputError(f"mask images differ in size between cameras: {sorted(shapes)}")
+    masks = torch.from_numpy(np.stack(images, axis=1))
+    return masks, Cameras(k, rt, tuple(masks.shape[-2:])), bounds, resolution

@@ -1,0 +1,143 @@
+"""Visual hull carving: camera conventions, carving a known shape, input files and bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from artiseg.errors import InputError
+from artiseg.hull import (
+    Cameras,
+    CarveOptions,
+    camera_ring,
+    carve,
+    grid_box,
+    load_silhouettes,
+    project,
+    render_silhouettes,
+)
+
+N = 24
+SPACING = torch.full((3,), 0.5, dtype=torch.float64)
+ORIGIN = torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+
+
+def sphere_sequence(frames=2):
+    idx = torch.stack(torch.meshgrid(*[torch.arange(N, dtype=torch.float64)] * 3, indexing="ij"), -1)
+    occ = ((idx - torch.tensor([12.0, 11.0, 10.0])) ** 2).sum(-1) <= 25
+    occ[10:14, 14:19, 9:12] = True  # a nub, so the shape is not a sphere
+    return occ.expand(frames, N, N, N).clone()
+
+
+def cameras(count=8):
+    centre = ORIGIN + SPACING * (N - 1) / 2
+    return camera_ring(count, centre=centre, radius=40.0, image_size=(96, 96), focal=300.0)
+
+
+def test_opencv_convention():
+    cam = Cameras(torch.tensor([[[100.0, 0, 50], [0, 100.0, 40], [0, 0, 1]]]), torch.eye(3, 4)[None], (80, 100))
+    pts = torch.tensor([[0.0, 0.0, 5.0], [1.0, 0.0, 5.0], [0.0, 1.0, 5.0], [0.0, 0.0, -5.0]])
+    row, col, vis = project(pts, cam)
+    assert (row[0, 0], col[0, 0]) == (40, 50)  # optical axis -> principal point
+    assert col[0, 1] > 50 and row[0, 1] == 40  # +x is to the right
+    assert row[0, 2] > 40 and col[0, 2] == 50  # +y is down
+    assert vis[0].tolist() == [True, True, True, False]  # behind the camera
+
+
+def test_ring_cameras_look_at_the_centre():
+    cams = cameras(6)
+    centre = (ORIGIN + SPACING * (N - 1) / 2)[None]
+    row, col, vis = project(centre, cams)
+    assert bool(vis.all()) and set(row.flatten().tolist()) <= {47, 48} and set(col.flatten().tolist()) <= {47, 48}
+
+
+def test_carved_hull_contains_the_object_and_little_else():
+    occ = sphere_sequence()
+    cams = cameras(8)
+    masks = render_silhouettes(occ, SPACING, ORIGIN, cams)
+    bounds, resolution = grid_box((N, N, N), SPACING, ORIGIN)
+    seq = carve(masks, cams, bounds, resolution)
+    assert torch.allclose(seq.spacing, SPACING) and torch.allclose(seq.origin, ORIGIN)
+    hull = seq.volumes
+    assert bool(hull[occ].all())  # a visual hull never cuts into the object
+    phantom = (hull & ~occ).sum() / occ.sum()
+    assert phantom < 0.35, phantom
+    # with sub-voxel sampling the hull can only grow
+    assert bool((carve(masks, cams, bounds, resolution, options=CarveOptions(subsamples=2)).volumes >= hull).all())
+
+
+def test_tolerance_survives_a_broken_camera():
+    occ = sphere_sequence()
+    cams = cameras(8)
+    masks = render_silhouettes(occ, SPACING, ORIGIN, cams)
+    masks[:, 3] = False  # camera 3 lost the object
+    bounds, resolution = grid_box((N, N, N), SPACING, ORIGIN)
+    broken = carve(masks, cams, bounds, resolution).volumes
+    assert broken[occ].float().mean() < 0.1  # without tolerance the object is gone
+    seq = carve(masks, cams, bounds, resolution, options=CarveOptions(tolerance=1))
+    assert bool(seq.volumes[occ].all())
+
+
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda m, c, b, r: (m[:, :5], c, b, r), "5 cameras but 8"),
+        (lambda m, c, b, r: (m[..., :50], c, b, r), "pixels"),
+        (lambda m, c, b, r: (m, c, b.flip(0), r), "empty or inverted"),
+        (lambda m, c, b, r: (torch.zeros_like(m), c, b, r), "empty: there is no object"),
+        (lambda m, c, b, r: (torch.ones_like(m), c, b, r), "full"),
+        (lambda m, c, b, r: (m.float() * 0.5, c, b, r), "binary"),
+        (lambda m, c, b, r: (m, c, b + 1000.0, r), "no camera sees"),
+    ],
+)
+def test_bad_carve_input(change, match):
+    occ = sphere_sequence()
+    cams = cameras(8)
+    masks = render_silhouettes(occ, SPACING, ORIGIN, cams)
+    bounds, resolution = grid_box((N, N, N), SPACING, ORIGIN)
+    m, c, b, r = change(masks, cams, bounds, resolution)
+    with pytest.raises(InputError, match=match):
+        carve(m, c, b, r)
+
+
+def test_bad_cameras():
+    k, rt = torch.eye(3)[None], torch.eye(3, 4)[None]
+    with pytest.raises(InputError, match="not invertible"):
+        Cameras(torch.zeros(1, 3, 3), rt, (8, 8))
+    with pytest.raises(InputError, match="not a rotation"):
+        Cameras(k, 2 * torch.eye(3, 4)[None], (8, 8))
+    with pytest.raises(InputError, match=r"\(C, 3, 4\)"):
+        Cameras(k, torch.eye(3)[None], (8, 8))
+    with pytest.raises(InputError, match="2 intrinsics"):
+        Cameras(k.expand(2, 3, 3), rt, (8, 8))
+
+
+def write_folder(tmp_path, masks, cams, bounds, resolution):
+    meta = {"bounds": bounds.tolist(), "resolution": resolution.tolist(), "cameras": []}
+    for c in range(cams.count):
+        name = f"cam{c}"
+        meta["cameras"].append(
+            {"name": name, "K": cams.K[c].tolist(), "R": cams.Rt[c, :, :3].tolist(), "t": cams.Rt[c, :, 3].tolist()}
+        )
+        (tmp_path / name).mkdir()
+        for f in range(masks.shape[0]):
+            Image.fromarray((masks[f, c].numpy() * 255).astype(np.uint8)).save(tmp_path / name / f"{f:04d}.png")
+    (tmp_path / "cameras.json").write_text(json.dumps(meta))
+
+
+def test_folder_round_trip_and_its_errors(tmp_path):
+    occ = sphere_sequence()
+    cams = cameras(4)
+    masks = render_silhouettes(occ, SPACING, ORIGIN, cams)
+    bounds, resolution = grid_box((N, N, N), SPACING, ORIGIN)
+    write_folder(tmp_path, masks, cams, bounds, resolution)
+    m, c, b, r = load_silhouettes(tmp_path)
+    assert torch.equal(m, masks) and torch.allclose(c.Rt, cams.Rt) and torch.allclose(b, bounds)
+    (tmp_path / "cam2" / "0001.png").unlink()
+    with pytest.raises(InputError, match="differ in frames: 0001.png"):
+        load_silhouettes(tmp_path)
+    Image.fromarray(np.full((96, 96), 100, np.uint8)).save(tmp_path / "cam2" / "0001.png")
+    with pytest.raises(InputError, match="not binary"):
+        load_silhouettes(tmp_path)
