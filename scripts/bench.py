@@ -125,6 +125,7 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=201)
     parser.add_argument("--noise", type=float, default=0.0)
     parser.add_argument("--amplitude", type=float, default=1.0)
+    parser.add_argument("--cameras", type=int, default=0, help="fit hulls carved from this many cameras' silhouettes")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--compare", action="store_true", help="also run the alternatives")
@@ -141,6 +142,16 @@ def main() -> int:
     from artiseg.synthetic import make_arm
 
     arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed, amplitude=args.amplitude)
+    if args.cameras:
+        from artiseg.hull import arm_cameras, carve, grid_box, render_silhouettes
+
+        cams = arm_cameras(arm, args.cameras)
+        bounds, resolution = grid_box(tuple(arm.labels.shape), arm.spacing, arm.origin)
+        hull = carve(render_silhouettes(arm.volumes, arm.spacing, arm.origin, cams), cams, bounds, resolution).volumes
+        phantom = int((hull[0] & ~arm.volumes[0]).sum())
+        print(f"carved from {args.cameras} cameras: {phantom} phantom voxels in frame 0 "
+              f"({phantom / int(arm.volumes[0].sum()):.0%} of the object)")  # fmt: skip
+        arm.volumes = hull
     print(f"machine: {machine()}")
     print(f"case: arm, {args.frames} frames of {args.grid}^3, noise {args.noise}, amplitude {args.amplitude}, "
           f"{int(arm.volumes[0].sum())} object voxels in frame 0, device {args.device}")  # fmt: skip
@@ -162,7 +173,7 @@ def main() -> int:
           f"such passes. Warping the whole grid instead would take {d['whole_grid_warp_s']:.2f} s a pass.")  # fmt: skip
     targets = {"accuracy >= 0.98": d["accuracy"] >= 0.98, "EPE <= 0.5 voxel": d["epe"] <= 0.5,
                "fit <= 30 s": d["wall_s"] <= 30, "peak memory <= 2 GB": d["peak_rss_mb"] <= 2048}  # fmt: skip
-    print("targets: " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in targets.items()))
+    print("issue 2 targets (exact volumes of the arm at 64^3, 201 frames): " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in targets.items()))
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine(), "args": vars(args), "runs": rows}, indent=2))
     return 0
