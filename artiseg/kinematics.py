@@ -1,0 +1,303 @@
+r"""The kinematic structure of a fit: which parts touch, how they are joined, and forward kinematics.
+
+For two parts ``i`` (parent) and ``j`` (child) with poses :math:`F_i(t), F_j(t)` (``frame_from_ref``), the child's
+motion relative to the parent, written in the reference frame (frame 0), is
+:math:`X_t = F_i(t)^{-1} F_j(t)`, :math:`X_0 = I`: it maps a frame-0 point of the child to where the parent's
+frame-0 coordinates see it at frame ``t``. Joint models, fitted to :math:`X_t = (R_t, \tau_t)` over all frames:
+
+* **rigid** -- :math:`X_t = I` (the two are probably one part);
+* **slider** -- :math:`X_t = (I, s_t d)`: translation along one axis ``d`` (principal direction of the
+  :math:`\tau_t`);
+* **hinge** -- rotations about one axis ``a`` through a point ``p``: :math:`X_t x = p + \mathrm{Rot}(a, \theta_t)(x - p)`;
+  ``a`` is the principal direction of the rotation vectors, ``p`` the least-squares fixed point closest to the
+  contact between the parts;
+* **ball** -- rotations about a fixed point ``p``: :math:`\min_p \sum_t \|(R_t - I) p + \tau_t\|^2`.
+
+Each model's residual is the RMS distance, in voxels, between the child's frame-0 voxels moved by :math:`X_t` and
+by the model, over frames. The chosen type is the one with the fewest degrees of freedom whose residual is
+within ``tolerance`` voxels (rigid 0, slider 1, hinge 1, ball 3); if none is, the best-fitting one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+
+import numpy as np
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_matrix_to_axis_angle
+from torch import Tensor
+
+from .errors import InputError
+from .grid import voxel_centres
+from .mrf import neighbour_kernel
+from .poses import to_matrix, transform_points
+
+__all__ = [
+    "JointType",
+    "Joint",
+    "KinematicTree",
+    "contacts",
+    "relative_motion",
+    "fit_joint",
+    "kinematic_tree",
+    "pose_parts",
+]
+
+
+class JointType(str, enum.Enum):
+    """How two touching parts are joined."""
+
+    RIGID = "rigid"
+    SLIDER = "slider"
+    HINGE = "hinge"
+    BALL = "ball"
+
+
+_DOF = {JointType.RIGID: 0, JointType.SLIDER: 1, JointType.HINGE: 1, JointType.BALL: 3}
+
+
+@dataclasses.dataclass
+class Joint:
+    """A fitted joint between a parent and a child part (1-based part labels).
+
+    Attributes:
+        parent, child: part labels.
+        type: the chosen :class:`JointType`.
+        residuals: RMS misfit in voxels of every model, by type name.
+        point: ``(3,)`` world point of the joint in frame 0 (hinge: on the axis; ball: the centre; others: the
+            contact centroid).
+        axis: ``(3,)`` unit axis (hinge: rotation axis; slider: direction), zeros otherwise.
+        values: ``(T,)`` joint value per frame (hinge: angle in radians about ``axis``; slider: displacement in
+            world units), or ``(T, 3)`` rotation vectors for a ball joint, zeros for rigid.
+        contact: number of touching voxel pairs in frame 0.
+    """
+
+    parent: int
+    child: int
+    type: JointType
+    residuals: dict[str, float]
+    point: Tensor
+    axis: Tensor
+    values: Tensor
+    contact: int
+
+    def transform(self, value: Tensor) -> Tensor:
+        """The relative motion ``X`` ``(..., 4, 4)`` of the child in the parent's frame-0 coordinates for joint
+        values ``(...,)`` (``(..., 3)`` for a ball joint)."""
+        value = torch.as_tensor(value, dtype=torch.float64)
+        p, a = self.point.double(), self.axis.double()
+        if self.type is JointType.RIGID:
+            shape = value.shape
+            return torch.eye(4, dtype=torch.float64).expand(*shape, 4, 4).clone()
+        if self.type is JointType.SLIDER:
+            eye = torch.eye(3, dtype=torch.float64).expand(*value.shape, 3, 3)
+            return to_matrix(eye, value[..., None] * a)
+        vec = value[..., None] * a if self.type is JointType.HINGE else value
+        rot = axis_angle_to_rotation_matrix(vec.reshape(-1, 3)).reshape(*vec.shape[:-1], 3, 3)
+        return to_matrix(rot, p - rot @ p)
+
+
+@dataclasses.dataclass
+class KinematicTree:
+    """The parts as a tree: ``root`` (a part label) and one :class:`Joint` per edge, parents before children."""
+
+    root: int
+    joints: list[Joint]
+    root_poses: Tensor  #: ``(T, 4, 4)`` the root part's poses
+
+    def parent_of(self, part: int) -> int | None:
+        for j in self.joints:
+            if j.child == part:
+                return j.parent
+        return None
+
+
+def contacts(labels: Tensor) -> dict[tuple[int, int], int]:
+    """Touching part pairs ``(i, j)``, ``i < j``, with the number of 26-neighbour voxel pairs between them."""
+    parts = int(labels.max())
+    onehot = torch.stack([(labels == i + 1) for i in range(parts)]).double()[:, None]
+    counts = torch.nn.functional.conv3d(onehot, neighbour_kernel(dtype=torch.float64), padding=1)[:, 0]
+    out = {}
+    for i in range(parts):
+        for j in range(i + 1, parts):
+            n = int((counts[j] * onehot[i, 0]).sum())
+            if n:
+                out[(i + 1, j + 1)] = n
+    return out
+
+
+def relative_motion(poses: Tensor, parent: int, child: int) -> Tensor:
+    """``(T, 4, 4)``: :math:`X_t = F_{parent}(t)^{-1} F_{child}(t)` for 1-based part labels."""
+    p = poses[:, parent - 1].double()
+    c = poses[:, child - 1].double()
+    return torch.linalg.inv(p) @ c
+
+
+def _principal(vectors: Tensor) -> Tensor:
+    """Unit principal direction ``(3,)`` of ``(N, 3)`` vectors (sign: along their sum)."""
+    _, _, vh = torch.linalg.svd(vectors, full_matrices=False)
+    d = vh[0]
+    return d if float(d @ vectors.sum(0)) >= 0 else -d
+
+
+def _rms(a: Tensor, b: Tensor, spacing: Tensor) -> float:
+    return float((((a - b) / spacing) ** 2).sum(-1).mean().sqrt())
+
+
+def fit_joint(
+    poses: Tensor,
+    labels: Tensor,
+    parent: int,
+    child: int,
+    spacing: Tensor,
+    origin: Tensor,
+    *,
+    tolerance: float = 0.5,
+    prefer: JointType | str | None = None,
+) -> Joint:
+    """Fit every joint model between two parts and choose one (see the module docstring).
+
+    Args:
+        poses: ``(T, R, 4, 4)``; labels: ``(D, H, W)`` of frame 0; parent, child: part labels.
+        spacing, origin: ``(3,)`` of the grid.
+        tolerance: largest residual, voxels, at which a simpler model is preferred.
+        prefer: force this joint type (its residual is still reported; a warning is logged if it fits badly).
+
+    Raises:
+        InputError: a part without voxels, or labels out of range.
+    """
+    spacing, origin = spacing.double().cpu(), origin.double().cpu()
+    pts, _ = voxel_centres(labels.cpu() == child, spacing, origin)
+    if len(pts) == 0:
+        raise InputError(f"part {child} has no voxels in frame 0; there is no joint to fit")
+    if int((labels == parent).sum()) == 0:
+        raise InputError(f"part {parent} has no voxels in frame 0; there is no joint to fit")
+    x = relative_motion(poses.cpu(), parent, child)  # (T, 4, 4)
+    rot, tau = x[:, :3, :3], x[:, :3, 3]
+    moved = transform_points(rot[:, None], tau[:, None], pts)  # (T, P, 3)
+    both = _contact_points(labels.cpu(), parent, child, spacing, origin)
+    centre = both.mean(0) if len(both) else pts.mean(0)
+    t = x.shape[0]
+    zeros = torch.zeros(3, dtype=torch.float64)
+    res: dict[JointType, tuple[float, Tensor, Tensor, Tensor]] = {}
+    # rigid
+    res[JointType.RIGID] = (
+        _rms(moved, pts.expand_as(moved), spacing),
+        centre,
+        zeros,
+        torch.zeros(t, dtype=torch.float64),
+    )
+    # slider
+    d = _principal(tau) if float(tau.norm()) > 0 else torch.tensor([1.0, 0, 0], dtype=torch.float64)
+    s = tau @ d
+    res[JointType.SLIDER] = (_rms(moved, pts + s[:, None, None] * d, spacing), centre, d, s)
+    # ball: least-squares fixed point (R_t - I) p = -tau_t, regularised towards the contact centre
+    a_mat = (rot - torch.eye(3, dtype=torch.float64)).reshape(-1, 3)
+    b_vec = -tau.reshape(-1)
+    lam = 1e-6 * max(float((a_mat**2).sum()), 1e-12)
+    p_ball = torch.linalg.solve(
+        a_mat.T @ a_mat + lam * torch.eye(3, dtype=torch.float64), a_mat.T @ b_vec + lam * centre
+    )
+    ball_model = transform_points(rot[:, None], (p_ball - (rot @ p_ball))[:, None], pts)
+    vec = rotation_matrix_to_axis_angle(rot)
+    res[JointType.BALL] = (_rms(moved, ball_model, spacing), p_ball, zeros, vec)
+    # hinge: one axis for all rotations, angles about it, point on the axis nearest the contact
+    axis = _principal(vec) if float(vec.norm()) > 0 else torch.tensor([1.0, 0, 0], dtype=torch.float64)
+    theta = vec @ axis
+    r_h = axis_angle_to_rotation_matrix(theta[:, None] * axis)
+    a_h = (r_h - torch.eye(3, dtype=torch.float64)).reshape(-1, 3)
+    # The fixed point is defined up to the axis: solve with a strong pull of its axial coordinate to the contact.
+    proj = torch.outer(axis, axis)
+    scale = max(float((a_h**2).sum()), 1e-12)
+    p_h = torch.linalg.solve(a_h.T @ a_h + scale * proj + 1e-9 * scale * torch.eye(3, dtype=torch.float64),
+                             a_h.T @ b_vec + scale * proj @ centre)  # fmt: skip
+    hinge_model = transform_points(r_h[:, None], (p_h - (r_h @ p_h))[:, None], pts)
+    res[JointType.HINGE] = (_rms(moved, hinge_model, spacing), p_h, axis, theta)
+
+    if prefer is not None:
+        chosen = JointType(prefer)
+    else:
+        simple = [
+            k for k in (JointType.RIGID, JointType.HINGE, JointType.SLIDER, JointType.BALL) if res[k][0] <= tolerance
+        ]
+        chosen = simple[0] if simple else min(res, key=lambda k: (res[k][0], _DOF[k]))
+    _, point, direction, values = res[chosen]
+    return Joint(
+        parent=parent, child=child, type=chosen, residuals={k.value: v[0] for k, v in res.items()},
+        point=point, axis=direction, values=values, contact=len(both),
+    )  # fmt: skip
+
+
+def _contact_points(labels: Tensor, a: int, b: int, spacing: Tensor, origin: Tensor) -> Tensor:
+    """World points ``(N, 3)`` of the voxels of ``a`` and ``b`` that touch the other part."""
+    k = neighbour_kernel(dtype=torch.float64)
+    out = []
+    for me, other in ((a, b), (b, a)):
+        near = torch.nn.functional.conv3d((labels == other).double()[None, None], k, padding=1)[0, 0] > 0
+        pts, _ = voxel_centres((labels == me) & near, spacing, origin)
+        out.append(pts)
+    return torch.cat(out)
+
+
+def kinematic_tree(
+    poses: Tensor, labels: Tensor, spacing: Tensor, origin: Tensor, *, root: int | None = None, tolerance: float = 0.5
+) -> KinematicTree:
+    """A spanning tree over the touching parts, best-fitting joints first (Prim's algorithm).
+
+    The root is ``root`` or the part with the most voxels. Edges are weighted by the chosen joint's residual
+    (lower first), ties broken by the contact size.
+    """
+    parts = int(poses.shape[1])
+    sizes = [int((labels == i + 1).sum()) for i in range(parts)]
+    if root is None:
+        root = int(np.argmax(sizes)) + 1
+    touch = contacts(labels)
+    fitted: dict[tuple[int, int], Joint] = {}
+    tree: list[Joint] = []
+    inside = {root}
+    while len(inside) < parts:
+        best = None
+        for (i, j), n in touch.items():
+            if (i in inside) == (j in inside):
+                continue
+            par, chi = (i, j) if i in inside else (j, i)
+            if (par, chi) not in fitted:
+                fitted[(par, chi)] = fit_joint(poses, labels, par, chi, spacing, origin, tolerance=tolerance)
+            joint = fitted[(par, chi)]
+            key = (joint.residuals[joint.type.value], -n)
+            if best is None or key < best[0]:
+                best = (key, joint)
+        if best is None:  # the rest touches nothing in the tree: attach it to the root, as a free part
+            missing = sorted(set(range(1, parts + 1)) - inside)
+            raise InputError(f"part(s) {missing} touch no other part in frame 0; the parts do not form one object")
+        tree.append(best[1])
+        inside.add(best[1].child)
+    return KinematicTree(root=root, joints=tree, root_poses=poses[:, root - 1].double().cpu())
+
+
+def pose_parts(tree: KinematicTree, values: dict[int, Tensor], root_pose: Tensor | None = None) -> Tensor:
+    """Forward kinematics on the recovered model.
+
+    Args:
+        tree: from :func:`kinematic_tree`.
+        values: joint value of each child part, by child label (scalar; ``(3,)`` for a ball joint). Joints not
+            given keep the value of frame 0 (the rest pose).
+        root_pose: ``(4, 4)`` pose of the root (default: identity).
+
+    Returns:
+        ``(R, 4, 4)`` ``frame_from_ref`` of every part (label ``i`` at index ``i - 1``).
+    """
+    parts = len(tree.joints) + 1
+    out = torch.zeros(parts, 4, 4, dtype=torch.float64)
+    out[tree.root - 1] = torch.eye(4, dtype=torch.float64) if root_pose is None else root_pose.double()
+    for joint in tree.joints:
+        value = values.get(joint.child, joint.values[0])
+        out[joint.child - 1] = out[joint.parent - 1] @ joint.transform(torch.as_tensor(value, dtype=torch.float64))
+    return out
+
+
+def _angle_between(a: Tensor, b: Tensor) -> float:
+    c = float((a @ b).abs() / (a.norm() * b.norm()).clamp(min=1e-12))
+    return math.degrees(math.acos(min(1.0, c)))

@@ -1,0 +1,102 @@
+"""Joint models recovered from known relative motions; forward kinematics reproduces the arm's poses."""
+
+import math
+
+import pytest
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+from artiseg.errors import InputError
+from artiseg.kinematics import JointType, contacts, fit_joint, kinematic_tree, pose_parts
+from artiseg.poses import to_matrix
+from artiseg.synthetic import _AXES, _JOINTS, make_arm
+
+T = 12
+SPACING = torch.ones(3, dtype=torch.float64)
+ORIGIN = torch.zeros(3, dtype=torch.float64)
+
+
+def two_blocks():
+    labels = torch.zeros(12, 12, 20, dtype=torch.long)
+    labels[3:9, 3:9, 2:10] = 1
+    labels[4:8, 4:8, 10:17] = 2
+    return labels
+
+
+def about(rot, point):
+    return to_matrix(rot, point - rot @ point)
+
+
+def poses_with_child(child_motion):
+    poses = torch.eye(4, dtype=torch.float64).expand(T, 2, 4, 4).clone()
+    base = about(
+        axis_angle_to_rotation_matrix(torch.tensor([[0.0, 0.0, 0.3]], dtype=torch.float64))[0],
+        torch.zeros(3, dtype=torch.float64),
+    )
+    for t in range(T):
+        poses[t, 0] = base if t else torch.eye(4, dtype=torch.float64)
+        poses[t, 1] = poses[t, 0] @ child_motion(t)
+    return poses
+
+
+def test_contacts():
+    c = contacts(two_blocks())
+    assert list(c) == [(1, 2)] and c[(1, 2)] > 0
+
+
+def test_hinge_is_found_with_its_axis_and_point():
+    axis = torch.tensor([0.3, 1.0, 0.2], dtype=torch.float64)
+    axis = axis / axis.norm()
+    point = torch.tensor([6.0, 6.0, 10.0], dtype=torch.float64)
+    poses = poses_with_child(lambda t: about(axis_angle_to_rotation_matrix((axis * 0.08 * t)[None])[0], point))
+    j = fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN)
+    assert j.type is JointType.HINGE
+    assert math.degrees(math.acos(min(1.0, float(j.axis @ axis)))) < 0.1
+    off = j.point - point
+    assert float((off - (off @ axis) * axis).norm()) < 1e-6  # on the true axis
+    assert torch.allclose(j.values, 0.08 * torch.arange(T, dtype=torch.float64), atol=1e-9)
+    assert j.residuals["hinge"] < 1e-6 and j.residuals["rigid"] > 1.0
+
+
+def test_slider_rigid_and_ball():
+    d = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    eye = torch.eye(3, dtype=torch.float64)
+    slider = poses_with_child(lambda t: to_matrix(eye, 0.3 * t * d))
+    assert fit_joint(slider, two_blocks(), 1, 2, SPACING, ORIGIN).type is JointType.SLIDER
+    rigid = poses_with_child(lambda t: torch.eye(4, dtype=torch.float64))
+    assert fit_joint(rigid, two_blocks(), 1, 2, SPACING, ORIGIN).type is JointType.RIGID
+    centre = torch.tensor([6.0, 6.0, 10.0], dtype=torch.float64)
+    ball = poses_with_child(
+        lambda t: about(
+            axis_angle_to_rotation_matrix(
+                torch.tensor([[0.3 * math.sin(t), 0.3 * math.cos(t) - 0.3, 0.05 * t]], dtype=torch.float64)
+            )[0],
+            centre,
+        )
+    )
+    j = fit_joint(ball, two_blocks(), 1, 2, SPACING, ORIGIN)
+    assert j.type is JointType.BALL and float((j.point - centre).norm()) < 1e-4
+
+
+def test_a_part_without_voxels_is_an_error():
+    labels = two_blocks()
+    labels[labels == 2] = 1
+    with pytest.raises(InputError, match="part 2 has no voxels"):
+        fit_joint(poses_with_child(lambda t: torch.eye(4, dtype=torch.float64)), labels, 1, 2, SPACING, ORIGIN)
+
+
+def test_arm_tree_joints_and_forward_kinematics():
+    arm = make_arm(frames=T, grid=32)
+    tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+    assert tree.root == 1 and [(j.parent, j.child) for j in tree.joints] == [(1, 2), (2, 3)]
+    scale = 32 / 64
+    for joint, true_point, true_axis in zip(tree.joints, _JOINTS[1:], _AXES[1:], strict=True):
+        assert joint.type is JointType.HINGE
+        a = torch.tensor(true_axis, dtype=torch.float64)
+        a = a / a.norm()
+        assert math.degrees(math.acos(min(1.0, float((joint.axis @ a).abs())))) < 0.5
+        off = joint.point - torch.tensor(true_point, dtype=torch.float64) * scale
+        assert float((off - (off @ a) * a).norm()) < 0.05
+    for t in (0, T // 2, T - 1):
+        posed = pose_parts(tree, {j.child: j.values[t] for j in tree.joints}, tree.root_poses[t])
+        assert torch.allclose(posed, arm.poses[t], atol=1e-6)
