@@ -143,6 +143,8 @@ def _principal(vectors: Tensor) -> Tensor:
 
 
 def _rms(a: Tensor, b: Tensor, spacing: Tensor) -> float:
+    if a.shape != b.shape:  # pragma: no cover - a broadcast here would mix frames
+        raise ValueError(f"internal: point sets {tuple(a.shape)} and {tuple(b.shape)} differ")
     return float((((a - b) / spacing) ** 2).sum(-1).mean().sqrt())
 
 
@@ -176,7 +178,7 @@ def fit_joint(
         raise InputError(f"part {parent} has no voxels in frame 0; there is no joint to fit")
     x = relative_motion(poses.cpu(), parent, child)  # (T, 4, 4)
     rot, tau = x[:, :3, :3], x[:, :3, 3]
-    moved = transform_points(rot[:, None], tau[:, None], pts)  # (T, P, 3)
+    moved = transform_points(rot, tau, pts)  # (T, P, 3)
     both = _contact_points(labels.cpu(), parent, child, spacing, origin)
     centre = both.mean(0) if len(both) else pts.mean(0)
     t = x.shape[0]
@@ -200,7 +202,7 @@ def fit_joint(
     p_ball = torch.linalg.solve(
         a_mat.T @ a_mat + lam * torch.eye(3, dtype=torch.float64), a_mat.T @ b_vec + lam * centre
     )
-    ball_model = transform_points(rot[:, None], (p_ball - (rot @ p_ball))[:, None], pts)
+    ball_model = transform_points(rot, p_ball - rot @ p_ball, pts)
     vec = rotation_matrix_to_axis_angle(rot)
     res[JointType.BALL] = (_rms(moved, ball_model, spacing), p_ball, zeros, vec)
     # hinge: one axis for all rotations, angles about it, point on the axis nearest the contact
@@ -213,7 +215,9 @@ def fit_joint(
     scale = max(float((a_h**2).sum()), 1e-12)
     p_h = torch.linalg.solve(a_h.T @ a_h + scale * proj + 1e-9 * scale * torch.eye(3, dtype=torch.float64),
                              a_h.T @ b_vec + scale * proj @ centre)  # fmt: skip
-    hinge_model = transform_points(r_h[:, None], (p_h - (r_h @ p_h))[:, None], pts)
+    axis, p_h, theta = _refine_hinge(moved, pts, axis, p_h, theta, centre)
+    r_h = axis_angle_to_rotation_matrix(theta[:, None] * axis)
+    hinge_model = transform_points(r_h, p_h - r_h @ p_h, pts)
     res[JointType.HINGE] = (_rms(moved, hinge_model, spacing), p_h, axis, theta)
 
     if prefer is not None:
@@ -228,6 +232,39 @@ def fit_joint(
         parent=parent, child=child, type=chosen, residuals={k.value: v[0] for k, v in res.items()},
         point=point, axis=direction, values=values, contact=len(both),
     )  # fmt: skip
+
+
+def _refine_hinge(
+    moved: Tensor, pts: Tensor, axis: Tensor, point: Tensor, theta: Tensor, centre: Tensor, iterations: int = 30
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Least squares of the hinge model on the child's points (LBFGS from the closed-form start): axis ``(3,)``
+    (unit), a point ``(3,)`` on it (the one nearest ``centre``) and the angles ``(T,)``."""
+    a = axis.clone().requires_grad_(True)
+    p = point.clone().requires_grad_(True)
+    th = theta.clone().requires_grad_(True)
+    idx = torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[:2000]
+    goal = moved[:, idx]
+    src = pts[idx]
+    opt = torch.optim.LBFGS([a, p, th], lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe")
+
+    def closure() -> Tensor:
+        opt.zero_grad()
+        unit = a / a.norm()
+        rot = axis_angle_to_rotation_matrix(th[:, None] * unit)
+        model = transform_points(rot, p - rot @ p, src)
+        loss = ((model - goal) ** 2).sum(-1).mean()
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():
+        opt.step(closure)
+    with torch.no_grad():
+        unit = a / a.norm()
+        if float(unit @ axis) < 0:
+            unit, th = -unit, -th
+        off = p - centre
+        p = centre + off - (off @ unit) * unit  # the point on the axis nearest the contact
+    return unit.detach(), p.detach(), th.detach()
 
 
 def _contact_points(labels: Tensor, a: int, b: int, spacing: Tensor, origin: Tensor) -> Tensor:
