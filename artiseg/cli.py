@@ -217,6 +217,71 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    import os
+    import shutil
+    import tempfile
+
+    from .export import joint_values, write_glb, write_motion_csv, write_urdf
+    from .io import atomic_write
+    from .kinematics import kinematic_tree
+    from .meshes import part_meshes, save_meshes
+    from .render import joint_plot, motion_gif, save_png, segmentation_figure
+    from .result import FitResult
+
+    result = FitResult.load(args.result)
+    formats = [f.strip().lower() for f in args.mesh_format.split(",") if f.strip()]
+    bad = sorted(set(formats) - {"ply", "obj", "glb", "stl"})
+    if bad:
+        raise InputError(f"unknown mesh format(s) {', '.join(bad)}; choose from ply, obj, glb, stl")
+    empty = [i for i in range(1, result.parts + 1) if int((result.labels == i).sum()) == 0]
+    if empty:
+        raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:  # build everything beside the target, then move it in: an interrupted export writes nothing
+        meshes = part_meshes(result.posterior, result.spacing, result.origin)
+        if args.smooth > 0:
+            import trimesh
+
+            for m in meshes:
+                if m is not None:
+                    trimesh.smoothing.filter_taubin(m, iterations=args.smooth)
+        for fmt in formats:
+            save_meshes(meshes, stage, file_type=fmt)
+        tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin, tolerance=args.tolerance)
+        write_urdf(stage, tree, meshes)
+        write_glb(stage / "motion.glb", meshes, result.poses, fps=args.fps)
+        write_motion_csv(stage / "motion.csv", result.poses)
+        summary = {
+            "root": tree.root,
+            "joints": [
+                {"parent": j.parent, "child": j.child, "type": j.type.value, "residuals_voxel": j.residuals,
+                 "point": j.point.tolist(), "axis": j.axis.tolist(), "contact_voxels": j.contact,
+                 "range": [float(j.values.min()), float(j.values.max())]}
+                for j in tree.joints
+            ],
+        }  # fmt: skip
+        with atomic_write(stage / "kinematics.json", "w") as fh:
+            json.dump(summary, fh, indent=2)
+        save_png(
+            segmentation_figure(result.labels, result.poses, result.spacing, result.origin), stage / "segmentation.png"
+        )
+        save_png(joint_plot(joint_values(tree)), stage / "joints.png")
+        motion_gif(result.labels, result.poses, result.spacing, result.origin, stage / "motion.gif")
+        out.mkdir(exist_ok=True)
+        names = sorted(p.name for p in stage.iterdir())
+        for name in names:
+            os.replace(stage / name, out / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    for j in tree.joints:
+        print(f"joint {j.parent}-{j.child}: {j.type.value} (residual {j.residuals[j.type.value]:.3f} voxel)")
+    print(f"wrote {len(names)} files to {out}: {', '.join(names)}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="artiseg", description="Rigid parts and their motions from a time series of 3D volumes.")
     parser.add_argument("--version", action="version", version=f"artiseg {__version__}")
@@ -269,6 +334,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("truth", help=".npz with gt_labels (and gt_poses), e.g. from 'artiseg synth'")
     p.add_argument("--json", action="store_true")
     p.set_defaults(run=_cmd_eval)
+
+    p = sub.add_parser("export", help="part meshes, kinematic structure (URDF), animated glTF, CSV and pictures")
+    p.add_argument("result", help="result .npz from 'artiseg fit'")
+    p.add_argument("--out", "-o", required=True, help="output folder")
+    p.add_argument("--mesh-format", default="ply", help="comma-separated: ply, obj, glb, stl (default ply)")
+    p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the meshes")
+    p.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation")
+    p.add_argument("--tolerance", type=float, default=0.5, help="voxels of misfit under which a simpler joint wins")
+    p.set_defaults(run=_cmd_export)
 
     p = sub.add_parser("demo", help="generate the arm, fit it, print the scores, write result, picture and meshes")
     p.add_argument("--out", "-o", default="demo_out", help="output folder (default demo_out)")

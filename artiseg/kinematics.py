@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import math
+import logging
 
 import numpy as np
 import torch
@@ -33,6 +33,8 @@ from .errors import InputError
 from .grid import voxel_centres
 from .mrf import neighbour_kernel
 from .poses import to_matrix, transform_points
+
+log = logging.getLogger("artiseg")
 
 __all__ = [
     "JointType",
@@ -221,7 +223,17 @@ def fit_joint(
     res[JointType.HINGE] = (_rms(moved, hinge_model, spacing), p_h, axis, theta)
 
     if prefer is not None:
-        chosen = JointType(prefer)
+        try:
+            chosen = JointType(prefer)
+        except ValueError:
+            valid = ", ".join(repr(k.value) for k in JointType)
+            raise InputError(f"unknown joint type {prefer!r}; choose one of {valid}") from None
+        if res[chosen][0] > tolerance:
+            best = min(res, key=lambda k: (res[k][0], _DOF[k]))
+            log.warning(
+                "a %s joint between parts %d and %d does not fit: residual %.2f voxel (tolerance %.2f); %s fits best (%.2f)",
+                chosen.value, parent, child, res[chosen][0], tolerance, best.value, res[best][0],
+            )  # fmt: skip
     else:
         simple = [
             k for k in (JointType.RIGID, JointType.HINGE, JointType.SLIDER, JointType.BALL) if res[k][0] <= tolerance
@@ -333,8 +345,3 @@ def pose_parts(tree: KinematicTree, values: dict[int, Tensor], root_pose: Tensor
         value = values.get(joint.child, joint.values[0])
         out[joint.child - 1] = out[joint.parent - 1] @ joint.transform(torch.as_tensor(value, dtype=torch.float64))
     return out
-
-
-def _angle_between(a: Tensor, b: Tensor) -> float:
-    c = float((a @ b).abs() / (a.norm() * b.norm()).clamp(min=1e-12))
-    return math.degrees(math.acos(min(1.0, c)))

@@ -17,7 +17,7 @@ from torch import Tensor
 from .io import atomic_write
 from .warp import warp_volume
 
-__all__ = ["PALETTE", "move_labels", "projection", "segmentation_figure", "save_png"]
+__all__ = ["PALETTE", "move_labels", "projection", "segmentation_figure", "joint_plot", "motion_gif", "save_png"]
 
 PALETTE = np.array(
     [
@@ -86,4 +86,57 @@ def save_png(image: Image.Image, path: str | Path) -> Path:
     """Write a PNG atomically."""
     with atomic_write(path) as fh:
         image.save(fh, format="PNG")
+    return Path(path)
+
+
+def joint_plot(values: dict[str, Tensor], *, size: tuple[int, int] = (720, 360)) -> Image.Image:
+    """A line plot of each joint's value over the frames (one colour per joint, with a legend)."""
+    w, h = size
+    left, right, top, bottom = 60, 170, 20, 40
+    image = Image.new("RGB", size, "white")
+    draw = ImageDraw.Draw(image)
+    if not values:
+        draw.text((left, h // 2), "no movable joint", fill=(0, 0, 0))
+        return image
+    series = {k: v.detach().cpu().double().numpy() for k, v in values.items()}
+    lo = min(float(v.min()) for v in series.values())
+    hi = max(float(v.max()) for v in series.values())
+    if hi - lo < 1e-9:
+        lo, hi = lo - 1, hi + 1
+    frames = max(len(v) for v in series.values())
+    pw, ph = w - left - right, h - top - bottom
+
+    def xy(t: float, v: float) -> tuple[float, float]:
+        return left + pw * t / max(frames - 1, 1), top + ph * (1 - (v - lo) / (hi - lo))
+
+    draw.rectangle([left, top, left + pw, top + ph], outline=(120, 120, 120))
+    for k in range(5):
+        v = lo + (hi - lo) * k / 4
+        y = xy(0, v)[1]
+        draw.line([left - 4, y, left, y], fill=(0, 0, 0))
+        draw.text((4, y - 6), f"{v:.3g}", fill=(0, 0, 0))
+    draw.text((left + pw // 2 - 20, h - bottom + 12), "frame", fill=(0, 0, 0))
+    draw.text((left + pw + 4, h - bottom + 12), f"0..{frames - 1}", fill=(0, 0, 0))
+    for n, (name, v) in enumerate(series.items()):
+        colour = tuple(int(c) for c in PALETTE[(n + 1) % len(PALETTE)])
+        draw.line([xy(t, float(x)) for t, x in enumerate(v)], fill=colour, width=2)
+        draw.text((left + pw + 10, top + 14 * n), name, fill=colour)
+    return image
+
+
+def motion_gif(
+    labels: Tensor, poses: Tensor, spacing: Tensor, origin: Tensor, path: str | Path, *, axis: int = 0,
+    frames: int = 50, scale: int = 4, duration_ms: int = 80,
+) -> Path:  # fmt: skip
+    """An animated GIF of the coloured parts moving (view along ``axis``, at most ``frames`` frames)."""
+    t = poses.shape[0]
+    picks = sorted({round(i * (t - 1) / max(frames - 1, 1)) for i in range(min(frames, t))})
+    images = []
+    for f in picks:
+        tile = projection(move_labels(labels.cpu(), poses[f].cpu(), spacing, origin).numpy(), axis)
+        img = Image.fromarray(tile).resize((tile.shape[1] * scale, tile.shape[0] * scale), Image.NEAREST)
+        ImageDraw.Draw(img).text((4, 4), f"frame {f}", fill=(0, 0, 0))
+        images.append(img.convert("P", palette=Image.ADAPTIVE))
+    with atomic_write(path) as fh:
+        images[0].save(fh, format="GIF", save_all=True, append_images=images[1:], duration=duration_ms, loop=0)
     return Path(path)

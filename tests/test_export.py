@@ -1,0 +1,146 @@
+"""Exports: CSV, animated glTF (parsed back, and through trimesh), URDF (through yourdfpy), the CLI."""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+import artiseg
+from artiseg.cli import main
+from artiseg.export import ball_euler, joint_values, motion_table, write_glb, write_motion_csv, write_urdf
+from artiseg.kinematics import kinematic_tree
+from artiseg.meshes import part_meshes
+
+T = 11
+
+
+@pytest.fixture(scope="module")
+def arm_model():
+    arm = artiseg.make_arm(frames=T, grid=32)
+    posterior = torch.nn.functional.one_hot(arm.labels, 4).permute(3, 0, 1, 2).float()
+    meshes = part_meshes(posterior, arm.spacing, arm.origin)
+    tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+    return arm, meshes, tree
+
+
+def test_meshes_are_watertight_in_world_units(arm_model):
+    arm, meshes, _ = arm_model
+    for i, mesh in enumerate(meshes, start=1):
+        assert mesh.is_watertight
+        assert abs(mesh.volume - float((arm.labels == i).sum())) / float((arm.labels == i).sum()) < 0.15
+
+
+def test_motion_csv(arm_model, tmp_path):
+    arm, _, _ = arm_model
+    rows = motion_table(arm.poses)
+    assert rows.shape == (T * 3, 9)
+    assert np.allclose(np.linalg.norm(rows[:, 2:6], axis=1), 1.0)
+    assert np.allclose(rows[rows[:, 0] == 0, 2], 1.0)  # identity at frame 0
+    text = write_motion_csv(tmp_path / "m.csv", arm.poses).read_text().splitlines()
+    assert text[0] == "frame,part,qw,qx,qy,qz,tx,ty,tz" and len(text) == T * 3 + 1
+
+
+def read_glb(path):
+    data = path.read_bytes()
+    magic, version, length = struct.unpack("<4sII", data[:12])
+    assert magic == b"glTF" and version == 2 and length == len(data)
+    n, kind = struct.unpack("<I4s", data[12:20])
+    assert kind == b"JSON"
+    doc = json.loads(data[20 : 20 + n])
+    m, kind2 = struct.unpack("<I4s", data[20 + n : 28 + n])
+    assert kind2 == b"BIN\x00"
+    return doc, data[28 + n : 28 + n + m]
+
+
+def test_glb_animation_round_trip(arm_model, tmp_path):
+    arm, meshes, _ = arm_model
+    path = write_glb(tmp_path / "m.glb", meshes, arm.poses, fps=10)
+    doc, blob = read_glb(path)
+    assert len(doc["nodes"]) == 3 and len(doc["animations"][0]["channels"]) == 6
+    # decode the translation track of part 3 and compare with the poses
+    ch = next(c for c in doc["animations"][0]["channels"] if c["target"] == {"node": 2, "path": "translation"})
+    acc = doc["accessors"][doc["animations"][0]["samplers"][ch["sampler"]]["output"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    track = np.frombuffer(blob[view["byteOffset"] : view["byteOffset"] + view["byteLength"]], dtype=np.float32).reshape(
+        -1, 3
+    )
+    assert np.allclose(track, arm.poses[:, 2, :3, 3].numpy(), atol=1e-4)
+    times = doc["accessors"][doc["animations"][0]["samplers"][0]["input"]]
+    assert times["count"] == T and times["max"] == [pytest.approx((T - 1) / 10)]
+    scene = trimesh.load(path)
+    assert len(scene.geometry) == 3
+    assert sorted(len(g.vertices) for g in scene.geometry.values()) == sorted(len(m.vertices) for m in meshes)
+
+
+def test_urdf_loads_and_reproduces_the_poses(arm_model, tmp_path):
+    yourdfpy = pytest.importorskip("yourdfpy")
+    arm, meshes, tree = arm_model
+    path = write_urdf(tmp_path, tree, meshes)
+    robot = yourdfpy.URDF.load(str(path), mesh_dir=str(tmp_path))
+    values = joint_values(tree)
+    assert sorted(robot.actuated_joint_names) == sorted(values)
+
+    def link_poses(t):
+        robot.update_cfg({k: float(v[t]) for k, v in values.items()})
+        return [torch.from_numpy(np.array(robot.get_transform(f"part_{k}", "part_1"))) for k in (1, 2, 3)]
+
+    rest = link_poses(0)
+    for t in (0, T // 2, T - 1):
+        for k, pose in enumerate(link_poses(t)):
+            predicted = tree.root_poses[t] @ pose @ torch.linalg.inv(rest[k])
+            assert torch.allclose(predicted, arm.poses[t, k], atol=1e-6)
+    assert (tmp_path / "joint_values.csv").read_text().startswith("frame,joint_1_2,joint_2_3")
+
+
+def test_ball_euler_round_trip():
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    vec = torch.tensor([[0.3, -0.2, 0.5]], dtype=torch.float64)
+    a, b, c = ball_euler(vec)[0]
+
+    def rot(axis, angle):
+        v = torch.zeros(1, 3, dtype=torch.float64)
+        v[0, axis] = angle
+        return axis_angle_to_rotation_matrix(v)[0]
+
+    assert torch.allclose(rot(0, a) @ rot(1, b) @ rot(2, c), axis_angle_to_rotation_matrix(vec)[0], atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def result_file(tmp_path_factory):
+    d = tmp_path_factory.mktemp("export")
+    arm = d / "arm.npz"
+    assert main(["synth", "arm", "--out", str(arm), "--frames", "21", "--grid", "32"]) == 0
+    assert main(["fit", str(arm), "-R", "3", "--out", str(d / "r.npz"), "--quiet"]) == 0
+    return d / "r.npz"
+
+
+def test_cli_export_writes_everything(result_file, tmp_path):
+    out = tmp_path / "exp"
+    assert main(["export", str(result_file), "--out", str(out), "--mesh-format", "ply,obj,glb", "--smooth", "3"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert {"artiseg_model.urdf", "motion.glb", "motion.csv", "kinematics.json", "joints.png", "motion.gif",
+            "segmentation.png", "joint_values.csv", "root_poses.csv", "part_1.ply", "part_2.obj", "part_3.glb"} <= names  # fmt: skip
+    summary = json.loads((out / "kinematics.json").read_text())
+    assert len(summary["joints"]) == 2 and all(
+        j["type"] in ("hinge", "ball", "slider", "rigid") for j in summary["joints"]
+    )
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
+
+
+def test_cli_export_bad_input(result_file, tmp_path, capsys):
+    arrays = dict(np.load(result_file))
+    del arrays["poses"]
+    np.savez(tmp_path / "old.npz", **arrays)
+    assert main(["export", str(tmp_path / "old.npz"), "--out", str(tmp_path / "a")]) == 2
+    assert "missing key(s) poses" in capsys.readouterr().err
+    arrays = dict(np.load(result_file))
+    arrays["labels"] = np.where(arrays["labels"] == 3, 2, arrays["labels"])
+    np.savez(tmp_path / "gap.npz", **arrays)
+    assert main(["export", str(tmp_path / "gap.npz"), "--out", str(tmp_path / "b")]) == 2
+    assert "part(s) [3] have no voxels" in capsys.readouterr().err
+    assert main(["export", str(result_file), "--out", str(tmp_path / "c"), "--mesh-format", "fbx"]) == 2
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
