@@ -99,15 +99,23 @@ class DistanceOptions:
 
     Attributes:
         band: outside the hull, distances are computed up to this many voxels and clamped beyond.
-        smooth: standard deviation, in voxels, of a Gaussian applied to the signed distance (0: none). A little
-            smoothing removes the staircase of binary hulls and steadies the motion estimate.
+        smooth: standard deviation, in voxels, of a Gaussian applied to the signed distance during the start and
+            EM (0: none). Smoothing removes the staircase of binary hulls and steadies the motion estimate.
+        final_smooth: the same for the last refinement of every frame's poses and the final posterior: less
+            smoothing there removes the bias that smoothing puts on thin parts' motions (at most ``smooth``).
     """
 
     band: float = 6.0
     smooth: float = 1.0
+    final_smooth: float = 0.6
 
     def __post_init__(self) -> None:
-        _check("distance", self, band=(_positive, "> 0 voxels"), smooth=(_non_negative, ">= 0 voxels"))
+        _check("distance", self, band=(_positive, "> 0 voxels"), smooth=(_non_negative, ">= 0 voxels"),
+               final_smooth=(_non_negative, ">= 0 voxels"))  # fmt: skip
+        if self.final_smooth > self.smooth:
+            raise ConfigError(
+                f"distance.final_smooth ({self.final_smooth}) must not exceed distance.smooth ({self.smooth})"
+            )
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,6 +13,7 @@ ever sample there.
 
 from __future__ import annotations
 
+import math
 import os
 from concurrent.futures import ThreadPoolExecutor
 
@@ -23,7 +24,7 @@ from torch import Tensor
 
 from .checks import check_vector3, check_volumes, is_occupancy
 
-__all__ = ["signed_distance"]
+__all__ = ["signed_distance", "gaussian_smooth"]
 
 
 def _frame_sdf(frame: np.ndarray, occupancy: bool, spacing: np.ndarray, band: float, smooth: float) -> np.ndarray:
@@ -91,3 +92,25 @@ def signed_distance(
     with ThreadPoolExecutor(max_workers=workers) as pool:
         out = list(pool.map(lambda f: _frame_sdf(f, occupancy, spacing_np, band, smooth), frames))
     return torch.from_numpy(np.stack(out)).to(volumes.device)
+
+
+def gaussian_smooth(fields: Tensor, sigma: float) -> Tensor:
+    """Separable Gaussian smoothing of ``(T, D, H, W)`` fields along the three grid axes (``sigma`` in voxels),
+    on the fields' device, with replicated borders."""
+    if sigma <= 0:
+        return fields
+    radius = max(1, int(math.ceil(3 * sigma)))
+    x = torch.arange(-radius, radius + 1, dtype=fields.dtype, device=fields.device)
+    kernel = torch.exp(-0.5 * (x / sigma) ** 2)
+    kernel = kernel / kernel.sum()
+    out = fields
+    for axis in range(1, 4):  # a weighted sum of shifted copies along each grid axis
+        n = out.shape[axis]
+        first = out.narrow(axis, 0, 1).expand(*[radius if d == axis else -1 for d in range(4)])
+        last = out.narrow(axis, n - 1, 1).expand(*[radius if d == axis else -1 for d in range(4)])
+        padded = torch.cat([first, out, last], dim=axis)
+        acc = padded.narrow(axis, 0, n) * kernel[0]
+        for k in range(1, len(kernel)):
+            acc.add_(padded.narrow(axis, k, n), alpha=float(kernel[k]))
+        out = acc
+    return out.contiguous()

@@ -91,8 +91,10 @@ class _Engine:
         config: FitConfig,
         voxel: float,
         progress: Callable[[str], None] | None,
+        final_problem: PoseProblem | None = None,
     ) -> None:
         self.problem = problem
+        self.final_problem = final_problem or problem
         self.flat, self.shape = flat, shape
         self.parts = parts
         self.config = config
@@ -106,8 +108,8 @@ class _Engine:
         self.em_frames = select_frames(self.frames, config.em.frame_stride, device=dev)
         self.em_problem = self._subproblem(self.em_frames)
 
-    def _subproblem(self, frames: Tensor) -> PoseProblem:
-        p = self.problem
+    def _subproblem(self, frames: Tensor, problem: PoseProblem | None = None) -> PoseProblem:
+        p = problem or self.problem
         if len(frames) == self.frames - 1:  # all frames but 0: a view, no copy
             fields = p.fields[1:]
         else:
@@ -367,7 +369,7 @@ class _Engine:
             known = torch.cat([self.em_frames.new_zeros(1), self.em_frames])
             rot, trans = interpolate_poses(known, rot[known], trans[known], self.frames)
         every = select_frames(self.frames, 1, device=p.points.device)
-        sub = self._subproblem(every)
+        sub = self._subproblem(every, self.final_problem)
         eps = cfg.model.frame_outlier
         with torch.no_grad():
             res = sub.residuals(rot[1:], trans[1:])
@@ -413,6 +415,7 @@ def run_em(
     voxel: float,
     progress: Callable[[str], None] | None = None,
     timings: dict[str, float] | None = None,
+    final_problem: PoseProblem | None = None,
 ) -> EMState:
     """Run the whole EM fit.
 
@@ -424,12 +427,14 @@ def run_em(
         voxel: the smallest spacing (lengths in the options are multiples of it).
         progress: called with a short status after each stage and iteration.
         timings: filled with seconds per stage (``start``, ``em``, ``finish``).
+        final_problem: the same voxels on less smoothed fields, for the last refinement and posterior (default:
+            ``problem``).
 
     Returns:
         The final :class:`EMState` with ``R`` parts.
     """
     timings = timings if timings is not None else {}
-    engine = _Engine(problem, flat, shape, parts, config, voxel, progress)
+    engine = _Engine(problem, flat, shape, parts, config, voxel, progress, final_problem)
     tic = time.perf_counter()
     state = engine.start()
     timings["start"] = time.perf_counter() - tic

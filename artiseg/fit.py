@@ -11,6 +11,7 @@ result is in plain world coordinates.
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections.abc import Sequence
 
@@ -19,7 +20,7 @@ from torch import Tensor, nn
 
 from .checks import check_parts, check_vector3, check_volumes, is_occupancy
 from .config import FitConfig
-from .distance import signed_distance
+from .distance import gaussian_smooth, signed_distance
 from .em import run_em
 from .grid import voxel_centres
 from .mstep import PoseProblem
@@ -90,19 +91,21 @@ def fit(
             bar.update(1)
 
     try:
-        fields = signed_distance(volumes, spacing64, band=config.distance.band, smooth=config.distance.smooth).to(
-            device
-        )
+        opts = config.distance
+        final_fields = signed_distance(volumes, spacing64, band=opts.band, smooth=opts.final_smooth).to(device)
+        # The EM fields: the final ones smoothed further, to a total of `smooth` voxels.
+        fields = gaussian_smooth(final_fields, math.sqrt(max(opts.smooth**2 - opts.final_smooth**2, 0.0)))
         timings["distance"] = time.perf_counter() - tic
         spacing32 = spacing64.to(device=device, dtype=torch.float32)
         zero = torch.zeros(3, dtype=torch.float32, device=device)
         points, flat = voxel_centres(occupied0.to(device), spacing32, zero)
         problem = PoseProblem(fields, points, fields[0].flatten()[flat], spacing32, zero)
+        final = PoseProblem(final_fields, points, final_fields[0].flatten()[flat], spacing32, zero)
         shape = tuple(int(s) for s in volumes.shape[1:])
         with torch.no_grad():
             state = run_em(
                 problem, flat, shape, parts, config,  # type: ignore[arg-type]
-                voxel=float(spacing64.min()), progress=report, timings=timings,
+                voxel=float(spacing64.min()), progress=report, timings=timings, final_problem=final,
             )  # fmt: skip
         if bar is not None:
             bar.update(bar.total - bar.n)

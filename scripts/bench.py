@@ -173,7 +173,10 @@ def main() -> int:
           f"such passes. Warping the whole grid instead would take {d['whole_grid_warp_s']:.2f} s a pass.")  # fmt: skip
     targets = {"accuracy >= 0.98": d["accuracy"] >= 0.98, "EPE <= 0.5 voxel": d["epe"] <= 0.5,
                "fit <= 30 s": d["wall_s"] <= 30, "peak memory <= 2 GB": d["peak_rss_mb"] <= 2048}  # fmt: skip
-    print("issue 2 targets (exact volumes of the arm at 64^3, 201 frames): " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in targets.items()))
+    print(
+        "issue 2 targets (exact volumes of the arm at 64^3, 201 frames): "
+        + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in targets.items())
+    )
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine(), "args": vars(args), "runs": rows}, indent=2))
     return 0

@@ -34,3 +34,16 @@ def test_float_distances_are_read_as_the_papers_field():
 def test_rejects_negative_distances():
     with pytest.raises(InputError, match=">= 0"):
         signed_distance(-torch.ones(2, 8, 8, 8))
+
+
+def test_gaussian_smooth_matches_scipy():
+    import numpy as np
+    from scipy import ndimage
+
+    from artiseg.distance import gaussian_smooth
+
+    x = torch.rand(3, 9, 10, 11, dtype=torch.float64)
+    ours = gaussian_smooth(x, 0.8)  # radius ceil(3 sigma) = 3 voxels, replicated borders
+    ref = np.stack([ndimage.gaussian_filter(f.numpy(), 0.8, mode="nearest", truncate=3.75) for f in x])
+    assert np.allclose(ours.numpy(), ref, atol=1e-12)
+    assert torch.equal(gaussian_smooth(x, 0.0), x)
