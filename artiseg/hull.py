@@ -27,7 +27,7 @@ from .volumes import VolumeSequence
 
 __all__ = [
     "Cameras", "Unseen", "OutsideImage", "CarveOptions", "camera_ring", "project", "render_silhouettes", "carve",
-    "grid_box", "load_silhouettes", "arm_cameras",
+    "grid_box", "load_silhouettes", "arm_cameras", "carve_synthetic",
 ]  # fmt: skip
 
 
@@ -182,6 +182,17 @@ def arm_cameras(sequence: object, count: int, image_size: int = 128) -> Cameras:
     radius = 2.0 * extent
     focal = 0.9 * image_size * radius / extent
     return camera_ring(count, centre=centre, radius=radius, image_size=(image_size, image_size), focal=focal)
+
+
+def carve_synthetic(sequence: object, count: int, image_size: int = 128) -> Tensor:
+    """The visual hulls ``(T, D, H, W)`` of a synthetic sequence seen by :func:`arm_cameras`, carved on its own grid
+    (so that its ground truth still applies)."""
+    cams = arm_cameras(sequence, count, image_size)
+    shape = tuple(sequence.labels.shape)  # type: ignore[attr-defined]
+    spacing, origin = sequence.spacing, sequence.origin  # type: ignore[attr-defined]
+    bounds, resolution = grid_box(shape, spacing, origin)
+    masks = render_silhouettes(sequence.volumes, spacing, origin, cams)  # type: ignore[attr-defined]
+    return carve(masks, cams, bounds, resolution).volumes
 
 
 def project(points: Tensor, cameras: Cameras) -> tuple[Tensor, Tensor, Tensor]:

@@ -143,11 +143,9 @@ def main() -> int:
 
     arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed, amplitude=args.amplitude)
     if args.cameras:
-        from artiseg.hull import arm_cameras, carve, grid_box, render_silhouettes
+        from artiseg.hull import carve_synthetic
 
-        cams = arm_cameras(arm, args.cameras)
-        bounds, resolution = grid_box(tuple(arm.labels.shape), arm.spacing, arm.origin)
-        hull = carve(render_silhouettes(arm.volumes, arm.spacing, arm.origin, cams), cams, bounds, resolution).volumes
+        hull = carve_synthetic(arm, args.cameras)
         phantom = int((hull[0] & ~arm.volumes[0]).sum())
         print(f"carved from {args.cameras} cameras: {phantom} phantom voxels in frame 0 "
               f"({phantom / int(arm.volumes[0].sum()):.0%} of the object)")  # fmt: skip
