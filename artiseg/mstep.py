@@ -208,11 +208,10 @@ def _torch_optimizer(
         r = sample_points(problem.fields, moved, problem.spacing, problem.origin) - ref
         return (w * _rho(r, robust_scale)).sum() / norm
 
-    with torch.enable_grad():
+    def run(steps: int) -> None:
+        if steps <= 0:
+            return
         if optimizer is PoseOptimizer.LBFGS:
-            opt = torch.optim.LBFGS(
-                field.parameters(), lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe", tolerance_change=1e-12
-            )
 
             def closure() -> Tensor:
                 opt.zero_grad()
@@ -220,22 +219,33 @@ def _torch_optimizer(
                 value.backward()
                 return value
 
+            opt.param_groups[0]["max_iter"] = steps
             opt.step(closure)
         else:
-            opt = torch.optim.Adam(field.parameters(), lr=lr)
-            for _ in range(iterations):
+            for _ in range(steps):
                 opt.zero_grad()
-                value = loss()
-                value.backward()
+                loss().backward()
                 opt.step()
+
+    if optimizer is PoseOptimizer.LBFGS:
+        opt: torch.optim.Optimizer = torch.optim.LBFGS(
+            field.parameters(), lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe", tolerance_change=1e-12
+        )
+    else:
+        opt = torch.optim.Adam(field.parameters(), lr=lr)
+    with torch.enable_grad():
+        run(iterations - 1)  # all but the last step, whose size tells convergence
+        before = field.twist.detach().clone()
+        run(1)
     with torch.no_grad():
         new_rot, new_trans = field()
         r = problem.residuals(new_rot, new_trans, index)
         cost = (w * _rho(r, robust_scale)).sum(-1)
-        moved_by = field.twist[..., :3].norm(dim=-1) * scale + field.twist[..., 3:].norm(dim=-1) * scale
+        last = field.twist - before
+        moved_by = (last[..., :3].norm(dim=-1) + last[..., 3:].norm(dim=-1)) * scale
     frames, parts = rot.shape[:2]
     its = torch.full((frames, parts), iterations, dtype=torch.long, device=rot.device)
-    return new_rot.detach(), new_trans.detach(), PoseStepInfo(its, moved_by < tol * max(iterations, 1), cost)
+    return new_rot.detach(), new_trans.detach(), PoseStepInfo(its, moved_by < tol, cost)
 
 
 def optimize_poses(

@@ -65,6 +65,8 @@ def test_recovers_known_motion_of_two_part_phantom(optimizer, iterations):
     assert epe_b < 0.25, f"moving part end-point error {epe_b:.3f} voxel"
     assert epe_a < 0.1, f"fixed part end-point error {epe_a:.3f} voxel"
     assert info.cost.shape == (1, 2)
+    if optimizer == "gauss_newton":
+        assert bool(info.converged.all()) and int(info.iterations.max()) < iterations
 
 
 def test_update_sigma_is_weighted_rms():
