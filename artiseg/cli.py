@@ -117,8 +117,15 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     from .io import save_npz_atomic
     from .synthetic import make_arm
 
-    arm = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise,
-                   spacing=args.spacing, seed=args.seed)  # fmt: skip
+    if args.kind == "robot":
+        from .scenes import ROBOTS, make_robot
+
+        if not args.name:
+            raise InputError(f"synth robot needs a robot name: one of {', '.join(ROBOTS)}")
+        arm = make_robot(args.name, frames=args.frames, grid=args.grid, amplitude=0.6 * args.amplitude, seed=args.seed)
+    else:
+        arm = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise,
+                       spacing=args.spacing, seed=args.seed)  # fmt: skip
     arrays = arm.arrays()
     what = "volumes"
     if args.cameras:
@@ -131,7 +138,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
                       resolution=resolution.numpy())  # fmt: skip
         what = f"volumes and silhouettes from {args.cameras} cameras"
     out = save_npz_atomic(args.out, arrays)
-    print(f"wrote {out}: arm {what}, {args.frames} frames of {args.grid}^3, parts {', '.join(arm.part_names)}")
+    print(f"wrote {out}: {args.name or 'arm'} {what}, {args.frames} frames of {args.grid}^3, "
+          f"{len(arm.part_names)} parts: {', '.join(arm.part_names)}")  # fmt: skip
     return 0
 
 
@@ -311,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_fit)
 
     p = sub.add_parser("synth", help="generate a synthetic sequence with ground truth")
-    p.add_argument("kind", choices=["arm"], help="what to generate")
+    p.add_argument("kind", choices=["arm", "robot"], help="the paper's arm, or a bundled robot (needs artiseg[scenes])")
+    p.add_argument("name", nargs="?", help="robot: panda, xarm6, a1 or mini_cheetah")
     p.add_argument("--out", "-o", required=True)
     p.add_argument("--frames", type=int, default=201)
     p.add_argument("--grid", type=int, default=64)

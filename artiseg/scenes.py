@@ -1,0 +1,240 @@
+"""Articulated robots with real meshes as test scenes (optional extra: ``pip install artiseg[scenes]``).
+
+Models come from the ``pybullet`` package's bundled data (``pybullet_data``), parsed with ``yourdfpy`` and
+``trimesh``; nothing is fetched at run time. Links joined by fixed joints form one rigid part; a part without
+geometry is merged into its parent. Every link's meshes are voxelised once in the link's frame (surface
+voxelisation, then filled: most link meshes are not watertight) at half the grid's pitch; each frame then moves
+those points by the link's pose and marks the voxels they fall in, so every frame is voxelised consistently.
+The joints follow smooth ease-in/ease-out trajectories inside their limits, and the base moves too.
+
+World units are the URDF's (metres); ``spacing`` is the grid pitch. Ground truth as for the arm
+(:class:`~artiseg.synthetic.SyntheticSequence`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any
+
+import numpy as np
+import torch
+
+from .errors import InputError
+from .synthetic import SyntheticSequence
+
+__all__ = ["ROBOTS", "load_robot", "rigid_groups", "make_robot"]
+
+ROBOTS = {
+    "panda": "franka_panda/panda.urdf",
+    "xarm6": "xarm/xarm6_robot.urdf",
+    "a1": "a1/a1.urdf",
+    "mini_cheetah": "mini_cheetah/mini_cheetah.urdf",
+}
+
+
+def _data_dir() -> str:
+    try:
+        import pybullet_data
+    except ImportError:
+        raise InputError(
+            "robot scenes need the 'scenes' extra: pip install 'artiseg[scenes]' (pybullet, yourdfpy)"
+        ) from None
+    return str(pybullet_data.getDataPath())
+
+
+def load_robot(name: str) -> Any:
+    """The ``yourdfpy.URDF`` of a bundled robot, meshes loaded (``package://`` paths resolved locally)."""
+    if name not in ROBOTS:
+        raise InputError(f"unknown robot {name!r}; choose one of {', '.join(ROBOTS)}")
+    try:
+        import yourdfpy
+    except ImportError:
+        raise InputError(
+            "robot scenes need the 'scenes' extra: pip install 'artiseg[scenes]' (pybullet, yourdfpy)"
+        ) from None
+    data = _data_dir()
+    path = os.path.join(data, ROBOTS[name])
+    robot_dir = os.path.dirname(path)
+
+    def resolve(fname: str) -> str:
+        rest = fname[len("package://") :] if fname.startswith("package://") else fname
+        for cand in (
+            os.path.join(robot_dir, rest),
+            os.path.join(data, rest),
+            os.path.join(robot_dir, rest.split("/", 1)[-1]),
+        ):
+            if os.path.exists(cand):
+                return cand
+        return os.path.join(robot_dir, rest)
+
+    return yourdfpy.URDF.load(path, filename_handler=resolve, load_meshes=True, build_scene_graph=True)
+
+
+def _link_mesh(robot: Any, link: Any) -> Any:
+    import trimesh
+
+    parts = []
+    for visual in link.visuals:
+        geom = visual.geometry
+        if geom.mesh is None:
+            continue
+        key = robot._filename_handler(geom.mesh.filename)  # noqa: SLF001 - yourdfpy's own resolver
+        try:
+            mesh = trimesh.load(key, force="mesh")
+        except (ValueError, OSError):
+            continue
+        if geom.mesh.scale is not None:
+            mesh.apply_scale(np.asarray(geom.mesh.scale, dtype=float))
+        if visual.origin is not None:
+            mesh.apply_transform(visual.origin)
+        if len(mesh.faces):
+            parts.append(mesh)
+    return trimesh.util.concatenate(parts) if parts else None
+
+
+def rigid_groups(robot: Any) -> tuple[list[list[str]], dict[str, int]]:
+    """Links joined by fixed joints, as parts: the groups (base first, parents before children) and the part
+    index of every link. Groups without geometry are merged into their parent's."""
+    parent_of = {j.child: (j.parent, j.type) for j in robot.robot.joints}
+    base = robot.base_link
+    order = [base]
+    children: dict[str, list[str]] = {}
+    for j in robot.robot.joints:
+        children.setdefault(j.parent, []).append(j.child)
+    i = 0
+    while i < len(order):
+        order.extend(children.get(order[i], []))
+        i += 1
+    has_geo = {link.name: any(v.geometry.mesh is not None for v in link.visuals) for link in robot.robot.links}
+    group: dict[str, int] = {}
+    groups: list[list[str]] = []
+    geo: list[bool] = []
+    for link in order:
+        if link == base:
+            group[link] = 0
+            groups.append([link])
+            geo.append(has_geo.get(link, False))
+            continue
+        parent, kind = parent_of[link]
+        if (
+            kind == "fixed"
+            or not has_geo.get(link, False)
+            and not any(has_geo.get(c, False) for c in _descendants(children, link))
+        ):
+            group[link] = group[parent]
+            groups[group[link]].append(link)
+        else:
+            group[link] = len(groups)
+            groups.append([link])
+            geo.append(has_geo.get(link, False))
+        if has_geo.get(link, False):
+            geo[group[link]] = True
+    # merge groups without geometry into their parent's group
+    for g in range(len(groups) - 1, 0, -1):
+        if not geo[g]:
+            parent = group[parent_of[groups[g][0]][0]]
+            for link in groups[g]:
+                group[link] = parent
+            groups[parent].extend(groups[g])
+            groups[g] = []
+    keep = [g for g in range(len(groups)) if groups[g]]
+    remap = {g: k for k, g in enumerate(keep)}
+    return [groups[g] for g in keep], {link: remap[g] for link, g in group.items()}
+
+
+def _descendants(children: dict[str, list[str]], link: str) -> list[str]:
+    out, stack = [], list(children.get(link, []))
+    while stack:
+        c = stack.pop()
+        out.append(c)
+        stack.extend(children.get(c, []))
+    return out
+
+
+def make_robot(
+    name: str, *, frames: int = 101, grid: int = 64, amplitude: float = 0.6, moving_base: bool = True, seed: int = 0
+) -> SyntheticSequence:
+    """A bundled robot moving along smooth joint trajectories, voxelised with ground truth.
+
+    Args:
+        name: one of :data:`ROBOTS`.
+        frames: T. grid: N (cubic grid that holds the robot in every frame).
+        amplitude: each joint moves by this fraction of its half range (at most 1.2 rad or 0.05 m ... its range).
+        moving_base: the base turns and shifts a little as well.
+        seed: chooses each joint's direction of motion.
+    """
+    robot = load_robot(name)
+    groups, part_of = rigid_groups(robot)
+    rng = np.random.default_rng(seed)
+    joints = [robot.joint_map[n] for n in robot.actuated_joint_names]
+    start, end = [], []
+    for j in joints:
+        lo, hi = (
+            (j.limit.lower, j.limit.upper) if j.limit is not None and j.limit.lower is not None else (-math.pi, math.pi)
+        )
+        if not hi > lo:
+            lo, hi = -math.pi, math.pi
+        mid = 0.5 * (lo + hi)
+        half = min(0.5 * (hi - lo), 1.2 if j.type != "prismatic" else 0.05)
+        s = mid + (rng.uniform(-0.3, 0.3) * half)
+        e = s + (1 if rng.uniform() < 0.5 else -1) * amplitude * half
+        start.append(float(np.clip(s, lo, hi)))
+        end.append(float(np.clip(e, lo, hi)))
+    ease = 0.5 - 0.5 * np.cos(np.pi * np.linspace(0, 1, frames))
+    meshes = {link.name: _link_mesh(robot, link) for link in robot.robot.links}
+    # link poses in every frame (base frame), then the moving base
+    link_poses = {n: np.empty((frames, 4, 4)) for n, m in meshes.items() if m is not None}
+    base = np.repeat(np.eye(4)[None], frames, 0)
+    for t in range(frames):
+        q = np.asarray(start) + ease[t] * (np.asarray(end) - np.asarray(start))
+        robot.update_cfg(q)
+        if moving_base:
+            ang = 0.35 * ease[t]
+            c, s = math.cos(ang), math.sin(ang)
+            base[t, :3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+            base[t, :3, 3] = [0.05 * ease[t], 0.03 * ease[t], 0.0]
+        for n in link_poses:
+            link_poses[n][t] = base[t] @ robot.get_transform(n)
+    # the grid: a cube around every moved mesh's box
+    corners = []
+    for n, m in meshes.items():
+        if m is None:
+            continue
+        lo, hi = m.bounds
+        box = np.array([[x, y, z, 1.0] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        corners.append(np.einsum("tij,kj->tki", link_poses[n], box)[..., :3].reshape(-1, 3))
+    allc = np.concatenate(corners)
+    centre = 0.5 * (allc.min(0) + allc.max(0))
+    size = float((allc.max(0) - allc.min(0)).max()) * 1.08
+    pitch = size / (grid - 4)
+    origin = centre - pitch * (grid - 1) / 2
+    volumes = torch.zeros(frames, grid, grid, grid, dtype=torch.bool)
+    labels = torch.zeros(grid, grid, grid, dtype=torch.long)
+    for n, m in meshes.items():
+        if m is None:
+            continue
+        vox = m.voxelized(pitch / 2).fill()
+        pts = np.asarray(vox.points)
+        if len(pts) == 0:
+            continue
+        homog = np.concatenate([pts, np.ones((len(pts), 1))], 1)
+        for t in range(frames):
+            world = homog @ link_poses[n][t].T
+            idx = np.rint((world[:, :3] - origin) / pitch).astype(np.int64)
+            ok = ((idx >= 0) & (idx < grid)).all(1)
+            idx = torch.from_numpy(idx[ok])
+            volumes[t, idx[:, 0], idx[:, 1], idx[:, 2]] = True
+            if t == 0:
+                labels[idx[:, 0], idx[:, 1], idx[:, 2]] = part_of[n] + 1
+    # ground truth: each part moves with its first link
+    poses = torch.empty(frames, len(groups), 4, 4, dtype=torch.float64)
+    for g, links in enumerate(groups):
+        anchor = next(link for link in links if link in link_poses)
+        p = torch.from_numpy(link_poses[anchor])
+        poses[:, g] = p @ torch.linalg.inv(p[0])
+    return SyntheticSequence(
+        volumes=volumes, spacing=torch.full((3,), pitch, dtype=torch.float64),
+        origin=torch.from_numpy(origin).double(), labels=labels, poses=poses,
+        part_names=tuple(g[0] for g in groups),
+    )  # fmt: skip

@@ -1,0 +1,38 @@
+"""Robot scenes from pybullet's bundled URDFs (skipped without the 'scenes' extra)."""
+
+import pytest
+import torch
+
+from artiseg.errors import InputError
+
+pytest.importorskip("pybullet_data")
+pytest.importorskip("yourdfpy")
+
+from artiseg.grid import voxel_centres  # noqa: E402
+from artiseg.poses import transform_points  # noqa: E402
+from artiseg.scenes import load_robot, make_robot, rigid_groups  # noqa: E402
+from artiseg.warp import sample_points  # noqa: E402
+
+
+def test_fixed_links_form_one_part():
+    groups, part_of = rigid_groups(load_robot("panda"))
+    assert part_of["panda_link7"] == part_of["panda_link8"] == part_of["panda_hand"]
+    assert part_of["panda_link6"] != part_of["panda_link7"]
+    assert groups[0][0] == "panda_link0"
+
+
+def test_xarm_scene_ground_truth_is_consistent():
+    s = make_robot("xarm6", frames=5, grid=40)
+    parts = len(s.part_names)
+    assert s.poses.shape == (5, parts, 4, 4) and sorted(torch.unique(s.labels).tolist()) == list(range(parts + 1))
+    assert torch.allclose(s.poses[0], torch.eye(4, dtype=torch.float64).expand(parts, 4, 4), atol=1e-9)
+    last = s.volumes[-1].double()[None]
+    for i in range(parts):
+        pts, _ = voxel_centres(s.labels == i + 1, s.spacing, s.origin)
+        moved = transform_points(s.poses[-1, i, :3, :3], s.poses[-1, i, :3, 3], pts)
+        assert (sample_points(last, moved[None], s.spacing, s.origin)[0] > 0.5).float().mean() > 0.85
+
+
+def test_unknown_robot():
+    with pytest.raises(InputError, match="choose one of panda, xarm6, a1, mini_cheetah"):
+        make_robot("r2d2")
