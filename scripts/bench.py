@@ -61,6 +61,8 @@ def child(path: str, overrides: list[str], device: str) -> dict:
 
     data = dict(np.load(path))
     vol = torch.from_numpy(data["volumes"]).to(device)
+    spacing, origin = torch.from_numpy(data["spacing"]), torch.from_numpy(data["origin"])
+    parts = int(data["gt_poses"].shape[1])
     cfg = config_to_dict(artiseg.FitConfig())
     for item in overrides:
         key, _, value = item.partition("=")
@@ -69,13 +71,13 @@ def child(path: str, overrides: list[str], device: str) -> dict:
     config = config_from_dict(cfg)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     tic = time.perf_counter()
-    result = artiseg.fit(vol, 3, config=config)
+    result = artiseg.fit(vol, parts, spacing=spacing, origin=origin, config=config)
     if device == "cuda":
         torch.cuda.synchronize()
     wall = time.perf_counter() - tic
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     scores = artiseg.evaluate(result.labels.cpu(), torch.from_numpy(data["gt_labels"]), poses=result.poses.cpu(),
-                              true_poses=torch.from_numpy(data["gt_poses"]))  # fmt: skip
+                              true_poses=torch.from_numpy(data["gt_poses"]), spacing=spacing, origin=origin)  # fmt: skip
     out = {"wall_s": wall, "peak_rss_mb": peak / 1024, "peak_rss_over_start_mb": (peak - base) / 1024,
            "timings": result.timings, "em_iterations": len(result.history), **scores.as_dict()}  # fmt: skip
     if device == "cuda":
@@ -83,7 +85,7 @@ def child(path: str, overrides: list[str], device: str) -> dict:
     # The raw work: one grid_sample pass over every (frame, part, frame-0 voxel), as one fit iteration needs.
     fields = signed_distance(vol, 1.0, smooth=config.distance.smooth).to(device)
     pts, _ = voxel_centres(vol[0].bool(), torch.ones(3, device=device), torch.zeros(3, device=device))
-    moved = pts.expand(vol.shape[0], 3, -1, -1).contiguous()
+    moved = pts.expand(vol.shape[0], parts, -1, -1).contiguous()
     one, grad = [], []
     for _ in range(5):
         tic = time.perf_counter()
@@ -98,12 +100,12 @@ def child(path: str, overrides: list[str], device: str) -> dict:
             torch.cuda.synchronize()
         grad.append(time.perf_counter() - tic)
     # The alternative: warping the whole grid of every frame for every part.
-    eye = torch.eye(3, device=device).expand(vol.shape[0], 3, 3)
+    eye = torch.eye(3, device=device).expand(vol.shape[0], 3, 3)  # one pass per part below
     tic = time.perf_counter()
     for _ in range(3):
         warp_volume(fields, eye, torch.zeros(vol.shape[0], 3, device=device), torch.ones(3, device=device),
                     torch.zeros(3, device=device))  # fmt: skip
-    whole = (time.perf_counter() - tic) / 3 * 3  # three parts
+    whole = (time.perf_counter() - tic) / 3 * parts
     out.update(samples=int(moved.shape[0] * moved.shape[1] * moved.shape[2]), grid_sample_s=sorted(one)[2],
                grid_sample_fwd_bwd_s=sorted(grad)[2], whole_grid_warp_s=whole)  # fmt: skip
     return out
@@ -126,6 +128,7 @@ def main() -> int:
     parser.add_argument("--noise", type=float, default=0.0)
     parser.add_argument("--amplitude", type=float, default=1.0)
     parser.add_argument("--cameras", type=int, default=0, help="fit hulls carved from this many cameras' silhouettes")
+    parser.add_argument("--robot", help="a robot scene instead of the arm: panda, xarm6, a1, mini_cheetah")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--compare", action="store_true", help="also run the alternatives")
@@ -141,7 +144,12 @@ def main() -> int:
 
     from artiseg.synthetic import make_arm
 
-    arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed, amplitude=args.amplitude)
+    if args.robot:
+        from artiseg.scenes import make_robot
+
+        arm = make_robot(args.robot, frames=args.frames, grid=args.grid, seed=args.seed)
+    else:
+        arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed, amplitude=args.amplitude)
     if args.cameras:
         from artiseg.hull import carve_synthetic
 
@@ -151,7 +159,7 @@ def main() -> int:
               f"({phantom / int(arm.volumes[0].sum()):.0%} of the object)")  # fmt: skip
         arm.volumes = hull
     print(f"machine: {machine()}")
-    print(f"case: arm, {args.frames} frames of {args.grid}^3, noise {args.noise}, amplitude {args.amplitude}, "
+    print(f"case: {args.robot or 'arm'} ({len(arm.part_names)} parts), {args.frames} frames of {args.grid}^3, noise {args.noise}, amplitude {args.amplitude}, "
           f"{int(arm.volumes[0].sum())} object voxels in frame 0, device {args.device}")  # fmt: skip
     variants = VARIANTS if args.compare else {"default": []}
     rows = {}
