@@ -1,0 +1,95 @@
+#!/usr/bin/env python
+"""The benchmark suite: artiseg over a table of cases, each as exact volumes and as hulls carved from a camera ring.
+
+    python scripts/bench_suite.py                     # every case, 64^3
+    python scripts/bench_suite.py --cases arm xarm6   # some of them
+    python scripts/bench_suite.py --json suite.json --markdown suite.md
+
+Per case: parts, frames, grid, accuracy, mean IoU, Rand index, EPE (voxels), fit time and peak memory (each fit in
+its own process, through scripts/bench.py). Targets (issue 3, 2-core CPU, 64^3): carved arm >= 0.97 accuracy;
+every robot >= 0.95 accuracy and EPE <= 1 voxel, exact and carved; each case fitted in under 2 minutes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+CASES = {  # name: (bench.py arguments, frames)
+    "arm": ([], 201),
+    "xarm6": (["--robot", "xarm6"], 41),
+    "panda": (["--robot", "panda"], 41),
+    "a1": (["--robot", "a1"], 41),
+    "mini_cheetah": (["--robot", "mini_cheetah"], 41),
+}
+
+
+def run(args: list[str]) -> dict:
+    out = HERE / ".suite-case.json"
+    proc = subprocess.run(
+        [sys.executable, str(HERE / "bench.py"), *args, "--json", str(out)], capture_output=True, text=True
+    )
+    if proc.returncode != 0:
+        return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed"}
+    data = json.loads(out.read_text())
+    out.unlink()
+    return {"machine": data["machine"], **data["runs"]["default"]}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
+    parser.add_argument("--grid", type=int, default=64)
+    parser.add_argument("--cameras", type=int, default=8)
+    parser.add_argument("--json")
+    parser.add_argument("--markdown")
+    args = parser.parse_args()
+    rows = []
+    header = "| case | parts | frames | grid | accuracy | mean IoU | Rand index | EPE (voxel) | fit (s) | peak (MB) |"
+    print(header + "\n" + "|" + " --- |" * 10, flush=True)
+    machine = ""
+    for name in args.cases:
+        extra, frames = CASES[name]
+        for carved in (False, True):
+            label = f"{name}, {'carved from ' + str(args.cameras) + ' cameras' if carved else 'exact volumes'}"
+            r = run(
+                [
+                    *extra,
+                    "--frames",
+                    str(frames),
+                    "--grid",
+                    str(args.grid),
+                    *(["--cameras", str(args.cameras)] if carved else []),
+                ]
+            )
+            machine = r.get("machine", machine)
+            parts = len(r.get("epe_per_part", [])) or "?"
+            row = {"case": label, "parts": parts, "frames": frames, "grid": args.grid, **r}
+            rows.append(row)
+            if "error" in r:
+                line = f"| {label} | | {frames} | {args.grid} | error: {r['error']} | | | | | |"
+            else:
+                line = (f"| {label} | {parts} | {frames} | {args.grid} | {r['accuracy']:.4f} | {r['mean_iou']:.4f} | "
+                        f"{r['rand_index']:.4f} | {r['epe']:.3f} | {r['wall_s']:.1f} | {r['peak_rss_mb']:.0f} |")  # fmt: skip
+            print(line, flush=True)
+    print(f"machine: {machine}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
+    if args.markdown:
+        lines = [header, "|" + " --- |" * 10]
+        for row in rows:
+            if "error" in row:
+                continue
+            lines.append(f"| {row['case']} | {row['parts']} | {row['frames']} | {row['grid']} | {row['accuracy']:.4f} | "
+                         f"{row['mean_iou']:.4f} | {row['rand_index']:.4f} | {row['epe']:.3f} | {row['wall_s']:.1f} | "
+                         f"{row['peak_rss_mb']:.0f} |")  # fmt: skip
+        Path(args.markdown).write_text("\n".join(lines) + f"\n\nMachine: {machine}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
