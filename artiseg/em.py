@@ -107,6 +107,7 @@ class _Engine:
         dev = problem.points.device
         self.em_frames = select_frames(self.frames, config.em.frame_stride, device=dev)
         self.em_problem = self._subproblem(self.em_frames)
+        self.zscores: list[Tensor] = []  # (P,) misfit of every part started so far, as it was tracked
 
     def _subproblem(self, frames: Tensor, problem: PoseProblem | None = None) -> PoseProblem:
         p = problem or self.problem
@@ -148,7 +149,7 @@ class _Engine:
         full_sigma = state.sigma.clone()
         full_sigma[fr] = sigma
         change = float((lam.argmax(0) != state.posterior.argmax(0)).float().mean())
-        expected = float((lam[1:] * evidence[1:]).sum() + (lam[0] * evidence[0]).sum())
+        expected = float((lam * evidence).sum())
         history = [*state.history, {"parts": float(lam.shape[0] - 1), "label_change": change,
                                     "beta": float(beta), "expected_loglik": expected}]  # fmt: skip
         return dataclasses.replace(
@@ -216,13 +217,18 @@ class _Engine:
         sigma = (1.4826 * mad).clamp(min=self.sigma_min)
         return ((res / sigma[:, None]) ** 2).mean(0).sqrt()
 
+    def _grid(self, mask: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """A mask ``(P,)`` over the object's voxels as a ``(D, H, W)`` numpy grid, and the voxels' flat indices."""
+        grid = np.zeros(self.shape[0] * self.shape[1] * self.shape[2], dtype=bool)
+        flat = self.flat.cpu().numpy()
+        grid[flat] = mask.cpu().numpy()
+        return grid.reshape(self.shape), flat
+
     def _compact(self, region: Tensor) -> Tensor:
         """A compact seed inside ``region`` ``(P,)`` bool: the ball around its deepest voxel (farthest from the
         region's boundary), of radius ``seed_radius`` times that depth."""
-        grid = np.zeros(self.shape[0] * self.shape[1] * self.shape[2], dtype=bool)
-        flat = self.flat.cpu().numpy()
-        grid[flat] = region.cpu().numpy()
-        depth = ndimage.distance_transform_edt(grid.reshape(self.shape)).ravel()[flat]
+        grid, flat = self._grid(region)
+        depth = ndimage.distance_transform_edt(grid).ravel()[flat]
         centre = int(np.argmax(depth))
         points = self.problem.points
         dist = (points - points[centre]).norm(dim=-1) / self.voxel
@@ -230,10 +236,8 @@ class _Engine:
 
     def _largest_component(self, mask: Tensor, min_voxels: int) -> Tensor | None:
         """The largest 26-connected component ``(P,)`` bool of ``mask``, or None if it is under ``min_voxels``."""
-        grid = np.zeros(self.shape[0] * self.shape[1] * self.shape[2], dtype=bool)
-        flat = self.flat.cpu().numpy()
-        grid[flat] = mask.cpu().numpy()
-        comp, count = ndimage.label(grid.reshape(self.shape), structure=np.ones((3, 3, 3), dtype=bool))
+        grid, flat = self._grid(mask)
+        comp, count = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
         if not count:
             return None
         sizes = np.bincount(comp.ravel())[1:]
@@ -286,9 +290,11 @@ class _Engine:
         rot, trans = self.track(state.rotation, state.translation, weights, parent)
         # The new part takes the voxels it explains that are unexplained or that it explains better.
         current = state.posterior.argmax(0)
-        z_current = torch.stack(self.zscores).gather(0, (current - 1).clamp(min=0)[None])[0]
         z = self.zscore(rot, trans, weights)
-        take = (z < self.config.init.inlier_threshold) & ((current == 0) | (z < z_current))
+        take = (z < self.config.init.inlier_threshold) & (current == 0)
+        if self.zscores:
+            z_current = torch.stack(self.zscores).gather(0, (current - 1).clamp(min=0)[None])[0]
+            take |= (z < self.config.init.inlier_threshold) & (current > 0) & (z < z_current)
         self.zscores.append(z)
         lam = state.posterior.clone()
         lam[0] = torch.where(take, torch.zeros_like(lam[0]), lam[0])
@@ -309,7 +315,6 @@ class _Engine:
     def start(self) -> EMState:
         p = self.problem
         n = p.points.shape[0]
-        dt = p.points.dtype
         rot, trans = identity_poses(self.frames, 0, like=p.points)
         state = EMState(
             rotation=rot, translation=trans, sigma=p.points.new_zeros(self.frames, 0),
@@ -318,20 +323,9 @@ class _Engine:
         )  # fmt: skip
         if self.config.init.method is InitMethod.KMEANS:
             return self._kmeans_start(state)
+        self.zscores = []
         for k in range(self.parts):
-            if k == 0:
-                seed, _ = self.seed(state)
-                r, t = self.track(state.rotation, state.translation, seed.to(dt), None)
-                z = self.zscore(r, t, seed.to(dt))
-                self.zscores = [z]
-                fits = (z < self.config.init.inlier_threshold).to(dt)
-                state = dataclasses.replace(
-                    state, rotation=r[:, None], translation=t[:, None],
-                    sigma=state.sigma.new_full((self.frames, 1), self.voxel),
-                    alpha=state.alpha.new_zeros(2), posterior=torch.stack([1 - fits, fits]),
-                )  # fmt: skip
-            else:
-                state = self.add_part(state)
+            state = self.add_part(state)
             self.progress(f"part {k + 1}/{self.parts}")
             for _ in range(self.config.em.stage_iterations):
                 state = self.iterate(state, robust=False)

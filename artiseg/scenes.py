@@ -117,11 +117,7 @@ def rigid_groups(robot: Any) -> tuple[list[list[str]], dict[str, int]]:
             geo.append(has_geo.get(link, False))
             continue
         parent, kind = parent_of[link]
-        if (
-            kind == "fixed"
-            or not has_geo.get(link, False)
-            and not any(has_geo.get(c, False) for c in _descendants(children, link))
-        ):
+        if kind == "fixed":
             group[link] = group[parent]
             groups[group[link]].append(link)
         else:
@@ -141,15 +137,6 @@ def rigid_groups(robot: Any) -> tuple[list[list[str]], dict[str, int]]:
     keep = [g for g in range(len(groups)) if groups[g]]
     remap = {g: k for k, g in enumerate(keep)}
     return [groups[g] for g in keep], {link: remap[g] for link, g in group.items()}
-
-
-def _descendants(children: dict[str, list[str]], link: str) -> list[str]:
-    out, stack = [], list(children.get(link, []))
-    while stack:
-        c = stack.pop()
-        out.append(c)
-        stack.extend(children.get(c, []))
-    return out
 
 
 def make_robot(
