@@ -135,6 +135,12 @@ class ModelOptions:
             no rescaling.
         beta_max: upper bound of the MRF coupling beta (estimated in the M-step).
         mrf_sweeps: mean-field sweeps of the E-step (prior recomputed from the new posterior each sweep).
+        hull_penalty: nats a part loses for each frame in which its motion carries a voxel outside that frame's
+            hull (a hull contains the object, so phantom voxels of frame 0 leave the later hulls as the part
+            turns); 0 turns the term off.
+        hull_margin: how far outside (voxels) a moved voxel must land to count, for the hulls' discretisation.
+        hull_tolerance: fraction of the frames in which a voxel may leave the hull for free (aliasing of the
+            hulls, silhouette noise, pose error): object voxels leave it in a frame or two, phantom voxels in many.
     """
 
     outlier_width: float = 24.0
@@ -143,12 +149,17 @@ class ModelOptions:
     evidence_frames: float = 5.0
     beta_max: float = 2.0
     mrf_sweeps: int = 2
+    hull_penalty: float = 1.0
+    hull_margin: float = 0.3
+    hull_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
         _check(
             "model", self,
             outlier_width=(_positive, "> 0"), frame_outlier=(_fraction, "in [0, 1)"), sigma_min=(_positive, "> 0"),
             evidence_frames=(_non_negative, ">= 0"), beta_max=(_non_negative, ">= 0"), mrf_sweeps=(_at_least_one, ">= 1"),
+            hull_penalty=(_non_negative, ">= 0"), hull_margin=(_non_negative, ">= 0"),
+            hull_tolerance=(_fraction, "in [0, 1)"),
         )  # fmt: skip
 
 

@@ -32,7 +32,7 @@ from torch import Tensor
 
 from .config import FitConfig, InitMethod
 from .estep import e_step
-from .likelihood import frame_weights, integrate_frames, outlier_loglik, robust_loglik
+from .likelihood import frame_weights, hull_loglik, integrate_frames, outlier_loglik, robust_loglik
 from .mrf import NeighbourCounts
 from .mstep import PoseProblem, PoseStepInfo, optimize_poses, update_mrf, update_sigma
 from .poses import identity_poses, interpolate_poses
@@ -133,7 +133,7 @@ class _Engine:
             else:  # staged start: a robust noise level, so that a part does not creep into its neighbours
                 sigma = self._robust_sigma(res, state.posterior)
             ll, inlier = robust_loglik(res, sigma, eps, self.outlier)
-            evidence = self._integrate(ll)
+            evidence = self._integrate(ll, res, self.em_problem)
             lam, kappa = e_step(
                 evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
             )
@@ -166,9 +166,16 @@ class _Engine:
             out.append(1.4826 * r.abs().median(dim=1).values)
         return torch.stack(out, dim=1).clamp(min=self.sigma_min)
 
-    def _integrate(self, ll: Tensor) -> Tensor:
-        weights = frame_weights(ll.shape[0], self.config.model.evidence_frames, like=ll)
-        return integrate_frames(ll, self.outlier, weights)
+    def _integrate(self, ll: Tensor, res: Tensor, problem: PoseProblem) -> Tensor:
+        """The evidence ``(K + 1, P)`` of the frames' log-likelihoods ``ll`` and residuals ``res`` ``(F, K, P)``
+        on ``problem``: the weighted sum over frames, plus the parts' hull consistency."""
+        m = self.config.model
+        weights = frame_weights(ll.shape[0], m.evidence_frames, like=ll)
+        evidence = integrate_frames(ll, self.outlier, weights)
+        hull = hull_loglik(
+            res + problem.ref_values, m.hull_margin * self.voxel, m.hull_penalty, self.frames - 1, m.hull_tolerance
+        )
+        return torch.cat([evidence[:1], evidence[1:] + hull])
 
     # -- tracking one part through the frames ------------------------------------------------------------
     def track(
@@ -381,7 +388,7 @@ class _Engine:
             res = sub.residuals(r, t)
             sigma = update_sigma(res, state.posterior[1:] * inlier, self.sigma_min)
             ll, _ = robust_loglik(res, sigma, eps, self.outlier)
-            evidence = self._integrate(ll)
+            evidence = self._integrate(ll, res, sub)
             lam, _ = e_step(
                 evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
             )

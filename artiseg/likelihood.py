@@ -15,6 +15,13 @@ M-step is the mixture's inlier responsibility :math:`\gamma_{ti}(y)`). Label 0, 
 uniform likelihood :math:`1 / w` over a range of :math:`w` voxels of distance: voxels that no part explains
 (phantom volume, noise) go there instead of bending a part's motion.
 
+Hull consistency: a visual hull contains the object, so a voxel of part :math:`i` carried by the part's motion
+stays inside every later hull, :math:`S_t(F_{ti} y) \ge 0`. A voxel that leaves the hull of some frames by more
+than a margin is not (all) that part: phantom volume that no camera of frame 0 could rule out is ruled out by
+the cameras of the frames in which the part has turned (shape from silhouette across time). Each such frame
+costs the part a fixed ``hull_penalty`` (:func:`hull_loglik`), outside the robust mixture, so that phantom voxels
+go to label 0 rather than bend a part's motion.
+
 Integration over frames: frames are independent given the labels of frame 0, so the evidence of label
 :math:`i` is the weighted sum :math:`E_i(y) = \sum_t w_t \log p(S_t \mid z_i(y) = 1)`.
 """
@@ -26,7 +33,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["gaussian_loglik", "robust_loglik", "outlier_loglik", "integrate_frames", "frame_weights"]
+__all__ = ["gaussian_loglik", "robust_loglik", "outlier_loglik", "integrate_frames", "frame_weights", "hull_loglik"]
 
 
 def gaussian_loglik(residual: Tensor, sigma: Tensor) -> Tensor:
@@ -90,3 +97,24 @@ def integrate_frames(loglik: Tensor, outlier: float, weights: Tensor) -> Tensor:
     parts = torch.einsum("t,trp->rp", weights, loglik)
     background = (weights.sum() * outlier).expand(1, loglik.shape[-1])
     return torch.cat([background.to(parts.dtype), parts], dim=0)
+
+
+def hull_loglik(sampled: Tensor, margin: float, penalty: float, frames: int, tolerance: float = 0.0) -> Tensor:
+    """The hull-consistency evidence of every part: ``-penalty`` per frame in which the moved voxel lies more than
+    ``margin`` outside that frame's hull, beyond a free ``tolerance`` fraction of the frames.
+
+    Args:
+        sampled: ``(F, R, P)`` signed distance :math:`S_t(F_{ti} y)` at the moved voxels (world units).
+        margin: world units of tolerance (discretisation of the hulls).
+        penalty: nats per frame outside.
+        frames: the number of frames the ``F`` given ones stand for (the count is scaled by ``frames / F``, so
+            the evidence does not depend on how many frames EM samples).
+        tolerance: fraction of the frames that may lie outside for free (silhouette noise, aliasing).
+
+    Returns:
+        ``(R, P)`` log-likelihood, ``<= 0``.
+    """
+    if penalty <= 0:
+        return sampled.new_zeros(sampled.shape[1:])
+    outside = (sampled < -margin).to(sampled.dtype).mean(0)
+    return (outside - tolerance).clamp(min=0) * (-penalty * frames)
