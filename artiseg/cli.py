@@ -329,7 +329,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spacing", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cameras", type=int, default=0, help="also render silhouettes from a ring of this many cameras")
-    p.add_argument("--image-size", type=int, default=128, help="camera images are this many pixels square")
+    p.add_argument("--image-size", type=int, default=256, help="camera images are this many pixels square")
     p.set_defaults(run=_cmd_synth)
 
     p = sub.add_parser("carve", help="carve visual hulls from calibrated silhouettes")

@@ -172,19 +172,21 @@ def camera_ring(
     return Cameras(k.expand(count, 3, 3).clone(), torch.stack(rts), (int(h), int(w)))
 
 
-def arm_cameras(sequence: object, count: int, image_size: int = 128) -> Cameras:
+def arm_cameras(sequence: object, count: int, image_size: int = 256) -> Cameras:
     """A ring of ``count`` cameras around a synthetic sequence's grid (square images of ``image_size`` pixels)
-    that frames the whole grid, ring about axis 0."""
+    that frames the whole grid, ring about array axis 2 (world z: the robots' up, the arm's length)."""
     shape = torch.tensor(sequence.labels.shape, dtype=torch.float64)  # type: ignore[attr-defined]
     spacing = sequence.spacing.double()  # type: ignore[attr-defined]
     centre = sequence.origin.double() + spacing * (shape - 1) / 2  # type: ignore[attr-defined]
     extent = float((shape * spacing).norm())
     radius = 2.0 * extent
     focal = 0.9 * image_size * radius / extent
-    return camera_ring(count, centre=centre, radius=radius, image_size=(image_size, image_size), focal=focal)
+    return camera_ring(
+        count, centre=centre, radius=radius, image_size=(image_size, image_size), focal=focal, up_axis=2
+    )
 
 
-def carve_synthetic(sequence: object, count: int, image_size: int = 128) -> Tensor:
+def carve_synthetic(sequence: object, count: int, image_size: int = 256) -> Tensor:
     """The visual hulls ``(T, D, H, W)`` of a synthetic sequence seen by :func:`arm_cameras`, carved on its own grid
     (so that its ground truth still applies)."""
     cams = arm_cameras(sequence, count, image_size)
