@@ -122,7 +122,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
         if not args.name:
             raise InputError(f"synth robot needs a robot name: one of {', '.join(ROBOTS)}")
-        arm = make_robot(args.name, frames=args.frames, grid=args.grid, amplitude=0.6 * args.amplitude, seed=args.seed)
+        arm = make_robot(args.name, frames=args.frames, grid=args.grid, amplitude=args.amplitude, seed=args.seed)
     else:
         arm = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise,
                        spacing=args.spacing, seed=args.seed)  # fmt: skip

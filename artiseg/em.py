@@ -319,6 +319,25 @@ class _Engine:
             posterior=lam,
         )
 
+    def start_from(self, labels: Tensor, rotation: Tensor | None, translation: Tensor | None) -> EMState:
+        """Start from given labels ``(P,)`` (0..K) of the frame-0 voxels and, optionally, the parts' poses
+        ``(T, K, 3, 3)``, ``(T, K, 3)``; without poses, each part's motion is tracked from its voxels."""
+        p = self.problem
+        lam = torch.nn.functional.one_hot(labels, self.parts + 1).T.to(p.points.dtype)
+        if rotation is None or translation is None:
+            rot0, trans0 = identity_poses(self.frames, 0, like=p.points)
+            rots, transs = [], []
+            for k in range(self.parts):
+                r, t = self.track(rot0, trans0, lam[k + 1], None)
+                rots.append(r)
+                transs.append(t)
+            rotation, translation = torch.stack(rots, 1), torch.stack(transs, 1)
+        return EMState(
+            rotation=rotation.to(p.points.dtype), translation=translation.to(p.points.dtype),
+            sigma=p.points.new_full((self.frames, self.parts), self.voxel), alpha=p.points.new_zeros(self.parts + 1),
+            beta=p.points.new_zeros(()), posterior=lam,
+        )  # fmt: skip
+
     def start(self) -> EMState:
         p = self.problem
         n = p.points.shape[0]
@@ -417,6 +436,7 @@ def run_em(
     progress: Callable[[str], None] | None = None,
     timings: dict[str, float] | None = None,
     final_problem: PoseProblem | None = None,
+    initial: tuple[Tensor, Tensor | None, Tensor | None] | None = None,
 ) -> EMState:
     """Run the whole EM fit.
 
@@ -430,6 +450,8 @@ def run_em(
         timings: filled with seconds per stage (``start``, ``em``, ``finish``).
         final_problem: the same voxels on less smoothed fields, for the last refinement and posterior (default:
             ``problem``).
+        initial: start from these labels ``(P,)`` of the voxels and, optionally, poses ``(T, R, 3, 3)``,
+            ``(T, R, 3)`` (relative to the problem's origin) instead of the staged start.
 
     Returns:
         The final :class:`EMState` with ``R`` parts.
@@ -437,7 +459,7 @@ def run_em(
     timings = timings if timings is not None else {}
     engine = _Engine(problem, flat, shape, parts, config, voxel, progress, final_problem)
     tic = time.perf_counter()
-    state = engine.start()
+    state = engine.start() if initial is None else engine.start_from(*initial)
     timings["start"] = time.perf_counter() - tic
     tic = time.perf_counter()
     for it in range(config.em.iterations):

@@ -22,6 +22,7 @@ from .checks import check_parts, check_vector3, check_volumes, is_occupancy
 from .config import FitConfig
 from .distance import gaussian_smooth, signed_distance
 from .em import run_em
+from .errors import InputError
 from .grid import voxel_centres
 from .mstep import PoseProblem
 from .poses import to_matrix
@@ -41,6 +42,8 @@ def fit(
     origin: Tensor | Sequence[float] | float | None = None,
     config: FitConfig | None = None,
     progress: bool = False,
+    init_labels: Tensor | None = None,
+    init_poses: Tensor | None = None,
 ) -> FitResult:
     """Segment frame 0 of a volume sequence into ``parts`` rigid parts and recover every part's motion.
 
@@ -52,6 +55,10 @@ def fit(
         origin: ``(3,)`` world point of voxel ``(0, 0, 0)`` (default 0, or the sequence's).
         config: options (default :class:`~artiseg.config.FitConfig`).
         progress: show a progress bar on stderr.
+        init_labels: ``(D, H, W)`` labels 0..R of frame 0 to start EM from instead of the staged start (a
+            previous fit's ``labels``, a user's rough segmentation, the ground truth of a benchmark).
+        init_poses: ``(T, R, 4, 4)`` ``frame_from_ref`` poses (world units) to start from with ``init_labels``;
+            without them each part's motion is tracked from its start voxels.
 
     Returns:
         A :class:`~artiseg.result.FitResult`.
@@ -75,6 +82,7 @@ def fit(
     occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
     n_voxels = int(occupied0.sum())
     check_parts(parts, n_voxels)
+    init_labels, init_poses = _check_initial(init_labels, init_poses, volumes.shape, parts, origin64)
     timings: dict[str, float] = {}
     tic = time.perf_counter()
 
@@ -102,10 +110,17 @@ def fit(
         problem = PoseProblem(fields, points, fields[0].flatten()[flat], spacing32, zero)
         final = PoseProblem(final_fields, points, final_fields[0].flatten()[flat], spacing32, zero)
         shape = tuple(int(s) for s in volumes.shape[1:])
+        initial = None
+        if init_labels is not None:
+            start = init_labels.to(device).flatten()[flat]
+            rot0 = None if init_poses is None else init_poses[..., :3, :3].to(device=device, dtype=torch.float32)
+            trans0 = None if init_poses is None else init_poses[..., :3, 3].to(device=device, dtype=torch.float32)
+            initial = (start, rot0, trans0)
         with torch.no_grad():
             state = run_em(
                 problem, flat, shape, parts, config,  # type: ignore[arg-type]
                 voxel=float(spacing64.min()), progress=report, timings=timings, final_problem=final,
+                initial=initial,
             )  # fmt: skip
         if bar is not None:
             bar.update(bar.total - bar.n)
@@ -146,6 +161,34 @@ def fit(
         converged=state.converged,
         timings=timings,
     )
+
+
+def _check_initial(
+    labels: Tensor | None, poses: Tensor | None, shape: torch.Size, parts: int, origin: Tensor
+) -> tuple[Tensor | None, Tensor | None]:
+    """Checked start labels ``(D, H, W)`` long and poses ``(T, R, 4, 4)`` float64 relative to ``origin``."""
+    if labels is None:
+        if poses is not None:
+            raise InputError("init_poses needs init_labels: which voxels each pose moves")
+        return None, None
+    labels = torch.as_tensor(labels)
+    if tuple(labels.shape) != tuple(shape[1:]):
+        raise InputError(f"init_labels must be one label per voxel {tuple(shape[1:])}, got {tuple(labels.shape)}")
+    if labels.is_floating_point() or labels.dtype == torch.bool:
+        raise InputError(f"init_labels must be integers 0..{parts}, got {labels.dtype}")
+    if int(labels.min()) < 0 or int(labels.max()) > parts:
+        raise InputError(f"init_labels must lie in 0..{parts}, got {int(labels.min())}..{int(labels.max())}")
+    if poses is None:
+        return labels.long(), None
+    poses = torch.as_tensor(poses).double().cpu()
+    if tuple(poses.shape) != (shape[0], parts, 4, 4):
+        raise InputError(f"init_poses must be (T, R, 4, 4) = {(shape[0], parts, 4, 4)}, got {tuple(poses.shape)}")
+    if not bool(torch.isfinite(poses).all()):
+        raise InputError("init_poses holds NaN or infinite values")
+    rot = poses[..., :3, :3]
+    rel = poses.clone()
+    rel[..., :3, 3] = poses[..., :3, 3] + rot @ origin - origin  # relative to the origin: t + R o - o
+    return labels.long(), rel
 
 
 class ArticulatedSegmenter(nn.Module):

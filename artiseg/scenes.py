@@ -140,14 +140,19 @@ def rigid_groups(robot: Any) -> tuple[list[list[str]], dict[str, int]]:
 
 
 def make_robot(
-    name: str, *, frames: int = 101, grid: int = 64, amplitude: float = 0.6, moving_base: bool = True, seed: int = 0
+    name: str, *, frames: int = 101, grid: int = 64, amplitude: float = 1.0, moving_base: bool = True, seed: int = 0,
+    max_angle: float = 1.6,
 ) -> SyntheticSequence:
     """A bundled robot moving along smooth joint trajectories, voxelised with ground truth.
 
     Args:
         name: one of :data:`ROBOTS`.
         frames: T. grid: N (cubic grid that holds the robot in every frame).
-        amplitude: each joint moves by this fraction of its half range (at most 1.2 rad or 0.05 m ... its range).
+        amplitude: each joint moves by this fraction of its half range, at most ``max_angle`` rad (0.05 m for a
+            slider), clipped to its limits. At 64^3 a link is a few voxels thick: with sweeps of at most 0.72 rad
+            (xarm6), half the voxels moved less than 2 voxels relative to the nearest other part over the whole
+            sequence, too little to tell the parts apart; hence the wide default.
+        max_angle: the largest sweep of a revolute joint, rad.
         moving_base: the base turns and shifts a little as well.
         seed: chooses each joint's direction of motion.
     """
@@ -163,7 +168,7 @@ def make_robot(
         if not hi > lo:
             lo, hi = -math.pi, math.pi
         mid = 0.5 * (lo + hi)
-        half = min(0.5 * (hi - lo), 1.2 if j.type != "prismatic" else 0.05)
+        half = min(0.5 * (hi - lo), max_angle if j.type != "prismatic" else 0.05)
         s = mid + (rng.uniform(-0.3, 0.3) * half)
         e = s + (1 if rng.uniform() < 0.5 else -1) * amplitude * half
         start.append(float(np.clip(s, lo, hi)))

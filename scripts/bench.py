@@ -48,7 +48,7 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), Python {platform.python_version()}"
 
 
-def child(path: str, overrides: list[str], device: str) -> dict:
+def child(path: str, overrides: list[str], device: str, from_truth: bool = False) -> dict:
     import numpy as np
     import torch
 
@@ -82,6 +82,17 @@ def child(path: str, overrides: list[str], device: str) -> dict:
            "timings": result.timings, "em_iterations": len(result.history), **scores.as_dict()}  # fmt: skip
     if device == "cuda":
         out["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
+    if from_truth:  # the same EM started from the true labels and poses: what the model reaches without the start
+        truth = artiseg.fit(vol, parts, spacing=spacing, origin=origin, config=config,
+                            init_labels=torch.from_numpy(data["gt_labels"]), init_poses=torch.from_numpy(data["gt_poses"]))  # fmt: skip
+        ts = artiseg.evaluate(truth.labels.cpu(), torch.from_numpy(data["gt_labels"]), poses=truth.poses.cpu(),
+                              true_poses=torch.from_numpy(data["gt_poses"]), spacing=spacing, origin=origin)  # fmt: skip
+        out["from_truth"] = {"accuracy": ts.accuracy, "mean_iou": ts.mean_iou, "epe": ts.epe}
+    gt = torch.from_numpy(data["gt_labels"])
+    phantom = (vol[0].cpu() != 0) & (gt == 0)
+    if bool(phantom.any()):  # carved hulls: how much phantom volume label 0 absorbed
+        out["phantom_voxels"] = int(phantom.sum())
+        out["phantom_absorbed"] = float((result.labels.cpu()[phantom] == 0).float().mean())
     # The raw work: one grid_sample pass over every (frame, part, frame-0 voxel), as one fit iteration needs.
     fields = signed_distance(vol, 1.0, smooth=config.distance.smooth).to(device)
     pts, _ = voxel_centres(vol[0].bool(), torch.ones(3, device=device), torch.zeros(3, device=device))
@@ -111,8 +122,8 @@ def child(path: str, overrides: list[str], device: str) -> dict:
     return out
 
 
-def run_child(path: Path, overrides: list[str], device: str) -> dict:
-    cmd = [sys.executable, __file__, "--child", str(path), "--device", device]
+def run_child(path: Path, overrides: list[str], device: str, from_truth: bool = False) -> dict:
+    cmd = [sys.executable, __file__, "--child", str(path), "--device", device, *(["--from-truth"] if from_truth else [])]
     for item in overrides:
         cmd += ["--set", item]
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -134,10 +145,12 @@ def main() -> int:
     parser.add_argument("--compare", action="store_true", help="also run the alternatives")
     parser.add_argument("--set", action="append", default=[], help="option override for the default run")
     parser.add_argument("--json", help="write all figures here")
+    parser.add_argument("--from-truth", action="store_true",
+                        help="also fit started from the true labels and poses (what limits a case: start or data)")
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        print(json.dumps(child(args.child, args.set, args.device)))
+        print(json.dumps(child(args.child, args.set, args.device, args.from_truth)))
         return 0
 
     import numpy as np
@@ -167,11 +180,19 @@ def main() -> int:
         path = Path(tmp) / "arm.npz"
         np.savez(path, **arm.arrays())
         for name, overrides in variants.items():
-            rows[name] = run_child(path, overrides + (args.set if name == "default" else []), args.device)
+            default = name == "default"
+            rows[name] = run_child(path, overrides + (args.set if default else []), args.device,
+                                   args.from_truth and default)  # fmt: skip
             r = rows[name]
             print(f"{name:48s} acc {r['accuracy']:.4f}  mIoU {r['mean_iou']:.4f}  RI {r['rand_index']:.4f}  "
                   f"EPE {r['epe']:.3f} (max {r['epe_max']:.2f})  fit {r['wall_s']:.1f} s  "
                   f"peak {r['peak_rss_mb']:.0f} MB", flush=True)  # fmt: skip
+            if "phantom_absorbed" in r:
+                print(f"{'':48s} label 0 took {r['phantom_absorbed']:.0%} of the {r['phantom_voxels']} phantom voxels")
+            if "from_truth" in r:
+                ft = r["from_truth"]
+                print(f"{'  started from the truth':48s} acc {ft['accuracy']:.4f}  mIoU {ft['mean_iou']:.4f}  "
+                      f"EPE {ft['epe']:.3f}")  # fmt: skip
     d = rows["default"]
     print("timings (default): " + ", ".join(f"{k} {v:.2f} s" for k, v in d["timings"].items()))
     print(f"raw work: one grid_sample pass over {d['samples']:,} samples (T x R x P) takes {d['grid_sample_s']:.3f} s "

@@ -141,3 +141,40 @@ def test_float_distance_input_fits_like_occupancy(small_arm, small_fit):
     r = artiseg.fit(v, 3)
     s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=small_arm.poses)
     assert s.accuracy >= 0.85 and s.epe <= 1.0
+
+
+def test_start_from_given_labels_and_poses(small_arm, small_fit):
+    # Started from the truth in a shifted, scaled world, EM stays at the truth (the poses' origin is honoured).
+    origin = torch.tensor([10.0, -4.0, 2.5], dtype=torch.float64)
+    spacing = 0.5
+    poses = small_arm.poses.clone()
+    rot = poses[..., :3, :3]
+    # the arm's poses are in voxel units with origin 0; the same motions in the new world: x' = spacing * x + origin
+    poses[..., :3, 3] = spacing * poses[..., :3, 3] + origin - rot @ origin
+    r = artiseg.fit(small_arm.volumes, 3, spacing=spacing, origin=origin, init_labels=small_arm.labels,
+                    init_poses=poses)  # fmt: skip
+    s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=poses, spacing=torch.full((3,), spacing),
+                 origin=origin)  # fmt: skip
+    staged = evaluate(small_fit.labels, small_arm.labels, poses=small_fit.poses, true_poses=small_arm.poses)
+    assert s.accuracy >= staged.accuracy - 0.01 and s.accuracy >= 0.9, s
+    assert s.epe <= 0.5, s
+    assert r.timings["start"] < small_fit.timings["start"]  # no staged start
+    # labels alone: each part's motion is tracked from its voxels
+    r2 = artiseg.fit(small_arm.volumes, 3, init_labels=small_arm.labels)
+    assert evaluate(r2.labels, small_arm.labels).accuracy >= 0.85
+
+
+@pytest.mark.parametrize(
+    "labels, poses, match",
+    [
+        (lambda a: a.labels[:-1], None, "one label per voxel"),
+        (lambda a: a.labels.float(), None, "integers"),
+        (lambda a: a.labels + 5, None, "must lie in 0..3"),
+        (None, lambda a: a.poses, "needs init_labels"),
+        (lambda a: a.labels, lambda a: a.poses[:, :2], r"\(T, R, 4, 4\)"),
+        (lambda a: a.labels, lambda a: a.poses * float("nan"), "NaN"),
+    ],
+)
+def test_bad_start(small_arm, labels, poses, match):
+    with pytest.raises(InputError, match=match):
+        artiseg.fit(small_arm.volumes, 3, init_labels=labels and labels(small_arm), init_poses=poses and poses(small_arm))
