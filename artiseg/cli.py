@@ -105,6 +105,9 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
     config = _config(args)
     device = _device(args.device)
+    hulls = args.hulls or _is_silhouettes(args.input)
+    if hulls and not any(item.startswith("model.hull_penalty=") for item in args.set or []):
+        config = config.for_hulls()
     seq = _load_input(args.input, args, device)
     result = fit(seq, args.parts, config=config, progress=not args.quiet)
     out = result.save(args.out)
@@ -314,6 +317,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first")  # fmt: skip
     p.add_argument("--parts", "-R", type=int, required=True, help="number of rigid parts R")
     p.add_argument("--out", "-o", required=True, help="result .npz")
+    p.add_argument("--hulls", action="store_true", help="the volumes are visual hulls carved elsewhere: turn on the "
+                   "hull-consistency term (model.hull_penalty=1; implied for silhouettes)")  # fmt: skip
     add_fit_options(p)
     add_carve_options(p)
     p.set_defaults(run=_cmd_fit)

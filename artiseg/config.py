@@ -53,6 +53,8 @@ class InitMethod(str, enum.Enum):
 
     STAGED = "staged"  #: add one part at a time where the current parts leave voxels unexplained
     KMEANS = "kmeans"  #: k-means split of the frame-0 voxels, then tracking of each cluster
+    CLUSTERS = "clusters"  #: many small clusters tracked, touching ones merged by motion down to R
+    BEST = "best"  #: STAGED; if it left two touching parts moving as one, CLUSTERS too, and the more distinct
 
 
 def _enum(kind: type[enum.Enum], value: Any, name: str) -> Any:
@@ -137,7 +139,9 @@ class ModelOptions:
         mrf_sweeps: mean-field sweeps of the E-step (prior recomputed from the new posterior each sweep).
         hull_penalty: nats a part loses for each frame in which its motion carries a voxel outside that frame's
             hull (a hull contains the object, so phantom voxels of frame 0 leave the later hulls as the part
-            turns); 0 turns the term off.
+            turns); 0 (default) turns the term off, :meth:`FitConfig.for_hulls` turns it on (1), as ``artiseg fit``
+            does for silhouettes. Only for visual hulls: on volumes whose surface is noisy frame to frame (0.5 voxel)
+            it pushes true surface voxels to label 0 (arm accuracy 0.977 -> 0.881).
         hull_margin: how far outside (voxels) a moved voxel must land to count, for the hulls' discretisation.
         hull_tolerance: fraction of the frames in which a voxel may leave the hull for free (aliasing of the
             hulls, silhouette noise, pose error): object voxels leave it in a frame or two, phantom voxels in many.
@@ -149,7 +153,7 @@ class ModelOptions:
     evidence_frames: float = 5.0
     beta_max: float = 2.0
     mrf_sweeps: int = 2
-    hull_penalty: float = 1.0
+    hull_penalty: float = 0.0
     hull_margin: float = 0.3
     hull_tolerance: float = 0.05
 
@@ -224,7 +228,12 @@ class InitOptions:
     """How the parts are started apart.
 
     Attributes:
-        method: ``"staged"`` (default) or ``"kmeans"``.
+        method: ``"best"`` (default): ``"staged"``, and when that leaves two touching parts moving within
+            ``redundant`` voxels of each other (a part spent on half of a rigid link), ``"clusters"`` as well; the
+            start whose touching parts move more distinctly is kept. Or one of ``"staged"``, ``"clusters"``,
+            ``"kmeans"``.
+        redundant: see ``method``: RMS distance in voxels, over the EM frames and the pair's voxels, between where
+            two touching parts' motions carry them.
         track_stride: initial motions are tracked frame to frame on every ``track_stride``-th frame, each
             warm-started from the last, and interpolated in between.
         track_iterations: Gauss-Newton iterations per tracked frame.
@@ -236,10 +245,11 @@ class InitOptions:
         split_fraction: when no voxels are left unexplained, the worst-fitting part is split: the new part starts
             from the ball around its end farthest from the other parts, of this fraction of the part's length.
         min_part_voxels: smallest seed of a new part, as a fraction of the object's voxels.
+        clusters_per_part: ``"clusters"`` start: this many clusters per part before merging.
         seed: random seed (k-means).
     """
 
-    method: InitMethod = InitMethod.STAGED
+    method: InitMethod = InitMethod.BEST
     track_stride: int = 4
     track_iterations: int = 6
     robust_scale: float = 1.0
@@ -247,6 +257,8 @@ class InitOptions:
     seed_radius: float = 1.5
     split_fraction: float = 0.3
     min_part_voxels: float = 0.03
+    clusters_per_part: int = 5
+    redundant: float = 1.5
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -256,6 +268,7 @@ class InitOptions:
             track_stride=(_at_least_one, ">= 1"), track_iterations=(_at_least_one, ">= 1"),
             robust_scale=(_positive, "> 0"), inlier_threshold=(_positive, "> 0"), seed_radius=(_positive, "> 0"),
             split_fraction=(_open_fraction, "in (0, 1)"), min_part_voxels=(_open_fraction, "in (0, 1)"),
+            clusters_per_part=(_at_least_one, ">= 1"), redundant=(_non_negative, ">= 0"),
         )  # fmt: skip
 
 
@@ -268,6 +281,13 @@ class FitConfig:
     em: EMOptions = dataclasses.field(default_factory=EMOptions)
     pose: PoseOptions = dataclasses.field(default_factory=PoseOptions)
     init: InitOptions = dataclasses.field(default_factory=InitOptions)
+
+    def for_hulls(self, penalty: float = 1.0) -> FitConfig:
+        """These options for visual hulls: the hull-consistency term on (``model.hull_penalty``), unless it is
+        already."""
+        if self.model.hull_penalty > 0:
+            return self
+        return dataclasses.replace(self, model=dataclasses.replace(self.model, hull_penalty=penalty))
 
 
 def _section_types() -> dict[str, type]:

@@ -179,17 +179,18 @@ class _Engine:
 
     # -- tracking one part through the frames ------------------------------------------------------------
     def track(
-        self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None
+        self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None, stride: int | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Track a new part ``(T, 3, 3)``, ``(T, 3)`` over every ``track_stride``-th frame; ``rotation`` holds
-        all parts ``(T, K, 3, 3)`` so far, ``parent`` the part whose motion carries the warm start."""
+        """Track new parts ``(T, K', 3, 3)``, ``(T, K', 3)`` over every ``track_stride``-th frame, each frame
+        warm-started from the last; ``weights`` ``(K', P)`` are their voxels, ``rotation`` holds the parts
+        ``(T, K, 3, 3)`` so far and ``parent`` the part whose motion carries the warm start (None: none);
+        ``stride`` overrides ``init.track_stride``."""
         cfg = self.config.init
         p = self.problem
-        frames = select_frames(self.frames, cfg.track_stride, device=p.points.device)
-        dt = rotation.dtype
-        eye = torch.eye(3, dtype=dt, device=rotation.device)
-        rot_k = [eye]
-        trans_k = [rotation.new_zeros(3)]
+        frames = select_frames(self.frames, stride or cfg.track_stride, device=p.points.device)
+        count = weights.shape[0]
+        rot_k = [torch.eye(3, dtype=rotation.dtype, device=rotation.device).expand(count, 3, 3)]
+        trans_k = [rotation.new_zeros(count, 3)]
         prev = 0
         for t in frames.tolist():
             r0, t0 = rot_k[-1], trans_k[-1]
@@ -198,20 +199,19 @@ class _Engine:
                 pr0, pt0 = rotation[prev, parent], translation[prev, parent]
                 step_r = pr1 @ pr0.T
                 step_t = pt1 - step_r @ pt0
-                r0, t0 = step_r @ r0, step_r @ t0 + step_t
+                r0, t0 = step_r @ r0, t0 @ step_r.T + step_t
             sub = PoseProblem(p.fields[t : t + 1], p.points, p.ref_values, p.spacing, p.origin)
             r, tr, _ = optimize_poses(
-                sub, r0.reshape(1, 1, 3, 3), t0.reshape(1, 1, 3), weights.reshape(1, -1),
+                sub, r0[None], t0[None], weights,
                 iterations=cfg.track_iterations, min_weight=self.config.pose.min_weight,
                 damping=self.config.pose.damping, tol=self.config.pose.tol * self.voxel,
                 robust_scale=cfg.robust_scale * self.voxel,
             )  # fmt: skip
-            rot_k.append(r[0, 0])
-            trans_k.append(tr[0, 0])
+            rot_k.append(r[0])
+            trans_k.append(tr[0])
             prev = t
         known = torch.cat([frames.new_zeros(1), frames])
-        r_all, t_all = interpolate_poses(known, torch.stack(rot_k)[:, None], torch.stack(trans_k)[:, None], self.frames)
-        return r_all[:, 0], t_all[:, 0]
+        return interpolate_poses(known, torch.stack(rot_k), torch.stack(trans_k), self.frames)
 
     def zscore(self, rotation: Tensor, translation: Tensor, weights: Tensor) -> Tensor:
         """How badly a tracked motion ``(T, 3, 3)``, ``(T, 3)`` explains each voxel: the RMS over the EM frames of
@@ -294,7 +294,8 @@ class _Engine:
     def add_part(self, state: EMState) -> EMState:
         seed, parent = self.seed(state)
         weights = seed.to(state.posterior.dtype)
-        rot, trans = self.track(state.rotation, state.translation, weights, parent)
+        rot, trans = self.track(state.rotation, state.translation, weights[None], parent)
+        rot, trans = rot[:, 0], trans[:, 0]
         # The new part takes the voxels it explains that are unexplained or that it explains better.
         current = state.posterior.argmax(0)
         z = self.zscore(rot, trans, weights)
@@ -326,19 +327,14 @@ class _Engine:
         lam = torch.nn.functional.one_hot(labels, self.parts + 1).T.to(p.points.dtype)
         if rotation is None or translation is None:
             rot0, trans0 = identity_poses(self.frames, 0, like=p.points)
-            rots, transs = [], []
-            for k in range(self.parts):
-                r, t = self.track(rot0, trans0, lam[k + 1], None)
-                rots.append(r)
-                transs.append(t)
-            rotation, translation = torch.stack(rots, 1), torch.stack(transs, 1)
+            rotation, translation = self.track(rot0, trans0, lam[1:], None)
         return EMState(
             rotation=rotation.to(p.points.dtype), translation=translation.to(p.points.dtype),
             sigma=p.points.new_full((self.frames, self.parts), self.voxel), alpha=p.points.new_zeros(self.parts + 1),
             beta=p.points.new_zeros(()), posterior=lam,
         )  # fmt: skip
 
-    def start(self) -> EMState:
+    def start(self, method: InitMethod) -> EMState:
         p = self.problem
         n = p.points.shape[0]
         rot, trans = identity_poses(self.frames, 0, like=p.points)
@@ -347,8 +343,10 @@ class _Engine:
             alpha=p.points.new_zeros(1), beta=p.points.new_zeros(()),
             posterior=p.points.new_ones(1, n),
         )  # fmt: skip
-        if self.config.init.method is InitMethod.KMEANS:
+        if method is InitMethod.KMEANS:
             return self._kmeans_start(state)
+        if method is InitMethod.CLUSTERS:
+            return self._cluster_start(state)
         self.zscores = []
         for k in range(self.parts):
             state = self.add_part(state)
@@ -357,25 +355,107 @@ class _Engine:
                 state = self.iterate(state, robust=False)
         return state
 
-    def _kmeans_start(self, state: EMState) -> EMState:
-        p = self.problem
-        pts = p.points
+    def distinctness(self, state: EMState) -> float:
+        """How distinct the motions of touching parts are: the smallest, over touching pairs, of the RMS distance
+        (voxels) between where the two parts' motions carry the pair's voxels, over the EM frames. Near 0: two
+        parts that move as one (a part wasted on half of a rigid body)."""
+        fr = self.em_frames
+        lam = state.posterior
+        own = lam.argmax(0) - 1
+        k = lam.shape[0] - 1
+        pts = self.problem.points
+        rot, trans = state.rotation[fr], state.translation[fr]
+        moved = torch.einsum("fkij,pj->fkpi", rot, pts) + trans[:, :, None]  # (F, K, P, 3)
+        onehot = torch.stack([own == i for i in range(k)]).to(pts.dtype)
+        touch = (onehot @ (self.counts(onehot) > 0).to(pts.dtype).T) > 0
+        best = float("inf")
+        for a in range(k):
+            for b in range(a + 1, k):
+                if not bool(touch[a, b]):
+                    continue
+                sel = (own == a) | (own == b)
+                d = (moved[:, a, sel] - moved[:, b, sel]).norm(dim=-1) / self.voxel
+                best = min(best, float(d.pow(2).mean().sqrt()))
+        return best
+
+    def _kmeans(self, clusters: int) -> Tensor:
+        """``(P,)`` k-means clusters 0..clusters-1 of the frame-0 voxels' positions."""
+        pts = self.problem.points
         gen = torch.Generator(device="cpu").manual_seed(self.config.init.seed)
-        centres = pts[torch.randperm(len(pts), generator=gen)[: self.parts].to(pts.device)]
+        centres = pts[torch.randperm(len(pts), generator=gen)[:clusters].to(pts.device)]
         for _ in range(50):
             assign = torch.cdist(pts, centres).argmin(1)
             centres = torch.stack([pts[assign == k].mean(0) if bool((assign == k).any()) else centres[k]
-                                   for k in range(self.parts)])  # fmt: skip
-        rots, trans = [], []
-        for k in range(self.parts):
-            r, t = self.track(state.rotation, state.translation, (assign == k).to(pts.dtype), None)
-            rots.append(r)
-            trans.append(t)
-        lam = torch.cat(
-            [torch.zeros_like(pts[:, 0])[None], torch.nn.functional.one_hot(assign, self.parts).T.to(pts.dtype)]
-        )
+                                   for k in range(clusters)])  # fmt: skip
+        return torch.cdist(pts, centres).argmin(1)
+
+    def _kmeans_start(self, state: EMState) -> EMState:
+        pts = self.problem.points
+        assign = self._kmeans(self.parts)
+        onehot = torch.nn.functional.one_hot(assign, self.parts).T.to(pts.dtype)
+        rot, trans = self.track(state.rotation, state.translation, onehot, None)
         return dataclasses.replace(
-            state, rotation=torch.stack(rots, 1), translation=torch.stack(trans, 1),
+            state, rotation=rot, translation=trans,
+            sigma=pts.new_full((self.frames, self.parts), self.voxel), alpha=pts.new_zeros(self.parts + 1),
+            posterior=torch.cat([torch.zeros_like(pts[:, 0])[None], onehot]),
+        )  # fmt: skip
+
+    def _cluster_start(self, state: EMState) -> EMState:
+        """Over-segment the voxels into compact clusters, track every cluster's motion, then merge touching
+        clusters, the pair whose shared motion costs least first, until R remain (each keeps the member motion
+        that explains it best)."""
+        pts = self.problem.points
+        n = len(pts)
+        clusters = max(self.parts, min(self.config.init.clusters_per_part * self.parts, n // 8))
+        assign = self._kmeans(clusters)
+        onehot = torch.nn.functional.one_hot(assign, clusters).T.to(pts.dtype)  # (C, P)
+        # Small clusters far down a chain move a lot between frames and nothing carries their warm start: every frame.
+        rot, trans = self.track(state.rotation, state.translation, onehot, None, stride=1)
+        fr = self.em_frames
+        with torch.no_grad():
+            res = self.em_problem.residuals(rot[fr], trans[fr])  # (F, C, P)
+            sq = (res**2).mean(0)  # (C motions, P)
+            cost = sq @ onehot.T  # (motions, clusters): summed misfit of each cluster under each motion
+            touch = (onehot @ (self.counts(onehot) > 0).to(pts.dtype).T) > 0  # (C, C)
+        cost, touch = cost.double().cpu(), touch.cpu()
+        members = [{c} for c in range(clusters)]  # original clusters in each merged cluster
+        motions = [{c} for c in range(clusters)]
+        alive = list(range(clusters))
+
+        def own(c: int) -> float:
+            return min(float(cost[m, c]) for m in motions[c])
+
+        while len(alive) > self.parts:
+            best: tuple[float, int, int] | None = None
+            for ai, a in enumerate(alive):
+                for b in alive[ai + 1 :]:
+                    if not bool(touch[a, b]):
+                        continue
+                    both = min(float(cost[m, a] + cost[m, b]) for m in motions[a] | motions[b])
+                    delta = both - own(a) - own(b)
+                    if best is None or delta < best[0]:
+                        best = (delta, a, b)
+            if best is None:  # no touching clusters left (several components): merge the two cheapest anyway
+                a, b = alive[0], alive[1]
+            else:
+                _, a, b = best
+            cost[:, a] += cost[:, b]
+            touch[a] |= touch[b]
+            touch[:, a] |= touch[:, b]
+            members[a] |= members[b]
+            motions[a] |= motions[b]
+            alive.remove(b)
+        label = torch.zeros(clusters, dtype=torch.long)
+        pick = []
+        for k, c in enumerate(alive):
+            label[list(members[c])] = k
+            pick.append(min(motions[c], key=lambda m, c=c: float(cost[m, c])))
+        lab = label.to(assign.device)[assign]
+        lam = torch.cat([pts.new_zeros(1, n), torch.nn.functional.one_hot(lab, self.parts).T.to(pts.dtype)])
+        idx = torch.tensor(pick, device=rot.device)
+        log.info("cluster start: %d clusters merged into %d parts", clusters, self.parts)
+        return dataclasses.replace(
+            state, rotation=rot[:, idx], translation=trans[:, idx],
             sigma=pts.new_full((self.frames, self.parts), self.voxel), alpha=pts.new_zeros(self.parts + 1),
             posterior=lam,
         )  # fmt: skip
@@ -457,21 +537,47 @@ def run_em(
         The final :class:`EMState` with ``R`` parts.
     """
     timings = timings if timings is not None else {}
+    timings["start"] = timings["em"] = 0.0
     engine = _Engine(problem, flat, shape, parts, config, voxel, progress, final_problem)
+    method = config.init.method
+    first = InitMethod.STAGED if method is InitMethod.BEST else method
     tic = time.perf_counter()
-    state = engine.start() if initial is None else engine.start_from(*initial)
-    timings["start"] = time.perf_counter() - tic
+    state = engine.start(first) if initial is None else engine.start_from(*initial)
+    timings["start"] += time.perf_counter() - tic
     tic = time.perf_counter()
-    for it in range(config.em.iterations):
+    state = _converge(engine, state)
+    timings["em"] += time.perf_counter() - tic
+    if method is InitMethod.BEST and initial is None and parts > 1:
+        # The staged start can spend a part on half of a rigid link of a long tree (its own motion fits the noise,
+        # so the likelihood is no judge): when two touching parts move within `init.redundant` voxels of each
+        # other, the clusters start is tried too, and the start whose touching parts move more distinctly wins.
+        distinct = engine.distinctness(state)
+        log.info("start staged: touching parts move at least %.2f voxel apart", distinct)
+        if distinct < config.init.redundant:
+            tic = time.perf_counter()
+            other = engine.start(InitMethod.CLUSTERS)
+            timings["start"] += time.perf_counter() - tic
+            tic = time.perf_counter()
+            other = _converge(engine, other)
+            timings["em"] += time.perf_counter() - tic
+            other_distinct = engine.distinctness(other)
+            log.info("start clusters: touching parts move at least %.2f voxel apart", other_distinct)
+            if other_distinct > distinct:
+                state = other
+    tic = time.perf_counter()
+    state = engine.finish(state)
+    timings["finish"] = time.perf_counter() - tic
+    return state
+
+
+def _converge(engine: _Engine, state: EMState) -> EMState:
+    """EM iterations until labels stop changing (or ``em.iterations``)."""
+    for it in range(engine.config.em.iterations):
         state = engine.iterate(state)
         change = state.history[-1]["label_change"]
         engine.progress(f"EM {it + 1}: {change:.2e} of labels changed")
         log.debug("EM iteration %d: %s", it + 1, state.history[-1])
-        if change < config.em.tol:
+        if change < engine.config.em.tol:
             state.converged = True
             break
-    timings["em"] = time.perf_counter() - tic
-    tic = time.perf_counter()
-    state = engine.finish(state)
-    timings["finish"] = time.perf_counter() - tic
     return state

@@ -179,6 +179,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "arm.npz"
         np.savez(path, **arm.arrays())
+        if args.cameras and not any(item.startswith("model.hull_penalty=") for item in args.set):
+            args.set.append("model.hull_penalty=1.0")  # carved hulls: what `artiseg fit` does for silhouettes
         for name, overrides in variants.items():
             default = name == "default"
             rows[name] = run_child(path, overrides + (args.set if default else []), args.device,
