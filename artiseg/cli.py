@@ -252,13 +252,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:  # build everything beside the target, then move it in: an interrupted export writes nothing
-        meshes = part_meshes(result.posterior, result.spacing, result.origin)
-        if args.smooth > 0:
-            import trimesh
-
-            for m in meshes:
-                if m is not None:
-                    trimesh.smoothing.filter_taubin(m, iterations=args.smooth)
+        meshes = part_meshes(result.posterior, result.spacing, result.origin, smooth=args.smooth, keep=args.decimate)
         for fmt in formats:
             save_meshes(meshes, stage, file_type=fmt)
         tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin, tolerance=args.tolerance)
@@ -354,6 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", "-o", required=True, help="output folder")
     p.add_argument("--mesh-format", default="ply", help="comma-separated: ply, obj, glb, stl (default ply)")
     p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the meshes")
+    p.add_argument("--decimate", type=float, default=1.0, metavar="KEEP",
+                   help="keep this fraction of each mesh's faces (quadric decimation; 1 = none)")  # fmt: skip
     p.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation")
     p.add_argument("--tolerance", type=float, default=0.5, help="voxels of misfit under which a simpler joint wins")
     p.set_defaults(run=_cmd_export)

@@ -33,6 +33,20 @@ def test_meshes_are_watertight_in_world_units(arm_model):
         assert abs(mesh.volume - float((arm.labels == i).sum())) / float((arm.labels == i).sum()) < 0.15
 
 
+def test_smoothing_and_decimation(arm_model):
+    arm, meshes, _ = arm_model
+    posterior = torch.nn.functional.one_hot(arm.labels, 4).permute(3, 0, 1, 2).float()
+    light = part_meshes(posterior, arm.spacing, arm.origin, keep=0.4)
+    smooth = part_meshes(posterior, arm.spacing, arm.origin, smooth=5, keep=0.4)
+    for full, small, soft in zip(meshes, light, smooth):
+        assert len(small.faces) <= 0.45 * len(full.faces) and small.is_watertight and soft.is_watertight
+        assert abs(small.volume - full.volume) / full.volume < 0.02  # decimation keeps the shape
+        assert np.abs(small.bounds - full.bounds).max() < 0.5
+        assert abs(soft.volume - full.volume) / full.volume < 0.15  # Taubin shrinks the 32^3 hand by ~11 %
+    with pytest.raises(artiseg.InputError, match=r"keep must be a fraction of the faces in \(0, 1\]"):
+        part_meshes(posterior, arm.spacing, arm.origin, keep=0.0)
+
+
 def test_motion_csv(arm_model, tmp_path):
     arm, _, _ = arm_model
     rows = motion_table(arm.poses)
@@ -120,7 +134,8 @@ def result_file(tmp_path_factory):
 
 def test_cli_export_writes_everything(result_file, tmp_path):
     out = tmp_path / "exp"
-    assert main(["export", str(result_file), "--out", str(out), "--mesh-format", "ply,obj,glb", "--smooth", "3"]) == 0
+    assert main(["export", str(result_file), "--out", str(out), "--mesh-format", "ply,obj,glb", "--smooth", "3",
+                 "--decimate", "0.5"]) == 0  # fmt: skip
     names = {p.name for p in out.iterdir()}
     assert {"artiseg_model.urdf", "motion.glb", "motion.csv", "kinematics.json", "joints.png", "motion.gif",
             "segmentation.png", "joint_values.csv", "root_poses.csv", "part_1.ply", "part_2.obj", "part_3.glb"} <= names  # fmt: skip
@@ -143,4 +158,6 @@ def test_cli_export_bad_input(result_file, tmp_path, capsys):
     assert main(["export", str(tmp_path / "gap.npz"), "--out", str(tmp_path / "b")]) == 2
     assert "part(s) [3] have no voxels" in capsys.readouterr().err
     assert main(["export", str(result_file), "--out", str(tmp_path / "c"), "--mesh-format", "fbx"]) == 2
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists() and not (tmp_path / "c").exists()
+    assert main(["export", str(result_file), "--out", str(tmp_path / "d"), "--decimate", "1.5"]) == 2
+    assert "keep must be a fraction" in capsys.readouterr().err
+    assert not any((tmp_path / n).exists() for n in "abcd")
