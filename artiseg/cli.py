@@ -245,6 +245,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
     bad = sorted(set(formats) - {"ply", "obj", "glb", "stl"})
     if bad:
         raise InputError(f"unknown mesh format(s) {', '.join(bad)}; choose from ply, obj, glb, stl")
+    prefer = {}
+    for item in args.joint or []:
+        part, sep, kind = item.partition("=")
+        if not sep or not part.strip().isdigit():
+            raise InputError(f"--joint expects PART=TYPE (e.g. 2=hinge), got {item!r}")
+        prefer[int(part)] = kind.strip()
     empty = [i for i in range(1, result.parts + 1) if int((result.labels == i).sum()) == 0]
     if empty:
         raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
@@ -255,7 +261,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
         meshes = part_meshes(result.posterior, result.spacing, result.origin, smooth=args.smooth, keep=args.decimate)
         for fmt in formats:
             save_meshes(meshes, stage, file_type=fmt)
-        tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin, tolerance=args.tolerance)
+        tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin, tolerance=args.tolerance,
+                              root=args.root, prefer=prefer)  # fmt: skip
         write_urdf(stage, tree, meshes)
         write_glb(stage / "motion.glb", meshes, result.poses, fps=args.fps)
         write_motion_csv(stage / "motion.csv", result.poses)
@@ -348,6 +355,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", "-o", required=True, help="output folder")
     p.add_argument("--mesh-format", default="ply", help="comma-separated: ply, obj, glb, stl (default ply)")
     p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the meshes")
+    p.add_argument("--joint", action="append", metavar="PART=TYPE",
+                   help="force the type (rigid, slider, hinge, ball) of the joint ending in PART; repeatable")
+    p.add_argument("--root", type=int, help="root part of the kinematic tree (default: the largest)")
     p.add_argument("--decimate", type=float, default=1.0, metavar="KEEP",
                    help="keep this fraction of each mesh's faces (quadric decimation; 1 = none)")  # fmt: skip
     p.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation")

@@ -291,17 +291,27 @@ def _contact_points(labels: Tensor, a: int, b: int, spacing: Tensor, origin: Ten
 
 
 def kinematic_tree(
-    poses: Tensor, labels: Tensor, spacing: Tensor, origin: Tensor, *, root: int | None = None, tolerance: float = 0.5
-) -> KinematicTree:
+    poses: Tensor, labels: Tensor, spacing: Tensor, origin: Tensor, *, root: int | None = None, tolerance: float = 0.5,
+    prefer: dict[int, JointType | str] | None = None,
+) -> KinematicTree:  # fmt: skip
     """A spanning tree over the touching parts, best-fitting joints first (Prim's algorithm).
 
     The root is ``root`` or the part with the most voxels. Edges are weighted by the chosen joint's residual
-    (lower first), ties broken by the contact size.
+    (lower first), ties broken by the contact size. ``prefer`` forces the type of the joint that ends in a part
+    (``{child: "hinge"}``); a forced type that does not fit within ``tolerance`` is kept, with a warning.
     """
     parts = int(poses.shape[1])
+    prefer = dict(prefer or {})
+    bad = sorted(k for k in prefer if not 1 <= int(k) <= parts)
+    if bad:
+        raise InputError(f"joint type requested for part(s) {bad}, but the parts are 1..{parts}")
     sizes = [int((labels == i + 1).sum()) for i in range(parts)]
     if root is None:
         root = int(np.argmax(sizes)) + 1
+    if not 1 <= root <= parts:
+        raise InputError(f"root part {root} does not exist: the parts are 1..{parts}")
+    if root in prefer:
+        raise InputError(f"part {root} is the root: it has no joint to a parent to give a type; choose another root")
     touch = contacts(labels)
     fitted: dict[tuple[int, int], Joint] = {}
     tree: list[Joint] = []
@@ -313,7 +323,9 @@ def kinematic_tree(
                 continue
             par, chi = (i, j) if i in inside else (j, i)
             if (par, chi) not in fitted:
-                fitted[(par, chi)] = fit_joint(poses, labels, par, chi, spacing, origin, tolerance=tolerance)
+                fitted[(par, chi)] = fit_joint(
+                    poses, labels, par, chi, spacing, origin, tolerance=tolerance, prefer=prefer.get(chi)
+                )
             joint = fitted[(par, chi)]
             key = (joint.residuals[joint.type.value], -n)
             if best is None or key < best[0]:

@@ -146,6 +146,33 @@ def test_cli_export_writes_everything(result_file, tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
 
 
+def test_cli_export_forced_joint_type(result_file, tmp_path, capsys, caplog):
+    summary = json.loads((_export(result_file, tmp_path / "free", []) / "kinematics.json").read_text())
+    child = summary["joints"][0]["child"]
+    capsys.readouterr()
+    out = _export(result_file, tmp_path / "forced", ["--joint", f"{child}=slider"])
+    joints = {j["child"]: j for j in json.loads((out / "kinematics.json").read_text())["joints"]}
+    assert joints[child]["type"] == "slider"
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert any("a slider joint between parts" in m and "does not fit" in m for m in warned), warned  # arm: hinges
+    root = summary["root"]
+    for args, message in (
+        (["--joint", "9=hinge"], "parts are 1..3"),
+        (["--joint", "two=hinge"], "--joint expects PART=TYPE"),
+        (["--joint", f"{child}=screw"], "unknown joint type 'screw'"),
+        (["--joint", f"{root}=hinge"], f"part {root} is the root"),
+        (["--root", "7"], "root part 7 does not exist"),
+    ):
+        assert main(["export", str(result_file), "--out", str(tmp_path / "bad"), *args]) == 2
+        assert message in capsys.readouterr().err
+        assert not (tmp_path / "bad").exists()
+
+
+def _export(result_file, out, extra):
+    assert main(["export", str(result_file), "--out", str(out), *extra]) == 0
+    return out
+
+
 def test_cli_export_bad_input(result_file, tmp_path, capsys):
     arrays = dict(np.load(result_file))
     del arrays["poses"]
