@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from .errors import InputError
-from .synthetic import SyntheticSequence
+from .synthetic import SyntheticSequence, TrueJoint
 
 __all__ = ["ROBOTS", "load_robot", "rigid_groups", "make_robot"]
 
@@ -188,6 +188,17 @@ def make_robot(
             base[t, :3, 3] = [0.05 * ease[t], 0.03 * ease[t], 0.0]
         for n in link_poses:
             link_poses[n][t] = base[t] @ robot.get_transform(n)
+        if t == 0:  # the true joints at frame 0: a URDF child link's frame is its joint's frame
+            true_joints = []
+            for j in robot.robot.joints:
+                if j.type == "fixed" or part_of[j.parent] == part_of[j.child]:
+                    continue
+                frame = base[0] @ robot.get_transform(j.child)
+                axis = frame[:3, :3] @ np.asarray(j.axis if j.axis is not None else (1.0, 0.0, 0.0), dtype=float)
+                true_joints.append(TrueJoint(
+                    part_of[j.parent] + 1, part_of[j.child] + 1, "slider" if j.type == "prismatic" else "hinge",
+                    torch.from_numpy(frame[:3, 3].copy()), torch.from_numpy(axis / np.linalg.norm(axis)),
+                ))  # fmt: skip
     # the grid: a cube around every moved mesh's box
     corners = []
     for n, m in meshes.items():
@@ -228,5 +239,5 @@ def make_robot(
     return SyntheticSequence(
         volumes=volumes, spacing=torch.full((3,), pitch, dtype=torch.float64),
         origin=torch.from_numpy(origin).double(), labels=labels, poses=poses,
-        part_names=tuple(g[0] for g in groups),
+        part_names=tuple(g[0] for g in groups), joints=tuple(true_joints),
     )  # fmt: skip

@@ -23,7 +23,7 @@ from torch import Tensor
 from .errors import InputError
 from .poses import to_matrix
 
-__all__ = ["SyntheticSequence", "make_arm", "ARM_PARTS"]
+__all__ = ["TrueJoint", "SyntheticSequence", "make_arm", "ARM_PARTS"]
 
 ARM_PARTS = ("upper_arm", "forearm", "hand")
 
@@ -39,6 +39,24 @@ _AXES = ((0.3, 1.0, 0.2), (1.0, 0.2, 0.3), (-0.3, 1.0, 0.4))  # swing, bend, fle
 _ANGLES = (35.0, 65.0, 50.0)  # degrees at full motion
 
 
+@dataclasses.dataclass(frozen=True)
+class TrueJoint:
+    """A ground-truth joint, in world units at frame 0.
+
+    Attributes:
+        parent, child: parts 1..R.
+        type: ``"hinge"`` or ``"slider"``.
+        point: ``(3,)`` a point on a hinge's axis (the joint frame's origin).
+        axis: ``(3,)`` unit axis of the rotation or translation.
+    """
+
+    parent: int
+    child: int
+    type: str
+    point: Tensor
+    axis: Tensor
+
+
 @dataclasses.dataclass
 class SyntheticSequence:
     """A synthetic sequence and its ground truth.
@@ -49,6 +67,7 @@ class SyntheticSequence:
         labels: ``(D, H, W)`` int64 ground-truth labels of frame 0 (0 outside, 1..R).
         poses: ``(T, R, 4, 4)`` float64 ground-truth ``frame_from_ref`` in world units.
         part_names: names of parts 1..R.
+        joints: the true joints between the parts (the kinematic tree), for the kinematics benchmark.
     """
 
     volumes: Tensor
@@ -57,6 +76,7 @@ class SyntheticSequence:
     labels: Tensor
     poses: Tensor
     part_names: tuple[str, ...]
+    joints: tuple[TrueJoint, ...] = ()
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays of an input file with ground truth (``volumes``, ``spacing``, ``origin``, ``gt_labels``,
@@ -179,6 +199,10 @@ def make_arm(
         raise InputError(f"amplitude {amplitude} moves the arm out of the {grid}^3 grid; use a smaller amplitude")
     world = poses.clone()
     world[..., :3, 3] *= spacing
+    true_joints = tuple(
+        TrueJoint(k, k + 1, "hinge", joints[k] * spacing, torch.tensor(_AXES[k], dtype=dt) / torch.tensor(_AXES[k]).norm())
+        for k in (1, 2)
+    )  # elbow (upper arm - forearm), wrist (forearm - hand); the shoulder moves the whole arm
     return SyntheticSequence(
         volumes=volumes,
         spacing=torch.full((3,), float(spacing), dtype=dt),
@@ -186,4 +210,5 @@ def make_arm(
         labels=labels,
         poses=world,
         part_names=ARM_PARTS,
+        joints=true_joints,
     )

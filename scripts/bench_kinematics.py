@@ -1,78 +1,108 @@
 #!/usr/bin/env python
-"""Kinematic structure recovered from a fit of the arm, against the arm's true joints.
+"""Kinematic structure recovered from a fit, against the scene's true joints.
 
-    python scripts/bench_kinematics.py                 # 64^3, 201 frames
-    python scripts/bench_kinematics.py --cameras 8     # from hulls carved from 8 cameras
+    python scripts/bench_kinematics.py                       # the arm, 64^3, 201 frames
+    python scripts/bench_kinematics.py --cameras 8           # from hulls carved from 8 cameras
+    python scripts/bench_kinematics.py --robot xarm6         # a robot scene of the benchmark suite (41 frames)
+    python scripts/bench_kinematics.py --all --json kin.json # the arm and the four robots
 
-Reports, per joint: the chosen type (true: hinge), the joint position error (distance in voxels from the true
-joint centre to the recovered hinge axis, or to the ball centre), the hinge axis error in degrees, and whether
-the recovered tree equals the true one (upper arm - forearm - hand). Targets (issue 4): type right, position
-<= 1 voxel, axis <= 2 degrees, tree edit distance 0.
+Fitted parts are matched to the true ones (Hungarian, as in artiseg.metrics). Per true joint: the type chosen for
+the fitted joint between the matched parts (if the tree has one), the position error (voxels from the true joint
+origin to the recovered hinge axis, or to the ball centre; none for sliders), the axis error (degrees) and the
+residuals; per case: joint types right, the tree edit distance (true edges missing from the recovered tree, each
+needing one edit). Targets (issue 4): types right, position <= 1 voxel, axis <= 2 degrees, edit distance 0.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
+from pathlib import Path
 
-import torch
+CASES = {"arm": 201, "xarm6": 41, "panda": 41, "a1": 41, "mini_cheetah": 41}
 
 
-def main() -> int:
+def run_case(name: str, grid: int, frames: int, cameras: int) -> dict:
     import artiseg
     from artiseg.kinematics import JointType, kinematic_tree
     from artiseg.metrics import match_parts
-    from artiseg.synthetic import _AXES, _JOINTS
 
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--grid", type=int, default=64)
-    parser.add_argument("--frames", type=int, default=201)
-    parser.add_argument("--noise", type=float, default=0.0)
-    parser.add_argument("--cameras", type=int, default=0)
-    args = parser.parse_args()
-    arm = artiseg.make_arm(frames=args.frames, grid=args.grid, noise=args.noise)
-    volumes = arm.volumes
-    if args.cameras:
-        from artiseg.hull import arm_cameras, carve, grid_box, render_silhouettes
+    if name == "arm":
+        seq = artiseg.make_arm(frames=frames, grid=grid)
+    else:
+        from artiseg.scenes import make_robot
 
-        cams = arm_cameras(arm, args.cameras)
-        bounds, resolution = grid_box(tuple(arm.labels.shape), arm.spacing, arm.origin)
-        volumes = carve(
-            render_silhouettes(arm.volumes, arm.spacing, arm.origin, cams), cams, bounds, resolution
-        ).volumes
-    result = artiseg.fit(volumes, 3, spacing=arm.spacing, origin=arm.origin)
+        seq = make_robot(name, frames=frames, grid=grid)
+    volumes, config = seq.volumes, artiseg.FitConfig()
+    if cameras:
+        from artiseg.hull import carve_synthetic
+
+        volumes, config = carve_synthetic(seq, cameras), config.for_hulls()
+    parts = int(seq.poses.shape[1])
+    result = artiseg.fit(volumes, parts, spacing=seq.spacing, origin=seq.origin, config=config)
     tic = time.perf_counter()
     tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin)
     elapsed = time.perf_counter() - tic
-    matching = match_parts(result.labels, arm.labels, 3)
+    matching = match_parts(result.labels, seq.labels, parts)
     true_of = {p: j + 1 for j, p in enumerate(matching)}
-    edges = sorted(tuple(sorted((true_of[j.parent], true_of[j.child]))) for j in tree.joints)
-    print(
-        f"arm {args.frames} frames of {args.grid}^3, noise {args.noise}, cameras {args.cameras or 'none (exact volumes)'}"
-    )
-    print(f"tree: root = true part {true_of[tree.root]}, edges {edges} (true [(1, 2), (2, 3)]): "
-          f"{'equal, edit distance 0' if edges == [(1, 2), (2, 3)] else 'DIFFERENT'}; fitted in {elapsed:.2f} s")  # fmt: skip
-    scale = args.grid / 64
-    for j in tree.joints:
-        a, b = sorted((true_of[j.parent], true_of[j.child]))
-        if (a, b) not in ((1, 2), (2, 3)):
-            print(f"joint {a}-{b}: not a true joint")
+    fitted = {tuple(sorted((true_of[j.parent], true_of[j.child]))): j for j in tree.joints}
+    voxel = float(seq.spacing.min())
+    rows = []
+    for tj in seq.joints:
+        j = fitted.get(tuple(sorted((tj.parent, tj.child))))
+        row = {"parent": tj.parent, "child": tj.child, "true_type": tj.type}
+        if j is None:
+            rows.append({**row, "type": None})
             continue
-        k = b - 1  # 1: elbow, 2: wrist
-        axis = torch.tensor(_AXES[k], dtype=torch.float64)
-        axis = axis / axis.norm()
-        centre = torch.tensor(_JOINTS[k], dtype=torch.float64) * scale * arm.spacing
-        off = (centre - j.point) / arm.spacing
+        off = (tj.point - j.point) / voxel
         if j.type is JointType.HINGE:
             pos = float((off - (off @ j.axis) * j.axis).norm())
-            ang = math.degrees(math.acos(min(1.0, abs(float(j.axis @ axis)))))
+        elif j.type is JointType.BALL:
+            pos = float(off.norm())
         else:
-            pos, ang = float(off.norm()), float("nan")
-        name = {1: "elbow", 2: "wrist"}[k]
-        print(f"{name}: type {j.type.value} (true hinge), position error {pos:.3f} voxel, axis error {ang:.2f} deg, "
-              f"residuals " + ", ".join(f"{t} {v:.3f}" for t, v in j.residuals.items()))  # fmt: skip
+            pos = float("nan")
+        ang = math.degrees(math.acos(min(1.0, abs(float(j.axis @ tj.axis))))) if j.type is not JointType.BALL else float("nan")
+        rows.append({**row, "type": j.type.value, "position_voxel": pos, "axis_deg": ang, "residuals": j.residuals})
+    missing = sum(r["type"] is None for r in rows)
+    right = sum(r["type"] == r["true_type"] for r in rows)
+    return {"case": name, "cameras": cameras, "parts": parts, "frames": frames, "grid": grid,
+            "tree_edit_distance": missing, "types_right": right, "joints": rows, "tree_s": elapsed}  # fmt: skip
+
+
+def report(r: dict) -> None:
+    print(f"{r['case']} ({r['parts']} parts, {r['frames']} frames of {r['grid']}^3, "
+          f"{'carved from ' + str(r['cameras']) + ' cameras' if r['cameras'] else 'exact volumes'}): "
+          f"types right {r['types_right']}/{len(r['joints'])}, tree edit distance {r['tree_edit_distance']}, "
+          f"tree in {r['tree_s']:.2f} s")  # fmt: skip
+    for row in r["joints"]:
+        head = f"  joint {row['parent']}-{row['child']} (true {row['true_type']}): "
+        if row["type"] is None:
+            print(head + "not in the recovered tree")
+            continue
+        print(head + f"{row['type']}, position error {row['position_voxel']:.2f} voxel, axis error "
+              f"{row['axis_deg']:.2f} deg, residuals " + ", ".join(f"{t} {v:.2f}" for t, v in row["residuals"].items()))  # fmt: skip
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--robot", choices=[c for c in CASES if c != "arm"])
+    parser.add_argument("--all", action="store_true", help="the arm and every robot")
+    parser.add_argument("--grid", type=int, default=64)
+    parser.add_argument("--frames", type=int, help="default: 201 for the arm, 41 for a robot")
+    parser.add_argument("--cameras", type=int, default=0)
+    parser.add_argument("--json")
+    args = parser.parse_args()
+    names = list(CASES) if args.all else [args.robot or "arm"]
+    out = []
+    for name in names:
+        r = run_case(name, args.grid, args.frames or CASES[name], args.cameras)
+        report(r)
+        out.append(r)
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
     return 0
 
 

@@ -38,3 +38,19 @@ def test_xarm_scene_ground_truth_is_consistent():
 def test_unknown_robot():
     with pytest.raises(InputError, match="choose one of panda, xarm6, a1, mini_cheetah"):
         make_robot("r2d2")
+
+
+def test_true_joints_are_fixed_by_the_relative_motions():
+    # A hinge's point and axis stay put under the child's motion relative to its parent; a slider's rotation is 0.
+    s = make_robot("panda", frames=4, grid=40)
+    assert len(s.joints) == len(s.part_names) - 1
+    for j in s.joints:
+        rel = torch.linalg.inv(s.poses[-1, j.parent - 1]) @ s.poses[-1, j.child - 1]
+        rot, trans = rel[:3, :3], rel[:3, 3]
+        if j.type == "hinge":
+            assert torch.allclose(rot @ j.point + trans, j.point, atol=1e-6)
+            assert torch.allclose(rot @ j.axis, j.axis, atol=1e-6)
+        else:
+            assert torch.allclose(rot, torch.eye(3, dtype=rot.dtype), atol=1e-6)
+            step = trans / trans.norm()
+            assert abs(float(step @ j.axis)) > 1 - 1e-6

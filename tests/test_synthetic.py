@@ -34,3 +34,11 @@ def test_spacing_scales_world_poses():
     b = make_arm(frames=3, grid=24, spacing=1.0)
     assert torch.equal(a.volumes, b.volumes)
     assert torch.allclose(a.poses[..., :3, 3], 2 * b.poses[..., :3, 3])
+
+
+def test_arm_true_joints_are_fixed_by_the_relative_motions():
+    arm = make_arm(frames=5, grid=32)
+    for j in arm.joints:
+        rel = torch.linalg.inv(arm.poses[-1, j.parent - 1]) @ arm.poses[-1, j.child - 1]
+        assert torch.allclose(rel[:3, :3] @ j.point + rel[:3, 3], j.point, atol=1e-6)
+        assert torch.allclose(rel[:3, :3] @ j.axis, j.axis, atol=1e-6)
