@@ -14,8 +14,9 @@ frame-0 coordinates see it at frame ``t``. Joint models, fitted to :math:`X_t = 
 * **ball** -- rotations about a fixed point ``p``: :math:`\min_p \sum_t \|(R_t - I) p + \tau_t\|^2`.
 
 Each model's residual is the RMS distance, in voxels, between the child's frame-0 voxels moved by :math:`X_t` and
-by the model, over frames. The chosen type is the one with the fewest degrees of freedom whose residual is
-within ``tolerance`` voxels (rigid 0, slider 1, hinge 1, ball 3); if none is, the best-fitting one.
+by the model, over frames. The chosen type is the one with the fewest degrees of freedom (rigid 0, slider 1,
+hinge 1, ball 3) whose residual is within ``tolerance`` voxels of the best model's: what segmentation errors add
+to the residuals, they add to every model alike, so the comparison is relative.
 """
 
 from __future__ import annotations
@@ -166,7 +167,7 @@ def fit_joint(
     Args:
         poses: ``(T, R, 4, 4)``; labels: ``(D, H, W)`` of frame 0; parent, child: part labels.
         spacing, origin: ``(3,)`` of the grid.
-        tolerance: largest residual, voxels, at which a simpler model is preferred.
+        tolerance: voxels by which a simpler model may fit worse than the best one and still be chosen.
         prefer: force this joint type (its residual is still reported; a warning is logged if it fits badly).
 
     Raises:
@@ -228,17 +229,16 @@ def fit_joint(
         except ValueError:
             valid = ", ".join(repr(k.value) for k in JointType)
             raise InputError(f"unknown joint type {prefer!r}; choose one of {valid}") from None
-        if res[chosen][0] > tolerance:
-            best = min(res, key=lambda k: (res[k][0], _DOF[k]))
+        best = min(res, key=lambda k: (res[k][0], _DOF[k]))
+        if res[chosen][0] > res[best][0] + tolerance:
             log.warning(
-                "a %s joint between parts %d and %d does not fit: residual %.2f voxel (tolerance %.2f); %s fits best (%.2f)",
+                "a %s joint between parts %d and %d does not fit: residual %.2f voxel, more than %.2f above the best, %s (%.2f)",
                 chosen.value, parent, child, res[chosen][0], tolerance, best.value, res[best][0],
             )  # fmt: skip
     else:
-        simple = [
-            k for k in (JointType.RIGID, JointType.HINGE, JointType.SLIDER, JointType.BALL) if res[k][0] <= tolerance
-        ]
-        chosen = simple[0] if simple else min(res, key=lambda k: (res[k][0], _DOF[k]))
+        floor = min(v[0] for v in res.values()) + tolerance
+        order = (JointType.RIGID, JointType.HINGE, JointType.SLIDER, JointType.BALL)
+        chosen = next(k for k in order if res[k][0] <= floor)
     _, point, direction, values = res[chosen]
     return Joint(
         parent=parent, child=child, type=chosen, residuals={k.value: v[0] for k, v in res.items()},
