@@ -95,6 +95,8 @@ def fit(
     def report(message: str) -> None:
         log.info(message)
         if bar is not None:
+            if bar.n >= bar.total - 1:  # a second start (init.method=best) adds steps
+                bar.total += 1
             bar.set_postfix_str(message)
             bar.update(1)
 
