@@ -125,7 +125,7 @@ def test_fit_reads_a_npy_stack(arm_file, tmp_path):
         assert r["poses"].shape == (6, 2, 4, 4)
 
 
-def test_carve_and_fit_from_silhouettes(tmp_path):
+def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
     sil = tmp_path / "sil.npz"
     assert (
         main(
@@ -142,3 +142,16 @@ def test_carve_and_fit_from_silhouettes(tmp_path):
     assert main(["fit", str(sil), "-R", "3", "--out", str(out), "--quiet"]) == 0
     with np.load(out) as r:
         assert r["poses"].shape == (9, 3, 4, 4)
+    # which inputs get the hull-consistency term: silhouettes and --hulls, unless --set says otherwise
+    seen = []
+    fit_module = sys.modules["artiseg.fit"]
+    real = fit_module.fit
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["config"].model.hull_penalty)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(fit_module, "fit", spy)
+    for extra, src in (([], sil), ([], vol), (["--hulls"], vol), (["--set", "model.hull_penalty=2.5"], sil)):
+        assert main(["fit", str(src), "-R", "3", "--out", str(out), "--quiet", *extra]) == 0
+    assert seen == [1.0, 0.0, 1.0, 2.5]

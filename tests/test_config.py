@@ -42,3 +42,12 @@ def test_invalid_toml(tmp_path):
     bad.write_text("[em\niterations = 3")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)
+
+
+def test_for_hulls_turns_the_hull_term_on_once():
+    from artiseg.config import FitConfig, ModelOptions
+
+    assert FitConfig().model.hull_penalty == 0.0
+    assert FitConfig().for_hulls().model.hull_penalty == 1.0
+    custom = FitConfig(model=ModelOptions(hull_penalty=3.0))
+    assert custom.for_hulls() is custom
