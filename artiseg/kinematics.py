@@ -290,6 +290,21 @@ def _contact_points(labels: Tensor, a: int, b: int, spacing: Tensor, origin: Ten
     return torch.cat(out)
 
 
+def _nearest_pair(labels: Tensor, inside: set[int], parts: int, spacing: Tensor) -> tuple[int, int, float]:
+    """The part in ``inside`` and the part outside it whose voxels come closest: ``(parent, child, gap in voxels)``."""
+    sp = spacing.double().cpu()
+    coords = {i: torch.nonzero(labels.cpu() == i).double() * sp for i in range(1, parts + 1)}
+    best = (0, 0, float("inf"))
+    for chi in sorted(set(range(1, parts + 1)) - inside):
+        if len(coords[chi]) == 0:
+            raise InputError(f"part {chi} has no voxels in frame 0; there is no joint to fit")
+        for par in sorted(inside):
+            d = float(torch.cdist(coords[chi], coords[par]).min()) / float(sp.min())
+            if d < best[2]:
+                best = (par, chi, d)
+    return best
+
+
 def kinematic_tree(
     poses: Tensor, labels: Tensor, spacing: Tensor, origin: Tensor, *, root: int | None = None, tolerance: float = 0.5,
     prefer: dict[int, JointType | str] | None = None,
@@ -330,9 +345,12 @@ def kinematic_tree(
             key = (joint.residuals[joint.type.value], -n)
             if best is None or key < best[0]:
                 best = (key, joint)
-        if best is None:  # the rest touches nothing in the tree: attach it to the root, as a free part
-            missing = sorted(set(range(1, parts + 1)) - inside)
-            raise InputError(f"part(s) {missing} touch no other part in frame 0; the parts do not form one object")
+        if best is None:  # the rest touches nothing in the tree: join the nearest part to it, and say so
+            par, chi, gap = _nearest_pair(labels, inside, parts, spacing)
+            log.warning("part %d touches none of parts %s in frame 0 (nearest voxels %.1f voxel apart); joined to part %d",
+                        chi, sorted(inside), gap, par)  # fmt: skip
+            joint = fit_joint(poses, labels, par, chi, spacing, origin, tolerance=tolerance, prefer=prefer.get(chi))
+            best = ((joint.residuals[joint.type.value], 0), joint)
         tree.append(best[1])
         inside.add(best[1].child)
     return KinematicTree(root=root, joints=tree, root_poses=poses[:, root - 1].double().cpu())

@@ -100,3 +100,17 @@ def test_arm_tree_joints_and_forward_kinematics():
     for t in (0, T // 2, T - 1):
         posed = pose_parts(tree, {j.child: j.values[t] for j in tree.joints}, tree.root_poses[t])
         assert torch.allclose(posed, arm.poses[t], atol=1e-6)
+
+
+def test_a_part_that_touches_nothing_is_joined_to_its_nearest(caplog):
+    # Three blocks in a row with a one-voxel gap between the second and third: the tree still spans them.
+    labels = torch.zeros(8, 8, 16, dtype=torch.long)
+    labels[2:6, 2:6, 1:5] = 1
+    labels[2:6, 2:6, 5:9] = 2
+    labels[2:6, 2:6, 10:14] = 3
+    poses = torch.eye(4, dtype=torch.float64).expand(5, 3, 4, 4).clone()
+    poses[:, 2, 0, 3] = torch.linspace(0, 2, 5)  # part 3 slides
+    tree = kinematic_tree(poses, labels, torch.ones(3), torch.zeros(3))
+    edges = sorted((j.parent, j.child) for j in tree.joints)
+    assert len(edges) == 2 and (2, 3) in [tuple(sorted(e)) for e in edges]
+    assert any("touches none of parts" in r.getMessage() and "2.0 voxel apart" in r.getMessage() for r in caplog.records)
