@@ -355,8 +355,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", "-o", required=True, help="output folder")
     p.add_argument("--mesh-format", default="ply", help="comma-separated: ply, obj, glb, stl (default ply)")
     p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the meshes")
-    p.add_argument("--joint", action="append", metavar="PART=TYPE",
-                   help="force the type (rigid, slider, hinge, ball) of the joint ending in PART; repeatable")
+    p.add_argument(
+        "--joint",
+        action="append",
+        metavar="PART=TYPE",
+        help="force the type (rigid, slider, hinge, ball) of the joint ending in PART; repeatable",
+    )
     p.add_argument("--root", type=int, help="root part of the kinematic tree (default: the largest)")
     p.add_argument("--decimate", type=float, default=1.0, metavar="KEEP",
                    help="keep this fraction of each mesh's faces (quadric decimation; 1 = none)")  # fmt: skip

@@ -181,9 +181,7 @@ def arm_cameras(sequence: object, count: int, image_size: int = 256) -> Cameras:
     extent = float((shape * spacing).norm())
     radius = 2.0 * extent
     focal = 0.9 * image_size * radius / extent
-    return camera_ring(
-        count, centre=centre, radius=radius, image_size=(image_size, image_size), focal=focal, up_axis=2
-    )
+    return camera_ring(count, centre=centre, radius=radius, image_size=(image_size, image_size), focal=focal, up_axis=2)
 
 
 def carve_synthetic(sequence: object, count: int, image_size: int = 256) -> Tensor:

@@ -140,7 +140,13 @@ def rigid_groups(robot: Any) -> tuple[list[list[str]], dict[str, int]]:
 
 
 def make_robot(
-    name: str, *, frames: int = 101, grid: int = 64, amplitude: float = 1.0, moving_base: bool = True, seed: int = 0,
+    name: str,
+    *,
+    frames: int = 101,
+    grid: int = 64,
+    amplitude: float = 1.0,
+    moving_base: bool = True,
+    seed: int = 0,
     max_angle: float = 1.6,
 ) -> SyntheticSequence:
     """A bundled robot moving along smooth joint trajectories, voxelised with ground truth.

@@ -200,7 +200,9 @@ def make_arm(
     world = poses.clone()
     world[..., :3, 3] *= spacing
     true_joints = tuple(
-        TrueJoint(k, k + 1, "hinge", joints[k] * spacing, torch.tensor(_AXES[k], dtype=dt) / torch.tensor(_AXES[k]).norm())
+        TrueJoint(
+            k, k + 1, "hinge", joints[k] * spacing, torch.tensor(_AXES[k], dtype=dt) / torch.tensor(_AXES[k]).norm()
+        )
         for k in (1, 2)
     )  # elbow (upper arm - forearm), wrist (forearm - hand); the shoulder moves the whole arm
     return SyntheticSequence(

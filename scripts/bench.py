@@ -123,7 +123,15 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
 
 
 def run_child(path: Path, overrides: list[str], device: str, from_truth: bool = False) -> dict:
-    cmd = [sys.executable, __file__, "--child", str(path), "--device", device, *(["--from-truth"] if from_truth else [])]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--child",
+        str(path),
+        "--device",
+        device,
+        *(["--from-truth"] if from_truth else []),
+    ]
     for item in overrides:
         cmd += ["--set", item]
     proc = subprocess.run(cmd, capture_output=True, text=True)
@@ -145,8 +153,11 @@ def main() -> int:
     parser.add_argument("--compare", action="store_true", help="also run the alternatives")
     parser.add_argument("--set", action="append", default=[], help="option override for the default run")
     parser.add_argument("--json", help="write all figures here")
-    parser.add_argument("--from-truth", action="store_true",
-                        help="also fit started from the true labels and poses (what limits a case: start or data)")
+    parser.add_argument(
+        "--from-truth",
+        action="store_true",
+        help="also fit started from the true labels and poses (what limits a case: start or data)",
+    )
     parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:

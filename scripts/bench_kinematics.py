@@ -64,7 +64,11 @@ def run_case(name: str, grid: int, frames: int, cameras: int) -> dict:
             pos = float(off.norm())
         else:
             pos = float("nan")
-        ang = math.degrees(math.acos(min(1.0, abs(float(j.axis @ tj.axis))))) if j.type is not JointType.BALL else float("nan")
+        ang = (
+            math.degrees(math.acos(min(1.0, abs(float(j.axis @ tj.axis)))))
+            if j.type is not JointType.BALL
+            else float("nan")
+        )
         rows.append({**row, "type": j.type.value, "position_voxel": pos, "axis_deg": ang, "residuals": j.residuals})
     missing = sum(r["type"] is None for r in rows)
     right = sum(r["type"] == r["true_type"] for r in rows)

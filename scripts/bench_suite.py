@@ -34,7 +34,8 @@ CASES = {  # name: (bench.py arguments, frames)
 def run(args: list[str]) -> dict:
     out = HERE / ".suite-case.json"
     proc = subprocess.run(
-        [sys.executable, str(HERE / "bench.py"), *args, "--from-truth", "--json", str(out)], capture_output=True,
+        [sys.executable, str(HERE / "bench.py"), *args, "--from-truth", "--json", str(out)],
+        capture_output=True,
         text=True,
     )
     if proc.returncode != 0:

@@ -38,7 +38,7 @@ def test_smoothing_and_decimation(arm_model):
     posterior = torch.nn.functional.one_hot(arm.labels, 4).permute(3, 0, 1, 2).float()
     light = part_meshes(posterior, arm.spacing, arm.origin, keep=0.4)
     smooth = part_meshes(posterior, arm.spacing, arm.origin, smooth=5, keep=0.4)
-    for full, small, soft in zip(meshes, light, smooth):
+    for full, small, soft in zip(meshes, light, smooth, strict=True):
         assert len(small.faces) <= 0.45 * len(full.faces) and small.is_watertight and soft.is_watertight
         assert abs(small.volume - full.volume) / full.volume < 0.02  # decimation keeps the shape
         assert np.abs(small.bounds - full.bounds).max() < 0.5

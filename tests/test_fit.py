@@ -177,4 +177,6 @@ def test_start_from_given_labels_and_poses(small_arm, small_fit):
 )
 def test_bad_start(small_arm, labels, poses, match):
     with pytest.raises(InputError, match=match):
-        artiseg.fit(small_arm.volumes, 3, init_labels=labels and labels(small_arm), init_poses=poses and poses(small_arm))
+        artiseg.fit(
+            small_arm.volumes, 3, init_labels=labels and labels(small_arm), init_poses=poses and poses(small_arm)
+        )

@@ -113,4 +113,6 @@ def test_a_part_that_touches_nothing_is_joined_to_its_nearest(caplog):
     tree = kinematic_tree(poses, labels, torch.ones(3), torch.zeros(3))
     edges = sorted((j.parent, j.child) for j in tree.joints)
     assert len(edges) == 2 and (2, 3) in [tuple(sorted(e)) for e in edges]
-    assert any("touches none of parts" in r.getMessage() and "2.0 voxel apart" in r.getMessage() for r in caplog.records)
+    assert any(
+        "touches none of parts" in r.getMessage() and "2.0 voxel apart" in r.getMessage() for r in caplog.records
+    )
