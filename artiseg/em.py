@@ -16,6 +16,12 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
    unexplained, the worst-fitting ones do). Its motion is tracked the same way, each frame warm-started by
    carrying its last pose along with the motion of the part it is attached to; a few EM iterations follow.
 3. Repeat until there are R parts; then EM to convergence, and a last refinement of every frame's poses.
+
+On long trees of small links the staged start can spend a part on half of a rigid link. The cluster start
+(``InitMethod.CLUSTERS``) over-segments the voxels into many k-means clusters, tracks them all at once and merges
+touching clusters by motion (:func:`merge_clusters`). ``InitMethod.BEST`` (the default) runs the staged start and,
+when two of its touching parts move within ``init.redundant`` voxels of each other, the cluster start as well,
+keeping the start whose touching parts move more distinctly (:meth:`_Engine.distinctness`).
 """
 
 from __future__ import annotations
@@ -37,7 +43,7 @@ from .mrf import NeighbourCounts
 from .mstep import PoseProblem, PoseStepInfo, optimize_poses, update_mrf, update_sigma
 from .poses import identity_poses, interpolate_poses
 
-__all__ = ["EMState", "run_em", "select_frames"]
+__all__ = ["EMState", "merge_clusters", "run_em", "select_frames"]
 
 log = logging.getLogger("artiseg")
 
@@ -69,6 +75,49 @@ class EMState:
     loglik: Tensor | None = None
     converged: bool = False
     inlier: Tensor | None = None
+
+
+def merge_clusters(cost: np.ndarray, touch: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy agglomeration of clusters by motion, down to ``target`` groups.
+
+    Each group may move with the motion of any of its member clusters; merging two groups costs the misfit of the
+    best motion of either for both, minus their own. The touching pair that costs least merges first (any pair,
+    when no two groups touch).
+
+    Args:
+        cost: ``(C, C)`` summed misfit of cluster ``c`` (column) under cluster ``m``'s motion (row).
+        touch: ``(C, C)`` bool, clusters that share a boundary.
+        target: number of groups to keep.
+
+    Returns:
+        ``(C,)`` the group 0..target-1 of every cluster, and ``(target,)`` the cluster whose motion each group keeps.
+    """
+    cost = cost.astype(np.float64).copy()
+    touch = touch.astype(bool).copy()
+    n = cost.shape[1]
+    motions = np.eye(n, dtype=bool)  # (motion, group): the motions a group may use
+    group = np.arange(n)
+    alive = np.ones(n, dtype=bool)
+    while alive.sum() > target:
+        idx = np.flatnonzero(alive)
+        s, m = cost[:, idx], motions[:, idx]
+        own = np.where(m, s, np.inf).min(0)
+        both = np.where(m[:, :, None] | m[:, None, :], s[:, :, None] + s[:, None, :], np.inf).min(0)
+        pairs = np.triu(np.ones((len(idx), len(idx)), dtype=bool), 1)
+        allowed = pairs & touch[np.ix_(idx, idx)]
+        delta = np.where(allowed if allowed.any() else pairs, both - own[:, None] - own[None, :], np.inf)
+        i, j = np.unravel_index(int(np.argmin(delta)), delta.shape)
+        a, b = idx[i], idx[j]
+        cost[:, a] += cost[:, b]
+        motions[:, a] |= motions[:, b]
+        touch[a] |= touch[b]
+        touch[:, a] |= touch[:, b]
+        group[group == b] = a
+        alive[b] = False
+    keep = np.flatnonzero(alive)
+    labels = np.searchsorted(keep, group)
+    pick = np.array([int(np.argmin(np.where(motions[:, g], cost[:, g], np.inf))) for g in keep])
+    return labels, pick
 
 
 def select_frames(frames: int, stride: int, *, device: torch.device | None = None) -> Tensor:
@@ -417,42 +466,10 @@ class _Engine:
             sq = (res**2).mean(0)  # (C motions, P)
             cost = sq @ onehot.T  # (motions, clusters): summed misfit of each cluster under each motion
             touch = (onehot @ (self.counts(onehot) > 0).to(pts.dtype).T) > 0  # (C, C)
-        cost, touch = cost.double().cpu(), touch.cpu()
-        members = [{c} for c in range(clusters)]  # original clusters in each merged cluster
-        motions = [{c} for c in range(clusters)]
-        alive = list(range(clusters))
-
-        def own(c: int) -> float:
-            return min(float(cost[m, c]) for m in motions[c])
-
-        while len(alive) > self.parts:
-            best: tuple[float, int, int] | None = None
-            for ai, a in enumerate(alive):
-                for b in alive[ai + 1 :]:
-                    if not bool(touch[a, b]):
-                        continue
-                    both = min(float(cost[m, a] + cost[m, b]) for m in motions[a] | motions[b])
-                    delta = both - own(a) - own(b)
-                    if best is None or delta < best[0]:
-                        best = (delta, a, b)
-            if best is None:  # no touching clusters left (several components): merge the two cheapest anyway
-                a, b = alive[0], alive[1]
-            else:
-                _, a, b = best
-            cost[:, a] += cost[:, b]
-            touch[a] |= touch[b]
-            touch[:, a] |= touch[:, b]
-            members[a] |= members[b]
-            motions[a] |= motions[b]
-            alive.remove(b)
-        label = torch.zeros(clusters, dtype=torch.long)
-        pick = []
-        for k, c in enumerate(alive):
-            label[list(members[c])] = k
-            pick.append(min(motions[c], key=lambda m, c=c: float(cost[m, c])))
-        lab = label.to(assign.device)[assign]
+        label, pick = merge_clusters(cost.double().cpu().numpy(), touch.cpu().numpy(), self.parts)
+        lab = torch.from_numpy(label).to(assign.device)[assign]
         lam = torch.cat([pts.new_zeros(1, n), torch.nn.functional.one_hot(lab, self.parts).T.to(pts.dtype)])
-        idx = torch.tensor(pick, device=rot.device)
+        idx = torch.from_numpy(pick).to(rot.device)
         log.info("cluster start: %d clusters merged into %d parts", clusters, self.parts)
         return dataclasses.replace(
             state, rotation=rot[:, idx], translation=trans[:, idx],
@@ -540,13 +557,7 @@ def run_em(
     timings["start"] = timings["em"] = 0.0
     engine = _Engine(problem, flat, shape, parts, config, voxel, progress, final_problem)
     method = config.init.method
-    first = InitMethod.STAGED if method is InitMethod.BEST else method
-    tic = time.perf_counter()
-    state = engine.start(first) if initial is None else engine.start_from(*initial)
-    timings["start"] += time.perf_counter() - tic
-    tic = time.perf_counter()
-    state = _converge(engine, state)
-    timings["em"] += time.perf_counter() - tic
+    state = _start_and_converge(engine, InitMethod.STAGED if method is InitMethod.BEST else method, initial, timings)
     if method is InitMethod.BEST and initial is None and parts > 1:
         # The staged start can spend a part on half of a rigid link of a long tree (its own motion fits the noise,
         # so the likelihood is no judge): when two touching parts move within `init.redundant` voxels of each
@@ -554,12 +565,7 @@ def run_em(
         distinct = engine.distinctness(state)
         log.info("start staged: touching parts move at least %.2f voxel apart", distinct)
         if distinct < config.init.redundant:
-            tic = time.perf_counter()
-            other = engine.start(InitMethod.CLUSTERS)
-            timings["start"] += time.perf_counter() - tic
-            tic = time.perf_counter()
-            other = _converge(engine, other)
-            timings["em"] += time.perf_counter() - tic
+            other = _start_and_converge(engine, InitMethod.CLUSTERS, None, timings)
             other_distinct = engine.distinctness(other)
             log.info("start clusters: touching parts move at least %.2f voxel apart", other_distinct)
             if other_distinct > distinct:
@@ -567,6 +573,20 @@ def run_em(
     tic = time.perf_counter()
     state = engine.finish(state)
     timings["finish"] = time.perf_counter() - tic
+    return state
+
+
+def _start_and_converge(
+    engine: _Engine, method: InitMethod, initial: tuple[Tensor, Tensor | None, Tensor | None] | None,
+    timings: dict[str, float],
+) -> EMState:  # fmt: skip
+    """One start (``initial`` if given, else ``method``) and EM from it; adds to ``timings``."""
+    tic = time.perf_counter()
+    state = engine.start(method) if initial is None else engine.start_from(*initial)
+    timings["start"] += time.perf_counter() - tic
+    tic = time.perf_counter()
+    state = _converge(engine, state)
+    timings["em"] += time.perf_counter() - tic
     return state
 
 

@@ -40,3 +40,24 @@ def test_cluster_start_fits_the_arm(small_arm):
     s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=small_arm.poses)
     assert len(torch.unique(r.labels)) == 4
     assert s.accuracy >= 0.6 and s.epe <= 1.0, s
+
+
+def test_merge_clusters_groups_clusters_that_share_a_motion():
+    import numpy as np
+
+    from artiseg.em import merge_clusters
+
+    # Six clusters in a chain; 0-2 move as one body, 3-5 as another: under the other body's motions they misfit.
+    body = np.array([0, 0, 0, 1, 1, 1])
+    cost = np.where(body[:, None] == body[None, :], 1.0, 50.0)  # (motion, cluster)
+    cost[2, 2] = 0.5  # cluster 2's own motion fits its body best
+    touch = np.zeros((6, 6), dtype=bool)
+    for i in range(5):
+        touch[i, i + 1] = touch[i + 1, i] = True
+    labels, pick = merge_clusters(cost, touch, 2)
+    assert labels.tolist() in ([0, 0, 0, 1, 1, 1], [1, 1, 1, 0, 0, 0])
+    assert sorted(body[pick].tolist()) == [0, 1]  # each group moves with a motion of its own body
+    assert 2 in pick.tolist()  # the group of 0-2 keeps the motion that explains it best
+    # nothing touches: the cheapest pair merges all the same
+    labels, _ = merge_clusters(cost, np.zeros((6, 6), dtype=bool), 2)
+    assert labels.tolist() in ([0, 0, 0, 1, 1, 1], [1, 1, 1, 0, 0, 0])
