@@ -108,8 +108,22 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     hulls = args.hulls or _is_silhouettes(args.input)
     if hulls and not any(item.startswith("model.hull_penalty=") for item in args.set or []):
         config = config.for_hulls()
+    start = None
+    if args.start:  # checked before the (possibly long) carving
+        from .result import FitResult
+
+        start = FitResult.load(args.start)
+        if start.parts != args.parts:
+            raise InputError(f"--start {args.start} has {start.parts} parts but --parts is {args.parts}")
     seq = _load_input(args.input, args, device)
-    result = fit(seq, args.parts, config=config, progress=not args.quiet)
+    init_labels = init_poses = None
+    if start is not None:
+        init_labels = start.labels
+        # its poses too when it covers the same frames; otherwise each part's motion is tracked from its voxels
+        init_poses = start.poses if start.poses.shape[0] == seq.volumes.shape[0] else None
+    result = fit(
+        seq, args.parts, config=config, progress=not args.quiet, init_labels=init_labels, init_poses=init_poses
+    )
     out = result.save(args.out)
     t = result.timings
     print(f"wrote {out}: {result.parts} parts, {result.poses.shape[0]} frames, fit in {t['total']:.1f} s")
@@ -318,6 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first")  # fmt: skip
     p.add_argument("--parts", "-R", type=int, required=True, help="number of rigid parts R")
     p.add_argument("--out", "-o", required=True, help="result .npz")
+    p.add_argument("--start", metavar="RESULT.npz", help="start EM from a previous result's labels (and poses, "
+                   "if it has the same frames) instead of the automatic start")  # fmt: skip
     p.add_argument("--hulls", action="store_true", help="the volumes are visual hulls carved elsewhere: turn on the "
                    "hull-consistency term (model.hull_penalty=1; implied for silhouettes)")  # fmt: skip
     add_fit_options(p)

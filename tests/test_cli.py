@@ -36,6 +36,21 @@ def test_round_trip(arm_file, tmp_path, capsys):
     assert scores["accuracy"] > 0.8 and scores["epe"] < 1.5
 
 
+def test_fit_can_start_from_a_previous_result(arm_file, tmp_path, capsys):
+    first = tmp_path / "first.npz"
+    assert main(["fit", str(arm_file), "--parts", "3", "--out", str(first), "--quiet"]) == 0
+    again = tmp_path / "again.npz"
+    assert main(["fit", str(arm_file), "--parts", "3", "--out", str(again), "--quiet", "--start", str(first)]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(again), str(arm_file), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["accuracy"] > 0.8
+    with np.load(again) as r:
+        assert json.loads(str(r["timings_json"]))["start"] < 0.1  # no automatic start ran
+    assert main(["fit", str(arm_file), "--parts", "2", "--out", str(tmp_path / "x.npz"), "--start", str(first)]) == 2
+    assert "has 3 parts but --parts is 2" in capsys.readouterr().err
+    assert not (tmp_path / "x.npz").exists()
+
+
 def test_progress_bar_goes_to_stderr(arm_file, tmp_path):
     p = run("fit", str(arm_file), "-R", "3", "--out", str(tmp_path / "r.npz"), "--set", "em.iterations=1")
     assert p.returncode == 0, p.stderr
