@@ -83,6 +83,11 @@ def fit(
     n_voxels = int(occupied0.sum())
     check_parts(parts, n_voxels)
     init_labels, init_poses = _check_initial(init_labels, init_poses, volumes.shape, parts, origin64)
+    if init_labels is not None:
+        counts = torch.bincount(init_labels.to(occupied0.device)[occupied0], minlength=parts + 1)
+        empty = [i for i in range(1, parts + 1) if int(counts[i]) == 0]
+        if empty:
+            raise InputError(f"init_labels gives part(s) {empty} no voxel of frame 0's object; every part needs some")
     timings: dict[str, float] = {}
     tic = time.perf_counter()
 

@@ -173,6 +173,7 @@ def test_start_from_given_labels_and_poses(small_arm, small_fit):
         (None, lambda a: a.poses, "needs init_labels"),
         (lambda a: a.labels, lambda a: a.poses[:, :2], r"\(T, R, 4, 4\)"),
         (lambda a: a.labels, lambda a: a.poses * float("nan"), "NaN"),
+        (lambda a: torch.where(a.labels == 3, 2, a.labels), None, r"part\(s\) \[3\] no voxel"),
     ],
 )
 def test_bad_start(small_arm, labels, poses, match):
