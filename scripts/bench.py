@@ -211,12 +211,13 @@ def main() -> int:
     print(f"raw work: one grid_sample pass over {d['samples']:,} samples (T x R x P) takes {d['grid_sample_s']:.3f} s "
           f"({d['grid_sample_fwd_bwd_s']:.3f} s with its backward); the fit costs {d['wall_s'] / d['grid_sample_s']:.0f} "
           f"such passes. Warping the whole grid instead would take {d['whole_grid_warp_s']:.2f} s a pass.")  # fmt: skip
-    targets = {"accuracy >= 0.98": d["accuracy"] >= 0.98, "EPE <= 0.5 voxel": d["epe"] <= 0.5,
-               "fit <= 30 s": d["wall_s"] <= 30, "peak memory <= 2 GB": d["peak_rss_mb"] <= 2048}  # fmt: skip
-    print(
-        "issue 2 targets (exact volumes of the arm at 64^3, 201 frames): "
-        + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in targets.items())
-    )
+    if not args.robot and not args.cameras:  # issue 2's targets are about the arm's exact volumes
+        targets = {"accuracy >= 0.98": d["accuracy"] >= 0.98, "EPE <= 0.5 voxel": d["epe"] <= 0.5,
+                   "fit <= 30 s": d["wall_s"] <= 30, "peak memory <= 2 GB": d["peak_rss_mb"] <= 2048}  # fmt: skip
+        print(
+            f"issue 2 targets (exact volumes of the arm; stated for 64^3, 201 frames; this run {args.grid}^3, "
+            f"{args.frames} frames): " + ", ".join(f"{k}: {'met' if v else 'NOT met'}" for k, v in targets.items())
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine(), "args": vars(args), "runs": rows}, indent=2))
     return 0
