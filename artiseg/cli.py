@@ -118,6 +118,18 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     seq = _load_input(args.input, args, device)
     init_labels = init_poses = None
     if start is not None:
+        grid = tuple(seq.volumes.shape[1:])
+        same = (
+            tuple(start.labels.shape) == grid
+            and torch.allclose(start.spacing.double(), seq.spacing.double().cpu())
+            and torch.allclose(start.origin.double(), seq.origin.double().cpu())
+        )
+        if not same:
+            raise InputError(
+                f"--start {args.start} is on another grid ({tuple(start.labels.shape)} voxels, spacing "
+                f"{start.spacing.tolist()}, origin {start.origin.tolist()}) than the input ({grid}, spacing "
+                f"{seq.spacing.tolist()}, origin {seq.origin.tolist()})"
+            )
         init_labels = start.labels
         # its poses too when it covers the same frames; otherwise each part's motion is tracked from its voxels
         init_poses = start.poses if start.poses.shape[0] == seq.volumes.shape[0] else None
@@ -249,7 +261,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
     from .export import joint_values, write_glb, write_motion_csv, write_urdf
     from .io import atomic_write
-    from .kinematics import kinematic_tree
+    from .kinematics import JointType, kinematic_tree
     from .meshes import part_meshes, save_meshes
     from .render import joint_plot, motion_gif, save_png, segmentation_figure
     from .result import FitResult
@@ -264,7 +276,11 @@ def _cmd_export(args: argparse.Namespace) -> int:
         part, sep, kind = item.partition("=")
         if not sep or not part.strip().isdigit():
             raise InputError(f"--joint expects PART=TYPE (e.g. 2=hinge), got {item!r}")
-        prefer[int(part)] = kind.strip()
+        try:
+            prefer[int(part)] = JointType(kind.strip().lower())
+        except ValueError:
+            valid = ", ".join(t.value for t in JointType)
+            raise InputError(f"--joint {item!r}: unknown joint type {kind.strip()!r}; choose one of {valid}") from None
     empty = [i for i in range(1, result.parts + 1) if int((result.labels == i).sum()) == 0]
     if empty:
         raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
@@ -335,7 +351,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start", metavar="RESULT.npz", help="start EM from a previous result's labels (and poses, "
                    "if it has the same frames) instead of the automatic start")  # fmt: skip
     p.add_argument("--hulls", action="store_true", help="the volumes are visual hulls carved elsewhere: turn on the "
-                   "hull-consistency term (model.hull_penalty=1; implied for silhouettes)")  # fmt: skip
+                   "hull-consistency term (model.hull_penalty=1; implied for silhouettes; only --set model.hull_penalty=... "
+                   "overrides it)")  # fmt: skip
     add_fit_options(p)
     add_carve_options(p)
     p.set_defaults(run=_cmd_fit)
@@ -381,7 +398,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--decimate", type=float, default=1.0, metavar="KEEP",
                    help="keep this fraction of each mesh's faces (quadric decimation; 1 = none)")  # fmt: skip
     p.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation")
-    p.add_argument("--tolerance", type=float, default=0.5, help="voxels of misfit under which a simpler joint wins")
+    p.add_argument(
+        "--tolerance",
+        type=float,
+        default=0.5,
+        help="voxels by which a simpler joint may fit worse than the best one and still win",
+    )
     p.set_defaults(run=_cmd_export)
 
     p = sub.add_parser("demo", help="generate the arm, fit it, print the scores, write result, picture and meshes")

@@ -81,8 +81,8 @@ def merge_clusters(cost: np.ndarray, touch: np.ndarray, target: int) -> tuple[np
     """Greedy agglomeration of clusters by motion, down to ``target`` groups.
 
     Each group may move with the motion of any of its member clusters; merging two groups costs the misfit of the
-    best motion of either for both, minus their own. The touching pair that costs least merges first (any pair,
-    when no two groups touch).
+    best motion of either for both, minus their own. The touching pair that costs least merges first; a group
+    that touches no other (an empty cluster, an island of voxels) may merge with any group.
 
     Args:
         cost: ``(C, C)`` summed misfit of cluster ``c`` (column) under cluster ``m``'s motion (row).
@@ -104,8 +104,10 @@ def merge_clusters(cost: np.ndarray, touch: np.ndarray, target: int) -> tuple[np
         own = np.where(m, s, np.inf).min(0)
         both = np.where(m[:, :, None] | m[:, None, :], s[:, :, None] + s[:, None, :], np.inf).min(0)
         pairs = np.triu(np.ones((len(idx), len(idx)), dtype=bool), 1)
-        allowed = pairs & touch[np.ix_(idx, idx)]
-        delta = np.where(allowed if allowed.any() else pairs, both - own[:, None] - own[None, :], np.inf)
+        near = touch[np.ix_(idx, idx)] & ~np.eye(len(idx), dtype=bool)
+        alone = ~near.any(1)
+        allowed = pairs & (near | alone[:, None] | alone[None, :])
+        delta = np.where(allowed, both - own[:, None] - own[None, :], np.inf)
         i, j = np.unravel_index(int(np.argmin(delta)), delta.shape)
         a, b = idx[i], idx[j]
         cost[:, a] += cost[:, b]
@@ -404,6 +406,10 @@ class _Engine:
                 state = self.iterate(state, robust=False)
         return state
 
+    def _touching(self, onehot: Tensor) -> Tensor:
+        """``(K, K)`` bool: which of the voxel sets ``onehot`` ``(K, P)`` share a 26-neighbour boundary."""
+        return (onehot @ (self.counts(onehot) > 0).to(onehot.dtype).T) > 0
+
     def distinctness(self, state: EMState) -> float:
         """How distinct the motions of touching parts are: the smallest, over touching pairs, of the RMS distance
         (voxels) between where the two parts' motions carry the pair's voxels, over the EM frames. Near 0: two
@@ -416,7 +422,7 @@ class _Engine:
         rot, trans = state.rotation[fr], state.translation[fr]
         moved = torch.einsum("fkij,pj->fkpi", rot, pts) + trans[:, :, None]  # (F, K, P, 3)
         onehot = torch.stack([own == i for i in range(k)]).to(pts.dtype)
-        touch = (onehot @ (self.counts(onehot) > 0).to(pts.dtype).T) > 0
+        touch = self._touching(onehot)
         best = float("inf")
         for a in range(k):
             for b in range(a + 1, k):
@@ -465,7 +471,7 @@ class _Engine:
             res = self.em_problem.residuals(rot[fr], trans[fr])  # (F, C, P)
             sq = (res**2).mean(0)  # (C motions, P)
             cost = sq @ onehot.T  # (motions, clusters): summed misfit of each cluster under each motion
-            touch = (onehot @ (self.counts(onehot) > 0).to(pts.dtype).T) > 0  # (C, C)
+            touch = self._touching(onehot)  # (C, C)
         label, pick = merge_clusters(cost.double().cpu().numpy(), touch.cpu().numpy(), self.parts)
         lab = torch.from_numpy(label).to(assign.device)[assign]
         lam = torch.cat([pts.new_zeros(1, n), torch.nn.functional.one_hot(lab, self.parts).T.to(pts.dtype)])
@@ -548,7 +554,7 @@ def run_em(
         final_problem: the same voxels on less smoothed fields, for the last refinement and posterior (default:
             ``problem``).
         initial: start from these labels ``(P,)`` of the voxels and, optionally, poses ``(T, R, 3, 3)``,
-            ``(T, R, 3)`` (relative to the problem's origin) instead of the staged start.
+            ``(T, R, 3)`` (relative to the problem's origin) instead of the automatic start (``init.method``).
 
     Returns:
         The final :class:`EMState` with ``R`` parts.

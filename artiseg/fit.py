@@ -55,7 +55,7 @@ def fit(
         origin: ``(3,)`` world point of voxel ``(0, 0, 0)`` (default 0, or the sequence's).
         config: options (default :class:`~artiseg.config.FitConfig`).
         progress: show a progress bar on stderr.
-        init_labels: ``(D, H, W)`` labels 0..R of frame 0 to start EM from instead of the staged start (a
+        init_labels: ``(D, H, W)`` labels 0..R of frame 0 to start EM from instead of the automatic start (a
             previous fit's ``labels``, a user's rough segmentation, the ground truth of a benchmark).
         init_poses: ``(T, R, 4, 4)`` ``frame_from_ref`` poses (world units) to start from with ``init_labels``;
             without them each part's motion is tracked from its start voxels.

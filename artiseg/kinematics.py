@@ -28,6 +28,7 @@ import logging
 import numpy as np
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_matrix_to_axis_angle
+from scipy import ndimage
 from torch import Tensor
 
 from .errors import InputError
@@ -291,15 +292,19 @@ def _contact_points(labels: Tensor, a: int, b: int, spacing: Tensor, origin: Ten
 
 
 def _nearest_pair(labels: Tensor, inside: set[int], parts: int, spacing: Tensor) -> tuple[int, int, float]:
-    """The part in ``inside`` and the part outside it whose voxels come closest: ``(parent, child, gap in voxels)``."""
-    sp = spacing.double().cpu()
-    coords = {i: torch.nonzero(labels.cpu() == i).double() * sp for i in range(1, parts + 1)}
+    """The part in ``inside`` and the part outside it whose voxels come closest: ``(parent, child, gap in voxels)``
+    (one distance transform per part of ``inside``)."""
+    lab = labels.cpu().numpy()
+    sp = spacing.double().cpu().numpy()
+    outside = sorted(set(range(1, parts + 1)) - inside)
+    for i in [*outside, *inside]:
+        if not (lab == i).any():
+            raise InputError(f"part {i} has no voxels in frame 0; there is no joint to fit")
     best = (0, 0, float("inf"))
-    for chi in sorted(set(range(1, parts + 1)) - inside):
-        if len(coords[chi]) == 0:
-            raise InputError(f"part {chi} has no voxels in frame 0; there is no joint to fit")
-        for par in sorted(inside):
-            d = float(torch.cdist(coords[chi], coords[par]).min()) / float(sp.min())
+    for par in sorted(inside):
+        dist = ndimage.distance_transform_edt(lab != par, sampling=sp) / float(sp.min())
+        for chi in outside:
+            d = float(dist[lab == chi].min())
             if d < best[2]:
                 best = (par, chi, d)
     return best
@@ -312,7 +317,8 @@ def kinematic_tree(
     """A spanning tree over the touching parts, best-fitting joints first (Prim's algorithm).
 
     The root is ``root`` or the part with the most voxels. Edges are weighted by the chosen joint's residual
-    (lower first), ties broken by the contact size. ``prefer`` forces the type of the joint that ends in a part
+    (lower first), ties broken by the contact size; a part that touches none of the tree is joined to the part
+    whose voxels come nearest, with a warning. ``prefer`` forces the type of the joint that ends in a part
     (``{child: "hinge"}``); a forced type that does not fit within ``tolerance`` is kept, with a warning.
     """
     parts = int(poses.shape[1])

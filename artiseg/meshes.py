@@ -17,7 +17,7 @@ from torch import Tensor
 from .errors import InputError
 from .io import atomic_write
 
-__all__ = ["part_meshes", "save_meshes"]
+__all__ = ["decimate", "part_meshes", "save_meshes"]
 
 
 def part_meshes(
@@ -55,11 +55,7 @@ def part_meshes(
 
 
 def decimate(mesh: trimesh.Trimesh, keep: float) -> trimesh.Trimesh:
-    """Quadric edge-collapse decimation to about ``keep`` of the faces (needs ``pip install fast-simplification``)."""
-    try:
-        import fast_simplification  # noqa: F401
-    except ImportError:
-        raise InputError("mesh decimation needs fast-simplification: pip install fast-simplification") from None
+    """Quadric edge-collapse decimation to about ``keep`` of the faces (trimesh's wrapper of fast-simplification)."""
     return mesh.simplify_quadric_decimation(percent=1.0 - keep)
 
 

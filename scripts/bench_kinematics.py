@@ -64,11 +64,8 @@ def run_case(name: str, grid: int, frames: int, cameras: int) -> dict:
             pos = float(off.norm())
         else:
             pos = float("nan")
-        ang = (
-            math.degrees(math.acos(min(1.0, abs(float(j.axis @ tj.axis)))))
-            if j.type is not JointType.BALL
-            else float("nan")
-        )
+        has_axis = j.type in (JointType.HINGE, JointType.SLIDER)  # rigid and ball joints have no axis
+        ang = math.degrees(math.acos(min(1.0, abs(float(j.axis @ tj.axis))))) if has_axis else float("nan")
         rows.append({**row, "type": j.type.value, "position_voxel": pos, "axis_deg": ang, "residuals": j.residuals})
     missing = sum(r["type"] is None for r in rows)
     right = sum(r["type"] == r["true_type"] for r in rows)

@@ -48,6 +48,12 @@ def test_fit_can_start_from_a_previous_result(arm_file, tmp_path, capsys):
         assert json.loads(str(r["timings_json"]))["start"] < 0.1  # no automatic start ran
     assert main(["fit", str(arm_file), "--parts", "2", "--out", str(tmp_path / "x.npz"), "--start", str(first)]) == 2
     assert "has 3 parts but --parts is 2" in capsys.readouterr().err
+    shifted = tmp_path / "shifted.npz"
+    arrays = dict(np.load(arm_file))
+    arrays["origin"] = arrays["origin"] + 1.0
+    np.savez(shifted, **arrays)
+    assert main(["fit", str(shifted), "--parts", "3", "--out", str(tmp_path / "x.npz"), "--start", str(first)]) == 2
+    assert "is on another grid" in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists()
 
 

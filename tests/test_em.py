@@ -61,3 +61,20 @@ def test_merge_clusters_groups_clusters_that_share_a_motion():
     # nothing touches: the cheapest pair merges all the same
     labels, _ = merge_clusters(cost, np.zeros((6, 6), dtype=bool), 2)
     assert labels.tolist() in ([0, 0, 0, 1, 1, 1], [1, 1, 1, 0, 0, 0])
+
+
+def test_merge_clusters_folds_an_isolated_cluster_instead_of_keeping_it():
+    import numpy as np
+
+    from artiseg.em import merge_clusters
+
+    # Two 3-cluster bodies in a chain and a 7th cluster that touches nothing and costs nothing (an empty cluster):
+    # with 2 groups the bodies stay apart and the empty cluster joins one of them.
+    body = np.array([0, 0, 0, 1, 1, 1, 2])
+    cost = np.where(body[:, None] == body[None, :], 1.0, 50.0)
+    cost[:, 6] = 0.0
+    touch = np.zeros((7, 7), dtype=bool)
+    for i in range(5):
+        touch[i, i + 1] = touch[i + 1, i] = True
+    labels, _ = merge_clusters(cost, touch, 2)
+    assert labels[0] == labels[1] == labels[2] != labels[3] == labels[4] == labels[5]
