@@ -13,7 +13,7 @@ from torch import Tensor
 
 from .errors import InputError, InputTypeError
 
-__all__ = ["check_volumes", "check_vector3", "check_parts", "is_occupancy"]
+__all__ = ["check_volumes", "check_vector3", "check_parts", "check_initial", "is_occupancy"]
 
 
 def is_occupancy(volumes: Tensor) -> bool:
@@ -114,3 +114,33 @@ def check_parts(parts: object, n_voxels: int, *, min_voxels: int = 8) -> int:
 
 def _short(items: Sequence[int]) -> str:
     return ", ".join(map(str, items[:8])) + (", ..." if len(items) > 8 else "")
+
+
+def check_initial(
+    labels: Tensor | None, poses: Tensor | None, shape: torch.Size, parts: int, origin: Tensor
+) -> tuple[Tensor | None, Tensor | None]:
+    """Check a fit's start: labels ``(D, H, W)`` of 0..R for the grid of ``shape`` ``(T, D, H, W)``, and optional
+    ``frame_from_ref`` poses ``(T, R, 4, 4)``; returns the labels as long and the poses as float64 relative to
+    ``origin`` (``t + R o - o``), or ``(None, None)``."""
+    if labels is None:
+        if poses is not None:
+            raise InputError("init_poses needs init_labels: which voxels each pose moves")
+        return None, None
+    labels = torch.as_tensor(labels)
+    if tuple(labels.shape) != tuple(shape[1:]):
+        raise InputError(f"init_labels must be one label per voxel {tuple(shape[1:])}, got {tuple(labels.shape)}")
+    if labels.is_floating_point() or labels.dtype == torch.bool:
+        raise InputError(f"init_labels must be integers 0..{parts}, got {labels.dtype}")
+    if int(labels.min()) < 0 or int(labels.max()) > parts:
+        raise InputError(f"init_labels must lie in 0..{parts}, got {int(labels.min())}..{int(labels.max())}")
+    if poses is None:
+        return labels.long(), None
+    poses = torch.as_tensor(poses).double().cpu()
+    if tuple(poses.shape) != (shape[0], parts, 4, 4):
+        raise InputError(f"init_poses must be (T, R, 4, 4) = {(shape[0], parts, 4, 4)}, got {tuple(poses.shape)}")
+    if not bool(torch.isfinite(poses).all()):
+        raise InputError("init_poses holds NaN or infinite values")
+    rot = poses[..., :3, :3]
+    rel = poses.clone()
+    rel[..., :3, 3] = poses[..., :3, 3] + rot @ origin - origin  # relative to the origin: t + R o - o
+    return labels.long(), rel

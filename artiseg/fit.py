@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from .checks import check_parts, check_vector3, check_volumes, is_occupancy
+from .checks import check_initial, check_parts, check_vector3, check_volumes, is_occupancy
 from .config import FitConfig
 from .distance import gaussian_smooth, signed_distance
 from .em import run_em
@@ -82,7 +82,7 @@ def fit(
     occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
     n_voxels = int(occupied0.sum())
     check_parts(parts, n_voxels)
-    init_labels, init_poses = _check_initial(init_labels, init_poses, volumes.shape, parts, origin64)
+    init_labels, init_poses = check_initial(init_labels, init_poses, volumes.shape, parts, origin64)
     if init_labels is not None:
         counts = torch.bincount(init_labels.to(occupied0.device)[occupied0], minlength=parts + 1)
         empty = [i for i in range(1, parts + 1) if int(counts[i]) == 0]
@@ -168,34 +168,6 @@ def fit(
         converged=state.converged,
         timings=timings,
     )
-
-
-def _check_initial(
-    labels: Tensor | None, poses: Tensor | None, shape: torch.Size, parts: int, origin: Tensor
-) -> tuple[Tensor | None, Tensor | None]:
-    """Checked start labels ``(D, H, W)`` long and poses ``(T, R, 4, 4)`` float64 relative to ``origin``."""
-    if labels is None:
-        if poses is not None:
-            raise InputError("init_poses needs init_labels: which voxels each pose moves")
-        return None, None
-    labels = torch.as_tensor(labels)
-    if tuple(labels.shape) != tuple(shape[1:]):
-        raise InputError(f"init_labels must be one label per voxel {tuple(shape[1:])}, got {tuple(labels.shape)}")
-    if labels.is_floating_point() or labels.dtype == torch.bool:
-        raise InputError(f"init_labels must be integers 0..{parts}, got {labels.dtype}")
-    if int(labels.min()) < 0 or int(labels.max()) > parts:
-        raise InputError(f"init_labels must lie in 0..{parts}, got {int(labels.min())}..{int(labels.max())}")
-    if poses is None:
-        return labels.long(), None
-    poses = torch.as_tensor(poses).double().cpu()
-    if tuple(poses.shape) != (shape[0], parts, 4, 4):
-        raise InputError(f"init_poses must be (T, R, 4, 4) = {(shape[0], parts, 4, 4)}, got {tuple(poses.shape)}")
-    if not bool(torch.isfinite(poses).all()):
-        raise InputError("init_poses holds NaN or infinite values")
-    rot = poses[..., :3, :3]
-    rel = poses.clone()
-    rel[..., :3, 3] = poses[..., :3, 3] + rot @ origin - origin  # relative to the origin: t + R o - o
-    return labels.long(), rel
 
 
 class ArticulatedSegmenter(nn.Module):
