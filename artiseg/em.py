@@ -468,8 +468,11 @@ class _Engine:
         rot, trans = self.track(state.rotation, state.translation, onehot, None, stride=1)
         fr = self.em_frames
         with torch.no_grad():
-            res = self.em_problem.residuals(rot[fr], trans[fr])  # (F, C, P)
-            sq = (res**2).mean(0)  # (C motions, P)
+            sq = torch.zeros_like(onehot)  # (C motions, P): mean squared residual over the EM frames, frame by frame
+            for f in fr.tolist():  # one frame at a time: (C, P) instead of (F, C, P)
+                sub = PoseProblem(self.problem.fields[f : f + 1], pts, self.problem.ref_values, self.problem.spacing,
+                                  self.problem.origin)  # fmt: skip
+                sq += sub.residuals(rot[f : f + 1], trans[f : f + 1])[0] ** 2 / len(fr)
             cost = sq @ onehot.T  # (motions, clusters): summed misfit of each cluster under each motion
             touch = self._touching(onehot)  # (C, C)
         label, pick = merge_clusters(cost.double().cpu().numpy(), touch.cpu().numpy(), self.parts)
