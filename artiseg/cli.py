@@ -61,6 +61,11 @@ def _config(args: argparse.Namespace) -> FitConfig:
     return config_from_dict(data)
 
 
+def _overrides(items: list[str] | None, key: str) -> bool:
+    """Whether ``--set`` items (``section.option=value``) set ``key``."""
+    return any(item.partition("=")[0].strip() == key for item in items or [])
+
+
 def _is_silhouettes(path: str) -> bool:
     p = Path(path)
     if p.is_dir():
@@ -106,7 +111,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     config = _config(args)
     device = _device(args.device)
     hulls = args.hulls or _is_silhouettes(args.input)
-    if hulls and not any(item.startswith("model.hull_penalty=") for item in args.set or []):
+    if hulls and not _overrides(args.set, "model.hull_penalty"):
         config = config.for_hulls()
     start = None
     if args.start:  # checked before the (possibly long) carving

@@ -379,10 +379,15 @@ class _Engine:
         if rotation is None or translation is None:
             rot0, trans0 = identity_poses(self.frames, 0, like=p.points)
             rotation, translation = self.track(rot0, trans0, lam[1:], None)
+        return self._all_parts(rotation.to(p.points.dtype), translation.to(p.points.dtype), lam)
+
+    def _all_parts(self, rotation: Tensor, translation: Tensor, posterior: Tensor) -> EMState:
+        """The state of a start that places all R parts at once: their poses ``(T, R, 3, 3)``, ``(T, R, 3)`` and
+        posterior ``(R + 1, P)``, unit noise levels, a flat prior."""
+        pts = self.problem.points
         return EMState(
-            rotation=rotation.to(p.points.dtype), translation=translation.to(p.points.dtype),
-            sigma=p.points.new_full((self.frames, self.parts), self.voxel), alpha=p.points.new_zeros(self.parts + 1),
-            beta=p.points.new_zeros(()), posterior=lam,
+            rotation=rotation, translation=translation, sigma=pts.new_full((self.frames, self.parts), self.voxel),
+            alpha=pts.new_zeros(self.parts + 1), beta=pts.new_zeros(()), posterior=posterior,
         )  # fmt: skip
 
     def start(self, method: InitMethod) -> EMState:
@@ -420,17 +425,16 @@ class _Engine:
         k = lam.shape[0] - 1
         pts = self.problem.points
         rot, trans = state.rotation[fr], state.translation[fr]
-        moved = torch.einsum("fkij,pj->fkpi", rot, pts) + trans[:, :, None]  # (F, K, P, 3)
-        onehot = torch.stack([own == i for i in range(k)]).to(pts.dtype)
+        onehot = torch.nn.functional.one_hot(own + 1, k + 1).T[1:].to(pts.dtype)  # (K, P), label 0 dropped
         touch = self._touching(onehot)
         best = float("inf")
         for a in range(k):
             for b in range(a + 1, k):
                 if not bool(touch[a, b]):
                     continue
-                sel = (own == a) | (own == b)
-                d = (moved[:, a, sel] - moved[:, b, sel]).norm(dim=-1) / self.voxel
-                best = min(best, float(d.pow(2).mean().sqrt()))
+                sel = pts[(own == a) | (own == b)]
+                gap = (rot[:, a] - rot[:, b]) @ sel.T + (trans[:, a] - trans[:, b])[:, :, None]  # (F, 3, n)
+                best = min(best, float((gap.norm(dim=1) / self.voxel).pow(2).mean().sqrt()))
         return best
 
     def _kmeans(self, clusters: int) -> Tensor:
@@ -449,11 +453,7 @@ class _Engine:
         assign = self._kmeans(self.parts)
         onehot = torch.nn.functional.one_hot(assign, self.parts).T.to(pts.dtype)
         rot, trans = self.track(state.rotation, state.translation, onehot, None)
-        return dataclasses.replace(
-            state, rotation=rot, translation=trans,
-            sigma=pts.new_full((self.frames, self.parts), self.voxel), alpha=pts.new_zeros(self.parts + 1),
-            posterior=torch.cat([torch.zeros_like(pts[:, 0])[None], onehot]),
-        )  # fmt: skip
+        return self._all_parts(rot, trans, torch.cat([torch.zeros_like(pts[:, 0])[None], onehot]))
 
     def _cluster_start(self, state: EMState) -> EMState:
         """Over-segment the voxels into compact clusters, track every cluster's motion, then merge touching
@@ -480,11 +480,7 @@ class _Engine:
         lam = torch.cat([pts.new_zeros(1, n), torch.nn.functional.one_hot(lab, self.parts).T.to(pts.dtype)])
         idx = torch.from_numpy(pick).to(rot.device)
         log.info("cluster start: %d clusters merged into %d parts", clusters, self.parts)
-        return dataclasses.replace(
-            state, rotation=rot[:, idx], translation=trans[:, idx],
-            sigma=pts.new_full((self.frames, self.parts), self.voxel), alpha=pts.new_zeros(self.parts + 1),
-            posterior=lam,
-        )  # fmt: skip
+        return self._all_parts(rot[:, idx], trans[:, idx], lam)
 
     def finish(self, state: EMState) -> EMState:
         """Refine every frame's poses with the final posterior and integrate the evidence of all frames."""

@@ -190,7 +190,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "arm.npz"
         np.savez(path, **arm.arrays())
-        if args.cameras and not any(item.startswith("model.hull_penalty=") for item in args.set):
+        from artiseg.cli import _overrides
+
+        if args.cameras and not _overrides(args.set, "model.hull_penalty"):
             args.set.append("model.hull_penalty=1.0")  # carved hulls: what `artiseg fit` does for silhouettes
         for name, overrides in variants.items():
             default = name == "default"
