@@ -3,7 +3,9 @@
 Predicted parts carry arbitrary numbers, so they are first matched one-to-one to the true parts by the
 Hungarian algorithm on the overlap counts (``scipy.optimize.linear_sum_assignment``). Scores are computed over
 the voxels that either labelling puts in the object (label > 0); a predicted label 0 on an object voxel counts
-as an error. EPE is in voxels: the displacement is divided by the spacing, axis by axis, before its norm.
+as an error, and so does a part label on a voxel the truth leaves empty (the phantom volume of a visual hull).
+``object_accuracy`` leaves those out: the fraction of the true object's voxels given the right part, which tells
+how well the parts were found apart from how much phantom volume label 0 took. EPE is in voxels: the displacement is divided by the spacing, axis by axis, before its norm.
 """
 
 from __future__ import annotations
@@ -30,6 +32,8 @@ class SegmentationScores:
         accuracy: fraction of object voxels with the right (matched) label.
         mean_iou: mean over true parts of the intersection over union with the matched predicted part.
         rand_index: Rand index of the two labellings over the object voxels (label 0 is a cluster too).
+        object_accuracy: fraction of the true object's voxels (true label > 0) with the right (matched) label;
+            equal to ``accuracy`` when the prediction puts no part outside the true object.
         epe: mean end-point error in voxels over all true-part voxels and frames 1..T-1 (NaN without poses).
         epe_per_part: ``(R,)`` the same per true part.
         epe_max: largest end-point error of any voxel in any frame.
@@ -39,6 +43,7 @@ class SegmentationScores:
     accuracy: float
     mean_iou: float
     rand_index: float
+    object_accuracy: float
     epe: float
     epe_per_part: list[float]
     epe_max: float
@@ -79,8 +84,9 @@ def _rand_index(table: np.ndarray) -> float:
     return float((total + 2 * same_both - same_true - same_pred) / total)
 
 
-def segmentation_scores(pred: Tensor, true: Tensor, parts: int) -> tuple[float, float, float, list[int]]:
-    """Accuracy, mean IoU, Rand index and the matching of two ``(D, H, W)`` labellings with labels 0..R."""
+def segmentation_scores(pred: Tensor, true: Tensor, parts: int) -> tuple[float, float, float, float, list[int]]:
+    """Accuracy, mean IoU, Rand index, object accuracy and the matching of two ``(D, H, W)`` labellings with
+    labels 0..R (see :class:`SegmentationScores`)."""
     if pred.shape != true.shape:
         raise InputError(f"labels of shape {tuple(pred.shape)} and {tuple(true.shape)} do not match")
     p = pred.flatten().cpu().long().numpy()
@@ -92,7 +98,9 @@ def segmentation_scores(pred: Tensor, true: Tensor, parts: int) -> tuple[float, 
     for j, m in enumerate(matching):
         relabel[m] = j + 1
     p = relabel[p]
-    fg = (p > 0) | (t > 0)
+    obj = t > 0
+    object_accuracy = float((p[obj] == t[obj]).mean()) if obj.any() else 1.0
+    fg = (p > 0) | obj
     p, t = p[fg], t[fg]
     accuracy = float((p == t).mean()) if len(t) else 1.0
     ious = []
@@ -100,7 +108,7 @@ def segmentation_scores(pred: Tensor, true: Tensor, parts: int) -> tuple[float, 
         inter = np.sum((p == j) & (t == j))
         union = np.sum((p == j) | (t == j))
         ious.append(inter / union if union else 1.0)
-    return accuracy, float(np.mean(ious)), _rand_index(_contingency(p, t, parts)), matching
+    return accuracy, float(np.mean(ious)), _rand_index(_contingency(p, t, parts)), object_accuracy, matching
 
 
 def end_point_error(
@@ -150,7 +158,7 @@ def evaluate(
     parts = int(max(int(true_labels.max()), int(labels.max()), 1))
     if true_poses is not None:
         parts = max(parts, int(true_poses.shape[1]))
-    acc, miou, ri, matching = segmentation_scores(labels, true_labels, parts)
+    acc, miou, ri, obj, matching = segmentation_scores(labels, true_labels, parts)
     epe, per_part, worst = float("nan"), [], float("nan")
     if poses is not None and true_poses is not None:
         spacing = spacing if spacing is not None else torch.ones(3, dtype=torch.float64)
@@ -158,4 +166,4 @@ def evaluate(
         if poses.shape[1] < parts:
             raise InputError(f"the fit has {poses.shape[1]} parts but the ground truth has {parts}")
         epe, per_part, worst = end_point_error(poses, true_poses, true_labels, matching, spacing, origin)
-    return SegmentationScores(acc, miou, ri, epe, per_part, worst, matching)
+    return SegmentationScores(acc, miou, ri, obj, epe, per_part, worst, matching)

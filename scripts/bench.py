@@ -87,7 +87,8 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
                             init_labels=torch.from_numpy(data["gt_labels"]), init_poses=torch.from_numpy(data["gt_poses"]))  # fmt: skip
         ts = artiseg.evaluate(truth.labels.cpu(), torch.from_numpy(data["gt_labels"]), poses=truth.poses.cpu(),
                               true_poses=torch.from_numpy(data["gt_poses"]), spacing=spacing, origin=origin)  # fmt: skip
-        out["from_truth"] = {"accuracy": ts.accuracy, "mean_iou": ts.mean_iou, "epe": ts.epe}
+        out["from_truth"] = {"accuracy": ts.accuracy, "mean_iou": ts.mean_iou, "epe": ts.epe,
+                             "object_accuracy": ts.object_accuracy}  # fmt: skip
     gt = torch.from_numpy(data["gt_labels"])
     phantom = (vol[0].cpu() != 0) & (gt == 0)
     if bool(phantom.any()):  # carved hulls: how much phantom volume label 0 absorbed
@@ -203,7 +204,8 @@ def main() -> int:
                   f"EPE {r['epe']:.3f} (max {r['epe_max']:.2f})  fit {r['wall_s']:.1f} s  "
                   f"peak {r['peak_rss_mb']:.0f} MB", flush=True)  # fmt: skip
             if "phantom_absorbed" in r:
-                print(f"{'':48s} label 0 took {r['phantom_absorbed']:.0%} of the {r['phantom_voxels']} phantom voxels")
+                print(f"{'':48s} label 0 took {r['phantom_absorbed']:.0%} of the {r['phantom_voxels']} phantom voxels;"
+                      f" {r['object_accuracy']:.4f} of the true object's voxels have the right part")  # fmt: skip
             if "from_truth" in r:
                 ft = r["from_truth"]
                 print(f"{'  started from the truth':48s} acc {ft['accuracy']:.4f}  mIoU {ft['mean_iou']:.4f}  "

@@ -8,7 +8,8 @@
 Per case: parts, frames, grid, accuracy, mean IoU, Rand index, EPE (voxels), fit time and peak memory (each fit in
 its own process, through scripts/bench.py), and what limits the case: the accuracy of the same EM started from the
 true labels and poses (``from truth``: the start is not the limit when the two agree) and, for carved hulls, the
-fraction of phantom voxels that label 0 took. Carved cases fit with the hull-consistency term, as ``artiseg fit``
+fraction of phantom voxels that label 0 took. ``object voxels right`` is the fraction of the true object's voxels
+given the right part: accuracy with the phantom volume left out (see :mod:`artiseg.metrics`). Carved cases fit with the hull-consistency term, as ``artiseg fit``
 does for silhouettes. Targets (issue 3, 2-core CPU, 64^3): carved arm >= 0.97 accuracy;
 every robot >= 0.95 accuracy and EPE <= 1 voxel, exact and carved; each case fitted in under 2 minutes.
 """
@@ -49,6 +50,7 @@ def _line(row: dict) -> str:
     truth = row.get("from_truth", {}).get("accuracy")
     phantom = row.get("phantom_absorbed")
     return (f"| {row['case']} | {row['parts']} | {row['frames']} | {row['grid']} | {row['accuracy']:.4f} | "
+            f"{row['object_accuracy']:.4f} | "
             f"{row['mean_iou']:.4f} | {row['rand_index']:.4f} | {row['epe']:.3f} | {row['wall_s']:.1f} | "
             f"{row['peak_rss_mb']:.0f} | {'' if truth is None else f'{truth:.4f}'} | "
             f"{'' if phantom is None else f'{phantom:.0%}'} |")  # fmt: skip
@@ -63,9 +65,9 @@ def main() -> int:
     parser.add_argument("--markdown")
     args = parser.parse_args()
     rows = []
-    header = ("| case | parts | frames | grid | accuracy | mean IoU | Rand index | EPE (voxel) | fit (s) | peak (MB) "
-              "| from truth: accuracy | phantom to label 0 |")  # fmt: skip
-    print(header + "\n" + "|" + " --- |" * 12, flush=True)
+    header = ("| case | parts | frames | grid | accuracy | object voxels right | mean IoU | Rand index | EPE (voxel) "
+              "| fit (s) | peak (MB) | from truth: accuracy | phantom to label 0 |")  # fmt: skip
+    print(header + "\n" + "|" + " --- |" * 13, flush=True)
     machine = ""
     for name in args.cases:
         extra, frames = CASES[name]
@@ -86,7 +88,7 @@ def main() -> int:
             row = {"case": label, "parts": parts, "frames": frames, "grid": args.grid, **r}
             rows.append(row)
             if "error" in r:
-                line = f"| {label} | | {frames} | {args.grid} | error: {r['error']} | | | | | | | |"
+                line = f"| {label} | | {frames} | {args.grid} | error: {r['error']} | | | | | | | | |"
             else:
                 line = _line(row)
             print(line, flush=True)
@@ -94,7 +96,7 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
     if args.markdown:
-        lines = [header, "|" + " --- |" * 12]
+        lines = [header, "|" + " --- |" * 13]
         lines += [_line(row) for row in rows if "error" not in row]
         Path(args.markdown).write_text("\n".join(lines) + f"\n\nMachine: {machine}\n")
     return 0

@@ -10,18 +10,27 @@ def test_permuted_labels_score_perfectly():
     true[2:3] = 2
     true[3, :2] = 3
     pred = torch.tensor([0, 3, 1, 2])[true]  # parts renumbered
-    acc, miou, ri, matching = segmentation_scores(pred, true, 3)
-    assert acc == 1.0 and miou == 1.0 and ri == 1.0
+    acc, miou, ri, obj, matching = segmentation_scores(pred, true, 3)
+    assert acc == 1.0 and miou == 1.0 and ri == 1.0 and obj == 1.0
     assert matching == [3, 1, 2]
 
 
 def test_known_errors_and_rand_index():
     true = torch.tensor([1, 1, 2, 2]).reshape(1, 1, 4)
     pred = torch.tensor([1, 1, 1, 2]).reshape(1, 1, 4)
-    acc, miou, ri, _ = segmentation_scores(pred, true, 2)
-    assert acc == 0.75
+    acc, miou, ri, obj, _ = segmentation_scores(pred, true, 2)
+    assert acc == 0.75 and obj == 0.75
     assert miou == pytest.approx((2 / 3 + 1 / 2) / 2)
     assert ri == pytest.approx(3 / 6)  # pairs: 6; agreements: (0,1) same/same, (0,3),(1,3) diff/diff
+
+
+def test_object_accuracy_leaves_out_parts_put_outside_the_object():
+    true = torch.tensor([0, 0, 1, 1, 2, 2]).reshape(1, 1, 6)
+    pred = torch.tensor([1, 0, 1, 1, 2, 0]).reshape(1, 1, 6)  # a phantom voxel kept as part 1, an object voxel lost
+    acc, _, _, obj, _ = segmentation_scores(pred, true, 2)
+    assert acc == pytest.approx(3 / 5)  # over the 5 voxels either labelling puts in the object
+    assert obj == pytest.approx(3 / 4)  # over the 4 true object voxels
+    assert evaluate(pred, true).object_accuracy == pytest.approx(3 / 4)
 
 
 def test_epe_of_a_known_translation():
