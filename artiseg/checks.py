@@ -141,6 +141,17 @@ def check_initial(
     if not bool(torch.isfinite(poses).all()):
         raise InputError("init_poses holds NaN or infinite values")
     rot = poses[..., :3, :3]
+    eye = torch.eye(3, dtype=torch.float64)
+    off = (rot.transpose(-1, -2) @ rot - eye).abs().amax(dim=(-1, -2))
+    if bool((off > 1e-4).any()) or bool((torch.linalg.det(rot) <= 0).any()):
+        t, r = (int(i) for i in torch.nonzero((off > 1e-4) | (torch.linalg.det(rot) <= 0))[0])
+        raise InputError(f"init_poses[{t}, {r}] is not a rigid motion: its 3x3 block is not a rotation "
+                         "(orthonormal, determinant +1)")  # fmt: skip
+    if not torch.allclose(poses[0], torch.eye(4, dtype=torch.float64).expand(parts, 4, 4), atol=1e-6):
+        raise InputError("init_poses[0] must be the identity for every part: poses map frame 0 to frame t, so frame 0 "
+                         "does not move; divide by frame 0 (poses @ inverse(poses[0])) if yours start elsewhere")  # fmt: skip
+    if not bool((poses[..., 3, :] == torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)).all()):
+        raise InputError("init_poses must be rigid 4x4 matrices with last row (0, 0, 0, 1)")
     rel = poses.clone()
     rel[..., :3, 3] = poses[..., :3, 3] + rot @ origin - origin  # relative to the origin: t + R o - o
     return labels.long(), rel

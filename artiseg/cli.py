@@ -9,8 +9,12 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
+import os
 import platform
+import shutil
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,12 +35,24 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _device(name: str) -> torch.device:
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise InputError("--device cuda was asked for but CUDA is not available here; use --device cpu")
     try:
-        return torch.device(name)
+        device = torch.device(name)
     except RuntimeError:
         raise InputError(f"unknown device {name!r}; use cpu or cuda") from None
+    if device.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise InputError(f"--device {name} was asked for but CUDA is not available here; use --device cpu")
+        if device.index is not None and device.index >= count:
+            raise InputError(f"--device {name}: this machine has {count} CUDA device(s), cuda:0..cuda:{count - 1}")
+    elif device.type == "meta":
+        raise InputError("--device meta holds no data; use cpu or cuda")
+    elif device.type != "cpu":
+        try:
+            torch.empty(0, device=device)
+        except (RuntimeError, AssertionError):
+            raise InputError(f"--device {name} is not usable here; use cpu or cuda") from None
+    return device
 
 
 def _parse_value(text: str) -> Any:
@@ -214,6 +230,7 @@ def _print_scores(scores: dict[str, Any]) -> None:
     print(f"voxel accuracy  {scores['accuracy']:.4f}")
     print(f"mean IoU        {scores['mean_iou']:.4f}")
     print(f"Rand index      {scores['rand_index']:.4f}")
+    print(f"object voxels   {scores['object_accuracy']:.4f} with the right part (of the true object's voxels)")
     print(f"mean EPE        {scores['epe']:.3f} voxel (per part: {', '.join(f'{e:.3f}' for e in scores['epe_per_part'])};"
           f" max {scores['epe_max']:.2f})")  # fmt: skip
 
@@ -260,9 +277,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    import os
-    import shutil
-    import tempfile
 
     from .export import joint_values, write_glb, write_motion_csv, write_urdf
     from .io import atomic_write
@@ -289,7 +303,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
     empty = [i for i in range(1, result.parts + 1) if int((result.labels == i).sum()) == 0]
     if empty:
         raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
+    if not (math.isfinite(args.fps) and args.fps > 0):
+        raise InputError(f"--fps must be a finite number of frames per second > 0, got {args.fps}")
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} is a file; the export writes a folder: give a folder name")
+    if out.is_dir() and any(out.iterdir()) and not args.overwrite:
+        raise InputError(f"--out {out} is a folder that is not empty; choose a new folder or pass --overwrite")
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:  # build everything beside the target, then move it in: an interrupted export writes nothing
@@ -317,16 +337,34 @@ def _cmd_export(args: argparse.Namespace) -> int:
         )
         save_png(joint_plot(joint_values(tree)), stage / "joints.png")
         motion_gif(result.labels, result.poses, result.spacing, result.origin, stage / "motion.gif")
-        out.mkdir(exist_ok=True)
         names = sorted(p.name for p in stage.iterdir())
-        for name in names:
-            os.replace(stage / name, out / name)
+        _publish(stage, out)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     for j in tree.joints:
         print(f"joint {j.parent}-{j.child}: {j.type.value} (residual {j.residuals[j.type.value]:.3f} voxel)")
     print(f"wrote {len(names)} files to {out}: {', '.join(names)}")
     return 0
+
+
+def _publish(stage: Path, out: Path) -> None:
+    """Put the folder ``stage`` in the place of ``out`` by renames only: ``out`` holds either its old content or
+    the whole new one, never a mix (an old ``out`` is moved aside first, then deleted)."""
+    stage.chmod(0o755)  # mkdtemp makes it private
+    if out.is_dir() and not any(out.iterdir()):
+        out.rmdir()
+    if not out.exists():
+        os.replace(stage, out)
+        return
+    old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+    os.replace(out, old / out.name)
+    try:
+        os.replace(stage, out)
+    except BaseException:
+        os.replace(old / out.name, out)  # put the old content back
+        raise
+    finally:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -403,6 +441,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--decimate", type=float, default=1.0, metavar="KEEP",
                    help="keep this fraction of each mesh's faces (quadric decimation; 1 = none)")  # fmt: skip
     p.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation")
+    p.add_argument("--overwrite", action="store_true", help="replace the content of a non-empty --out folder")
     p.add_argument(
         "--tolerance",
         type=float,
@@ -431,6 +470,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.run(args))
     except ArtisegError as err:
         print(f"artiseg: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a path that cannot be read or written: say which, without a traceback
+        where = f": {err.filename}" if err.filename else ""
+        print(f"artiseg: error: {err.strerror or err}{where}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("artiseg: interrupted; nothing was written", file=sys.stderr)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import math
 import sys
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -67,6 +68,20 @@ def _enum(kind: type[enum.Enum], value: Any, name: str) -> Any:
         raise ConfigError(f"option {name}={value!r} is not valid; choose one of {valid}") from None
 
 
+def _check_types(section: str, options: object) -> None:
+    """Raise a :class:`ConfigError` for an ``int`` option that is not an integer, or a ``float`` one that is not a
+    finite number (a TOML file or ``--set`` can give any type)."""
+    for field in dataclasses.fields(options):  # type: ignore[arg-type]
+        value = getattr(options, field.name)
+        if field.type == "int" and (isinstance(value, bool) or not isinstance(value, int)):
+            raise ConfigError(f"{section}.{field.name} must be an integer, got {value!r}")
+        if field.type == "float":
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"{section}.{field.name} must be a number, got {value!r}")
+            if not math.isfinite(value):
+                raise ConfigError(f"{section}.{field.name} must be a finite number, got {value!r}")
+
+
 def _check(section: str, options: object, **rules: tuple[Callable[[Any], bool], str]) -> None:
     """Raise a :class:`ConfigError` naming the first option of ``options`` that breaks its rule."""
     for name, (ok, what) in rules.items():
@@ -112,6 +127,7 @@ class DistanceOptions:
     final_smooth: float = 0.6
 
     def __post_init__(self) -> None:
+        _check_types("distance", self)
         _check("distance", self, band=(_positive, "> 0 voxels"), smooth=(_non_negative, ">= 0 voxels"),
                final_smooth=(_non_negative, ">= 0 voxels"))  # fmt: skip
         if self.final_smooth > self.smooth:
@@ -158,6 +174,7 @@ class ModelOptions:
     hull_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
+        _check_types("model", self)
         _check(
             "model", self,
             outlier_width=(_positive, "> 0"), frame_outlier=(_fraction, "in [0, 1)"), sigma_min=(_positive, "> 0"),
@@ -185,6 +202,7 @@ class EMOptions:
     frame_stride: int = 4
 
     def __post_init__(self) -> None:
+        _check_types("em", self)
         _check(
             "em", self,
             iterations=(_at_least_one, ">= 1"), frame_stride=(_at_least_one, ">= 1"),
@@ -215,6 +233,7 @@ class PoseOptions:
     min_weight: float = 1e-3
 
     def __post_init__(self) -> None:
+        _check_types("pose", self)
         object.__setattr__(self, "optimizer", _enum(PoseOptimizer, self.optimizer, "pose.optimizer"))
         _check(
             "pose", self,
@@ -262,6 +281,7 @@ class InitOptions:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        _check_types("init", self)
         object.__setattr__(self, "method", _enum(InitMethod, self.method, "init.method"))
         _check(
             "init", self,

@@ -94,17 +94,24 @@ def signed_distance(
     return torch.from_numpy(np.stack(out)).to(volumes.device)
 
 
-def gaussian_smooth(fields: Tensor, sigma: float) -> Tensor:
-    """Separable Gaussian smoothing of ``(T, D, H, W)`` fields along the three grid axes (``sigma`` in voxels),
-    on the fields' device, with replicated borders."""
+def gaussian_smooth(fields: Tensor, sigma: float, spacing: Tensor | tuple[float, float, float] | float = 1.0) -> Tensor:
+    """Separable Gaussian smoothing of ``(T, D, H, W)`` fields along the three grid axes, on the fields' device,
+    with replicated borders.
+
+    ``sigma`` is in voxels of the smallest spacing (as every length of :mod:`artiseg.config`): along an axis of
+    spacing ``s_k`` the standard deviation is ``sigma * min(spacing) / s_k`` samples, so the smoothing is isotropic
+    in world units, as :func:`signed_distance`'s ``smooth``.
+    """
     if sigma <= 0:
         return fields
-    radius = max(1, int(math.ceil(3 * sigma)))
-    x = torch.arange(-radius, radius + 1, dtype=fields.dtype, device=fields.device)
-    kernel = torch.exp(-0.5 * (x / sigma) ** 2)
-    kernel = kernel / kernel.sum()
+    sp = check_vector3(spacing, "spacing", positive=True)
     out = fields
     for axis in range(1, 4):  # a weighted sum of shifted copies along each grid axis
+        s = sigma * float(sp.min()) / float(sp[axis - 1])
+        radius = max(1, int(math.ceil(3 * s)))
+        x = torch.arange(-radius, radius + 1, dtype=fields.dtype, device=fields.device)
+        kernel = torch.exp(-0.5 * (x / s) ** 2)
+        kernel = kernel / kernel.sum()
         n = out.shape[axis]
         first = out.narrow(axis, 0, 1).expand(*[radius if d == axis else -1 for d in range(4)])
         last = out.narrow(axis, n - 1, 1).expand(*[radius if d == axis else -1 for d in range(4)])

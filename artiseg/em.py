@@ -286,7 +286,8 @@ class _Engine:
         """A compact seed inside ``region`` ``(P,)`` bool: the ball around its deepest voxel (farthest from the
         region's boundary), of radius ``seed_radius`` times that depth."""
         grid, flat = self._grid(region)
-        depth = ndimage.distance_transform_edt(grid).ravel()[flat]
+        sp = self.problem.spacing.double().cpu()
+        depth = ndimage.distance_transform_edt(grid, sampling=(sp / sp.min()).numpy()).ravel()[flat]  # voxels
         centre = int(np.argmax(depth))
         points = self.problem.points
         dist = (points - points[centre]).norm(dim=-1) / self.voxel

@@ -109,7 +109,7 @@ def fit(
         opts = config.distance
         final_fields = signed_distance(volumes, spacing64, band=opts.band, smooth=opts.final_smooth).to(device)
         # The EM fields: the final ones smoothed further, to a total of `smooth` voxels.
-        fields = gaussian_smooth(final_fields, math.sqrt(max(opts.smooth**2 - opts.final_smooth**2, 0.0)))
+        fields = gaussian_smooth(final_fields, math.sqrt(max(opts.smooth**2 - opts.final_smooth**2, 0.0)), spacing64)
         timings["distance"] = time.perf_counter() - tic
         spacing32 = spacing64.to(device=device, dtype=torch.float32)
         zero = torch.zeros(3, dtype=torch.float32, device=device)

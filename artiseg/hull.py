@@ -403,6 +403,8 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
         raise InputError(
             f"{meta_path} is not a valid camera file ({err.__class__.__name__}: {err}); see the README"
         ) from None
+    if not names:
+        raise InputError(f"{meta_path} lists no cameras; carving needs at least one (see the README)")
     frames: list[list[Path]] = []
     for name in names:
         sub = folder / name
@@ -433,6 +435,9 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
                 raise InputError(
                     f"{p} is not binary (values {values[:6].tolist()}...); threshold it first, e.g. (image > 127) * 255"
                 )
+            if row and a.shape != row[0].shape:
+                raise InputError(f"{p} is {a.shape[1]}x{a.shape[0]} pixels but {f[0].name} of the same camera is "
+                                 f"{row[0].shape[1]}x{row[0].shape[0]}; every mask of a camera needs one size")  # fmt: skip
             row.append(a > 0)
         images.append(np.stack(row))
     shapes = {im.shape[1:] for im in images}

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
+import math
 
 import numpy as np
 import torch
@@ -120,6 +121,7 @@ class KinematicTree:
 
 def contacts(labels: Tensor) -> dict[tuple[int, int], int]:
     """Touching part pairs ``(i, j)``, ``i < j``, with the number of 26-neighbour voxel pairs between them."""
+    labels = labels.cpu()
     parts = int(labels.max())
     onehot = torch.stack([(labels == i + 1) for i in range(parts)]).double()[:, None]
     counts = torch.nn.functional.conv3d(onehot, neighbour_kernel(dtype=torch.float64), padding=1)[:, 0]
@@ -152,6 +154,11 @@ def _rms(a: Tensor, b: Tensor, spacing: Tensor) -> float:
     return float((((a - b) / spacing) ** 2).sum(-1).mean().sqrt())
 
 
+def _check_tolerance(tolerance: float) -> None:
+    if not (math.isfinite(tolerance) and tolerance >= 0):
+        raise InputError(f"the joint tolerance must be a finite number of voxels >= 0, got {tolerance}")
+
+
 def fit_joint(
     poses: Tensor,
     labels: Tensor,
@@ -174,6 +181,7 @@ def fit_joint(
     Raises:
         InputError: a part without voxels, or labels out of range.
     """
+    _check_tolerance(tolerance)
     spacing, origin = spacing.double().cpu(), origin.double().cpu()
     pts, _ = voxel_centres(labels.cpu() == child, spacing, origin)
     if len(pts) == 0:
@@ -321,6 +329,8 @@ def kinematic_tree(
     whose voxels come nearest, with a warning. ``prefer`` forces the type of the joint that ends in a part
     (``{child: "hinge"}``); a forced type that does not fit within ``tolerance`` is kept, with a warning.
     """
+    poses, labels, spacing, origin = poses.cpu(), labels.cpu(), spacing.cpu(), origin.cpu()
+    _check_tolerance(tolerance)
     parts = int(poses.shape[1])
     prefer = dict(prefer or {})
     bad = sorted(k for k in prefer if not 1 <= int(k) <= parts)

@@ -12,12 +12,14 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from .errors import ResultFileError
+from .checks import check_vector3
+from .errors import InputError, InputTypeError, ResultFileError
 from .io import save_npz_atomic
 from .volumes import read_npz
 
@@ -127,9 +129,25 @@ class FitResult:
                 f"{poses.shape[1]} parts"
             )
         t, r = poses.shape[:2]
+        if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) > r):
+            raise ResultFileError(f"{path}: labels must lie in 0..{r} (the result has {r} parts), "
+                                  f"got {int(labels.min())}..{int(labels.max())}")  # fmt: skip
+        try:
+            spacing = check_vector3(arrays["spacing"], "spacing", positive=True)
+            origin = check_vector3(arrays["origin"], "origin")
+        except (InputError, InputTypeError) as err:
+            raise ResultFileError(f"{path}: {err}") from None
 
         def get(key: str, default: np.ndarray) -> Tensor:
             return torch.from_numpy(np.asarray(arrays.get(key, default)))
+
+        def text(key: str, default: Any) -> Any:
+            if key not in arrays:
+                return default
+            try:
+                return json.loads(str(arrays[key]))
+            except ValueError:
+                raise ResultFileError(f"{path}: {key} is not valid JSON; the file is damaged") from None
 
         diagnostics = FrameDiagnostics(
             loglik=get("frame_loglik", np.zeros(t)),
@@ -141,12 +159,12 @@ class FitResult:
             labels=labels,
             posterior=posterior,
             poses=poses,
-            spacing=torch.from_numpy(arrays["spacing"]).double(),
-            origin=torch.from_numpy(arrays["origin"]).double(),
+            spacing=spacing,
+            origin=origin,
             diagnostics=diagnostics,
             alpha=get("alpha", np.zeros(r + 1)),
             beta=float(arrays.get("beta", 0.0)),
-            history=json.loads(str(arrays["history_json"])) if "history_json" in arrays else [],
+            history=text("history_json", []),
             converged=bool(arrays.get("em_converged", True)),
-            timings=json.loads(str(arrays["timings_json"])) if "timings_json" in arrays else {},
+            timings=text("timings_json", {}),
         )

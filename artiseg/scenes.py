@@ -162,6 +162,14 @@ def make_robot(
         moving_base: the base turns and shifts a little as well.
         seed: chooses each joint's direction of motion.
     """
+    if frames < 2:
+        raise InputError(f"frames must be >= 2, got {frames}")
+    if grid < 16:
+        raise InputError(f"grid must be >= 16 voxels, got {grid}")
+    if not (math.isfinite(amplitude) and amplitude >= 0):
+        raise InputError(f"amplitude must be a finite number >= 0, got {amplitude}")
+    if not (math.isfinite(max_angle) and max_angle >= 0):
+        raise InputError(f"max_angle must be a finite number of radians >= 0, got {max_angle}")
     robot = load_robot(name)
     groups, part_of = rigid_groups(robot)
     rng = np.random.default_rng(seed)

@@ -139,10 +139,12 @@ def make_arm(
         raise InputError(f"frames must be >= 2, got {frames}")
     if grid < 16:
         raise InputError(f"grid must be >= 16 voxels, got {grid}")
-    if not spacing > 0:
-        raise InputError(f"spacing must be > 0, got {spacing}")
-    if noise < 0:
-        raise InputError(f"noise must be >= 0 voxels, got {noise}")
+    if not (math.isfinite(spacing) and spacing > 0):
+        raise InputError(f"spacing must be a finite number > 0, got {spacing}")
+    if not (math.isfinite(noise) and noise >= 0):
+        raise InputError(f"noise must be a finite number >= 0 voxels, got {noise}")
+    if not math.isfinite(amplitude):
+        raise InputError(f"amplitude must be a finite number, got {amplitude}")
     scale = grid / 64.0
     dt = torch.float64
     joints = [torch.tensor(j, dtype=dt) * scale for j in _JOINTS]

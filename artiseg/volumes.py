@@ -67,10 +67,13 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise ResultFileError(f"{path} does not exist or is not a file")
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+        data = np.load(path, allow_pickle=False)
+        if isinstance(data, np.lib.npyio.NpzFile):
+            with data:
+                return {k: data[k] for k in data.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise ResultFileError(f"{path} is not a readable .npz file ({err.__class__.__name__}: {err})") from None
+    raise ResultFileError(f"{path} holds a single array (.npy), not the named arrays of an .npz file")
 
 
 def _require(arrays: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:
@@ -80,6 +83,15 @@ def _require(arrays: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:
     hint = f"; did you mean {close[0]!r}?" if close else ""
     found = ", ".join(sorted(arrays)) or "none"
     raise InputError(f"{path} has no key {key!r} (found: {found}){hint}")
+
+
+def _volume_tensor(array: np.ndarray, path: Path) -> Tensor:
+    """The volumes of a file as a tensor: bool, integer (unsigned ones widened: torch lacks most of them) or float."""
+    if array.dtype.kind not in "biuf":
+        raise InputError(f"{path}: 'volumes' must be a numeric or bool array, got dtype {array.dtype}")
+    if array.dtype.kind == "u" and array.dtype.itemsize > 1:
+        array = array.astype(np.int64)
+    return torch.from_numpy(np.ascontiguousarray(array))
 
 
 def load_volumes(path: str | Path) -> VolumeSequence:
@@ -92,17 +104,15 @@ def load_volumes(path: str | Path) -> VolumeSequence:
             array = np.load(path, allow_pickle=False)
         except (OSError, ValueError) as err:
             raise ResultFileError(f"{path} is not a readable .npy file ({err})") from None
-        return VolumeSequence(torch.from_numpy(np.ascontiguousarray(array)))
+        return VolumeSequence(_volume_tensor(array, path))
     if path.suffix != ".npz":
         raise InputError(f"{path}: expected a .npz or .npy file, got suffix {path.suffix!r}")
     arrays = read_npz(path)
-    volumes = _require(arrays, "volumes", path)
-    if volumes.dtype == object:
-        raise InputError(f"{path}: 'volumes' must be a numeric array")
+    volumes = _volume_tensor(_require(arrays, "volumes", path), path)
     spacing = arrays.get("spacing", np.ones(3))
     origin = arrays.get("origin", np.zeros(3))
     extras = {k: v for k, v in arrays.items() if k not in ("volumes", "spacing", "origin")}
-    return VolumeSequence(torch.from_numpy(np.ascontiguousarray(volumes)), spacing, origin, extras)
+    return VolumeSequence(volumes, spacing, origin, extras)
 
 
 def save_volumes(path: str | Path, sequence: VolumeSequence) -> Path:

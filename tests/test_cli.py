@@ -114,8 +114,6 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, arm_file, tmp_
 def test_bad_options_exit_2(extra, pattern, arm_file, tmp_path):
     out = tmp_path / "r.npz"
     p = run("fit", str(arm_file), "--out", str(out), "--quiet", *extra)
-    if "cuda:99" in extra and p.returncode == 0:
-        pytest.skip("a GPU is present")
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1, p.stderr
@@ -176,3 +174,14 @@ def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
     for extra, src in (([], sil), ([], vol), (["--hulls"], vol), (["--set", "model.hull_penalty=2.5"], sil)):
         assert main(["fit", str(src), "-R", "3", "--out", str(out), "--quiet", *extra]) == 0
     assert seen == [1.0, 0.0, 1.0, 2.5]
+
+
+def test_an_unwritable_output_is_one_line(tmp_path):
+    (tmp_path / "dir.npz").mkdir()
+    (tmp_path / "file").write_text("x")
+    for out in (tmp_path / "dir.npz", tmp_path / "file" / "x.npz"):  # a folder in the way; a file as the folder
+        p = run("synth", "arm", "--out", str(out), "--frames", "3", "--grid", "16")
+        assert p.returncode == 2
+        lines = p.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("artiseg: error:"), p.stderr
+    assert list((tmp_path / "dir.npz").iterdir()) == []

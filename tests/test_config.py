@@ -51,3 +51,20 @@ def test_for_hulls_turns_the_hull_term_on_once():
     assert FitConfig().for_hulls().model.hull_penalty == 1.0
     custom = FitConfig(model=ModelOptions(hull_penalty=3.0))
     assert custom.for_hulls() is custom
+
+
+@pytest.mark.parametrize(
+    "options, message",
+    [
+        ({"em": {"frame_stride": 2.0}}, "em.frame_stride must be an integer"),
+        ({"model": {"mrf_sweeps": 1.5}}, "model.mrf_sweeps must be an integer"),
+        ({"em": {"iterations": True}}, "em.iterations must be an integer"),
+        ({"init": {"seed": "abc"}}, "init.seed must be an integer"),
+        ({"model": {"beta_max": float("nan")}}, "model.beta_max must be a finite number"),
+        ({"distance": {"band": "wide"}}, "distance.band must be a number"),
+    ],
+)
+def test_option_types_are_checked(options, message):
+    with pytest.raises(ConfigError, match=message):
+        config_from_dict(options)
+    assert config_from_dict({"model": {"beta_max": 2}}).model.beta_max == 2  # an integer for a float is fine

@@ -47,3 +47,7 @@ def test_gaussian_smooth_matches_scipy():
     ref = np.stack([ndimage.gaussian_filter(f.numpy(), 0.8, mode="nearest", truncate=3.75) for f in x])
     assert np.allclose(ours.numpy(), ref, atol=1e-12)
     assert torch.equal(gaussian_smooth(x, 0.0), x)
+    # anisotropic grids: sigma is in voxels of the smallest spacing, so 0.4 samples along an axis twice as coarse
+    aniso = gaussian_smooth(x, 0.8, (1.0, 1.0, 2.0))
+    ref = np.stack([ndimage.gaussian_filter(f.numpy(), (0.8, 0.8, 0.4), mode="nearest", truncate=3.75) for f in x])
+    assert np.allclose(aniso.numpy(), ref, atol=1e-12)

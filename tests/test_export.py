@@ -188,3 +188,22 @@ def test_cli_export_bad_input(result_file, tmp_path, capsys):
     assert main(["export", str(result_file), "--out", str(tmp_path / "d"), "--decimate", "1.5"]) == 2
     assert "keep must be a fraction" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in "abcd")
+
+
+def test_cli_export_replaces_a_folder_whole_or_not_at_all(result_file, tmp_path, capsys):
+    out = tmp_path / "exp"
+    out.mkdir()
+    (out / "mine.txt").write_text("a file of the user's")
+    assert main(["export", str(result_file), "--out", str(out)]) == 2
+    assert "not empty" in capsys.readouterr().err and (out / "mine.txt").exists()
+    assert main(["export", str(result_file), "--out", str(out), "--overwrite", "--mesh-format", "obj"]) == 0
+    names = {p.name for p in out.iterdir()}
+    assert "part_1.obj" in names and "mine.txt" not in names and "part_1.ply" not in names  # the new export only
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging or old folder left
+    (tmp_path / "file").write_text("x")
+    for args, message in ((["--out", str(tmp_path / "file")], "is a file"),
+                          (["--out", str(tmp_path / "e"), "--fps", "0"], "--fps must be"),
+                          (["--out", str(tmp_path / "e"), "--fps", "nan"], "--fps must be")):  # fmt: skip
+        assert main(["export", str(result_file), *args]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()

@@ -1,10 +1,11 @@
 """End to end: the small arm, the module form, devices, and bad input."""
 
+import numpy as np
 import pytest
 import torch
 
 import artiseg
-from artiseg.errors import InputError, InputTypeError
+from artiseg.errors import InputError, InputTypeError, ResultFileError
 from artiseg.metrics import evaluate
 
 
@@ -76,6 +77,24 @@ def test_save_and_load_round_trip(small_fit, tmp_path):
     assert torch.allclose(back.poses, small_fit.poses)
     assert back.history == small_fit.history and back.timings == small_fit.timings
     assert [p.name for p in tmp_path.iterdir()] == ["r.npz"]  # no temporary left behind
+
+
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        ("spacing", np.ones(2), "spacing must be 3 numbers"),
+        ("origin", np.array([0.0, np.nan, 0.0]), "origin must be finite"),
+        ("labels", None, "labels must lie in 0..3"),
+        ("history_json", np.array("{not json"), "history_json is not valid JSON"),
+        ("format_version", np.array(99), "newer than this artiseg"),
+    ],
+)
+def test_a_damaged_result_file_is_refused(small_fit, tmp_path, key, value, match):
+    arrays = small_fit.arrays()
+    arrays[key] = arrays["labels"] + 7 if value is None else value
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(ResultFileError, match=match):
+        artiseg.FitResult.load(tmp_path / "bad.npz")
 
 
 @pytest.mark.parametrize(
@@ -164,6 +183,12 @@ def test_start_from_given_labels_and_poses(small_arm, small_fit):
     assert evaluate(r2.labels, small_arm.labels).accuracy >= 0.85
 
 
+def _shifted():
+    m = torch.eye(4, dtype=torch.float64)
+    m[0, 3] = 5.0
+    return m
+
+
 @pytest.mark.parametrize(
     "labels, poses, match",
     [
@@ -173,6 +198,8 @@ def test_start_from_given_labels_and_poses(small_arm, small_fit):
         (None, lambda a: a.poses, "needs init_labels"),
         (lambda a: a.labels, lambda a: a.poses[:, :2], r"\(T, R, 4, 4\)"),
         (lambda a: a.labels, lambda a: a.poses * float("nan"), "NaN"),
+        (lambda a: a.labels, lambda a: a.poses * torch.tensor([2.0, 2, 2, 1]), r"init_poses\[0, 0\] is not a rigid"),
+        (lambda a: a.labels, lambda a: a.poses @ _shifted(), r"init_poses\[0\] must be the identity"),
         (lambda a: torch.where(a.labels == 3, 2, a.labels), None, r"part\(s\) \[3\] no voxel"),
     ],
 )

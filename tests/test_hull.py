@@ -141,3 +141,10 @@ def test_folder_round_trip_and_its_errors(tmp_path):
     Image.fromarray(np.full((96, 96), 100, np.uint8)).save(tmp_path / "cam2" / "0001.png")
     with pytest.raises(InputError, match="not binary"):
         load_silhouettes(tmp_path)
+    Image.fromarray(np.zeros((48, 64), np.uint8)).save(tmp_path / "cam2" / "0001.png")
+    with pytest.raises(InputError, match="0001.png is 64x48 pixels but 0000.png"):
+        load_silhouettes(tmp_path)
+    meta = json.loads((tmp_path / "cameras.json").read_text())
+    (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": []}))
+    with pytest.raises(InputError, match="lists no cameras"):
+        load_silhouettes(tmp_path)

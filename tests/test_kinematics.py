@@ -85,6 +85,15 @@ def test_a_part_without_voxels_is_an_error():
         fit_joint(poses_with_child(lambda t: torch.eye(4, dtype=torch.float64)), labels, 1, 2, SPACING, ORIGIN)
 
 
+@pytest.mark.parametrize("tolerance", [-1.0, float("nan"), float("inf")])
+def test_a_bad_tolerance_is_an_error(tolerance):
+    poses = poses_with_child(lambda t: torch.eye(4, dtype=torch.float64))
+    with pytest.raises(InputError, match="tolerance"):
+        fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN, tolerance=tolerance)
+    with pytest.raises(InputError, match="tolerance"):
+        kinematic_tree(poses, two_blocks(), SPACING, ORIGIN, tolerance=tolerance)
+
+
 def test_arm_tree_joints_and_forward_kinematics():
     arm = make_arm(frames=T, grid=32)
     tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
@@ -116,3 +125,11 @@ def test_a_part_that_touches_nothing_is_joined_to_its_nearest(caplog):
     assert any(
         "touches none of parts" in r.getMessage() and "2.0 voxel apart" in r.getMessage() for r in caplog.records
     )
+
+
+def test_tree_of_tensors_on_the_fit_device(device):
+    arm = make_arm(frames=T, grid=32)
+    cpu = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+    on = kinematic_tree(arm.poses.to(device), arm.labels.to(device), arm.spacing.to(device), arm.origin.to(device))
+    assert [(j.parent, j.child, j.type) for j in on.joints] == [(j.parent, j.child, j.type) for j in cpu.joints]
+    assert all(torch.allclose(a.axis, b.axis) for a, b in zip(on.joints, cpu.joints, strict=True))
