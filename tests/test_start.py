@@ -5,33 +5,35 @@ import torch
 import artiseg
 from artiseg.config import FitConfig, InitOptions
 from artiseg.distance import signed_distance
-from artiseg.em import EMState, _Engine
+from artiseg.em import _Engine
 from artiseg.grid import voxel_centres
 from artiseg.metrics import evaluate
 from artiseg.mstep import PoseProblem
+from artiseg.start import Starts, merge_clusters
+from artiseg.state import EMState
 
 
-def _engine(volumes, parts):
+def _starts(volumes, parts):
     fields = signed_distance(volumes, torch.ones(3, dtype=torch.float64), smooth=0.0)
     pts, flat = voxel_centres(volumes[0], torch.ones(3), torch.zeros(3))
     problem = PoseProblem(fields, pts, fields[0].flatten()[flat], torch.ones(3), torch.zeros(3))
-    return _Engine(problem, flat, tuple(volumes.shape[1:]), parts, FitConfig(), 1.0, None), pts
+    return Starts(_Engine(problem, flat, tuple(volumes.shape[1:]), parts, FitConfig(), 1.0, None)), pts
 
 
 def test_distinctness_is_zero_for_parts_that_move_as_one():
     vol = torch.zeros(3, 16, 16, 16, dtype=torch.bool)
     vol[:, 4:12, 4:12, 3:8] = True
     vol[:, 4:12, 4:12, 8:13] = True
-    engine, pts = _engine(vol, 2)
+    starts, pts = _starts(vol, 2)
     labels = (pts[:, 2] >= 8).long() + 1
     lam = torch.cat([torch.zeros(1, len(pts)), torch.nn.functional.one_hot(labels - 1, 2).T.float()])
     rot = torch.eye(3).expand(3, 2, 3, 3).clone()
     trans = torch.zeros(3, 2, 3)
     state = EMState(rot, trans, torch.ones(3, 2), torch.zeros(3), torch.zeros(()), lam)
-    assert engine.distinctness(state) == 0.0
+    assert starts.distinctness(state) == 0.0
     trans[1:, 1] = torch.tensor([0.0, 3.0, 0.0])  # part 2 moves 3 voxels away in frames 1 and 2
     state = EMState(rot, trans, torch.ones(3, 2), torch.zeros(3), torch.zeros(()), lam)
-    assert abs(engine.distinctness(state) - 3.0) < 1e-4  # every EM frame (here: the last) sees 3 voxels
+    assert abs(starts.distinctness(state) - 3.0) < 1e-4  # every EM frame (here: the last) sees 3 voxels
 
 
 def test_cluster_start_fits_the_arm(small_arm):
@@ -44,8 +46,6 @@ def test_cluster_start_fits_the_arm(small_arm):
 
 def test_merge_clusters_groups_clusters_that_share_a_motion():
     import numpy as np
-
-    from artiseg.em import merge_clusters
 
     # Six clusters in a chain; 0-2 move as one body, 3-5 as another: under the other body's motions they misfit.
     body = np.array([0, 0, 0, 1, 1, 1])
@@ -65,8 +65,6 @@ def test_merge_clusters_groups_clusters_that_share_a_motion():
 
 def test_merge_clusters_folds_an_isolated_cluster_instead_of_keeping_it():
     import numpy as np
-
-    from artiseg.em import merge_clusters
 
     # Two 3-cluster bodies in a chain and a 7th cluster that touches nothing and costs nothing (an empty cluster):
     # with 2 groups the bodies stay apart and the empty cluster joins one of them.

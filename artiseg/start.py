@@ -1,0 +1,354 @@
+r"""How EM starts: the parts' first labels and motions.
+
+With every part at the identity EM cannot tell the parts apart, so the parts are started apart
+(:class:`~artiseg.config.InitMethod`):
+
+* **staged** -- one part for the whole object is tracked frame to frame (each tracked frame warm-started from the
+  last, with Cauchy weights so it locks onto the dominant motion); a few EM iterations follow, in which label 0
+  takes the voxels that this one motion does not explain. The largest 26-connected set of unexplained voxels
+  seeds the next part (when too few voxels are unexplained, the worst-fitting part is split at its far end); its
+  motion is tracked the same way, each frame warm-started by carrying its last pose along with the motion of the
+  part it is attached to; a few EM iterations follow. Repeat until there are R parts.
+* **kmeans** -- R k-means clusters of the frame-0 voxels, each tracked.
+* **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R
+  (:func:`merge_clusters`): on long trees of small links the staged start can spend a part on half of a rigid link.
+* **best** (the default, chosen in :func:`artiseg.em.run_em`) -- staged and, when two of its touching parts move
+  within ``init.redundant`` voxels of each other (:meth:`Starts.distinctness`), clusters as well; the start whose
+  touching parts move more distinctly wins.
+* a given segmentation (and, optionally, poses): ``fit(init_labels=, init_poses=)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from scipy import ndimage
+from torch import Tensor
+
+from .config import InitMethod
+from .mstep import PoseProblem, optimize_poses
+from .poses import identity_poses, interpolate_poses
+from .state import EMState, select_frames
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .em import _Engine
+
+__all__ = ["Starts", "kmeans", "merge_clusters"]
+
+log = logging.getLogger("artiseg")
+
+
+def merge_clusters(cost: np.ndarray, touch: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy agglomeration of clusters by motion, down to ``target`` groups.
+
+    Each group may move with the motion of any of its member clusters; merging two groups costs the misfit of the
+    best motion of either for both, minus their own. The touching pair that costs least merges first; a group
+    that touches no other (an empty cluster, an island of voxels) may merge with any group.
+
+    Args:
+        cost: ``(C, C)`` summed misfit of cluster ``c`` (column) under cluster ``m``'s motion (row).
+        touch: ``(C, C)`` bool, clusters that share a boundary.
+        target: number of groups to keep.
+
+    Returns:
+        ``(C,)`` the group 0..target-1 of every cluster, and ``(target,)`` the cluster whose motion each group keeps.
+    """
+    cost = cost.astype(np.float64).copy()
+    touch = touch.astype(bool).copy()
+    n = cost.shape[1]
+    motions = np.eye(n, dtype=bool)  # (motion, group): the motions a group may use
+    group = np.arange(n)
+    alive = np.ones(n, dtype=bool)
+    while alive.sum() > target:
+        idx = np.flatnonzero(alive)
+        s, m = cost[:, idx], motions[:, idx]
+        own = np.where(m, s, np.inf).min(0)
+        both = np.where(m[:, :, None] | m[:, None, :], s[:, :, None] + s[:, None, :], np.inf).min(0)
+        pairs = np.triu(np.ones((len(idx), len(idx)), dtype=bool), 1)
+        near = touch[np.ix_(idx, idx)] & ~np.eye(len(idx), dtype=bool)
+        alone = ~near.any(1)
+        allowed = pairs & (near | alone[:, None] | alone[None, :])
+        delta = np.where(allowed, both - own[:, None] - own[None, :], np.inf)
+        i, j = np.unravel_index(int(np.argmin(delta)), delta.shape)
+        a, b = idx[i], idx[j]
+        cost[:, a] += cost[:, b]
+        motions[:, a] |= motions[:, b]
+        touch[a] |= touch[b]
+        touch[:, a] |= touch[:, b]
+        group[group == b] = a
+        alive[b] = False
+    keep = np.flatnonzero(alive)
+    labels = np.searchsorted(keep, group)
+    pick = np.array([int(np.argmin(np.where(motions[:, g], cost[:, g], np.inf))) for g in keep])
+    return labels, pick
+
+
+def kmeans(points: Tensor, clusters: int, seed: int = 0) -> Tensor:
+    """``(P,)`` k-means clusters 0..clusters-1 of points ``(P, 3)`` (50 Lloyd iterations from ``clusters`` points
+    drawn with ``seed``)."""
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    centres = points[torch.randperm(len(points), generator=gen)[:clusters].to(points.device)]
+    for _ in range(50):
+        assign = torch.cdist(points, centres).argmin(1)
+        centres = torch.stack([points[assign == k].mean(0) if bool((assign == k).any()) else centres[k]
+                               for k in range(clusters)])  # fmt: skip
+    return torch.cdist(points, centres).argmin(1)
+
+
+class Starts:
+    """The starts of one fit, over the fixed data of its EM engine (problem, frames, options)."""
+
+    def __init__(self, engine: _Engine) -> None:
+        self.engine = engine
+        self.problem, self.config, self.voxel = engine.problem, engine.config, engine.voxel
+        self.frames, self.parts, self.counts = engine.frames, engine.parts, engine.counts
+        self.flat, self.shape, self.sigma_min = engine.flat, engine.shape, engine.sigma_min
+        self.em_frames, self.em_problem, self.progress = engine.em_frames, engine.em_problem, engine.progress
+        self.zscores: list[Tensor] = []  # (P,) misfit of every part started so far, as it was tracked
+
+    def track(
+        self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None, stride: int | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Track new parts ``(T, K', 3, 3)``, ``(T, K', 3)`` over every ``track_stride``-th frame, each frame
+        warm-started from the last; ``weights`` ``(K', P)`` are their voxels, ``rotation`` holds the parts
+        ``(T, K, 3, 3)`` so far and ``parent`` the part whose motion carries the warm start (None: none);
+        ``stride`` overrides ``init.track_stride``."""
+        cfg = self.config.init
+        p = self.problem
+        frames = select_frames(self.frames, stride or cfg.track_stride, device=p.points.device)
+        count = weights.shape[0]
+        rot_k = [torch.eye(3, dtype=rotation.dtype, device=rotation.device).expand(count, 3, 3)]
+        trans_k = [rotation.new_zeros(count, 3)]
+        prev = 0
+        for t in frames.tolist():
+            r0, t0 = rot_k[-1], trans_k[-1]
+            if parent is not None:  # carry the last pose along with the parent's motion since the last frame
+                pr1, pt1 = rotation[t, parent], translation[t, parent]
+                pr0, pt0 = rotation[prev, parent], translation[prev, parent]
+                step_r = pr1 @ pr0.T
+                step_t = pt1 - step_r @ pt0
+                r0, t0 = step_r @ r0, t0 @ step_r.T + step_t
+            sub = PoseProblem(p.fields[t : t + 1], p.points, p.ref_values, p.spacing, p.origin)
+            r, tr, _ = optimize_poses(
+                sub, r0[None], t0[None], weights,
+                iterations=cfg.track_iterations, min_weight=self.config.pose.min_weight,
+                damping=self.config.pose.damping, tol=self.config.pose.tol * self.voxel,
+                robust_scale=cfg.robust_scale * self.voxel,
+            )  # fmt: skip
+            rot_k.append(r[0])
+            trans_k.append(tr[0])
+            prev = t
+        known = torch.cat([frames.new_zeros(1), frames])
+        return interpolate_poses(known, torch.stack(rot_k), torch.stack(trans_k), self.frames)
+
+    def zscore(self, rotation: Tensor, translation: Tensor, weights: Tensor) -> Tensor:
+        """How badly a tracked motion ``(T, 3, 3)``, ``(T, 3)`` explains each voxel: the RMS over the EM frames of
+        its residual in units of each frame's robust noise level (1.4826 MAD over the voxels with
+        ``weights > 0``), ``(P,)``."""
+        fr = self.em_frames
+        res = self.em_problem.residuals(rotation[fr, None], translation[fr, None])[:, 0]  # (F, P)
+        mask = weights > 0
+        mad = res[:, mask].abs().median(dim=1).values
+        sigma = (1.4826 * mad).clamp(min=self.sigma_min)
+        return ((res / sigma[:, None]) ** 2).mean(0).sqrt()
+
+    def _grid(self, mask: Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """A mask ``(P,)`` over the object's voxels as a ``(D, H, W)`` numpy grid, and the voxels' flat indices."""
+        grid = np.zeros(self.shape[0] * self.shape[1] * self.shape[2], dtype=bool)
+        flat = self.flat.cpu().numpy()
+        grid[flat] = mask.cpu().numpy()
+        return grid.reshape(self.shape), flat
+
+    def _compact(self, region: Tensor) -> Tensor:
+        """A compact seed inside ``region`` ``(P,)`` bool: the ball around its deepest voxel (farthest from the
+        region's boundary), of radius ``seed_radius`` times that depth."""
+        grid, flat = self._grid(region)
+        sp = self.problem.spacing.double().cpu()
+        depth = ndimage.distance_transform_edt(grid, sampling=(sp / sp.min()).numpy()).ravel()[flat]  # voxels
+        centre = int(np.argmax(depth))
+        points = self.problem.points
+        dist = (points - points[centre]).norm(dim=-1) / self.voxel
+        return region & (dist <= self.config.init.seed_radius * float(depth[centre]))
+
+    def _largest_component(self, mask: Tensor, min_voxels: int) -> Tensor | None:
+        """The largest 26-connected component ``(P,)`` bool of ``mask``, or None if it is under ``min_voxels``."""
+        grid, flat = self._grid(mask)
+        comp, count = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
+        if not count:
+            return None
+        sizes = np.bincount(comp.ravel())[1:]
+        best = int(sizes.argmax()) + 1
+        log.debug("largest region: %d of %d voxels", int(sizes[best - 1]), int(mask.sum()))
+        if sizes[best - 1] < min_voxels:
+            return None
+        return torch.from_numpy(comp.ravel()[flat] == best).to(mask.device)
+
+    def seed(self, state: EMState) -> tuple[Tensor, int | None]:
+        """Voxels ``(P,)`` bool that seed the next part, and the part it is attached to (None for the first)."""
+        p = state.posterior
+        n = p.shape[1]
+        if p.shape[0] == 1:
+            return self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None
+        min_voxels = max(8, int(self.config.init.min_part_voxels * n))
+        region = self._largest_component(p[0] > 0.5, min_voxels)
+        if region is None:
+            # Too little is unexplained: split the part that fits worst, at its end farthest from the other parts
+            # (a chain of two rigid links under one compromise motion fits worst at its far end).
+            with torch.no_grad():
+                fr = self.em_frames
+                res = self.em_problem.residuals(state.rotation[fr], state.translation[fr])
+                err = (res**2).mean(0)  # (K, P)
+                own = p[1:].argmax(0)
+                mine = err.gather(0, own[None])[0]
+                count = torch.bincount(own, minlength=p.shape[0] - 1).clamp(min=1)
+                worst = int((torch.bincount(own, weights=mine, minlength=p.shape[0] - 1) / count).argmax())
+                inside = own == worst
+                pts = self.problem.points
+                others = pts[~inside]
+                mine_pts = pts[inside]
+                if len(others):
+                    far = torch.cdist(mine_pts, others).amin(1)
+                else:
+                    far = (mine_pts - mine_pts.mean(0)).norm(dim=-1)
+                tip = mine_pts[int(far.argmax())]
+                extent = float((mine_pts - tip).norm(dim=-1).max())
+                ball = (pts - tip).norm(dim=-1) <= self.config.init.split_fraction * extent
+            log.info("nothing left unexplained: splitting part %d at its far end", worst + 1)
+            return inside & ball, worst
+        seed = self._compact(region)
+        touching = self.counts(region.to(p.dtype)[None])[0] > 0
+        mass = (p[1:] * (touching & ~region).to(p.dtype)).sum(1)
+        return seed, int(mass.argmax())
+
+    def add_part(self, state: EMState) -> EMState:
+        seed, parent = self.seed(state)
+        weights = seed.to(state.posterior.dtype)
+        rot, trans = self.track(state.rotation, state.translation, weights[None], parent)
+        rot, trans = rot[:, 0], trans[:, 0]
+        # The new part takes the voxels it explains that are unexplained or that it explains better.
+        current = state.posterior.argmax(0)
+        z = self.zscore(rot, trans, weights)
+        take = (z < self.config.init.inlier_threshold) & (current == 0)
+        if self.zscores:
+            z_current = torch.stack(self.zscores).gather(0, (current - 1).clamp(min=0)[None])[0]
+            take |= (z < self.config.init.inlier_threshold) & (current > 0) & (z < z_current)
+        self.zscores.append(z)
+        lam = state.posterior.clone()
+        lam[0] = torch.where(take, torch.zeros_like(lam[0]), lam[0])
+        lam[1:] = torch.where(take, torch.zeros_like(lam[1:]), lam[1:])
+        lam = torch.cat([lam, take.to(lam.dtype)[None]], dim=0)
+        lam = lam / lam.sum(0, keepdim=True).clamp(min=1e-12)
+        log.info("part %d seeded with %d voxels (attached to part %s)", lam.shape[0] - 1, int(seed.sum()),
+                 None if parent is None else parent + 1)  # fmt: skip
+        return dataclasses.replace(
+            state,
+            rotation=torch.cat([state.rotation, rot[:, None]], dim=1),
+            translation=torch.cat([state.translation, trans[:, None]], dim=1),
+            sigma=torch.cat([state.sigma, state.sigma.new_full((self.frames, 1), self.voxel)], dim=1),
+            alpha=torch.cat([state.alpha, state.alpha.new_zeros(1)]),
+            posterior=lam,
+        )
+
+    def start_from(self, labels: Tensor, rotation: Tensor | None, translation: Tensor | None) -> EMState:
+        """Start from given labels ``(P,)`` (0..K) of the frame-0 voxels and, optionally, the parts' poses
+        ``(T, K, 3, 3)``, ``(T, K, 3)``; without poses, each part's motion is tracked from its voxels."""
+        p = self.problem
+        lam = torch.nn.functional.one_hot(labels, self.parts + 1).T.to(p.points.dtype)
+        if rotation is None or translation is None:
+            rot0, trans0 = identity_poses(self.frames, 0, like=p.points)
+            rotation, translation = self.track(rot0, trans0, lam[1:], None)
+        return self._all_parts(rotation.to(p.points.dtype), translation.to(p.points.dtype), lam)
+
+    def _all_parts(self, rotation: Tensor, translation: Tensor, posterior: Tensor) -> EMState:
+        """The state of a start that places all R parts at once: their poses ``(T, R, 3, 3)``, ``(T, R, 3)`` and
+        posterior ``(R + 1, P)``, unit noise levels, a flat prior."""
+        pts = self.problem.points
+        return EMState(
+            rotation=rotation, translation=translation, sigma=pts.new_full((self.frames, self.parts), self.voxel),
+            alpha=pts.new_zeros(self.parts + 1), beta=pts.new_zeros(()), posterior=posterior,
+        )  # fmt: skip
+
+    def start(self, method: InitMethod) -> EMState:
+        p = self.problem
+        n = p.points.shape[0]
+        rot, trans = identity_poses(self.frames, 0, like=p.points)
+        state = EMState(
+            rotation=rot, translation=trans, sigma=p.points.new_zeros(self.frames, 0),
+            alpha=p.points.new_zeros(1), beta=p.points.new_zeros(()),
+            posterior=p.points.new_ones(1, n),
+        )  # fmt: skip
+        if method is InitMethod.KMEANS:
+            return self._kmeans_start(state)
+        if method is InitMethod.CLUSTERS:
+            return self._cluster_start(state)
+        self.zscores = []
+        for k in range(self.parts):
+            state = self.add_part(state)
+            self.progress(f"part {k + 1}/{self.parts}")
+            for _ in range(self.config.em.stage_iterations):
+                state = self.engine.iterate(state, robust=False)
+        return state
+
+    def _touching(self, onehot: Tensor) -> Tensor:
+        """``(K, K)`` bool: which of the voxel sets ``onehot`` ``(K, P)`` share a 26-neighbour boundary."""
+        return (onehot @ (self.counts(onehot) > 0).to(onehot.dtype).T) > 0
+
+    def distinctness(self, state: EMState) -> float:
+        """How distinct the motions of touching parts are: the smallest, over touching pairs, of the RMS distance
+        (voxels) between where the two parts' motions carry the pair's voxels, over the EM frames. Near 0: two
+        parts that move as one (a part wasted on half of a rigid body)."""
+        fr = self.em_frames
+        lam = state.posterior
+        own = lam.argmax(0) - 1
+        k = lam.shape[0] - 1
+        pts = self.problem.points
+        rot, trans = state.rotation[fr], state.translation[fr]
+        onehot = torch.nn.functional.one_hot(own + 1, k + 1).T[1:].to(pts.dtype)  # (K, P), label 0 dropped
+        touch = self._touching(onehot)
+        best = float("inf")
+        for a in range(k):
+            for b in range(a + 1, k):
+                if not bool(touch[a, b]):
+                    continue
+                sel = pts[(own == a) | (own == b)]
+                gap = (rot[:, a] - rot[:, b]) @ sel.T + (trans[:, a] - trans[:, b])[:, :, None]  # (F, 3, n)
+                best = min(best, float((gap.norm(dim=1) / self.voxel).pow(2).mean().sqrt()))
+        return best
+
+    def _kmeans_start(self, state: EMState) -> EMState:
+        pts = self.problem.points
+        assign = kmeans(self.problem.points, self.parts, self.config.init.seed)
+        onehot = torch.nn.functional.one_hot(assign, self.parts).T.to(pts.dtype)
+        rot, trans = self.track(state.rotation, state.translation, onehot, None)
+        return self._all_parts(rot, trans, torch.cat([torch.zeros_like(pts[:, 0])[None], onehot]))
+
+    def _cluster_start(self, state: EMState) -> EMState:
+        """Over-segment the voxels into compact clusters, track every cluster's motion, then merge touching
+        clusters, the pair whose shared motion costs least first, until R remain (each keeps the member motion
+        that explains it best)."""
+        pts = self.problem.points
+        n = len(pts)
+        clusters = max(self.parts, min(self.config.init.clusters_per_part * self.parts, n // 8))
+        assign = kmeans(pts, clusters, self.config.init.seed)
+        onehot = torch.nn.functional.one_hot(assign, clusters).T.to(pts.dtype)  # (C, P)
+        # Small clusters far down a chain move a lot between frames and nothing carries their warm start: every frame.
+        rot, trans = self.track(state.rotation, state.translation, onehot, None, stride=1)
+        fr = self.em_frames
+        with torch.no_grad():
+            sq = torch.zeros_like(onehot)  # (C motions, P): mean squared residual over the EM frames, frame by frame
+            for f in fr.tolist():  # one frame at a time: (C, P) instead of (F, C, P)
+                sub = PoseProblem(self.problem.fields[f : f + 1], pts, self.problem.ref_values, self.problem.spacing,
+                                  self.problem.origin)  # fmt: skip
+                sq += sub.residuals(rot[f : f + 1], trans[f : f + 1])[0] ** 2 / len(fr)
+            cost = sq @ onehot.T  # (motions, clusters): summed misfit of each cluster under each motion
+            touch = self._touching(onehot)  # (C, C)
+        label, pick = merge_clusters(cost.double().cpu().numpy(), touch.cpu().numpy(), self.parts)
+        lab = torch.from_numpy(label).to(assign.device)[assign]
+        lam = torch.cat([pts.new_zeros(1, n), torch.nn.functional.one_hot(lab, self.parts).T.to(pts.dtype)])
+        idx = torch.from_numpy(pick).to(rot.device)
+        log.info("cluster start: %d clusters merged into %d parts", clusters, self.parts)
+        return self._all_parts(rot[:, idx], trans[:, idx], lam)
