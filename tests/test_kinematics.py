@@ -78,6 +78,21 @@ def test_slider_rigid_and_ball():
     assert j.type is JointType.BALL and float((j.point - centre).norm()) < 1e-4
 
 
+def test_a_slide_with_a_wobble_is_a_slider_and_a_ball_fits_at_least_as_well_as_a_hinge():
+    # A 5-voxel slide with a 0.2 degree wobble: slider and hinge have one degree of freedom each, and the one that
+    # fits better wins (a hinge about a far axis mimics a slide, but less well).
+    def slide(t):
+        wobble = axis_angle_to_rotation_matrix(torch.tensor([[0.0, math.radians(0.2) * math.sin(t), 0.0]]))[0]
+        return to_matrix(wobble.double(), torch.tensor([0.0, 0.0, 5.0 * t / (T - 1)], dtype=torch.float64))
+
+    j = fit_joint(poses_with_child(slide), two_blocks(), 1, 2, SPACING, ORIGIN)
+    assert j.type is JointType.SLIDER, j.residuals
+    assert j.residuals["slider"] < 0.1 and j.residuals["slider"] < j.residuals["hinge"]
+    assert abs(float(j.axis[2])) > 0.999 and float(j.values[-1]) == pytest.approx(5.0, abs=0.05)
+    assert j.residuals["ball"] <= j.residuals["hinge"] + 1e-9  # a hinge is a ball joint too
+    assert j.residuals["slider"] <= j.residuals["rigid"]  # the slider fit is least squares
+
+
 def test_a_part_without_voxels_is_an_error():
     labels = two_blocks()
     labels[labels == 2] = 1
