@@ -16,8 +16,10 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import re
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -281,6 +283,9 @@ def carve(
     t, c, h, w = masks.shape
     if c != cameras.count:
         raise InputError(f"masks hold {c} cameras but {cameras.count} cameras are calibrated")
+    if options.tolerance >= c:
+        raise InputError(f"tolerance {options.tolerance} lets all {c} cameras disagree, so nothing would be carved; "
+                         f"use at most {c - 1}")  # fmt: skip
     if (h, w) != cameras.image_size:
         raise InputError(
             f"masks are {h}x{w} pixels but the cameras' images are {cameras.image_size[0]}x{cameras.image_size[1]}"
@@ -381,11 +386,37 @@ def load_silhouettes(path: str | Path) -> tuple[Tensor, Cameras, Tensor, Tensor]
     return masks, cameras, torch.from_numpy(arrays["bounds"]), torch.from_numpy(arrays["resolution"])
 
 
+_MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".pgm")
+
+
+def _natural(path: Path) -> list[object]:
+    """Sort key of a file name that orders its numbers by value: frame 2 before frame 10."""
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
+
+
+def _mask_array(path: Path) -> np.ndarray:
+    """The mask of one image file, 2-D: a varying alpha channel is the mask (a transparent background); otherwise
+    the brightest colour channel; palette images are read through their palette."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            a = np.asarray(im.convert("RGBA") if im.mode == "P" else im)
+    except OSError as err:
+        raise InputError(f"{path} is not a readable image ({err})") from None
+    if a.ndim == 3:
+        if a.shape[-1] in (2, 4) and a[..., -1].min() < a[..., -1].max():
+            return a[..., -1]
+        return a[..., :3].max(-1) if a.shape[-1] >= 3 else a[..., 0]
+    return a
+
+
+class _NoCameras(Exception):
+    pass
+
+
 def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
     import json
-
-    import numpy as np
-    from PIL import Image
 
     meta_path = folder / "cameras.json"
     if not meta_path.is_file():
@@ -393,24 +424,26 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
     try:
         meta = json.loads(meta_path.read_text())
         cams = meta["cameras"]
+        if isinstance(cams, list) and not cams:
+            raise _NoCameras
         k = torch.tensor([c["K"] for c in cams], dtype=torch.float64)
-        rt = torch.tensor(
-            [[list(r) + [t] for r, t in zip(c["R"], c["t"], strict=True)] for c in cams], dtype=torch.float64
-        )
+        rot = torch.tensor([c["R"] for c in cams], dtype=torch.float64).reshape(len(cams), 3, 3)
+        tr = torch.from_numpy(np.stack([np.asarray(c["t"], dtype=np.float64).reshape(3) for c in cams]))[..., None]
+        rt = torch.cat([rot, tr], dim=2)
         names = [str(c["name"]) for c in cams]
         bounds, resolution = torch.tensor(meta["bounds"], dtype=torch.float64), torch.tensor(meta["resolution"])
     except (ValueError, KeyError, TypeError) as err:
         raise InputError(
             f"{meta_path} is not a valid camera file ({err.__class__.__name__}: {err}); see the README"
         ) from None
-    if not names:
-        raise InputError(f"{meta_path} lists no cameras; carving needs at least one (see the README)")
+    except _NoCameras:
+        raise InputError(f"{meta_path} lists no cameras; carving needs at least one (see the README)") from None
     frames: list[list[Path]] = []
     for name in names:
         sub = folder / name
         if not sub.is_dir():
             raise InputError(f"camera {name!r} of cameras.json has no folder {sub}")
-        frames.append(sorted(p for p in sub.iterdir() if p.suffix.lower() in (".png", ".bmp", ".tif", ".tiff", ".pgm")))
+        frames.append(sorted((p for p in sub.iterdir() if p.suffix.lower() in _MASK_SUFFIXES), key=_natural))
     stems = [[p.name for p in f] for f in frames]
     for name, s in zip(names, stems, strict=True):
         if s != stems[0]:
@@ -419,19 +452,16 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
                 f"camera {name!r} and camera {names[0]!r} differ in frames: {', '.join(lacking[:5])}; every camera needs one mask per frame"
             )
     if not stems[0]:
-        raise InputError(f"{folder / names[0]} holds no mask images")
+        lossy = any(p.suffix.lower() in (".jpg", ".jpeg") for p in (folder / names[0]).iterdir())
+        raise InputError(f"{folder / names[0]} holds no mask images ({', '.join(_MASK_SUFFIXES)})"
+                         + ("; JPEG is lossy and blurs a mask's edge: save the masks as PNG" if lossy else ""))  # fmt: skip
     images = []
     for f in frames:
         row = []
         for p in f:
-            try:
-                a = np.asarray(Image.open(p))
-            except OSError as err:
-                raise InputError(f"{p} is not a readable image ({err})") from None
-            if a.ndim == 3:
-                a = a[..., :3].max(-1) if a.shape[-1] >= 3 else a[..., 0]
+            a = _mask_array(p)
             values = np.unique(a)
-            if not set(values.tolist()) <= {0, 1, 255}:
+            if not set(values.tolist()) <= {0, 1, 255, 65535}:
                 raise InputError(
                     f"{p} is not binary (values {values[:6].tolist()}...); threshold it first, e.g. (image > 127) * 255"
                 )

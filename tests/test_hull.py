@@ -78,6 +78,8 @@ def test_tolerance_survives_a_broken_camera():
     assert broken[occ].float().mean() < 0.1  # without tolerance the object is gone
     seq = carve(masks, cams, bounds, resolution, options=CarveOptions(tolerance=1))
     assert bool(seq.volumes[occ].all())
+    with pytest.raises(InputError, match="lets all 8 cameras disagree"):
+        carve(masks, cams, bounds, resolution, options=CarveOptions(tolerance=8))
 
 
 @pytest.mark.parametrize(
@@ -148,3 +150,22 @@ def test_folder_round_trip_and_its_errors(tmp_path):
     (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": []}))
     with pytest.raises(InputError, match="lists no cameras"):
         load_silhouettes(tmp_path)
+
+
+def test_folder_reads_alpha_masks_and_orders_frames_by_number(tmp_path):
+    base = sphere_sequence(1)[0]
+    occ = torch.stack([torch.roll(base, f // 2 - 3, dims=0) for f in range(12)])  # 12 frames, 6 distinct positions
+    cams = cameras(2)
+    masks = render_silhouettes(occ, SPACING, ORIGIN, cams)
+    bounds, resolution = grid_box((N, N, N), SPACING, ORIGIN)
+    write_folder(tmp_path, masks, cams, bounds, resolution)
+    for c in range(2):
+        for f in range(12):  # names without zero padding: 0.png .. 11.png (by name, 10.png would come before 2.png)
+            (tmp_path / f"cam{c}" / f"{f:04d}.png").rename(tmp_path / f"cam{c}" / f"{f}.png")
+    for f in range(12):  # camera 0: white everywhere, the mask in the alpha channel (a transparent background)
+        m = masks[f, 0].numpy()
+        rgba = np.dstack([np.full(m.shape + (3,), 255, np.uint8), (m * 255).astype(np.uint8)])
+        Image.fromarray(rgba, "RGBA").save(tmp_path / "cam0" / f"{f}.png")
+    m, *_ = load_silhouettes(tmp_path)
+    assert not torch.equal(masks[2], masks[10])
+    assert torch.equal(m, masks)
