@@ -172,10 +172,16 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
         if not args.name:
             raise InputError(f"synth robot needs a robot name: one of {', '.join(ROBOTS)}")
+        unused = [flag for flag, value in (("--noise", args.noise), ("--spacing", args.spacing)) if value is not None]
+        if unused:
+            raise InputError(f"{' and '.join(unused)}: synth arm only; a robot keeps its URDF's units (metres) "
+                             "and has exact volumes")  # fmt: skip
         arm = make_robot(args.name, frames=args.frames, grid=args.grid, amplitude=args.amplitude, seed=args.seed)
     else:
-        arm = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise,
-                       spacing=args.spacing, seed=args.seed)  # fmt: skip
+        if args.name:
+            raise InputError(f"synth arm takes no name (got {args.name!r}); for a robot: synth robot {args.name}")
+        arm = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise or 0.0,
+                       spacing=1.0 if args.spacing is None else args.spacing, seed=args.seed)  # fmt: skip
     arrays = arm.arrays()
     what = "volumes"
     if args.cameras:
@@ -217,13 +223,18 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
         raise InputError(
             f"ground truth grid {tuple(gt_labels.shape)} differs from the result's {tuple(result.labels.shape)}"
         )
-    if gt_poses is not None and gt_poses.shape != result.poses.shape:
-        raise InputError(
-            f"ground-truth poses {tuple(gt_poses.shape)} differ in shape from the result's {tuple(result.poses.shape)}"
-        )
-    scores = evaluate(result.labels, gt_labels, poses=result.poses, true_poses=gt_poses,
-                      spacing=result.spacing, origin=result.origin)  # fmt: skip
-    return scores.as_dict()
+    note = None
+    if gt_poses is None:
+        note = f"{truth_path} has no gt_poses"
+    elif gt_poses.shape != result.poses.shape:  # other part or frame counts: the labels can still be scored
+        (t, r), (tt, tr) = result.poses.shape[:2], gt_poses.shape[:2]
+        note = f"the result has {r} parts and {t} frames, the ground truth {tr} parts and {tt} frames"
+        gt_poses = None
+    scores = evaluate(result.labels, gt_labels, poses=result.poses if gt_poses is not None else None,
+                      true_poses=gt_poses, spacing=result.spacing, origin=result.origin).as_dict()  # fmt: skip
+    if note:
+        scores["epe_not_computed"] = note
+    return scores
 
 
 def _print_scores(scores: dict[str, Any]) -> None:
@@ -231,14 +242,27 @@ def _print_scores(scores: dict[str, Any]) -> None:
     print(f"mean IoU        {scores['mean_iou']:.4f}")
     print(f"Rand index      {scores['rand_index']:.4f}")
     print(f"object voxels   {scores['object_accuracy']:.4f} with the right part (of the true object's voxels)")
+    if "epe_not_computed" in scores:
+        print(f"mean EPE        not computed: {scores['epe_not_computed']}")
+        return
     print(f"mean EPE        {scores['epe']:.3f} voxel (per part: {', '.join(f'{e:.3f}' for e in scores['epe_per_part'])};"
           f" max {scores['epe_max']:.2f})")  # fmt: skip
 
 
+def _no_nan(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _no_nan(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_no_nan(v) for v in value]
+    return value
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     scores = _scores(args.result, args.truth)
-    if args.json:
-        print(json.dumps(scores, indent=2))
+    if args.json:  # strict JSON: a score that could not be computed (NaN) is null
+        print(json.dumps(_no_nan(scores), indent=2, allow_nan=False))
     else:
         _print_scores(scores)
     return 0
@@ -336,7 +360,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
             segmentation_figure(result.labels, result.poses, result.spacing, result.origin), stage / "segmentation.png"
         )
         save_png(joint_plot(joint_values(tree)), stage / "joints.png")
-        motion_gif(result.labels, result.poses, result.spacing, result.origin, stage / "motion.gif")
+        motion_gif(result.labels, result.poses, result.spacing, result.origin, stage / "motion.gif", fps=args.fps)
         names = sorted(p.name for p in stage.iterdir())
         _publish(stage, out)
     finally:
@@ -367,6 +391,12 @@ def _publish(stage: Path, out: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
 
 
+def _npz_path(text: str) -> str:
+    if Path(text).suffix.lower() != ".npz":
+        raise argparse.ArgumentTypeError(f"{text!r}: the output is an .npz archive, so its name must end in .npz")
+    return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="artiseg", description="Rigid parts and their motions from a time series of 3D volumes.")
     parser.add_argument("--version", action="version", version=f"artiseg {__version__}")
@@ -390,7 +420,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", help="volumes: .npz (key 'volumes', optional 'spacing', 'origin') or .npy (T, D, H, W); "
                    "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first")  # fmt: skip
     p.add_argument("--parts", "-R", type=int, required=True, help="number of rigid parts R")
-    p.add_argument("--out", "-o", required=True, help="result .npz")
+    p.add_argument("--out", "-o", required=True, type=_npz_path, help="result .npz")
     p.add_argument("--start", metavar="RESULT.npz", help="start EM from a previous result's labels (and poses, "
                    "if it has the same frames) instead of the automatic start")  # fmt: skip
     p.add_argument("--hulls", action="store_true", help="the volumes are visual hulls carved elsewhere: turn on the "
@@ -403,12 +433,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("synth", help="generate a synthetic sequence with ground truth")
     p.add_argument("kind", choices=["arm", "robot"], help="the paper's arm, or a bundled robot (needs artiseg[scenes])")
     p.add_argument("name", nargs="?", help="robot: panda, xarm6, a1 or mini_cheetah")
-    p.add_argument("--out", "-o", required=True)
+    p.add_argument("--out", "-o", required=True, type=_npz_path, help="sequence .npz")
     p.add_argument("--frames", type=int, default=201)
     p.add_argument("--grid", type=int, default=64)
     p.add_argument("--amplitude", type=float, default=1.0, help="scale of the joint angles")
-    p.add_argument("--noise", type=float, default=0.0, help="surface noise, voxels")
-    p.add_argument("--spacing", type=float, default=1.0)
+    p.add_argument("--noise", type=float, help="arm: surface noise, voxels (default 0)")
+    p.add_argument("--spacing", type=float, help="arm: voxel size in world units (default 1)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cameras", type=int, default=0, help="also render silhouettes from a ring of this many cameras")
     p.add_argument("--image-size", type=int, default=256, help="camera images are this many pixels square")
@@ -416,7 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("carve", help="carve visual hulls from calibrated silhouettes")
     p.add_argument("silhouettes", help=".npz with masks, K, Rt, bounds, resolution; or a folder with cameras.json")
-    p.add_argument("--out", "-o", required=True, help="volumes .npz")
+    p.add_argument("--out", "-o", required=True, type=_npz_path, help="volumes .npz")
     add_carve_options(p)
     p.set_defaults(run=_cmd_carve)
 

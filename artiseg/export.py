@@ -221,11 +221,11 @@ def write_urdf(
     path = folder / f"{name}.urdf"
     with atomic_write(path, "w") as fh:
         fh.write(xml)
-    if values:
-        names = list(values)
-        stack = torch.stack([values[n] for n in names], 1)
-        _write_rows(folder / "joint_values.csv", "frame," + ",".join(names),
-                    [f"{t}," + ",".join(f"{float(v):.9g}" for v in row) for t, row in enumerate(stack)])  # fmt: skip
+    names = list(values)  # a one-part model has no joint: the file still lists the frames
+    frames = int(tree.root_poses.shape[0])
+    stack = torch.stack([values[n] for n in names], 1) if names else torch.zeros(frames, 0)
+    _write_rows(folder / "joint_values.csv", ",".join(["frame", *names]),
+                [",".join([str(t), *(f"{float(v):.9g}" for v in row)]) for t, row in enumerate(stack)])  # fmt: skip
     rows = motion_table(tree.root_poses[:, None])
     _write_rows(folder / "root_poses.csv", "frame,qw,qx,qy,qz,tx,ty,tz",
                 [f"{int(r[0])}," + ",".join(f"{v:.9g}" for v in r[2:]) for r in rows])  # fmt: skip

@@ -126,11 +126,16 @@ def joint_plot(values: dict[str, Tensor], *, size: tuple[int, int] = (720, 360))
 
 def motion_gif(
     labels: Tensor, poses: Tensor, spacing: Tensor, origin: Tensor, path: str | Path, *, axis: int = 0,
-    frames: int = 50, scale: int = 4, duration_ms: int = 80,
+    frames: int = 50, scale: int = 4, fps: float = 25.0,
 ) -> Path:  # fmt: skip
-    """An animated GIF of the coloured parts moving (view along ``axis``, at most ``frames`` frames)."""
+    """An animated GIF of the coloured parts moving (view along ``axis``): at most ``frames`` frames evenly spread
+    over the whole sequence (the first and the last always), timed so that the sequence plays at ``fps``
+    sequence frames per second (GIF delays are whole centiseconds, at least 2)."""
     t = poses.shape[0]
-    picks = sorted({round(i * (t - 1) / max(frames - 1, 1)) for i in range(min(frames, t))})
+    n = max(1, min(frames, t))
+    picks = sorted({round(i * (t - 1) / max(n - 1, 1)) for i in range(n)})
+    step = (t - 1) / max(len(picks) - 1, 1)  # sequence frames per GIF frame
+    duration_ms = max(20, 10 * round(100 * step / fps))
     images = []
     for f in picks:
         tile = projection(move_labels(labels.cpu(), poses[f].cpu(), spacing, origin).numpy(), axis)

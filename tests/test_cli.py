@@ -78,7 +78,7 @@ def _bad_cases(tmp, arm):
         "empty": (_write(tmp / "e.npz", volumes=np.zeros_like(vol)), "no object voxel"),
         "full": (_write(tmp / "f.npz", volumes=np.ones_like(vol)), "completely full"),
         "spacing": (_write(tmp / "g.npz", volumes=vol, spacing=np.array([1.0, -1.0, 1.0])), "positive"),
-        "unreadable": (str((tmp / "h.npz").write_bytes(b"not a zip") and tmp / "h.npz"), "not a readable"),
+        "unreadable": (str((tmp / "h.npz").write_bytes(b"not a zip") and tmp / "h.npz"), "is not an .npz archive"),
         "absent": (str(tmp / "none.npz"), "does not exist"),
     }
 
@@ -185,3 +185,29 @@ def test_an_unwritable_output_is_one_line(tmp_path):
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("artiseg: error:"), p.stderr
     assert list((tmp_path / "dir.npz").iterdir()) == []
+
+
+def test_eval_scores_the_labels_of_a_fit_with_another_part_count(arm_file, tmp_path, capsys):
+    out = tmp_path / "r2.npz"
+    assert main(["fit", str(arm_file), "--parts", "2", "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(out), str(arm_file), "--json"]) == 0
+    scores = json.loads(capsys.readouterr().out)
+    assert 0.3 < scores["accuracy"] < 1.0 and scores["epe"] is None
+    assert "2 parts" in scores["epe_not_computed"] and "3 parts" in scores["epe_not_computed"]
+    assert main(["eval", str(out), str(arm_file)]) == 0
+    assert "mean EPE        not computed" in capsys.readouterr().out
+
+
+def test_files_that_are_not_npz_archives_are_named_as_such(arm_file, tmp_path):
+    (tmp_path / "junk.npz").write_text("not an archive")
+    np.save(tmp_path / "one.npy", np.zeros(3))
+    cases = [
+        (["eval", str(tmp_path / "junk.npz"), str(arm_file)], "is not an .npz archive"),
+        (["eval", str(tmp_path / "one.npy"), str(arm_file)], "holds a single array (.npy)"),
+        (["fit", str(arm_file), "--parts", "3", "--out", str(tmp_path / "r.npy")], "must end in .npz"),
+    ]
+    for args, message in cases:
+        p = run(*args)
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and message in p.stderr, p.stderr
+    assert not (tmp_path / "r.npy").exists()

@@ -207,3 +207,30 @@ def test_cli_export_replaces_a_folder_whole_or_not_at_all(result_file, tmp_path,
         assert main(["export", str(result_file), *args]) == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "e").exists()
+
+
+@pytest.mark.parametrize("frames", [5, 21, 120])
+def test_motion_gif_spans_the_whole_sequence_at_the_given_rate(tmp_path, frames):
+    from PIL import Image
+
+    from artiseg.render import motion_gif
+
+    labels = torch.zeros(24, 24, 24, dtype=torch.long)  # wide enough for the frame number drawn on each frame
+    labels[8:16, 8:16, 8:16] = 1
+    poses = torch.eye(4, dtype=torch.float64).expand(frames, 1, 4, 4).clone()
+    path = motion_gif(labels, poses, torch.ones(3), torch.zeros(3), tmp_path / "m.gif", frames=50, fps=10.0)
+    with Image.open(path) as gif:
+        shown = gif.n_frames
+        duration = gif.info["duration"]
+    assert shown == min(frames, 50)  # the first and the last frame included, evenly spread
+    step = (frames - 1) / (shown - 1)
+    assert duration == pytest.approx(1000 * step / 10.0, abs=10)
+
+
+def test_cli_export_of_a_one_part_result(result_file, tmp_path):
+    arm = result_file.parent / "arm.npz"
+    assert main(["fit", str(arm), "-R", "1", "--out", str(tmp_path / "one.npz"), "--quiet"]) == 0
+    assert main(["export", str(tmp_path / "one.npz"), "--out", str(tmp_path / "m")]) == 0
+    lines = (tmp_path / "m" / "joint_values.csv").read_text().splitlines()
+    assert lines[0] == "frame" and len(lines) == 22  # no joint, but every frame listed
+    assert (tmp_path / "m" / "artiseg_model.urdf").exists() and (tmp_path / "m" / "motion.glb").exists()
