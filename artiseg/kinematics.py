@@ -11,12 +11,15 @@ frame-0 coordinates see it at frame ``t``. Joint models, fitted to :math:`X_t = 
 * **hinge** -- rotations about one axis ``a`` through a point ``p``: :math:`X_t x = p + \mathrm{Rot}(a, \theta_t)(x - p)`;
   ``a`` is the principal direction of the rotation vectors, ``p`` the least-squares fixed point closest to the
   contact between the parts;
-* **ball** -- rotations :math:`R'_t` about a fixed point ``p``: least squares on the child's points, alternating
-  the rotations (Kabsch about ``p``) and ``p`` (linear), started from the measured rotations and from the hinge
-  (a hinge is a ball joint too, so the ball never fits worse).
+* **ball** -- the measured rotations about one fixed point ``p``:
+  :math:`\min_p \sum_t \|(R_t - I) p + \tau_t\|^2` (the functional joint centre of biomechanics). The
+  rotations are kept, not refitted: the test is whether they turn about one point. Refitting them too (three free
+  rotations a frame) would fit every noisy or mixed pair best and take real hinges for balls (measured on the
+  robot scenes: carved panda 5 -> 3 of 9 types right); so a hinge, which refits its angles about one axis, can
+  fit better than a ball.
 
-Each model's residual is the RMS distance, in voxels, between the child's frame-0 voxels moved by :math:`X_t` and
-by the model, over frames. The chosen type is the one with the fewest degrees of freedom (rigid 0, slider 1,
+Each model's residual is the RMS distance, in voxels of the smallest spacing, between the child's frame-0 voxels
+moved by :math:`X_t` and by the model, over frames. The chosen type is the one with the fewest degrees of freedom (rigid 0, slider 1,
 hinge 1, ball 3) whose residual is within ``tolerance`` voxels of the best model's, the better fitting of equals
 (slider or hinge): what segmentation errors add to the residuals, they add to every model alike, so the
 comparison is relative.
@@ -152,9 +155,11 @@ def _principal(vectors: Tensor) -> Tensor:
 
 
 def _rms(a: Tensor, b: Tensor, spacing: Tensor) -> float:
+    """RMS distance of two point sets in voxels of the smallest spacing (the unit of every length in artiseg): the
+    models are least squares in world units, so each is optimal in the measure it is judged by."""
     if a.shape != b.shape:  # pragma: no cover - a broadcast here would mix frames
         raise ValueError(f"internal: point sets {tuple(a.shape)} and {tuple(b.shape)} differ")
-    return float((((a - b) / spacing) ** 2).sum(-1).mean().sqrt())
+    return float((a - b).pow(2).sum(-1).mean().sqrt()) / float(spacing.min())
 
 
 def _check_tolerance(tolerance: float) -> None:
@@ -219,7 +224,9 @@ def fit_joint(
     p_ball = torch.linalg.solve(
         a_mat.T @ a_mat + lam * torch.eye(3, dtype=torch.float64), a_mat.T @ b_vec + lam * centre
     )
+    ball_model = transform_points(rot, p_ball - rot @ p_ball, pts)
     vec = rotation_matrix_to_axis_angle(rot)
+    res[JointType.BALL] = (_rms(moved, ball_model, spacing), p_ball, zeros, vec)
     # hinge: one axis for all rotations, angles about it, point on the axis nearest the contact
     axis = _principal(vec) if float(vec.norm()) > 0 else torch.tensor([1.0, 0, 0], dtype=torch.float64)
     theta = vec @ axis
@@ -234,13 +241,6 @@ def fit_joint(
     r_h = axis_angle_to_rotation_matrix(theta[:, None] * axis)
     hinge_model = transform_points(r_h, p_h - r_h @ p_h, pts)
     res[JointType.HINGE] = (_rms(moved, hinge_model, spacing), p_h, axis, theta)
-    # ball: a hinge is a ball joint too, so the ball fit starts from both (the measured rotations with their
-    # least-squares centre, and the hinge) and keeps the better after alternating Kabsch rotations and the centre
-    ball = min((_refine_ball(moved, pts, rot, p_ball), _refine_ball(moved, pts, r_h, p_h)),
-               key=lambda b: _rms(moved, transform_points(b[1], b[0] - b[1] @ b[0], pts), spacing))  # fmt: skip
-    p_ball, r_ball = ball
-    ball_model = transform_points(r_ball, p_ball - r_ball @ p_ball, pts)
-    res[JointType.BALL] = (_rms(moved, ball_model, spacing), p_ball, zeros, rotation_matrix_to_axis_angle(r_ball))
 
     if prefer is not None:
         try:
@@ -295,31 +295,6 @@ def _refine_hinge(
         off = p - centre
         p = centre + off - (off @ unit) * unit  # the point on the axis nearest the contact
     return unit.detach(), p.detach(), th.detach()
-
-
-def _refine_ball(
-    moved: Tensor, pts: Tensor, rot: Tensor, centre: Tensor, iterations: int = 10
-) -> tuple[Tensor, Tensor]:
-    """Least squares of the ball model ``x -> R_t (x - p) + p`` on the child's points ``(P, 3)`` and their moved
-    positions ``(T, P, 3)``, from rotations ``(T, 3, 3)`` and a centre ``(3,)``: alternately the best rotation of
-    every frame for the centre (Kabsch) and the best centre for the rotations (linear least squares). Each step
-    lowers the misfit, so the result fits at least as well as the start. Returns the centre and the rotations."""
-    eye = torch.eye(3, dtype=torch.float64)
-    p, r = centre.double(), rot.double()
-    mean_x, mean_y = pts.mean(0), moved.mean(1)  # (3,), (T, 3)
-    for _ in range(iterations):
-        # Kabsch about the fixed centre: R_t maximises sum_x <R_t (x - p), y_t - p>
-        cov = torch.einsum("tpi,pj->tij", moved - p, pts - p)
-        u, _, vh = torch.linalg.svd(cov)
-        sign = torch.sign(torch.linalg.det(u @ vh))
-        fix = torch.diag_embed(torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], -1))
-        r = u @ fix @ vh
-        # centre: the mean point of frame t is R_t mean_x + (I - R_t) p, so (I - R_t) p = mean_y_t - R_t mean_x
-        a = (eye - r).reshape(-1, 3)
-        b = (mean_y - (r @ mean_x)).reshape(-1)
-        lam = 1e-9 * max(float((a**2).sum()), 1e-12)
-        p = torch.linalg.solve(a.T @ a + lam * eye, a.T @ b + lam * p)
-    return p, r
 
 
 def _contact_points(labels: Tensor, a: int, b: int, spacing: Tensor, origin: Tensor) -> Tensor:
