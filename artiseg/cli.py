@@ -329,14 +329,23 @@ def _cmd_export(args: argparse.Namespace) -> int:
         raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
     if not (math.isfinite(args.fps) and args.fps > 0):
         raise InputError(f"--fps must be a finite number of frames per second > 0, got {args.fps}")
-    out = Path(args.out)
+    out = Path(args.out).resolve()
     if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out} is a file; the export writes a folder: give a folder name")
-    if out.is_dir() and any(out.iterdir()) and not args.overwrite:
-        raise InputError(f"--out {out} is a folder that is not empty; choose a new folder or pass --overwrite")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:  # build everything beside the target, then move it in: an interrupted export writes nothing
+        raise InputError(f"--out {args.out} is a file; the export writes a folder: give a folder name")
+    if out.is_dir() and any(out.iterdir()):
+        if not args.overwrite:
+            raise InputError(f"--out {args.out} is a folder that is not empty; choose a new folder or pass --overwrite")
+        if Path(args.result).resolve().is_relative_to(out):
+            raise InputError(f"{args.result} lies inside --out {args.out}, whose old content --overwrite deletes; "
+                             "export to another folder")  # fmt: skip
+    # Build everything in a hidden folder on the target's file system (inside it if it exists: it may be a mount
+    # point or the working directory), then move it in: an interrupted export changes nothing.
+    if out.is_dir():
+        stage = Path(tempfile.mkdtemp(prefix=".artiseg-export.", dir=out))
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
         meshes = part_meshes(result.posterior, result.spacing, result.origin, smooth=args.smooth, keep=args.decimate)
         for fmt in formats:
             save_meshes(meshes, stage, file_type=fmt)
@@ -364,7 +373,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         names = sorted(p.name for p in stage.iterdir())
         _publish(stage, out)
     finally:
-        shutil.rmtree(stage, ignore_errors=True)
+        shutil.rmtree(stage, ignore_errors=True)  # gone already when ``out`` was new
     for j in tree.joints:
         print(f"joint {j.parent}-{j.child}: {j.type.value} (residual {j.residuals[j.type.value]:.3f} voxel)")
     print(f"wrote {len(names)} files to {out}: {', '.join(names)}")
@@ -372,23 +381,37 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _publish(stage: Path, out: Path) -> None:
-    """Put the folder ``stage`` in the place of ``out`` by renames only: ``out`` holds either its old content or
-    the whole new one, never a mix (an old ``out`` is moved aside first, then deleted)."""
-    stage.chmod(0o755)  # mkdtemp makes it private
-    if out.is_dir() and not any(out.iterdir()):
-        out.rmdir()
+    """Put the content of the folder ``stage`` in the place of ``out``'s, by renames only.
+
+    A new ``out`` is ``stage`` renamed (one step). An existing one (``stage`` lies inside it) has its old entries
+    moved into a hidden folder, then the new ones moved in; if anything fails on the way, the new entries leave and
+    the old ones come back. The old entries are deleted only once the new ones are all in place.
+    """
+    umask = os.umask(0)
+    os.umask(umask)
     if not out.exists():
+        stage.chmod(0o777 & ~umask)  # mkdtemp makes it private
         os.replace(stage, out)
         return
-    old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-    os.replace(out, old / out.name)
+    old = Path(tempfile.mkdtemp(prefix=".artiseg-old.", dir=out))
+    moved: list[str] = []
+    placed: list[str] = []
     try:
-        os.replace(stage, out)
+        for entry in sorted(out.iterdir()):
+            if entry not in (stage, old):
+                os.replace(entry, old / entry.name)
+                moved.append(entry.name)
+        for entry in sorted(stage.iterdir()):
+            os.replace(entry, out / entry.name)
+            placed.append(entry.name)
     except BaseException:
-        os.replace(old / out.name, out)  # put the old content back
+        for name in placed:
+            os.replace(out / name, stage / name)
+        for name in moved:
+            os.replace(old / name, out / name)
+        old.rmdir()  # left in place, with whatever it still holds, if a step above failed
         raise
-    finally:
-        shutil.rmtree(old, ignore_errors=True)
+    shutil.rmtree(old)
 
 
 def _npz_path(text: str) -> str:
@@ -471,7 +494,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--decimate", type=float, default=1.0, metavar="KEEP",
                    help="keep this fraction of each mesh's faces (quadric decimation; 1 = none)")  # fmt: skip
     p.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation")
-    p.add_argument("--overwrite", action="store_true", help="replace the content of a non-empty --out folder")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the content of a non-empty --out folder: every file in it is deleted")  # fmt: skip
     p.add_argument(
         "--tolerance",
         type=float,

@@ -10,6 +10,7 @@ import trimesh
 
 import artiseg
 from artiseg.cli import main
+from artiseg.errors import InputError
 from artiseg.export import ball_euler, joint_values, motion_table, write_glb, write_motion_csv, write_urdf
 from artiseg.kinematics import kinematic_tree
 from artiseg.meshes import part_meshes
@@ -209,6 +210,40 @@ def test_cli_export_replaces_a_folder_whole_or_not_at_all(result_file, tmp_path,
     assert not (tmp_path / "e").exists()
 
 
+def test_cli_export_that_fails_midway_leaves_the_old_folder_as_it_was(result_file, tmp_path, monkeypatch, capsys):
+    import os
+
+    out = tmp_path / "exp"
+    assert main(["export", str(result_file), "--out", str(out)]) == 0
+    (out / "mine.txt").write_text("kept")
+    before = sorted(p.name for p in out.iterdir())
+    real, calls = os.replace, []
+
+    def flaky(src, dst):  # fail when the third new file moves in
+        calls.append(dst)
+        if len(calls) == len(before) + 3:
+            raise OSError(28, "No space left on device", str(dst))
+        return real(src, dst)
+
+    monkeypatch.setattr(os, "replace", flaky)
+    assert main(["export", str(result_file), "--out", str(out), "--overwrite", "--mesh-format", "obj"]) == 2
+    monkeypatch.setattr(os, "replace", real)
+    assert "No space left on device" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == before and (out / "mine.txt").read_text() == "kept"
+    result_inside = out / "r.npz"
+    result_inside.write_bytes(result_file.read_bytes())
+    assert main(["export", str(result_inside), "--out", str(out), "--overwrite"]) == 2
+    assert "lies inside --out" in capsys.readouterr().err and result_inside.exists()
+
+
+def test_cli_export_into_the_working_directory(result_file, tmp_path, monkeypatch):
+    work = tmp_path / "here"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    assert main(["export", str(result_file), "--out", "."]) == 0
+    assert (work / "kinematics.json").exists() and not [p for p in work.iterdir() if p.name.startswith(".")]
+
+
 @pytest.mark.parametrize("frames", [5, 21, 120])
 def test_motion_gif_spans_the_whole_sequence_at_the_given_rate(tmp_path, frames):
     from PIL import Image
@@ -221,10 +256,14 @@ def test_motion_gif_spans_the_whole_sequence_at_the_given_rate(tmp_path, frames)
     path = motion_gif(labels, poses, torch.ones(3), torch.zeros(3), tmp_path / "m.gif", frames=50, fps=10.0)
     with Image.open(path) as gif:
         shown = gif.n_frames
-        duration = gif.info["duration"]
+        total = 0
+        for k in range(shown):
+            gif.seek(k)
+            total += gif.info["duration"]
     assert shown == min(frames, 50)  # the first and the last frame included, evenly spread
-    step = (frames - 1) / (shown - 1)
-    assert duration == pytest.approx(1000 * step / 10.0, abs=10)
+    assert total == pytest.approx(1000 * frames / 10.0, abs=5 * shown)  # every frame's time, at 10 frames a second
+    with pytest.raises(InputError, match="fps"):
+        motion_gif(labels, poses, torch.ones(3), torch.zeros(3), tmp_path / "n.gif", fps=0.0)
 
 
 def test_cli_export_of_a_one_part_result(result_file, tmp_path):
