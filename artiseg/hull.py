@@ -390,25 +390,39 @@ _MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".pgm")
 
 
 def _natural(path: Path) -> list[object]:
-    """Sort key of a file name that orders its numbers by value: frame 2 before frame 10."""
+    """Sort key of a file name that orders its whole numbers by value: frame 2 before frame 10 (``02`` and ``2``
+    tie, then the name decides)."""
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
 
 
-def _mask_array(path: Path) -> np.ndarray:
-    """The mask of one image file, 2-D: a varying alpha channel is the mask (a transparent background); otherwise
-    the brightest colour channel; palette images are read through their palette."""
+def _mask_channels(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """The brightest colour channel ``(H, W)`` of an image file and its alpha channel (None without one); palette
+    images through their palette, other colour models (CMYK, ...) through RGB."""
     from PIL import Image
 
     try:
         with Image.open(path) as im:
-            a = np.asarray(im.convert("RGBA") if im.mode == "P" else im)
+            if im.mode in ("P", "PA"):
+                im = im.convert("RGBA")
+            elif im.mode not in ("1", "L", "LA", "RGB", "RGBA", "I", "I;16", "I;16B", "I;16L"):
+                im = im.convert("RGB")
+            a = np.asarray(im)
+            alpha = im.mode in ("LA", "RGBA")
     except OSError as err:
         raise InputError(f"{path} is not a readable image ({err})") from None
-    if a.ndim == 3:
-        if a.shape[-1] in (2, 4) and a[..., -1].min() < a[..., -1].max():
-            return a[..., -1]
-        return a[..., :3].max(-1) if a.shape[-1] >= 3 else a[..., 0]
-    return a
+    if alpha:
+        return a[..., :-1].max(-1), a[..., -1]
+    return (a.max(-1) if a.ndim == 3 else a), None
+
+
+def _camera_masks(paths: list[Path]) -> list[np.ndarray]:
+    """The masks of one camera's images: the alpha channels if any of them varies (a transparent background), the
+    colours otherwise (decided per camera, so that an empty or full frame reads like the others)."""
+    channels = [_mask_channels(p) for p in paths]
+    use_alpha = any(al is not None and al.min() < al.max() for _, al in channels)
+    if use_alpha and any(al is None for _, al in channels):
+        raise InputError(f"{paths[0].parent}: some masks have an alpha channel and some do not; save them alike")
+    return [al if use_alpha else colour for colour, al in channels]  # type: ignore[misc]
 
 
 class _NoCameras(Exception):
@@ -443,7 +457,11 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
         sub = folder / name
         if not sub.is_dir():
             raise InputError(f"camera {name!r} of cameras.json has no folder {sub}")
-        frames.append(sorted((p for p in sub.iterdir() if p.suffix.lower() in _MASK_SUFFIXES), key=_natural))
+        frames.append(
+            sorted(
+                (p for p in sub.iterdir() if p.suffix.lower() in _MASK_SUFFIXES), key=lambda p: (_natural(p), p.name)
+            )
+        )
     stems = [[p.name for p in f] for f in frames]
     for name, s in zip(names, stems, strict=True):
         if s != stems[0]:
@@ -458,8 +476,7 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
     images = []
     for f in frames:
         row = []
-        for p in f:
-            a = _mask_array(p)
+        for p, a in zip(f, _camera_masks(f), strict=True):
             values = np.unique(a)
             if not set(values.tolist()) <= {0, 1, 255, 65535}:
                 raise InputError(

@@ -166,6 +166,11 @@ def test_folder_reads_alpha_masks_and_orders_frames_by_number(tmp_path):
         m = masks[f, 0].numpy()
         rgba = np.dstack([np.full(m.shape + (3,), 255, np.uint8), (m * 255).astype(np.uint8)])
         Image.fromarray(rgba, "RGBA").save(tmp_path / "cam0" / f"{f}.png")
+    blank = np.zeros(masks.shape[-2:] + (4,), np.uint8)
+    blank[..., :3] = 255  # frame 5 of camera 0 fully transparent: an empty mask, not a full white one
+    Image.fromarray(blank, "RGBA").save(tmp_path / "cam0" / "5.png")
+    expected = masks.clone()
+    expected[5, 0] = False
     m, *_ = load_silhouettes(tmp_path)
     assert not torch.equal(masks[2], masks[10])
-    assert torch.equal(m, masks)
+    assert torch.equal(m, expected)
