@@ -4,9 +4,10 @@ An implementation of Iiyama & Minoh, "Automatic Shape and Motion Acquisition for
 a Markov random field of part labels, with per-part rigid motions estimated from how the distance to the hull
 surface moves. The modules follow the data flow:
 
-``grid`` (conventions) -> ``volumes`` / ``distance`` -> ``poses`` / ``warp`` -> ``likelihood`` + ``mrf`` ->
-``estep`` -> ``mstep`` -> ``em`` (integration over frames) -> ``fit`` -> ``result``, ``metrics``, ``render``,
-``meshes``.
+``hull`` (silhouettes to volumes) -> ``grid`` (conventions) -> ``volumes`` / ``distance`` -> ``poses`` /
+``warp`` -> ``likelihood`` + ``mrf`` -> ``estep`` -> ``mstep`` -> ``state`` / ``start`` (the starts) -> ``em``
+(integration over frames) -> ``fit`` -> ``result``, ``metrics``, ``render``, ``meshes``, ``kinematics``,
+``export``.
 
 Example:
     >>> import artiseg

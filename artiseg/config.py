@@ -13,10 +13,14 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import numbers
 import sys
+import typing
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from .errors import ConfigError
 
@@ -69,17 +73,28 @@ def _enum(kind: type[enum.Enum], value: Any, name: str) -> Any:
 
 
 def _check_types(section: str, options: object) -> None:
-    """Raise a :class:`ConfigError` for an ``int`` option that is not an integer, or a ``float`` one that is not a
-    finite number (a TOML file or ``--set`` can give any type)."""
+    """Check that every ``int`` option is an integer and every ``float`` one a finite number (a TOML file or
+    ``--set`` can give any type; numpy scalars are taken), and store them as Python ``int`` / ``float``."""
+    hints = typing.get_type_hints(type(options))
     for field in dataclasses.fields(options):  # type: ignore[arg-type]
-        value = getattr(options, field.name)
-        if field.type == "int" and (isinstance(value, bool) or not isinstance(value, int)):
-            raise ConfigError(f"{section}.{field.name} must be an integer, got {value!r}")
-        if field.type == "float":
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ConfigError(f"{section}.{field.name} must be a number, got {value!r}")
-            if not math.isfinite(value):
-                raise ConfigError(f"{section}.{field.name} must be a finite number, got {value!r}")
+        value, kind = getattr(options, field.name), hints.get(field.name)
+        if kind not in (int, float):
+            continue
+        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+            raise ConfigError(f"{section}.{field.name} must be {'an integer' if kind is int else 'a number'}, "
+                              f"got {value!r}")  # fmt: skip
+        if kind is int:
+            if not isinstance(value, numbers.Integral):
+                raise ConfigError(f"{section}.{field.name} must be an integer, got {value!r}")
+            object.__setattr__(options, field.name, int(value))
+            continue
+        try:
+            number = float(value)
+        except OverflowError:
+            number = math.inf
+        if not math.isfinite(number):
+            raise ConfigError(f"{section}.{field.name} must be a finite number, got {value!r}")
+        object.__setattr__(options, field.name, number)
 
 
 def _check(section: str, options: object, **rules: tuple[Callable[[Any], bool], str]) -> None:

@@ -104,7 +104,7 @@ def segmentation_scores(pred: Tensor, true: Tensor, parts: int) -> tuple[float, 
     p, t = p[fg], t[fg]
     accuracy = float((p == t).mean()) if len(t) else 1.0
     ious = []
-    for j in range(1, parts + 1):
+    for j in range(1, max(int(t.max()) if len(t) else 0, 1) + 1):  # the true parts (more predicted parts: no IoU)
         inter = np.sum((p == j) & (t == j))
         union = np.sum((p == j) | (t == j))
         ious.append(inter / union if union else 1.0)

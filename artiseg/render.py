@@ -7,6 +7,7 @@ shows the recovered motion, not the input.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ import torch
 from PIL import Image, ImageDraw
 from torch import Tensor
 
+from .errors import InputError
 from .io import atomic_write
 from .warp import warp_volume
 
@@ -129,13 +131,16 @@ def motion_gif(
     frames: int = 50, scale: int = 4, fps: float = 25.0,
 ) -> Path:  # fmt: skip
     """An animated GIF of the coloured parts moving (view along ``axis``): at most ``frames`` frames evenly spread
-    over the whole sequence (the first and the last always), timed so that the sequence plays at ``fps``
-    sequence frames per second (GIF delays are whole centiseconds, at least 2)."""
+    over the whole sequence (the first and the last always), each shown until the next one's time, so that the
+    sequence plays at ``fps`` of its frames per second (GIF delays are whole centiseconds, at least 2: above
+    50 fps it plays slower)."""
+    if not (math.isfinite(fps) and fps > 0):
+        raise InputError(f"fps must be a finite number of frames per second > 0, got {fps}")
     t = poses.shape[0]
     n = max(1, min(frames, t))
     picks = sorted({round(i * (t - 1) / max(n - 1, 1)) for i in range(n)})
-    step = (t - 1) / max(len(picks) - 1, 1)  # sequence frames per GIF frame
-    duration_ms = max(20, 10 * round(100 * step / fps))
+    ends = [*picks[1:], picks[-1] + 1]  # the last frame shows for one frame time
+    durations = [max(20, 10 * round(100 * (b - a) / fps)) for a, b in zip(picks, ends, strict=True)]
     images = []
     for f in picks:
         tile = projection(move_labels(labels.cpu(), poses[f].cpu(), spacing, origin).numpy(), axis)
@@ -143,5 +148,5 @@ def motion_gif(
         ImageDraw.Draw(img).text((4, 4), f"frame {f}", fill=(0, 0, 0))
         images.append(img.convert("P", palette=Image.ADAPTIVE))
     with atomic_write(path) as fh:
-        images[0].save(fh, format="GIF", save_all=True, append_images=images[1:], duration=duration_ms, loop=0)
+        images[0].save(fh, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0)
     return Path(path)

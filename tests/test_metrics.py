@@ -33,6 +33,13 @@ def test_object_accuracy_leaves_out_parts_put_outside_the_object():
     assert evaluate(pred, true).object_accuracy == pytest.approx(3 / 4)
 
 
+def test_mean_iou_is_over_the_true_parts():
+    true = torch.tensor([1, 1, 1, 1, 2, 2, 3, 3]).reshape(1, 1, 8)
+    pred = torch.tensor([1, 1, 4, 4, 2, 2, 3, 3]).reshape(1, 1, 8)  # part 1 split in two
+    _, miou, _, _, _ = segmentation_scores(pred, true, 4)
+    assert miou == pytest.approx((0.5 + 1 + 1) / 3)
+
+
 def test_epe_of_a_known_translation():
     labels = torch.zeros(3, 3, 3, dtype=torch.long)
     labels[1, 1, 1] = 1
