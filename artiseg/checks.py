@@ -6,6 +6,7 @@ and how to fix the call.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -13,7 +14,7 @@ from torch import Tensor
 
 from .errors import InputError, InputTypeError
 
-__all__ = ["check_volumes", "check_vector3", "check_parts", "check_initial", "is_occupancy"]
+__all__ = ["check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "is_occupancy"]
 
 
 def is_occupancy(volumes: Tensor) -> bool:
@@ -96,6 +97,17 @@ def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor
     if positive and not bool((out > 0).all()):
         raise InputError(f"{name} must be positive along every axis, got {out.tolist()}")
     return out
+
+
+def check_number(value: float, name: str, *, low: float | None = None, strict: bool = False, unit: str = "") -> float:
+    """Check a finite number, at least ``low`` (above it with ``strict``); ``unit`` names it in the message."""
+    bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
+    ok = isinstance(value, (int, float)) and math.isfinite(value)
+    if ok and low is not None:
+        ok = value > low if strict else value >= low
+    if not ok:
+        raise InputError(f"{name} must be a finite number{' of ' + unit if unit else ''}{bound}, got {value!r}")
+    return float(value)
 
 
 def check_parts(parts: object, n_voxels: int, *, min_voxels: int = 8) -> int:

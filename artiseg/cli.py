@@ -23,6 +23,7 @@ from typing import Any, NoReturn
 import torch
 
 from . import __version__
+from .checks import check_number
 from .config import FitConfig, config_from_dict, config_to_dict, load_config
 from .errors import ArtisegError, ConfigError, InputError
 
@@ -301,7 +302,6 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-
     from .export import joint_values, write_glb, write_motion_csv, write_urdf
     from .io import atomic_write
     from .kinematics import JointType, kinematic_tree
@@ -327,8 +327,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     empty = [i for i in range(1, result.parts + 1) if int((result.labels == i).sum()) == 0]
     if empty:
         raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
-    if not (math.isfinite(args.fps) and args.fps > 0):
-        raise InputError(f"--fps must be a finite number of frames per second > 0, got {args.fps}")
+    check_number(args.fps, "--fps", low=0.0, strict=True, unit="frames per second")  # before the work
     out = Path(args.out).resolve()
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {args.out} is a file; the export writes a folder: give a folder name")
@@ -387,10 +386,10 @@ def _publish(stage: Path, out: Path) -> None:
     moved into a hidden folder, then the new ones moved in; if anything fails on the way, the new entries leave and
     the old ones come back. The old entries are deleted only once the new ones are all in place.
     """
-    umask = os.umask(0)
-    os.umask(umask)
+    from .io import current_umask
+
     if not out.exists():
-        stage.chmod(0o777 & ~umask)  # mkdtemp makes it private
+        stage.chmod(0o777 & ~current_umask())  # mkdtemp makes it private
         os.replace(stage, out)
         return
     old = Path(tempfile.mkdtemp(prefix=".artiseg-old.", dir=out))

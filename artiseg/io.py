@@ -11,7 +11,14 @@ from typing import IO, Any
 
 import numpy as np
 
-__all__ = ["atomic_write", "save_npz_atomic"]
+__all__ = ["atomic_write", "save_npz_atomic", "current_umask"]
+
+
+def current_umask() -> int:
+    """The process's file-creation mask (reading it means setting it, so it is set back at once)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return umask
 
 
 @contextlib.contextmanager
@@ -25,9 +32,7 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
         raise IsADirectoryError(21, "a folder is in the way of the output file", str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; a result should get the usual permissions
+    os.chmod(tmp, 0o666 & ~current_umask())  # mkstemp makes 0600; a result should get the usual permissions
     try:
         with os.fdopen(fd, mode) as fh:
             yield fh

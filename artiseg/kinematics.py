@@ -30,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
-import math
 
 import numpy as np
 import torch
@@ -38,6 +37,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_
 from scipy import ndimage
 from torch import Tensor
 
+from .checks import check_number
 from .errors import InputError
 from .grid import voxel_centres
 from .mrf import neighbour_kernel
@@ -163,8 +163,7 @@ def _rms(a: Tensor, b: Tensor, spacing: Tensor) -> float:
 
 
 def _check_tolerance(tolerance: float) -> None:
-    if not (math.isfinite(tolerance) and tolerance >= 0):
-        raise InputError(f"the joint tolerance must be a finite number of voxels >= 0, got {tolerance}")
+    check_number(tolerance, "the joint tolerance", low=0.0, unit="voxels")
 
 
 def fit_joint(

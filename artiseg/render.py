@@ -7,7 +7,6 @@ shows the recovered motion, not the input.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +14,7 @@ import torch
 from PIL import Image, ImageDraw
 from torch import Tensor
 
-from .errors import InputError
+from .checks import check_number
 from .io import atomic_write
 from .warp import warp_volume
 
@@ -134,8 +133,7 @@ def motion_gif(
     over the whole sequence (the first and the last always), each shown until the next one's time, so that the
     sequence plays at ``fps`` of its frames per second (GIF delays are whole centiseconds, at least 2: above
     50 fps it plays slower)."""
-    if not (math.isfinite(fps) and fps > 0):
-        raise InputError(f"fps must be a finite number of frames per second > 0, got {fps}")
+    check_number(fps, "fps", low=0.0, strict=True, unit="frames per second")
     t = poses.shape[0]
     n = max(1, min(frames, t))
     picks = sorted({round(i * (t - 1) / max(n - 1, 1)) for i in range(n)})

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .checks import check_number
 from .errors import InputError
 from .synthetic import SyntheticSequence, TrueJoint
 
@@ -166,10 +167,8 @@ def make_robot(
         raise InputError(f"frames must be >= 2, got {frames}")
     if grid < 16:
         raise InputError(f"grid must be >= 16 voxels, got {grid}")
-    if not (math.isfinite(amplitude) and amplitude >= 0):
-        raise InputError(f"amplitude must be a finite number >= 0, got {amplitude}")
-    if not (math.isfinite(max_angle) and max_angle >= 0):
-        raise InputError(f"max_angle must be a finite number of radians >= 0, got {max_angle}")
+    check_number(amplitude, "amplitude", low=0.0)
+    check_number(max_angle, "max_angle", low=0.0, unit="radians")
     robot = load_robot(name)
     groups, part_of = rigid_groups(robot)
     rng = np.random.default_rng(seed)

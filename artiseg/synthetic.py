@@ -20,6 +20,7 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
+from .checks import check_number
 from .errors import InputError
 from .poses import to_matrix
 
@@ -139,12 +140,9 @@ def make_arm(
         raise InputError(f"frames must be >= 2, got {frames}")
     if grid < 16:
         raise InputError(f"grid must be >= 16 voxels, got {grid}")
-    if not (math.isfinite(spacing) and spacing > 0):
-        raise InputError(f"spacing must be a finite number > 0, got {spacing}")
-    if not (math.isfinite(noise) and noise >= 0):
-        raise InputError(f"noise must be a finite number >= 0 voxels, got {noise}")
-    if not math.isfinite(amplitude):
-        raise InputError(f"amplitude must be a finite number, got {amplitude}")
+    check_number(spacing, "spacing", low=0.0, strict=True)
+    check_number(noise, "noise", low=0.0, unit="voxels")
+    check_number(amplitude, "amplitude")
     scale = grid / 64.0
     dt = torch.float64
     joints = [torch.tensor(j, dtype=dt) * scale for j in _JOINTS]
