@@ -425,21 +425,24 @@ def _camera_masks(paths: list[Path]) -> list[np.ndarray]:
     return [al if use_alpha else colour for colour, al in channels]  # type: ignore[misc]
 
 
-class _NoCameras(Exception):
-    pass
-
-
 def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
     import json
 
     meta_path = folder / "cameras.json"
     if not meta_path.is_file():
         raise InputError(f"{folder} has no cameras.json (see the README for its format)")
+
+    def invalid(err: Exception) -> InputError:
+        return InputError(f"{meta_path} is not a valid camera file ({err.__class__.__name__}: {err}); see the README")
+
     try:
         meta = json.loads(meta_path.read_text())
         cams = meta["cameras"]
-        if isinstance(cams, list) and not cams:
-            raise _NoCameras
+    except (ValueError, KeyError, TypeError) as err:
+        raise invalid(err) from None
+    if isinstance(cams, list) and not cams:
+        raise InputError(f"{meta_path} lists no cameras; carving needs at least one (see the README)")
+    try:
         k = torch.tensor([c["K"] for c in cams], dtype=torch.float64)
         rot = torch.tensor([c["R"] for c in cams], dtype=torch.float64).reshape(len(cams), 3, 3)
         tr = torch.from_numpy(np.stack([np.asarray(c["t"], dtype=np.float64).reshape(3) for c in cams]))[..., None]
@@ -447,11 +450,7 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
         names = [str(c["name"]) for c in cams]
         bounds, resolution = torch.tensor(meta["bounds"], dtype=torch.float64), torch.tensor(meta["resolution"])
     except (ValueError, KeyError, TypeError) as err:
-        raise InputError(
-            f"{meta_path} is not a valid camera file ({err.__class__.__name__}: {err}); see the README"
-        ) from None
-    except _NoCameras:
-        raise InputError(f"{meta_path} lists no cameras; carving needs at least one (see the README)") from None
+        raise invalid(err) from None
     frames: list[list[Path]] = []
     for name in names:
         sub = folder / name
