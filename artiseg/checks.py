@@ -7,6 +7,7 @@ and how to fix the call.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -102,7 +103,7 @@ def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor
 def check_number(value: float, name: str, *, low: float | None = None, strict: bool = False, unit: str = "") -> float:
     """Check a finite number, at least ``low`` (above it with ``strict``); ``unit`` names it in the message."""
     bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
-    ok = isinstance(value, (int, float)) and math.isfinite(value)
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
     if ok and low is not None:
         ok = value > low if strict else value >= low
     if not ok:
@@ -154,9 +155,9 @@ def check_initial(
         raise InputError("init_poses holds NaN or infinite values")
     rot = poses[..., :3, :3]
     eye = torch.eye(3, dtype=torch.float64)
-    off = (rot.transpose(-1, -2) @ rot - eye).abs().amax(dim=(-1, -2))
-    if bool((off > 1e-4).any()) or bool((torch.linalg.det(rot) <= 0).any()):
-        t, r = (int(i) for i in torch.nonzero((off > 1e-4) | (torch.linalg.det(rot) <= 0))[0])
+    bad = ((rot.transpose(-1, -2) @ rot - eye).abs().amax(dim=(-1, -2)) > 1e-4) | (torch.linalg.det(rot) <= 0)
+    if bool(bad.any()):
+        t, r = (int(i) for i in torch.nonzero(bad)[0])
         raise InputError(f"init_poses[{t}, {r}] is not a rigid motion: its 3x3 block is not a rotation "
                          "(orthonormal, determinant +1)")  # fmt: skip
     if not torch.allclose(poses[0], torch.eye(4, dtype=torch.float64).expand(parts, 4, 4), atol=1e-6):

@@ -5,7 +5,8 @@ Hungarian algorithm on the overlap counts (``scipy.optimize.linear_sum_assignmen
 the voxels that either labelling puts in the object (label > 0); a predicted label 0 on an object voxel counts
 as an error, and so does a part label on a voxel the truth leaves empty (the phantom volume of a visual hull).
 ``object_accuracy`` leaves those out: the fraction of the true object's voxels given the right part, which tells
-how well the parts were found apart from how much phantom volume label 0 took. EPE is in voxels: the displacement is divided by the spacing, axis by axis, before its norm.
+how well the parts were found apart from how much phantom volume label 0 took. EPE is in voxels: the
+displacement is divided by the spacing, axis by axis, before its norm.
 """
 
 from __future__ import annotations
