@@ -328,17 +328,20 @@ def _nearest_pair(labels: Tensor, inside: set[int], parts: int, spacing: Tensor)
 
 def kinematic_tree(
     poses: Tensor, labels: Tensor, spacing: Tensor, origin: Tensor, *, root: int | None = None, tolerance: float = 0.5,
-    prefer: dict[int, JointType | str] | None = None,
+    prefer: dict[int, JointType | str] | None = None, misfit: float = 1.0,
 ) -> KinematicTree:  # fmt: skip
     """A spanning tree over the touching parts, best-fitting joints first (Prim's algorithm).
 
     The root is ``root`` or the part with the most voxels. Edges are weighted by the chosen joint's residual
     (lower first), ties broken by the contact size; a part that touches none of the tree is joined to the part
     whose voxels come nearest, with a warning. ``prefer`` forces the type of the joint that ends in a part
-    (``{child: "hinge"}``); a forced type that does not fit within ``tolerance`` is kept, with a warning.
+    (``{child: "hinge"}``); a forced type that does not fit within ``tolerance`` is kept, with a warning. A
+    joint whose best model still misfits by more than ``misfit`` voxels RMS is kept too, with a warning: its two
+    parts do not move as two rigid links joined by one of the models (a part that mixes links, most often).
     """
     poses, labels, spacing, origin = poses.cpu(), labels.cpu(), spacing.cpu(), origin.cpu()
     _check_tolerance(tolerance)
+    check_number(misfit, "misfit", low=0.0, unit="voxels")
     parts = int(poses.shape[1])
     prefer = dict(prefer or {})
     bad = sorted(k for k in prefer if not 1 <= int(k) <= parts)
@@ -377,6 +380,12 @@ def kinematic_tree(
             best = ((joint.residuals[joint.type.value], 0), joint)
         tree.append(best[1])
         inside.add(best[1].child)
+    for j in tree:
+        low = min(j.residuals.values())
+        if low > misfit:
+            log.warning("joint %d-%d: no joint model fits within %.2f voxel (best %.2f voxel RMS, taken: %s): the "
+                        "parts probably do not move as two rigid links; check the segmentation",
+                        j.parent, j.child, misfit, low, j.type.value)  # fmt: skip
     return KinematicTree(root=root, joints=tree, root_poses=poses[:, root - 1].double().cpu())
 
 

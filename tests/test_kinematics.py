@@ -95,6 +95,22 @@ def test_a_slide_with_a_wobble_is_a_slider():
     assert aniso.type is JointType.SLIDER and aniso.residuals["slider"] <= aniso.residuals["rigid"]
 
 
+def test_a_pair_that_no_joint_model_fits_is_flagged(caplog):
+    # The child turns about a point that wanders 3 voxels a frame: no rigid, slider, hinge or ball joint holds.
+    def wander(t):
+        rot = axis_angle_to_rotation_matrix(torch.tensor([[0.1 * t, 0.05 * t * (-1) ** t, 0.0]]))[0].double()
+        return about(rot, torch.tensor([6.0, 6.0, 10.0 + 3.0 * (t % 3)], dtype=torch.float64))
+
+    with caplog.at_level("WARNING", logger="artiseg"):
+        tree = kinematic_tree(poses_with_child(wander), two_blocks(), SPACING, ORIGIN)
+    assert min(tree.joints[0].residuals.values()) > 1.0
+    assert any("no joint model fits within 1.00 voxel" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="artiseg"):
+        kinematic_tree(poses_with_child(lambda t: torch.eye(4, dtype=torch.float64)), two_blocks(), SPACING, ORIGIN)
+    assert not caplog.records  # a clean (rigid) pair: no warning
+
+
 def test_a_part_without_voxels_is_an_error():
     labels = two_blocks()
     labels[labels == 2] = 1
