@@ -7,9 +7,9 @@ and how to fix the call.
 from __future__ import annotations
 
 import math
-import numbers
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -103,12 +103,16 @@ def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor
 def check_number(value: float, name: str, *, low: float | None = None, strict: bool = False, unit: str = "") -> float:
     """Check a finite number, at least ``low`` (above it with ``strict``); ``unit`` names it in the message."""
     bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
-    ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    try:  # any real scalar: Python, numpy or a one-element tensor; not a bool, not a string
+        number = math.nan if isinstance(value, (bool, np.bool_, str, bytes)) else float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError, OverflowError, RuntimeError):
+        number = math.nan
+    ok = math.isfinite(number)
     if ok and low is not None:
-        ok = value > low if strict else value >= low
+        ok = number > low if strict else number >= low
     if not ok:
         raise InputError(f"{name} must be a finite number{' of ' + unit if unit else ''}{bound}, got {value!r}")
-    return float(value)
+    return number
 
 
 def check_parts(parts: object, n_voxels: int, *, min_voxels: int = 8) -> int:

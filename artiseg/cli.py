@@ -410,7 +410,11 @@ def _publish(stage: Path, out: Path) -> None:
             os.replace(old / name, out / name)
         old.rmdir()  # left in place, with whatever it still holds, if a step above failed
         raise
-    shutil.rmtree(old)
+    try:
+        shutil.rmtree(old)
+    except OSError as err:  # the new export is complete; only the old content could not all be deleted
+        log.warning("the export is in place, but the old content moved to %s could not all be deleted (%s); "
+                    "delete it by hand", old, err)  # fmt: skip
 
 
 def _npz_path(text: str) -> str:

@@ -416,12 +416,14 @@ def _mask_channels(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 def _camera_masks(paths: list[Path]) -> list[np.ndarray]:
-    """The masks of one camera's images: the alpha channels if any of them varies (a transparent background), the
-    colours otherwise (decided per camera, so that an empty or full frame reads like the others)."""
+    """The masks of one camera's images: the alpha channels if they are transparent anywhere (a transparent
+    background), the colours otherwise (decided per camera, so that an empty or full frame reads like the others)."""
     channels = [_mask_channels(p) for p in paths]
-    use_alpha = any(al is not None and al.min() < al.max() for _, al in channels)
-    if use_alpha and any(al is None for _, al in channels):
+    has_alpha = [al is not None for _, al in channels]
+    if any(has_alpha) and not all(has_alpha):
         raise InputError(f"{paths[0].parent}: some masks have an alpha channel and some do not; save them alike")
+    # alpha is the mask if it is transparent anywhere (varying within a frame, or a fully transparent frame)
+    use_alpha = all(has_alpha) and any(int(al.min()) < np.iinfo(al.dtype).max for _, al in channels)
     return [al if use_alpha else colour for colour, al in channels]  # type: ignore[misc]
 
 

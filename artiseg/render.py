@@ -137,8 +137,10 @@ def motion_gif(
     t = poses.shape[0]
     n = max(1, min(frames, t))
     picks = sorted({round(i * (t - 1) / max(n - 1, 1)) for i in range(n)})
-    ends = [*picks[1:], picks[-1] + 1]  # the last frame shows for one frame time
-    durations = [max(20, 10 * round(100 * (b - a) / fps)) for a, b in zip(picks, ends, strict=True)]
+    # each frame shows until the next one's time (the last for one frame time); rounding the cumulative times to
+    # centiseconds, not each delay, keeps the whole at the sequence's length
+    ticks = [round(100 * f / fps) for f in [*picks, picks[-1] + 1]]
+    durations = [max(20, 10 * (b - a)) for a, b in zip(ticks[:-1], ticks[1:], strict=True)]
     images = []
     for f in picks:
         tile = projection(move_labels(labels.cpu(), poses[f].cpu(), spacing, origin).numpy(), axis)

@@ -71,11 +71,15 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
             single = fh.read(6) == b"\x93NUMPY"
         what = "holds a single array (.npy)" if single else "is not an .npz archive (a zip of named arrays)"
         raise ResultFileError(f"{path} {what}; artiseg reads the named arrays of an .npz file")
-    try:  # a zip: np.load gives the archive's arrays
-        with np.load(path, allow_pickle=False) as data:
-            return {k: data[k] for k in data.files}
+    try:
+        data = np.load(path, allow_pickle=False)
+        if isinstance(data, np.lib.npyio.NpzFile):
+            with data:
+                return {k: data[k] for k in data.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
         raise ResultFileError(f"{path} is not a readable .npz file ({err.__class__.__name__}: {err})") from None
+    # an .npy whose last bytes happen to look like a zip's end record
+    raise ResultFileError(f"{path} holds a single array (.npy); artiseg reads the named arrays of an .npz file")
 
 
 def _require(arrays: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:

@@ -211,3 +211,7 @@ def test_files_that_are_not_npz_archives_are_named_as_such(arm_file, tmp_path):
         p = run(*args)
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and message in p.stderr, p.stderr
     assert not (tmp_path / "r.npy").exists()
+    # an .npy whose last bytes look like a zip's end record still reads as a single array, not a traceback
+    np.save(tmp_path / "tail.npy", np.frombuffer(b"x" * 10 + b"PK\x05\x06" + b"\0" * 18, np.uint8))
+    p = run("eval", str(tmp_path / "tail.npy"), str(arm_file))
+    assert p.returncode == 2 and "single array" in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr

@@ -2,6 +2,7 @@
 
 import json
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -219,10 +220,11 @@ def test_cli_export_that_fails_midway_leaves_the_old_folder_as_it_was(result_fil
     before = sorted(p.name for p in out.iterdir())
     real, calls = os.replace, []
 
-    def flaky(src, dst):  # fail when the third new file moves in
-        calls.append(dst)
-        if len(calls) == len(before) + 3:
-            raise OSError(28, "No space left on device", str(dst))
+    def flaky(src, dst):  # fail when the third new file moves in from the staging folder (old entries moved aside)
+        if Path(src).parent.name.startswith(".artiseg-export."):
+            calls.append(dst)
+            if len(calls) == 3:
+                raise OSError(28, "No space left on device", str(dst))
         return real(src, dst)
 
     monkeypatch.setattr(os, "replace", flaky)
@@ -253,7 +255,7 @@ def test_motion_gif_spans_the_whole_sequence_at_the_given_rate(tmp_path, frames)
     labels = torch.zeros(24, 24, 24, dtype=torch.long)  # wide enough for the frame number drawn on each frame
     labels[8:16, 8:16, 8:16] = 1
     poses = torch.eye(4, dtype=torch.float64).expand(frames, 1, 4, 4).clone()
-    path = motion_gif(labels, poses, torch.ones(3), torch.zeros(3), tmp_path / "m.gif", frames=50, fps=10.0)
+    path = motion_gif(labels, poses, torch.ones(3), torch.zeros(3), tmp_path / "m.gif", frames=50, fps=30.0)
     with Image.open(path) as gif:
         shown = gif.n_frames
         total = 0
@@ -261,7 +263,7 @@ def test_motion_gif_spans_the_whole_sequence_at_the_given_rate(tmp_path, frames)
             gif.seek(k)
             total += gif.info["duration"]
     assert shown == min(frames, 50)  # the first and the last frame included, evenly spread
-    assert total == pytest.approx(1000 * frames / 10.0, abs=5 * shown)  # every frame's time, at 10 frames a second
+    assert total == pytest.approx(1000 * frames / 30.0, abs=10)  # every frame's time, at 30 frames a second
     with pytest.raises(InputError, match="fps"):
         motion_gif(labels, poses, torch.ones(3), torch.zeros(3), tmp_path / "n.gif", fps=0.0)
 

@@ -174,3 +174,7 @@ def test_folder_reads_alpha_masks_and_orders_frames_by_number(tmp_path):
     m, *_ = load_silhouettes(tmp_path)
     assert not torch.equal(masks[2], masks[10])
     assert torch.equal(m, expected)
+    for f in range(12):  # camera 0 fully transparent in every frame: empty masks (the alpha convention holds)
+        Image.fromarray(blank, "RGBA").save(tmp_path / "cam0" / f"{f}.png")
+    m, *_ = load_silhouettes(tmp_path)
+    assert not bool(m[:, 0].any()) and torch.equal(m[:, 1], masks[:, 1])

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
@@ -118,7 +119,13 @@ def test_a_part_without_voxels_is_an_error():
         fit_joint(poses_with_child(lambda t: torch.eye(4, dtype=torch.float64)), labels, 1, 2, SPACING, ORIGIN)
 
 
-@pytest.mark.parametrize("tolerance", [-1.0, float("nan"), float("inf")])
+def test_a_tolerance_may_be_any_real_scalar():
+    poses = poses_with_child(lambda t: torch.eye(4, dtype=torch.float64))
+    for tol in (torch.tensor(0.5), np.float32(0.5), 1):
+        assert fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN, tolerance=tol).type is JointType.RIGID
+
+
+@pytest.mark.parametrize("tolerance", [-1.0, float("nan"), float("inf"), True, "0.5"])
 def test_a_bad_tolerance_is_an_error(tolerance):
     poses = poses_with_child(lambda t: torch.eye(4, dtype=torch.float64))
     with pytest.raises(InputError, match="tolerance"):
