@@ -134,11 +134,13 @@ def _short(items: Sequence[int]) -> str:
 
 
 def check_initial(
-    labels: Tensor | None, poses: Tensor | None, shape: torch.Size, parts: int, origin: Tensor
+    labels: Tensor | None, poses: Tensor | None, occupied: Tensor, frames: int, parts: int, origin: Tensor
 ) -> tuple[Tensor | None, Tensor | None]:
-    """Check a fit's start: labels ``(D, H, W)`` of 0..R for the grid of ``shape`` ``(T, D, H, W)``, and optional
-    ``frame_from_ref`` poses ``(T, R, 4, 4)``; returns the labels as long and the poses as float64 relative to
-    ``origin`` (``t + R o - o``), or ``(None, None)``."""
+    """Check a fit's start: labels ``(D, H, W)`` of 0..R on the grid of frame 0's object voxels ``occupied``
+    (bool, ``(D, H, W)``), every part with some of them, and optional ``frame_from_ref`` poses ``(T, R, 4, 4)`` of
+    the ``frames`` frames; returns the labels as long and the poses as float64 relative to ``origin``
+    (``t + R o - o``), or ``(None, None)``."""
+    shape = (frames, *occupied.shape)
     if labels is None:
         if poses is not None:
             raise InputError("init_poses needs init_labels: which voxels each pose moves")
@@ -150,6 +152,10 @@ def check_initial(
         raise InputError(f"init_labels must be integers 0..{parts}, got {labels.dtype}")
     if int(labels.min()) < 0 or int(labels.max()) > parts:
         raise InputError(f"init_labels must lie in 0..{parts}, got {int(labels.min())}..{int(labels.max())}")
+    counts = torch.bincount(labels.long().to(occupied.device)[occupied], minlength=parts + 1)
+    empty = [i for i in range(1, parts + 1) if int(counts[i]) == 0]
+    if empty:
+        raise InputError(f"init_labels gives part(s) {empty} no voxel of frame 0's object; every part needs some")
     if poses is None:
         return labels.long(), None
     poses = torch.as_tensor(poses).double().cpu()

@@ -22,7 +22,6 @@ from .checks import check_initial, check_parts, check_vector3, check_volumes, is
 from .config import FitConfig
 from .distance import gaussian_smooth, signed_distance
 from .em import run_em
-from .errors import InputError
 from .grid import voxel_centres
 from .mstep import PoseProblem
 from .poses import to_matrix
@@ -82,12 +81,7 @@ def fit(
     occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
     n_voxels = int(occupied0.sum())
     check_parts(parts, n_voxels)
-    init_labels, init_poses = check_initial(init_labels, init_poses, volumes.shape, parts, origin64)
-    if init_labels is not None:
-        counts = torch.bincount(init_labels.to(occupied0.device)[occupied0], minlength=parts + 1)
-        empty = [i for i in range(1, parts + 1) if int(counts[i]) == 0]
-        if empty:
-            raise InputError(f"init_labels gives part(s) {empty} no voxel of frame 0's object; every part needs some")
+    init_labels, init_poses = check_initial(init_labels, init_poses, occupied0, volumes.shape[0], parts, origin64)
     timings: dict[str, float] = {}
     tic = time.perf_counter()
 

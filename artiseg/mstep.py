@@ -68,6 +68,10 @@ class PoseProblem:
         moved = transform_points(rotation, translation, pts)
         return sample_points(self.fields, moved, self.spacing, self.origin) - ref
 
+    def frame(self, t: int) -> PoseProblem:
+        """The same points on frame ``t`` alone (a view of its field, ``(1, D, H, W)``)."""
+        return PoseProblem(self.fields[t : t + 1], self.points, self.ref_values, self.spacing, self.origin)
+
     def _points(self, index: Tensor | None, parts: int) -> tuple[Tensor, Tensor]:
         if index is None:
             return self.points.expand(parts, -1, -1), self.ref_values.expand(parts, -1)

@@ -22,7 +22,7 @@ import torch
 
 from .checks import check_number
 from .errors import InputError
-from .synthetic import SyntheticSequence, TrueJoint
+from .synthetic import SyntheticSequence, TrueJoint, check_scene_size
 
 __all__ = ["ROBOTS", "load_robot", "rigid_groups", "make_robot"]
 
@@ -163,10 +163,7 @@ def make_robot(
         moving_base: the base turns and shifts a little as well.
         seed: chooses each joint's direction of motion.
     """
-    if frames < 2:
-        raise InputError(f"frames must be >= 2, got {frames}")
-    if grid < 16:
-        raise InputError(f"grid must be >= 16 voxels, got {grid}")
+    check_scene_size(frames, grid)
     check_number(amplitude, "amplitude", low=0.0)
     check_number(max_angle, "max_angle", low=0.0, unit="radians")
     robot = load_robot(name)

@@ -30,7 +30,7 @@ from scipy import ndimage
 from torch import Tensor
 
 from .config import InitMethod
-from .mstep import PoseProblem, optimize_poses
+from .mstep import optimize_poses
 from .poses import identity_poses, interpolate_poses
 from .state import EMState, select_frames
 
@@ -132,7 +132,7 @@ class Starts:
                 step_r = pr1 @ pr0.T
                 step_t = pt1 - step_r @ pt0
                 r0, t0 = step_r @ r0, t0 @ step_r.T + step_t
-            sub = PoseProblem(p.fields[t : t + 1], p.points, p.ref_values, p.spacing, p.origin)
+            sub = p.frame(t)
             r, tr, _ = optimize_poses(
                 sub, r0[None], t0[None], weights,
                 iterations=cfg.track_iterations, min_weight=self.config.pose.min_weight,
@@ -341,8 +341,7 @@ class Starts:
         with torch.no_grad():
             sq = torch.zeros_like(onehot)  # (C motions, P): mean squared residual over the EM frames, frame by frame
             for f in fr.tolist():  # one frame at a time: (C, P) instead of (F, C, P)
-                sub = PoseProblem(self.problem.fields[f : f + 1], pts, self.problem.ref_values, self.problem.spacing,
-                                  self.problem.origin)  # fmt: skip
+                sub = self.problem.frame(f)
                 sq += sub.residuals(rot[f : f + 1], trans[f : f + 1])[0] ** 2 / len(fr)
             cost = sq @ onehot.T  # (motions, clusters): summed misfit of each cluster under each motion
             touch = self._touching(onehot)  # (C, C)

@@ -24,7 +24,7 @@ from .checks import check_number
 from .errors import InputError
 from .poses import to_matrix
 
-__all__ = ["TrueJoint", "SyntheticSequence", "make_arm", "ARM_PARTS"]
+__all__ = ["TrueJoint", "SyntheticSequence", "make_arm", "check_scene_size", "ARM_PARTS"]
 
 ARM_PARTS = ("upper_arm", "forearm", "hand")
 
@@ -109,6 +109,14 @@ def _about(rot: Tensor, point: Tensor) -> Tensor:
     return to_matrix(rot, point - rot @ point)
 
 
+def check_scene_size(frames: int, grid: int) -> None:
+    """The size of a synthetic scene: at least 2 frames and a 16-voxel grid."""
+    if frames < 2:
+        raise InputError(f"frames must be >= 2, got {frames}")
+    if grid < 16:
+        raise InputError(f"grid must be >= 16 voxels, got {grid}")
+
+
 def make_arm(
     *,
     frames: int = 201,
@@ -136,10 +144,7 @@ def make_arm(
         >>> arm.volumes.shape, arm.poses.shape
         (torch.Size([5, 24, 24, 24]), torch.Size([5, 3, 4, 4]))
     """
-    if frames < 2:
-        raise InputError(f"frames must be >= 2, got {frames}")
-    if grid < 16:
-        raise InputError(f"grid must be >= 16 voxels, got {grid}")
+    check_scene_size(frames, grid)
     check_number(spacing, "spacing", low=0.0, strict=True)
     check_number(noise, "noise", low=0.0, unit="voxels")
     check_number(amplitude, "amplitude")
