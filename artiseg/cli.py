@@ -24,8 +24,8 @@ import torch
 
 from . import __version__
 from .checks import check_number
-from .config import FitConfig, config_from_dict, config_to_dict, load_config
-from .errors import ArtisegError, ConfigError, InputError
+from .config import FitConfig, apply_overrides, load_config
+from .errors import ArtisegError, InputError
 
 log = logging.getLogger("artiseg")
 
@@ -56,26 +56,8 @@ def _device(name: str) -> torch.device:
     return device
 
 
-def _parse_value(text: str) -> Any:
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    if text.lower() in ("true", "false"):
-        return text.lower() == "true"
-    return text
-
-
 def _config(args: argparse.Namespace) -> FitConfig:
-    data = config_to_dict(load_config(args.config) if args.config else FitConfig())
-    for item in args.set or []:
-        key, sep, value = item.partition("=")
-        section, dot, name = key.partition(".")
-        if not sep or not dot:
-            raise ConfigError(f"--set expects section.option=value, got {item!r}")
-        data.setdefault(section, {})[name] = _parse_value(value)
-    return config_from_dict(data)
+    return apply_overrides(load_config(args.config) if args.config else FitConfig(), args.set)
 
 
 def _overrides(items: list[str] | None, key: str) -> bool:

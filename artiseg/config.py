@@ -42,6 +42,8 @@ __all__ = [
     "config_to_dict",
     "load_config",
     "replace_option",
+    "parse_value",
+    "apply_overrides",
 ]
 
 
@@ -375,6 +377,30 @@ def load_config(path: str | Path) -> FitConfig:
         raise ConfigError(f"config file {path} does not exist") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"config file {path} is not valid TOML: {err}") from None
+    return config_from_dict(data)
+
+
+def parse_value(text: str) -> Any:
+    """An option value given as text (``--set``): an int, a float, true/false, or the text itself."""
+    for cast in (int, float):
+        try:
+            return cast(text)
+        except ValueError:
+            pass
+    if text.lower() in ("true", "false"):
+        return text.lower() == "true"
+    return text
+
+
+def apply_overrides(config: FitConfig, items: list[str] | None) -> FitConfig:
+    """``config`` with ``section.option=value`` items (``--set``) applied; every value checked as usual."""
+    data = config_to_dict(config)
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        section, dot, name = key.partition(".")
+        if not sep or not dot:
+            raise ConfigError(f"--set expects section.option=value, got {item!r}")
+        data.setdefault(section, {})[name] = parse_value(value)
     return config_from_dict(data)
 
 

@@ -53,8 +53,7 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
     import torch
 
     import artiseg
-    from artiseg.cli import _parse_value
-    from artiseg.config import config_from_dict, config_to_dict
+    from artiseg.config import apply_overrides
     from artiseg.distance import signed_distance
     from artiseg.grid import voxel_centres
     from artiseg.warp import sample_points, warp_volume
@@ -63,12 +62,7 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
     vol = torch.from_numpy(data["volumes"]).to(device)
     spacing, origin = torch.from_numpy(data["spacing"]), torch.from_numpy(data["origin"])
     parts = int(data["gt_poses"].shape[1])
-    cfg = config_to_dict(artiseg.FitConfig())
-    for item in overrides:
-        key, _, value = item.partition("=")
-        section, _, name = key.partition(".")
-        cfg[section][name] = _parse_value(value)
-    config = config_from_dict(cfg)
+    config = apply_overrides(artiseg.FitConfig(), overrides)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     tic = time.perf_counter()
     result = artiseg.fit(vol, parts, spacing=spacing, origin=origin, config=config)
@@ -76,20 +70,20 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
         torch.cuda.synchronize()
     wall = time.perf_counter() - tic
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    scores = artiseg.evaluate(result.labels.cpu(), torch.from_numpy(data["gt_labels"]), poses=result.poses.cpu(),
-                              true_poses=torch.from_numpy(data["gt_poses"]), spacing=spacing, origin=origin)  # fmt: skip
+    gt, gt_poses = torch.from_numpy(data["gt_labels"]), torch.from_numpy(data["gt_poses"])
+    scores = artiseg.evaluate(result.labels.cpu(), gt, poses=result.poses.cpu(), true_poses=gt_poses,
+                              spacing=spacing, origin=origin)  # fmt: skip
     out = {"wall_s": wall, "peak_rss_mb": peak / 1024, "peak_rss_over_start_mb": (peak - base) / 1024,
            "timings": result.timings, "em_iterations": len(result.history), **scores.as_dict()}  # fmt: skip
     if device == "cuda":
         out["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
     if from_truth:  # the same EM started from the true labels and poses: what the model reaches without the start
-        truth = artiseg.fit(vol, parts, spacing=spacing, origin=origin, config=config,
-                            init_labels=torch.from_numpy(data["gt_labels"]), init_poses=torch.from_numpy(data["gt_poses"]))  # fmt: skip
-        ts = artiseg.evaluate(truth.labels.cpu(), torch.from_numpy(data["gt_labels"]), poses=truth.poses.cpu(),
-                              true_poses=torch.from_numpy(data["gt_poses"]), spacing=spacing, origin=origin)  # fmt: skip
+        truth = artiseg.fit(vol, parts, spacing=spacing, origin=origin, config=config, init_labels=gt,
+                            init_poses=gt_poses)  # fmt: skip
+        ts = artiseg.evaluate(truth.labels.cpu(), gt, poses=truth.poses.cpu(), true_poses=gt_poses, spacing=spacing,
+                              origin=origin)  # fmt: skip
         out["from_truth"] = {"accuracy": ts.accuracy, "mean_iou": ts.mean_iou, "epe": ts.epe,
                              "object_accuracy": ts.object_accuracy}  # fmt: skip
-    gt = torch.from_numpy(data["gt_labels"])
     phantom = (vol[0].cpu() != 0) & (gt == 0)
     if bool(phantom.any()):  # carved hulls: how much phantom volume label 0 absorbed
         out["phantom_voxels"] = int(phantom.sum())
