@@ -7,6 +7,7 @@ and how to fix the call.
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 
 import numpy as np
@@ -35,14 +36,18 @@ def check_volumes(volumes: object) -> Tensor:
             raise InputError(
                 f"frames have different shapes {sorted(shapes)}; every frame must be the same (D, H, W) grid"
             )
-        volumes = torch.stack([torch.as_tensor(v) for v in volumes])
+        volumes = torch.stack([torch.as_tensor(_contiguous(v)) for v in volumes])
     if not isinstance(volumes, Tensor):
         try:
-            volumes = torch.as_tensor(volumes)
+            volumes = torch.as_tensor(_contiguous(volumes))
         except (TypeError, ValueError, RuntimeError):
             raise InputTypeError(
                 f"volumes must be a tensor or array (T, D, H, W), got {type(volumes).__name__}"
             ) from None
+    if volumes.device.type == "meta":
+        raise InputError("volumes are on the 'meta' device, which holds no values; pass a CPU or CUDA tensor")
+    if volumes.dtype == torch.bfloat16:  # numpy, which computes the distances, has no bfloat16
+        volumes = volumes.float()
     if volumes.ndim != 4:
         hint = " (a single volume: stack at least two frames)" if volumes.ndim == 3 else ""
         raise InputError(f"volumes must have 4 dimensions (T, D, H, W), got shape {tuple(volumes.shape)}{hint}")
@@ -83,6 +88,11 @@ def check_volumes(volumes: object) -> Tensor:
     return volumes
 
 
+def _contiguous(value: object) -> object:
+    """A numpy array torch can take (a flipped view has negative strides, which torch refuses)."""
+    return np.ascontiguousarray(value) if isinstance(value, np.ndarray) else value
+
+
 def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor:
     """Check a ``(3,)`` vector of finite numbers (a scalar is repeated); float64 on the CPU."""
     try:
@@ -115,13 +125,18 @@ def check_number(value: float, name: str, *, low: float | None = None, strict: b
     return number
 
 
-def check_parts(parts: object, n_voxels: int, *, min_voxels: int = 8) -> int:
-    """Check the number of parts R: an integer >= 1 that the object's ``n_voxels`` frame-0 voxels can hold."""
-    if isinstance(parts, bool) or not isinstance(parts, int):
-        raise InputTypeError(f"parts must be an integer >= 1, got {parts!r}")
+def check_parts(parts: object, n_voxels: int | None = None, *, min_voxels: int = 8) -> int:
+    """Check the number of parts R: an integer >= 1 that the object's ``n_voxels`` frame-0 voxels can hold (not
+    checked when ``None``). Returns it as a Python int."""
+    try:  # any integer: Python, numpy or a one-element integer tensor; not a bool
+        if isinstance(parts, (bool, np.bool_)):
+            raise TypeError
+        parts = operator.index(parts)  # type: ignore[call-overload]
+    except (TypeError, ValueError, RuntimeError):
+        raise InputTypeError(f"parts must be an integer >= 1, got {parts!r}") from None
     if parts < 1:
         raise InputError(f"parts must be >= 1, got {parts}")
-    if parts * min_voxels > n_voxels:
+    if n_voxels is not None and parts * min_voxels > n_voxels:
         raise InputError(
             f"{parts} parts need at least {parts * min_voxels} object voxels in frame 0 "
             f"({min_voxels} each), but it has {n_voxels}; use fewer parts or a finer grid"

@@ -14,7 +14,6 @@ ever sample there.
 from __future__ import annotations
 
 import math
-import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -73,7 +72,7 @@ def signed_distance(
         spacing: ``(3,)`` voxel size in world units, array-axis order.
         band: outside distances are computed up to ``band`` voxels and clamped there.
         smooth: Gaussian smoothing of the result, standard deviation in voxels (0: none).
-        workers: threads used over frames (default: the number of CPUs).
+        workers: threads used over frames (default: torch.get_num_threads()).
 
     Returns:
         ``(T, D, H, W)`` float32 signed distance in world units, positive inside, on the input's device.
@@ -88,7 +87,7 @@ def signed_distance(
     spacing_np = check_vector3(spacing, "spacing", positive=True).numpy()
     occupancy = is_occupancy(volumes)
     frames = volumes.detach().cpu().numpy()
-    workers = workers or min(os.cpu_count() or 1, len(frames))
+    workers = workers or min(torch.get_num_threads(), len(frames))
     with ThreadPoolExecutor(max_workers=workers) as pool:
         out = list(pool.map(lambda f: _frame_sdf(f, occupancy, spacing_np, band, smooth), frames))
     return torch.from_numpy(np.stack(out)).to(volumes.device)

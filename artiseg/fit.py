@@ -13,15 +13,18 @@ from __future__ import annotations
 import logging
 import math
 import time
+import warnings
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor, nn
 
 from .checks import check_initial, check_parts, check_vector3, check_volumes, is_occupancy
-from .config import FitConfig
+from .config import FitConfig, config_from_dict, config_to_dict
 from .distance import gaussian_smooth, signed_distance
 from .em import run_em
+from .errors import InputTypeError
 from .grid import voxel_centres
 from .mstep import PoseProblem
 from .poses import to_matrix
@@ -33,6 +36,7 @@ __all__ = ["fit", "ArticulatedSegmenter"]
 log = logging.getLogger("artiseg")
 
 
+@torch.inference_mode(False)  # the M-step differentiates: a caller's inference mode must not reach it
 def fit(
     volumes: Tensor | VolumeSequence,
     parts: int,
@@ -69,18 +73,24 @@ def fit(
         >>> result.labels.shape, result.poses.shape
         (torch.Size([24, 24, 24]), torch.Size([9, 3, 4, 4]))
     """
-    config = config or FitConfig()
+    config = _check_config(config)
     if isinstance(volumes, VolumeSequence):
         spacing = volumes.spacing if spacing is None else spacing
         origin = volumes.origin if origin is None else origin
         volumes = volumes.volumes
     volumes = check_volumes(volumes)
+    if volumes.is_floating_point() and bool(((volumes == 0) | (volumes == 1)).all()):
+        warnings.warn(
+            "float volumes are read as distances to the hull surface, and these hold only 0 and 1: if they are "
+            "occupancy, pass volumes.bool() (a mask read as distances fits worse)",
+            stacklevel=3,  # the caller's line, past the inference-mode decorator
+        )
     spacing64 = check_vector3(1.0 if spacing is None else spacing, "spacing", positive=True)
     origin64 = check_vector3(0.0 if origin is None else origin, "origin")
     device = volumes.device
     occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
     n_voxels = int(occupied0.sum())
-    check_parts(parts, n_voxels)
+    parts = check_parts(parts, n_voxels)
     init_labels, init_poses = check_initial(init_labels, init_poses, occupied0, volumes.shape[0], parts, origin64)
     timings: dict[str, float] = {}
     tic = time.perf_counter()
@@ -167,6 +177,10 @@ def fit(
 class ArticulatedSegmenter(nn.Module):
     """:func:`fit` as a module, for torch workflows: it holds the options; ``forward`` fits a sequence.
 
+    A fit is an optimisation per sequence, not learned weights, so the module has no parameters; its state (the
+    number of parts and the options) travels in ``state_dict()`` as extra state, so a saved module loads back
+    with the same options.
+
     Args:
         parts: R.
         config: options.
@@ -179,11 +193,43 @@ class ArticulatedSegmenter(nn.Module):
 
     def __init__(self, parts: int, *, config: FitConfig | None = None) -> None:
         super().__init__()
-        self.parts = parts
-        self.config = config or FitConfig()
+        self.parts = check_parts(parts)
+        self.config = _check_config(config)
 
     def forward(
-        self, volumes: Tensor, spacing: Tensor | Sequence[float] | float | None = None,
-        origin: Tensor | Sequence[float] | float | None = None,
+        self, volumes: Tensor | VolumeSequence, spacing: Tensor | Sequence[float] | float | None = None,
+        origin: Tensor | Sequence[float] | float | None = None, *, init_labels: Tensor | None = None,
+        init_poses: Tensor | None = None, progress: bool = False,
     ) -> FitResult:  # fmt: skip
-        return fit(volumes, self.parts, spacing=spacing, origin=origin, config=self.config)
+        return fit(
+            volumes, self.parts, spacing=spacing, origin=origin, config=self.config, progress=progress,
+            init_labels=init_labels, init_poses=init_poses,
+        )  # fmt: skip
+
+    def extra_repr(self) -> str:
+        default = config_to_dict(FitConfig())
+        changed = [
+            f"{section}.{key}={value!r}"
+            for section, values in config_to_dict(self.config).items()
+            for key, value in values.items()
+            if default[section][key] != value
+        ]
+        return ", ".join([f"parts={self.parts}", *changed])
+
+    def get_extra_state(self) -> dict[str, Any]:
+        return {"parts": self.parts, "config": config_to_dict(self.config)}
+
+    def set_extra_state(self, state: dict[str, Any]) -> None:
+        self.parts = check_parts(state["parts"])
+        self.config = config_from_dict(state["config"])
+
+
+def _check_config(config: object) -> FitConfig:
+    if config is None:
+        return FitConfig()
+    if not isinstance(config, FitConfig):
+        raise InputTypeError(
+            f"config must be a FitConfig (artiseg.FitConfig(), load_config(path) or config_from_dict(d)), "
+            f"got {type(config).__name__}"
+        )
+    return config

@@ -326,6 +326,7 @@ def _nearest_pair(labels: Tensor, inside: set[int], parts: int, spacing: Tensor)
     return best
 
 
+@torch.inference_mode(False)  # the hinge refinement differentiates
 def kinematic_tree(
     poses: Tensor, labels: Tensor, spacing: Tensor, origin: Tensor, *, root: int | None = None, tolerance: float = 0.5,
     prefer: dict[int, JointType | str] | None = None, misfit: float = 1.0,

@@ -29,7 +29,7 @@ FORMAT_VERSION = 1
 _REQUIRED = ("labels", "posterior", "poses", "spacing", "origin")
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False)
 class FrameDiagnostics:
     """Per-frame diagnostics of the last pose refinement.
 
@@ -37,7 +37,9 @@ class FrameDiagnostics:
         loglik: ``(T,)`` expected log-likelihood of each frame's evidence (frame 0: 0).
         sigma: ``(T, R)`` noise level of every part in every frame (world units).
         iterations: ``(T,)`` pose-solver iterations (the most over parts).
-        converged: ``(T,)`` bool, every part's pose converged.
+        converged: ``(T,)`` bool, every part's pose step fell below ``pose.tol`` within ``pose.final_iterations``
+            (the default 8 is a budget that the refinement usually spends: False there is not a failure, the EPE of
+            the benchmark is measured with it).
     """
 
     loglik: Tensor
@@ -46,7 +48,7 @@ class FrameDiagnostics:
     converged: Tensor
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(eq=False, repr=False)
 class FitResult:
     """A segmentation of frame 0 into parts and the motion of every part.
 
@@ -78,6 +80,24 @@ class FitResult:
     def parts(self) -> int:
         """R."""
         return int(self.poses.shape[1])
+
+    def __repr__(self) -> str:
+        shape = "x".join(map(str, self.labels.shape))
+        return (f"FitResult(parts={self.parts}, frames={self.poses.shape[0]}, grid={shape}, "
+                f"device={self.labels.device}, converged={self.converged})")  # fmt: skip
+
+    def to(self, device: torch.device | str) -> FitResult:
+        """This result with every tensor on ``device`` (dtypes unchanged)."""
+
+        def move(x: Tensor) -> Tensor:
+            return x.to(device)
+
+        d = self.diagnostics
+        diagnostics = FrameDiagnostics(move(d.loglik), move(d.sigma), move(d.iterations), move(d.converged))
+        return dataclasses.replace(
+            self, labels=move(self.labels), posterior=move(self.posterior), poses=move(self.poses),
+            spacing=move(self.spacing), origin=move(self.origin), diagnostics=diagnostics, alpha=move(self.alpha),
+        )  # fmt: skip
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays of the result file."""

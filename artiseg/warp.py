@@ -67,7 +67,10 @@ def warp_volume(
         ``(B, D', H', W')``.
     """
     shape = tuple(shape or volume.shape[-3:])
-    axes = [torch.arange(n, dtype=spacing.dtype, device=volume.device) for n in shape]
+    dtype = torch.promote_types(rotation.dtype, spacing.dtype)  # float32 rotations may meet float64 spacing
+    rotation, translation = rotation.to(dtype), translation.to(dtype)
+    spacing, origin = spacing.to(device=volume.device, dtype=dtype), origin.to(device=volume.device, dtype=dtype)
+    axes = [torch.arange(n, dtype=dtype, device=volume.device) for n in shape]
     index = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)
     points = world_from_voxel(index, spacing, origin)
     moved = transform_points(rotation, translation, points.expand(volume.shape[0], -1, -1))

@@ -62,6 +62,37 @@ def test_module_form_and_device(small_arm, device):
     seg = artiseg.ArticulatedSegmenter(3)
     r = seg(small_arm.volumes[::4].to(device))
     assert r.labels.device.type == device.type and r.poses.shape[1] == 3
+    assert r.to("cpu").labels.device.type == "cpu" and "parts=3" in repr(r)
+
+
+def test_module_state_travels_in_the_state_dict(tmp_path):
+    seg = artiseg.ArticulatedSegmenter(3, config=artiseg.FitConfig().for_hulls())
+    assert repr(seg) == "ArticulatedSegmenter(parts=3, model.hull_penalty=1.0)"
+    torch.save(seg.state_dict(), tmp_path / "seg.pt")
+    other = artiseg.ArticulatedSegmenter(5)
+    other.load_state_dict(torch.load(tmp_path / "seg.pt"))  # plain data: loads with weights_only
+    assert other.parts == 3 and other.config == seg.config
+    with pytest.raises(InputError, match="parts must be >= 1"):
+        artiseg.ArticulatedSegmenter(0)
+    with pytest.raises(InputTypeError, match="config must be a FitConfig"):
+        artiseg.ArticulatedSegmenter(3, config={"model": {}})
+
+
+def test_fit_works_inside_inference_mode(small_arm, small_fit):
+    # The M-step differentiates through grid_sample; a caller's inference mode must not switch that off.
+    vol = small_arm.volumes
+    with torch.inference_mode():
+        r = artiseg.fit(vol.clone(), 3)
+    assert torch.equal(r.labels, small_fit.labels)
+
+
+def test_array_forms_of_the_input(small_arm, small_fit):
+    vol = small_arm.volumes
+    flipped = artiseg.fit(np.flip(vol.numpy(), 3), 3)  # a numpy view with negative strides
+    assert evaluate(flipped.labels, small_arm.labels.flip(2)).accuracy >= 0.85  # the floor of the unflipped arm
+    with pytest.warns(UserWarning, match="pass volumes.bool"):  # a float 0/1 mask is read as distances
+        r = artiseg.fit(vol[:5].to(torch.bfloat16), np.int64(3))  # numpy cannot hold bfloat16; R a numpy integer
+    assert r.parts == 3 and isinstance(r.parts, int)
 
 
 def test_one_part():
@@ -109,6 +140,7 @@ def test_a_damaged_result_file_is_refused(small_fit, tmp_path, key, value, match
         (lambda: torch.full((2, 8, 8, 8), 3, dtype=torch.uint8), InputError, "only 0 and 1"),
         (lambda: [torch.zeros(8, 8, 8), torch.zeros(8, 8, 9)], InputError, "different shapes"),
         (lambda: "volumes", InputTypeError, "tensor or array"),
+        (lambda: torch.ones(2, 8, 8, 8, device="meta"), InputError, "'meta' device"),
     ],
 )
 def test_bad_volumes(make, error, match):
@@ -124,6 +156,8 @@ def test_bad_parts_and_spacing(small_arm):
         artiseg.fit(vol, 400)
     with pytest.raises(InputTypeError, match="integer"):
         artiseg.fit(vol, 2.5)
+    with pytest.raises(InputTypeError, match="integer"):
+        artiseg.fit(vol, True)
     with pytest.raises(InputError, match="positive"):
         artiseg.fit(vol, 3, spacing=(1.0, 0.0, 1.0))
     with pytest.raises(InputError, match="3 numbers"):
