@@ -178,6 +178,13 @@ class ModelOptions:
         hull_margin: how far outside (voxels) a moved voxel must land to count, for the hulls' discretisation.
         hull_tolerance: fraction of the frames in which a voxel may leave the hull for free (aliasing of the
             hulls, silhouette noise, pose error): object voxels leave it in a frame or two, phantom voxels in many.
+        hull_final_penalty, hull_final_margin, hull_final_tolerance: the same term for the final posterior, when
+            the term is on (``hull_penalty > 0``); by default as lenient as during EM. By then every frame's poses
+            are refined, and where they are accurate a strict final test (``0`` margin, penalty ``3``, tolerance
+            ``0.02``) gives label 0 most of the phantom volume: on the carved 64^3 arm 0.867 -> 0.904 accuracy (16 %
+            -> 65 % of the phantom to label 0, 3 % of the object's voxels lost), carved xarm6 0.624 -> 0.652, panda
+            0.563 -> 0.607. On coarse grids, where the poses are off by a larger share of a voxel, it carves the
+            object instead (carved 32^3 arm 0.871 -> 0.775), hence not the default.
     """
 
     outlier_width: float = 24.0
@@ -189,6 +196,9 @@ class ModelOptions:
     hull_penalty: float = 0.0
     hull_margin: float = 0.3
     hull_tolerance: float = 0.05
+    hull_final_penalty: float = 1.0
+    hull_final_margin: float = 0.3
+    hull_final_tolerance: float = 0.05
 
     def __post_init__(self) -> None:
         _check_types("model", self)
@@ -197,7 +207,8 @@ class ModelOptions:
             outlier_width=(_positive, "> 0"), frame_outlier=(_fraction, "in [0, 1)"), sigma_min=(_positive, "> 0"),
             evidence_frames=(_non_negative, ">= 0"), beta_max=(_non_negative, ">= 0"), mrf_sweeps=(_at_least_one, ">= 1"),
             hull_penalty=(_non_negative, ">= 0"), hull_margin=(_non_negative, ">= 0"),
-            hull_tolerance=(_fraction, "in [0, 1)"),
+            hull_tolerance=(_fraction, "in [0, 1)"), hull_final_penalty=(_non_negative, ">= 0"),
+            hull_final_margin=(_non_negative, ">= 0"), hull_final_tolerance=(_fraction, "in [0, 1)"),
         )  # fmt: skip
 
 

@@ -121,15 +121,20 @@ class _Engine:
             out.append(1.4826 * r.abs().median(dim=1).values)
         return torch.stack(out, dim=1).clamp(min=self.sigma_min)
 
-    def _integrate(self, ll: Tensor, res: Tensor, problem: PoseProblem) -> Tensor:
+    def _integrate(self, ll: Tensor, res: Tensor, problem: PoseProblem, *, final: bool = False) -> Tensor:
         """The evidence ``(K + 1, P)`` of the frames' log-likelihoods ``ll`` and residuals ``res`` ``(F, K, P)``
-        on ``problem``: the weighted sum over frames, plus the parts' hull consistency."""
+        on ``problem``: the weighted sum over frames, plus the parts' hull consistency (its ``final`` settings
+        for the final posterior)."""
         m = self.config.model
         weights = frame_weights(ll.shape[0], m.evidence_frames, like=ll)
         evidence = integrate_frames(ll, self.outlier, weights)
-        hull = hull_loglik(
-            res + problem.ref_values, m.hull_margin * self.voxel, m.hull_penalty, self.frames - 1, m.hull_tolerance
-        )
+        if m.hull_penalty <= 0:
+            return evidence
+        margin, penalty, tolerance = (
+            (m.hull_final_margin, m.hull_final_penalty, m.hull_final_tolerance) if final
+            else (m.hull_margin, m.hull_penalty, m.hull_tolerance)
+        )  # fmt: skip
+        hull = hull_loglik(res + problem.ref_values, margin * self.voxel, penalty, self.frames - 1, tolerance)
         return torch.cat([evidence[:1], evidence[1:] + hull])
 
     def finish(self, state: EMState) -> EMState:
@@ -159,7 +164,7 @@ class _Engine:
             res = sub.residuals(r, t)
             sigma = update_sigma(res, state.posterior[1:] * inlier, self.sigma_min)
             ll, _ = robust_loglik(res, sigma, eps, self.outlier)
-            evidence = self._integrate(ll, res, sub)
+            evidence = self._integrate(ll, res, sub, final=True)
             lam, _ = e_step(
                 evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
             )
