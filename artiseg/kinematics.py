@@ -129,15 +129,21 @@ def contacts(labels: Tensor) -> dict[tuple[int, int], int]:
     """Touching part pairs ``(i, j)``, ``i < j``, with the number of 26-neighbour voxel pairs between them."""
     labels = labels.cpu()
     parts = int(labels.max())
-    onehot = torch.stack([(labels == i + 1) for i in range(parts)]).double()[:, None]
-    counts = torch.nn.functional.conv3d(onehot, neighbour_kernel(dtype=torch.float64), padding=1)[:, 0]
+    onehot = torch.stack([(labels == i + 1) for i in range(parts)])
+    counts = _neighbour_counts(onehot)
     out = {}
     for i in range(parts):
         for j in range(i + 1, parts):
-            n = int((counts[j] * onehot[i, 0]).sum())
+            n = int((counts[j] * onehot[i]).sum())
             if n:
                 out[(i + 1, j + 1)] = n
     return out
+
+
+def _neighbour_counts(masks: Tensor) -> Tensor:
+    """``(N, D, H, W)`` float64: how many of each voxel's 26 neighbours lie in each bool mask ``(N, D, H, W)``."""
+    kernel = neighbour_kernel(dtype=torch.float64, device=masks.device)
+    return torch.nn.functional.conv3d(masks.double()[:, None], kernel, padding=1)[:, 0]
 
 
 def relative_motion(poses: Tensor, parent: int, child: int) -> Tensor:
@@ -298,10 +304,9 @@ def _refine_hinge(
 
 def _contact_points(labels: Tensor, a: int, b: int, spacing: Tensor, origin: Tensor) -> Tensor:
     """World points ``(N, 3)`` of the voxels of ``a`` and ``b`` that touch the other part."""
-    k = neighbour_kernel(dtype=torch.float64)
     out = []
     for me, other in ((a, b), (b, a)):
-        near = torch.nn.functional.conv3d((labels == other).double()[None, None], k, padding=1)[0, 0] > 0
+        near = _neighbour_counts((labels == other)[None])[0] > 0
         pts, _ = voxel_centres((labels == me) & near, spacing, origin)
         out.append(pts)
     return torch.cat(out)

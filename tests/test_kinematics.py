@@ -167,11 +167,12 @@ def test_a_part_that_touches_nothing_is_joined_to_its_nearest(caplog):
     )
 
 
-def test_tree_of_tensors_on_the_fit_device(device):
-    # Without a GPU this runs on the CPU only (it then checks nothing beyond the CPU path); with one, the CUDA case
-    # is what it is for: a fit's tensors stay on its device and the tree must take them.
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_tree_of_tensors_on_the_fit_device():
+    # A fit's tensors stay on its device and the tree must take them (it once failed on CUDA tensors).
     arm = make_arm(frames=T, grid=32)
     cpu = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
-    on = kinematic_tree(arm.poses.to(device), arm.labels.to(device), arm.spacing.to(device), arm.origin.to(device))
+    dev = torch.device("cuda")
+    on = kinematic_tree(arm.poses.to(dev), arm.labels.to(dev), arm.spacing.to(dev), arm.origin.to(dev))
     assert [(j.parent, j.child, j.type) for j in on.joints] == [(j.parent, j.child, j.type) for j in cpu.joints]
     assert all(torch.allclose(a.axis, b.axis) for a, b in zip(on.joints, cpu.joints, strict=True))
