@@ -33,6 +33,7 @@ import logging
 
 import numpy as np
 import torch
+import trimesh
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_matrix_to_axis_angle
 from scipy import ndimage
 from torch import Tensor
@@ -42,6 +43,7 @@ from .errors import InputError
 from .grid import voxel_centres
 from .mrf import neighbour_kernel
 from .poses import to_matrix, transform_points
+from .warp import move_labels
 
 log = logging.getLogger("artiseg")
 
@@ -54,6 +56,8 @@ __all__ = [
     "fit_joint",
     "kinematic_tree",
     "pose_parts",
+    "PosedModel",
+    "repose",
 ]
 
 
@@ -414,3 +418,53 @@ def pose_parts(tree: KinematicTree, values: dict[int, Tensor], root_pose: Tensor
         value = values.get(joint.child, joint.values[0])
         out[joint.child - 1] = out[joint.parent - 1] @ joint.transform(torch.as_tensor(value, dtype=torch.float64))
     return out
+
+
+@dataclasses.dataclass
+class PosedModel:
+    """The recovered model re-posed by joint values (:func:`repose`).
+
+    Attributes:
+        poses: ``(R, 4, 4)`` ``frame_from_ref`` of every part, world units (label ``i`` at index ``i - 1``).
+        labels: ``(D, H, W)`` the frame-0 labels moved by them onto the same grid (0 where no part lands).
+        meshes: the part meshes moved by them (None for a part without one); None when no meshes were given.
+    """
+
+    poses: Tensor
+    labels: Tensor
+    meshes: list[trimesh.Trimesh | None] | None
+
+
+def repose(
+    tree: KinematicTree, values: dict[int, Tensor], labels: Tensor, spacing: Tensor, origin: Tensor, *,
+    meshes: list[trimesh.Trimesh | None] | None = None, root_pose: Tensor | None = None,
+) -> PosedModel:  # fmt: skip
+    """Forward kinematics on the recovered model, applied to its parts: the volume and, if given, the meshes.
+
+    Args:
+        tree: from :func:`kinematic_tree`; values, root_pose: as for :func:`pose_parts`.
+        labels: ``(D, H, W)`` frame-0 labels 0..R (a fit's ``labels``); spacing, origin: ``(3,)`` of their grid.
+        meshes: one mesh per part in frame-0 world coordinates (:func:`artiseg.meshes.part_meshes`), or None.
+
+    Returns:
+        A :class:`PosedModel`.
+
+    Example:
+        >>> from artiseg.synthetic import make_arm
+        >>> arm = make_arm(frames=9, grid=24)
+        >>> tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+        >>> bent = repose(tree, {j.child: j.values[-1] for j in tree.joints}, arm.labels, arm.spacing, arm.origin)
+        >>> bent.poses.shape, bent.labels.shape
+        (torch.Size([3, 4, 4]), torch.Size([24, 24, 24]))
+    """
+    parts = len(tree.joints) + 1
+    if labels.ndim != 3 or (labels.numel() and int(labels.max()) > parts) or (labels.numel() and int(labels.min()) < 0):
+        raise InputError(f"labels must be a (D, H, W) labelling of 0..{parts} (the tree's {parts} parts)")
+    if meshes is not None and len(meshes) != parts:
+        raise InputError(f"meshes must hold one mesh (or None) per part: {parts}, got {len(meshes)}")
+    poses = pose_parts(tree, values, root_pose)
+    moved = move_labels(labels, poses, spacing, origin)
+    posed = None
+    if meshes is not None:
+        posed = [None if m is None else m.copy().apply_transform(poses[i].numpy()) for i, m in enumerate(meshes)]
+    return PosedModel(poses, moved, posed)

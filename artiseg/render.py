@@ -10,15 +10,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 from PIL import Image, ImageDraw
 from torch import Tensor
 
 from .checks import check_number
 from .io import atomic_write
-from .warp import warp_volume
+from .warp import move_labels
 
-__all__ = ["PALETTE", "move_labels", "projection", "segmentation_figure", "joint_plot", "motion_gif", "save_png"]
+__all__ = ["PALETTE", "projection", "segmentation_figure", "joint_plot", "motion_gif", "save_png"]
 
 PALETTE = np.array(
     [
@@ -27,21 +26,6 @@ PALETTE = np.array(
     ],
     dtype=np.float64,
 )  # fmt: skip
-
-
-def move_labels(labels: Tensor, poses: Tensor, spacing: Tensor, origin: Tensor) -> Tensor:
-    """Labels ``(D, H, W)`` of frame 0 moved by ``poses`` ``(R, 4, 4)`` (``frame_from_ref``) onto the same grid.
-
-    Backward warping (every output voxel looks up its frame-0 point under each part's inverse motion) leaves no
-    holes; where two parts land on one voxel the higher label wins.
-    """
-    out = torch.zeros_like(labels)
-    inv = torch.linalg.inv(poses.double())
-    for i in range(poses.shape[0]):
-        mask = (labels == i + 1).double()[None]
-        moved = warp_volume(mask, inv[i : i + 1, :3, :3], inv[i : i + 1, :3, 3], spacing.double(), origin.double())
-        out[moved[0] > 0.5] = i + 1
-    return out
 
 
 def projection(labels: np.ndarray, axis: int) -> np.ndarray:

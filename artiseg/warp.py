@@ -2,7 +2,8 @@
 
 artiseg warps only the points it needs (the object's voxels of frame 0, moved by each part's motion): at
 64^3 the arm fills about 2% of the grid, so this is ~50 times less work than resampling the whole grid.
-:func:`warp_volume` resamples a whole grid, for pictures and checks. Both use trilinear interpolation with
+:func:`warp_volume` resamples a whole grid, for pictures and checks; :func:`move_labels` moves a labelling by
+per-part poses with it. Both use trilinear interpolation with
 ``align_corners=True`` and ``padding_mode="border"`` (a point beyond the grid reads the nearest border voxel,
 which is outside the object for any valid input). Conventions: :mod:`artiseg.grid`.
 """
@@ -18,7 +19,7 @@ from torch import Tensor
 from .grid import grid_from_world, world_from_voxel
 from .poses import transform_points
 
-__all__ = ["sample_points", "warp_volume"]
+__all__ = ["sample_points", "warp_volume", "move_labels"]
 
 
 def sample_points(fields: Tensor, points: Tensor, spacing: Tensor, origin: Tensor) -> Tensor:
@@ -79,3 +80,18 @@ def warp_volume(
         volume.unsqueeze(1), grid.to(volume.dtype), mode=mode, padding_mode="border", align_corners=True
     )
     return out.squeeze(1)
+
+
+def move_labels(labels: Tensor, poses: Tensor, spacing: Tensor, origin: Tensor) -> Tensor:
+    """Labels ``(D, H, W)`` of frame 0 moved by ``poses`` ``(R, 4, 4)`` (``frame_from_ref``) onto the same grid.
+
+    Backward warping (every output voxel looks up its frame-0 point under each part's inverse motion) leaves no
+    holes; where two parts land on one voxel the higher label wins.
+    """
+    out = torch.zeros_like(labels)
+    inv = torch.linalg.inv(poses.double().to(labels.device))
+    for i in range(poses.shape[0]):
+        mask = (labels == i + 1).double()[None]
+        moved = warp_volume(mask, inv[i : i + 1, :3, :3], inv[i : i + 1, :3, 3], spacing.double(), origin.double())
+        out[moved[0] > 0.5] = i + 1
+    return out

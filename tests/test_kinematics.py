@@ -8,7 +8,7 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from artiseg.errors import InputError
-from artiseg.kinematics import JointType, contacts, fit_joint, kinematic_tree, pose_parts
+from artiseg.kinematics import JointType, contacts, fit_joint, kinematic_tree, pose_parts, repose
 from artiseg.poses import to_matrix
 from artiseg.synthetic import _AXES, _JOINTS, make_arm
 
@@ -149,6 +149,29 @@ def test_arm_tree_joints_and_forward_kinematics():
     for t in (0, T // 2, T - 1):
         posed = pose_parts(tree, {j.child: j.values[t] for j in tree.joints}, tree.root_poses[t])
         assert torch.allclose(posed, arm.poses[t], atol=1e-6)
+
+
+def test_repose_moves_the_volume_and_the_meshes_like_the_observed_poses():
+    from artiseg.meshes import part_meshes
+    from artiseg.warp import move_labels
+
+    arm = make_arm(frames=T, grid=32)
+    tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+    onehot = torch.nn.functional.one_hot(arm.labels, 4).permute(3, 0, 1, 2).float()
+    meshes = part_meshes(onehot, arm.spacing, arm.origin)
+    t = T - 1
+    posed = repose(tree, {j.child: j.values[t] for j in tree.joints}, arm.labels, arm.spacing, arm.origin,
+                   meshes=meshes, root_pose=tree.root_poses[t])  # fmt: skip
+    assert torch.equal(posed.labels, move_labels(arm.labels, arm.poses[t], arm.spacing, arm.origin))
+    assert 0 < int((posed.labels != arm.labels).sum())  # the last frame is bent: the volume moved
+    for i, mesh in enumerate(posed.meshes):
+        want = meshes[i].vertices @ arm.poses[t, i, :3, :3].numpy().T + arm.poses[t, i, :3, 3].numpy()
+        assert np.allclose(mesh.vertices, want, atol=1e-5)
+    assert not np.allclose(meshes[2].vertices, posed.meshes[2].vertices)  # the input meshes are left alone
+    with pytest.raises(InputError, match="one mesh"):
+        repose(tree, {}, arm.labels, arm.spacing, arm.origin, meshes=meshes[:2])
+    with pytest.raises(InputError, match="labelling of 0..3"):
+        repose(tree, {}, arm.labels + 1, arm.spacing, arm.origin)
 
 
 def test_a_part_that_touches_nothing_is_joined_to_its_nearest(caplog):
