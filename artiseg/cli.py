@@ -185,7 +185,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 def _cmd_carve(args: argparse.Namespace) -> int:
     from .volumes import save_volumes
 
-    seq = _carve(args.silhouettes, args, torch.device("cpu"))
+    seq = _carve(args.silhouettes, args, _device(args.device))
     out = save_volumes(args.out, seq)
     print(f"wrote {out}: {seq.frames} visual hulls of {'x'.join(map(str, seq.shape))} voxels")
     return 0
@@ -456,6 +456,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("silhouettes", help=".npz with masks, K, Rt, bounds, resolution; or a folder with cameras.json")
     p.add_argument("--out", "-o", required=True, type=_npz_path, help="volumes .npz")
     add_carve_options(p)
+    p.add_argument("--device", default="cpu", help="cpu (default) or cuda: where the carving runs")
     p.set_defaults(run=_cmd_carve)
 
     p = sub.add_parser("eval", help="score a result against ground truth")
@@ -514,9 +515,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         where = f": {err.filename}" if err.filename else ""
         print(f"artiseg: error: {err.strerror or err}{where}", file=sys.stderr)
         return 2
+    except (MemoryError, RuntimeError) as err:
+        if not _out_of_memory(err):
+            raise
+        print("artiseg: error: out of memory: the grid and frames need more memory than this machine has; use a "
+              "coarser resolution, fewer frames or another device (nothing was written)", file=sys.stderr)  # fmt: skip
+        return 2
     except KeyboardInterrupt:
         print("artiseg: interrupted; nothing was written", file=sys.stderr)
         return 130
+
+
+def _out_of_memory(err: BaseException) -> bool:
+    """An allocation failure (numpy's MemoryError, torch's CPU allocator or CUDA out of memory)."""
+    text = str(err)
+    return (
+        isinstance(err, (MemoryError, torch.OutOfMemoryError))
+        or "can't allocate memory" in text
+        or ("out of memory" in text.lower())
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

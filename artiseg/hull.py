@@ -232,14 +232,15 @@ def render_silhouettes(
     """Silhouettes ``(T, C, H, W)`` bool of occupancy volumes ``(T, D, H, W)``, by splatting sub-voxel points.
 
     With ``subsamples`` s, each occupied voxel is drawn as s^3 points; choose s so that a sub-voxel spans less
-    than a pixel (no holes).
+    than a pixel (no holes). Runs on the volumes' device; the silhouettes are returned there.
     """
     t = volumes.shape[0]
     h, w = cameras.image_size
-    out = torch.zeros(t, cameras.count, h * w, dtype=torch.bool)
-    spacing, origin = spacing.double(), origin.double()
+    dev = volumes.device
+    out = torch.zeros(t, cameras.count, h * w, dtype=torch.bool, device=dev)
+    spacing, origin = spacing.double().to(dev), origin.double().to(dev)
     for f in range(t):
-        pts, _ = voxel_centres(volumes[f].bool().cpu(), spacing, origin)
+        pts, _ = voxel_centres(volumes[f].bool(), spacing, origin)
         sub = _subpoints(pts, spacing, subsamples).reshape(-1, 3)
         row, col, vis = project(sub, cameras)
         for c in range(cameras.count):
@@ -317,19 +318,21 @@ def carve(
     spacing = (bounds[1] - bounds[0]) / resolution.double()
     origin = bounds[0] + 0.5 * spacing
     shape = tuple(int(r) for r in resolution)
-    dev = masks.device
-    index = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float64) for n in shape], indexing="ij"), -1)
-    centres = world_from_voxel(index.reshape(-1, 3), spacing, origin)
+    dev = masks.device  # the whole carve runs there: projection, lookup and the result
+    total = shape[0] * shape[1] * shape[2]
+    sp_d, org_d = spacing.to(dev), origin.to(dev)
     flat_masks = masks.reshape(t, c, h * w)
-    occupancy = torch.zeros(t, centres.shape[0], dtype=torch.bool, device=dev)
-    seen_any = torch.zeros(centres.shape[0], dtype=torch.bool)
-    for start in range(0, centres.shape[0], chunk):
-        sub = _subpoints(centres[start : start + chunk], spacing, options.subsamples)  # (n, s, 3)
+    occupancy = torch.zeros(t, total, dtype=torch.bool, device=dev)
+    seen_any = torch.zeros(total, dtype=torch.bool, device=dev)
+    for start in range(0, total, chunk):
+        flat = torch.arange(start, min(start + chunk, total), device=dev)
+        index = torch.stack(torch.unravel_index(flat, shape), -1)  # (n, 3) voxel indices, C order
+        centres = world_from_voxel(index.double(), sp_d, org_d)
+        sub = _subpoints(centres, sp_d, options.subsamples)  # (n, s, 3)
         n, s = sub.shape[:2]
-        row, col, vis = project(sub.reshape(-1, 3), cameras)  # (C, n*s)
-        pix = (row * w + col).to(dev)
+        row, col, vis_d = project(sub.reshape(-1, 3), cameras)  # (C, n*s), on the masks' device
+        pix = row * w + col
         inside = torch.gather(flat_masks, 2, pix.expand(t, -1, -1))  # (T, C, n*s)
-        vis_d = vis.to(dev)
         veto = vis_d & ~inside
         if options.outside_image is OutsideImage.CARVE:
             veto = veto | ~vis_d
@@ -338,7 +341,7 @@ def carve(
         if options.unseen is Unseen.CARVE:
             keep = keep & seen
         occupancy[:, start : start + n] = keep.reshape(t, n, s).any(-1)
-        seen_any[start : start + n] = seen.reshape(n, s).any(-1).cpu()
+        seen_any[start : start + n] = seen.reshape(n, s).any(-1)
     if not bool(seen_any.any()):
         raise InputError("no camera sees any voxel of the bounds box; check the cameras' poses and the bounds")
     volumes = occupancy.reshape(t, *shape)

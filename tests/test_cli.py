@@ -176,6 +176,34 @@ def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
     assert seen == [1.0, 0.0, 1.0, 2.5]
 
 
+def test_a_grid_too_large_for_memory_is_one_line(tmp_path, capsys):
+    sil = tmp_path / "sil.npz"
+    assert main(["synth", "arm", "--out", str(sil), "--frames", "3", "--grid", "16", "--cameras", "4",
+                 "--image-size", "32"]) == 0  # fmt: skip
+    with np.load(sil) as s:
+        arrays = dict(s)
+    arrays["resolution"] = np.array([100000, 100000, 100000])  # 1e15 voxels
+    np.savez(sil, **arrays)
+    capsys.readouterr()
+    out = tmp_path / "hull.npz"
+    for cmd in (["carve", str(sil), "--out", str(out)], ["fit", str(sil), "-R", "3", "--out", str(out), "--quiet"]):
+        assert main(cmd) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("artiseg: error: out of memory"), err
+    assert not out.exists()
+
+
+def test_other_runtime_errors_are_not_taken_for_memory(monkeypatch):
+    import artiseg.cli as cli
+
+    def boom(args):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(cli, "_cmd_carve", boom)  # the parser binds the command when main builds it
+    with pytest.raises(RuntimeError, match="a bug"):
+        cli.main(["carve", "x.npz", "--out", "y.npz"])
+
+
 def test_an_unwritable_output_is_one_line(tmp_path):
     (tmp_path / "dir.npz").mkdir()
     (tmp_path / "file").write_text("x")
