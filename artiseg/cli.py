@@ -284,7 +284,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .export import joint_values, write_glb, write_motion_csv, write_urdf
+    from .export import joint_values, write_glb, write_motion_csv, write_motion_npz, write_urdf
     from .io import atomic_write
     from .kinematics import JointType, kinematic_tree
     from .meshes import part_meshes, save_meshes
@@ -335,6 +335,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         write_urdf(stage, tree, meshes)
         write_glb(stage / "motion.glb", meshes, result.poses, fps=args.fps)
         write_motion_csv(stage / "motion.csv", result.poses)
+        write_motion_npz(stage / "motion.npz", result.poses, tree)
         summary = {
             "root": tree.root,
             "joints": [

@@ -21,11 +21,19 @@ import trimesh
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_matrix_to_quaternion
 from torch import Tensor
 
-from .io import atomic_write
+from .io import atomic_write, save_npz_atomic
 from .kinematics import JointType, KinematicTree
 from .render import PALETTE
 
-__all__ = ["motion_table", "write_motion_csv", "write_glb", "joint_values", "write_urdf", "ball_euler"]
+__all__ = [
+    "motion_table",
+    "write_motion_csv",
+    "write_motion_npz",
+    "write_glb",
+    "joint_values",
+    "write_urdf",
+    "ball_euler",
+]
 
 
 def _quaternions(rotation: Tensor) -> Tensor:
@@ -53,6 +61,23 @@ def write_motion_csv(path: str | Path, poses: Tensor) -> Path:
     """One row per (frame, part): ``frame,part,qw,qx,qy,qz,tx,ty,tz``."""
     rows = [f"{int(r[0])},{int(r[1])}," + ",".join(f"{v:.9g}" for v in r[2:]) for r in motion_table(poses)]
     return _write_rows(path, "frame,part,qw,qx,qy,qz,tx,ty,tz", rows)
+
+
+def write_motion_npz(path: str | Path, poses: Tensor, tree: KinematicTree | None = None) -> Path:
+    """The motion as plain arrays (atomically): ``poses`` ``(T, R, 4, 4)`` ``frame_from_ref`` (world units),
+    ``quaternion`` ``(T, R, 4)`` ``(w, x, y, z)``, ``translation`` ``(T, R, 3)``, and with a ``tree`` its root
+    ``root`` (), ``root_poses`` ``(T, 4, 4)`` and every joint's values ``(T,)`` under the names of
+    :func:`joint_values` (radians for hinges, world units for sliders)."""
+    arrays = {
+        "poses": poses.detach().cpu().double().numpy(),
+        "quaternion": _quaternions(poses[..., :3, :3].detach().cpu()).numpy(),
+        "translation": poses[..., :3, 3].detach().cpu().double().numpy(),
+    }
+    if tree is not None:
+        arrays["root"] = np.asarray(tree.root)
+        arrays["root_poses"] = tree.root_poses.double().numpy()
+        arrays.update({name: v.cpu().numpy() for name, v in joint_values(tree).items()})
+    return save_npz_atomic(path, arrays)
 
 
 def write_glb(path: str | Path, meshes: list[trimesh.Trimesh | None], poses: Tensor, *, fps: float = 25.0) -> Path:

@@ -396,6 +396,9 @@ def kinematic_tree(
             log.warning("joint %d-%d: no joint model fits within %.2f voxel (best %.2f voxel RMS, taken: %s): the "
                         "parts probably do not move as two rigid links; check the segmentation",
                         j.parent, j.child, misfit, low, j.type.value)  # fmt: skip
+        elif j.type is JointType.RIGID and prefer.get(j.child) is None:
+            log.warning("joint %d-%d is rigid (residual %.2f voxel): the two parts move as one and are probably one "
+                        "part; fit with one part fewer", j.parent, j.child, j.residuals["rigid"])  # fmt: skip
     return KinematicTree(root=root, joints=tree, root_poses=poses[:, root - 1].double().cpu())
 
 

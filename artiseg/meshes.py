@@ -7,6 +7,7 @@ decimation (trimesh's wrapper of ``fast-simplification``).
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,8 @@ from .errors import InputError
 from .io import atomic_write
 
 __all__ = ["decimate", "part_meshes", "save_meshes"]
+
+log = logging.getLogger("artiseg")
 
 
 def part_meshes(
@@ -41,6 +44,9 @@ def part_meshes(
     for i in range(1, posterior.shape[0]):
         vol = np.pad(posterior[i].detach().cpu().float().numpy(), 1)
         if vol.max() <= level:
+            if vol.max() > 0:
+                log.warning("part %d has no voxel of probability above %g (at most %.2f): it gets no mesh", i, level,
+                            float(vol.max()))  # fmt: skip
             out.append(None)
             continue
         verts, faces, _, _ = marching_cubes(vol, level=level, spacing=tuple(sp))

@@ -133,16 +133,28 @@ class FitResult:
             raise ResultFileError(
                 f"{path} is not an artiseg result: missing key(s) {', '.join(missing)} (found {', '.join(sorted(arrays))})"
             )
-        version = int(arrays.get("format_version", FORMAT_VERSION))
+        raw = np.asarray(arrays.get("format_version", FORMAT_VERSION))
+        if raw.shape != () or raw.dtype.kind not in "iu" or int(raw) < 1:
+            raise ResultFileError(
+                f"{path}: format_version must be a whole number >= 1, got {raw!r}; the file is damaged"
+            )
+        version = int(raw)
         if version > FORMAT_VERSION:
             raise ResultFileError(
                 f"{path} has result format {version}, newer than this artiseg ({FORMAT_VERSION}); upgrade artiseg"
             )
+        for key, kinds in (("poses", "f"), ("posterior", "f"), ("labels", "iu")):
+            if arrays[key].dtype.kind not in kinds:
+                what = "integers" if kinds == "iu" else "floats"
+                raise ResultFileError(f"{path}: {key} must hold {what}, got dtype {arrays[key].dtype}")
         poses = torch.from_numpy(arrays["poses"]).double()
         labels = torch.from_numpy(arrays["labels"]).long()
         posterior = torch.from_numpy(arrays["posterior"]).float()
         if poses.ndim != 4 or poses.shape[-2:] != (4, 4):
             raise ResultFileError(f"{path}: poses must be (T, R, 4, 4), got {tuple(poses.shape)}")
+        _check_rigid(poses, path)
+        if not bool(torch.isfinite(posterior).all()) or bool((posterior < 0).any() | (posterior > 1).any()):
+            raise ResultFileError(f"{path}: posterior must hold probabilities in [0, 1]; the file is damaged")
         if labels.ndim != 3 or posterior.shape != (poses.shape[1] + 1, *labels.shape):
             raise ResultFileError(
                 f"{path}: labels {tuple(labels.shape)} and posterior {tuple(posterior.shape)} do not fit "
@@ -187,4 +199,21 @@ class FitResult:
             history=text("history_json", []),
             converged=bool(arrays.get("em_converged", True)),
             timings=text("timings_json", {}),
+        )
+
+
+def _check_rigid(poses: Tensor, path: str | Path) -> None:
+    """Refuse poses ``(T, R, 4, 4)`` that are not finite rigid motions (rotation, translation, last row 0 0 0 1)."""
+    if not bool(torch.isfinite(poses).all()):
+        raise ResultFileError(f"{path}: poses hold NaN or infinite values; the file is damaged")
+    rot = poses[..., :3, :3]
+    eye = torch.eye(3, dtype=poses.dtype)
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=poses.dtype)
+    rigid = ((rot @ rot.transpose(-1, -2) - eye).abs().amax((-1, -2)) < 1e-4) & (torch.linalg.det(rot) > 0)
+    rigid &= (poses[..., 3, :] - bottom).abs().amax(-1) < 1e-9
+    if not bool(rigid.all()):
+        t, r = (int(i) for i in torch.nonzero(~rigid)[0])
+        raise ResultFileError(
+            f"{path}: poses[{t}, {r}] is not a rigid motion (rotation, translation, last row 0 0 0 1); "
+            "the file is damaged"
         )

@@ -140,7 +140,16 @@ def test_cli_export_writes_everything(result_file, tmp_path):
                  "--decimate", "0.5"]) == 0  # fmt: skip
     names = {p.name for p in out.iterdir()}
     assert {"artiseg_model.urdf", "motion.glb", "motion.csv", "kinematics.json", "joints.png", "motion.gif",
-            "segmentation.png", "joint_values.csv", "root_poses.csv", "part_1.ply", "part_2.obj", "part_3.glb"} <= names  # fmt: skip
+            "segmentation.png", "joint_values.csv", "root_poses.csv", "part_1.ply", "part_2.obj", "part_3.glb",
+            "motion.npz"} <= names  # fmt: skip
+    arrays = np.load(out / "motion.npz")
+    poses = artiseg.FitResult.load(result_file).poses.numpy()
+    assert np.allclose(arrays["poses"], poses) and np.allclose(arrays["translation"], poses[..., :3, 3])
+    table = np.loadtxt(out / "motion.csv", delimiter=",", skiprows=1)
+    assert np.allclose(arrays["quaternion"].reshape(-1, 4), table[:, 2:6], atol=1e-8)
+    values = np.genfromtxt(out / "joint_values.csv", delimiter=",", names=True)
+    for name in values.dtype.names[1:]:
+        assert np.allclose(arrays[name], values[name], atol=1e-8)
     summary = json.loads((out / "kinematics.json").read_text())
     assert len(summary["joints"]) == 2 and all(
         j["type"] in ("hinge", "ball", "slider", "rigid") for j in summary["joints"]
@@ -275,3 +284,13 @@ def test_cli_export_of_a_one_part_result(result_file, tmp_path):
     lines = (tmp_path / "m" / "joint_values.csv").read_text().splitlines()
     assert lines[0] == "frame" and len(lines) == 22  # no joint, but every frame listed
     assert (tmp_path / "m" / "artiseg_model.urdf").exists() and (tmp_path / "m" / "motion.glb").exists()
+
+
+def test_a_part_too_uncertain_for_a_mesh_is_named(arm_model, caplog):
+    arm, _, _ = arm_model
+    posterior = torch.nn.functional.one_hot(arm.labels, 4).permute(3, 0, 1, 2).float()
+    posterior[3] *= 0.4  # part 3 nowhere above the 0.5 level
+    with caplog.at_level("WARNING", logger="artiseg"):
+        meshes = part_meshes(posterior, arm.spacing, arm.origin)
+    assert meshes[2] is None and meshes[0] is not None
+    assert any("part 3 has no voxel of probability above 0.5" in r.getMessage() for r in caplog.records)

@@ -118,11 +118,18 @@ def test_save_and_load_round_trip(small_fit, tmp_path):
         ("labels", None, "labels must lie in 0..3"),
         ("history_json", np.array("{not json"), "history_json is not valid JSON"),
         ("format_version", np.array(99), "newer than this artiseg"),
+        ("format_version", np.array("one"), "format_version must be a whole number"),
+        ("format_version", np.array(1.5), "format_version must be a whole number"),
+        ("poses", lambda a: np.where(np.arange(4) == 0, np.nan, a["poses"]), "NaN"),
+        ("poses", lambda a: a["poses"] * np.array([2.0, 2, 2, 1])[:, None], r"poses\[0, 0\] is not a rigid"),
+        ("poses", lambda a: np.concatenate([a["poses"][..., :3, :], 0 * a["poses"][..., 3:, :]], -2), "rigid"),
+        ("posterior", lambda a: a["posterior"] * np.nan, "probabilities"),
+        ("labels", lambda a: a["labels"].astype(np.float32), "labels must hold integers"),
     ],
 )
 def test_a_damaged_result_file_is_refused(small_fit, tmp_path, key, value, match):
     arrays = small_fit.arrays()
-    arrays[key] = arrays["labels"] + 7 if value is None else value
+    arrays[key] = arrays["labels"] + 7 if value is None else value(arrays) if callable(value) else value
     np.savez(tmp_path / "bad.npz", **arrays)
     with pytest.raises(ResultFileError, match=match):
         artiseg.FitResult.load(tmp_path / "bad.npz")

@@ -107,9 +107,17 @@ def test_a_pair_that_no_joint_model_fits_is_flagged(caplog):
     assert min(tree.joints[0].residuals.values()) > 1.0
     assert any("no joint model fits within 1.00 voxel" in r.getMessage() for r in caplog.records)
     caplog.clear()
+    still = poses_with_child(lambda t: torch.eye(4, dtype=torch.float64))
     with caplog.at_level("WARNING", logger="artiseg"):
-        kinematic_tree(poses_with_child(lambda t: torch.eye(4, dtype=torch.float64)), two_blocks(), SPACING, ORIGIN)
-    assert not caplog.records  # a clean (rigid) pair: no warning
+        kinematic_tree(still, two_blocks(), SPACING, ORIGIN)
+    assert [r.getMessage() for r in caplog.records] == [  # a clean rigid pair: the parts are probably one
+        "joint 1-2 is rigid (residual 0.00 voxel): the two parts move as one and are probably one part; fit with one "
+        "part fewer"
+    ]
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="artiseg"):
+        kinematic_tree(still, two_blocks(), SPACING, ORIGIN, prefer={2: "rigid"})
+    assert not caplog.records  # asked for: no warning
 
 
 def test_a_part_without_voxels_is_an_error():
