@@ -177,6 +177,10 @@ def camera_ring(
 def arm_cameras(sequence: object, count: int, image_size: int = 256) -> Cameras:
     """A ring of ``count`` cameras around a synthetic sequence's grid (square images of ``image_size`` pixels)
     that frames the whole grid, ring about array axis 2 (world z: the robots' up, the arm's length)."""
+    if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 8:
+        raise InputError(f"image_size must be a whole number of pixels >= 8, got {image_size!r}")
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise InputError(f"the camera count must be a whole number >= 1, got {count!r}")
     shape = torch.tensor(sequence.labels.shape, dtype=torch.float64)  # type: ignore[attr-defined]
     spacing = sequence.spacing.double()  # type: ignore[attr-defined]
     centre = sequence.origin.double() + spacing * (shape - 1) / 2  # type: ignore[attr-defined]
@@ -447,15 +451,39 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
         raise invalid(err) from None
     if isinstance(cams, list) and not cams:
         raise InputError(f"{meta_path} lists no cameras; carving needs at least one (see the README)")
+    if not isinstance(cams, list):
+        raise invalid(TypeError("'cameras' must be a list"))
+    k_list, rt_list, names = [], [], []
+    for n, cam in enumerate(cams):
+        name = str(cam.get("name", f"#{n}")) if isinstance(cam, dict) else f"#{n}"
+        parts = {}
+        for key, shape in (("K", (3, 3)), ("R", (3, 3)), ("t", (3,))):
+            try:
+                parts[key] = np.asarray(cam[key], dtype=np.float64)
+            except (ValueError, KeyError, TypeError) as err:
+                raise InputError(f"{meta_path}: camera {name!r} has no valid {key!r} ({err.__class__.__name__}: "
+                                 f"{err}); see the README") from None  # fmt: skip
+            if parts[key].shape != shape:
+                want = "x".join(map(str, shape))
+                raise InputError(f"{meta_path}: camera {name!r} has a {key!r} of shape {parts[key].shape}; it must "
+                                 f"be {want} (see the README)")  # fmt: skip
+        if "name" not in cam:
+            raise InputError(f"{meta_path}: camera {name} has no 'name' (the folder of its masks)")
+        k_list.append(parts["K"])
+        rt_list.append(np.concatenate([parts["R"], parts["t"][:, None]], axis=1))
+        names.append(name)
+    k, rt = torch.from_numpy(np.stack(k_list)), torch.from_numpy(np.stack(rt_list))
     try:
-        k = torch.tensor([c["K"] for c in cams], dtype=torch.float64)
-        rot = torch.tensor([c["R"] for c in cams], dtype=torch.float64).reshape(len(cams), 3, 3)
-        tr = torch.from_numpy(np.stack([np.asarray(c["t"], dtype=np.float64).reshape(3) for c in cams]))[..., None]
-        rt = torch.cat([rot, tr], dim=2)
-        names = [str(c["name"]) for c in cams]
         bounds, resolution = torch.tensor(meta["bounds"], dtype=torch.float64), torch.tensor(meta["resolution"])
     except (ValueError, KeyError, TypeError) as err:
         raise invalid(err) from None
+    unlisted = sorted(
+        d.name for d in folder.iterdir()
+        if d.is_dir() and d.name not in names and any(p.suffix.lower() in _MASK_SUFFIXES for p in d.iterdir())
+    )  # fmt: skip
+    if unlisted:
+        raise InputError(f"{folder}: folder(s) {', '.join(unlisted)} hold masks but cameras.json has no camera of "
+                         "that name; add their calibration or move them out")  # fmt: skip
     frames: list[list[Path]] = []
     for name in names:
         sub = folder / name
@@ -482,9 +510,11 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
         row = []
         for p, a in zip(f, _camera_masks(f), strict=True):
             values = np.unique(a)
-            if not set(values.tolist()) <= {0, 1, 255, 65535}:
+            fg = set(values.tolist()) - {0}
+            if not fg <= {1, 255, 65535} or len(fg) > 1:
                 raise InputError(
-                    f"{p} is not binary (values {values[:6].tolist()}...); threshold it first, e.g. (image > 127) * 255"
+                    f"{p} is not binary (values {values[:6].tolist()}...): a mask holds 0 and one other value (1, 255 "
+                    "or 65535); threshold it first, e.g. (image > 127) * 255"
                 )
             if row and a.shape != row[0].shape:
                 raise InputError(f"{p} is {a.shape[1]}x{a.shape[0]} pixels but {f[0].name} of the same camera is "

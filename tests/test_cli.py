@@ -176,6 +176,14 @@ def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
     assert seen == [1.0, 0.0, 1.0, 2.5]
 
 
+@pytest.mark.parametrize("extra, pattern", [(["--image-size", "0"], "image_size must be a whole number of pixels"),
+                                            (["--cameras", "-2"], "camera count must be a whole number")])  # fmt: skip
+def test_bad_synthetic_cameras(extra, pattern, tmp_path, capsys):
+    out = tmp_path / "s.npz"
+    assert main(["synth", "arm", "--out", str(out), "--frames", "3", "--grid", "16", "--cameras", "4", *extra]) == 2
+    assert pattern in capsys.readouterr().err and not out.exists()
+
+
 def test_a_grid_too_large_for_memory_is_one_line(tmp_path, capsys):
     sil = tmp_path / "sil.npz"
     assert main(["synth", "arm", "--out", str(sil), "--frames", "3", "--grid", "16", "--cameras", "4",

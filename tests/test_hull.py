@@ -146,10 +146,27 @@ def test_folder_round_trip_and_its_errors(tmp_path):
     Image.fromarray(np.zeros((48, 64), np.uint8)).save(tmp_path / "cam2" / "0001.png")
     with pytest.raises(InputError, match="0001.png is 64x48 pixels but 0000.png"):
         load_silhouettes(tmp_path)
+    one = (masks[1, 2].numpy() * 255).astype(np.uint8)
+    one[0, 0] = 1  # 0, 1 and 255 in one mask: which is the object?
+    Image.fromarray(one).save(tmp_path / "cam2" / "0001.png")
+    with pytest.raises(InputError, match="a mask holds 0 and one other value"):
+        load_silhouettes(tmp_path)
+    Image.fromarray((masks[1, 2].numpy() * 255).astype(np.uint8)).save(tmp_path / "cam2" / "0001.png")
     meta = json.loads((tmp_path / "cameras.json").read_text())
+    (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": meta["cameras"][:3]}))
+    with pytest.raises(InputError, match="folder.s. cam3 hold masks but cameras.json has no camera"):
+        load_silhouettes(tmp_path)
+    bad = [dict(c) for c in meta["cameras"]]
+    bad[1]["K"] = [[300.0, 0.0], [0.0, 300.0]]
+    (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": bad}))
+    with pytest.raises(InputError, match="camera 'cam1' has a 'K' of shape .2, 2.; it must be 3x3"):
+        load_silhouettes(tmp_path)
     (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": []}))
     with pytest.raises(InputError, match="lists no cameras"):
         load_silhouettes(tmp_path)
+    (tmp_path / "cameras.json").write_text(json.dumps(meta))
+    m, *_ = load_silhouettes(tmp_path)
+    assert torch.equal(m, masks)  # all mended: it reads again
 
 
 def test_folder_reads_alpha_masks_and_orders_frames_by_number(tmp_path):
