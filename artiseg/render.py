@@ -53,6 +53,9 @@ def segmentation_figure(
     tiles = [[projection(lab.numpy(), a) for a in range(3)] for _, lab in rows]
     th = max(t.shape[0] for row in tiles for t in row) * scale
     tw = max(t.shape[1] for row in tiles for t in row) * scale
+    title = "{}, view along axis {}"
+    longest = title.format(f"frame {frames - 1}", 2)
+    tw = max(tw, int(ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength(longest)) + 4)  # titles never overlap
     pad, top = 8, 18
     image = Image.new("RGB", (3 * tw + 4 * pad, 2 * (th + top) + 3 * pad), "white")
     draw = ImageDraw.Draw(image)
@@ -63,7 +66,7 @@ def segmentation_figure(
             img = Image.fromarray(tile).resize((tile.shape[1] * scale, tile.shape[0] * scale), Image.NEAREST)
             image.paste(img, (x, y + top))
             draw.rectangle([x, y + top, x + img.width - 1, y + top + img.height - 1], outline=(200, 200, 200))
-            draw.text((x, y + 2), f"{name}, view along axis {c}", fill=(0, 0, 0))
+            draw.text((x, y + 2), title.format(name, c), fill=(0, 0, 0))
     return image
 
 
@@ -74,10 +77,14 @@ def save_png(image: Image.Image, path: str | Path) -> Path:
     return Path(path)
 
 
-def joint_plot(values: dict[str, Tensor], *, size: tuple[int, int] = (720, 360)) -> Image.Image:
-    """A line plot of each joint's value over the frames (one colour per joint, with a legend)."""
+def joint_plot(
+    values: dict[str, Tensor], *, size: tuple[int, int] = (720, 360),
+    unit: str = "angle (rad) / displacement (world units)",
+) -> Image.Image:  # fmt: skip
+    """A line plot of each joint's value over the frames (one colour per joint, with a legend; ``unit`` labels the
+    value axis)."""
     w, h = size
-    left, right, top, bottom = 60, 170, 20, 40
+    left, right, top, bottom = 60, 170, 24, 40
     image = Image.new("RGB", size, "white")
     draw = ImageDraw.Draw(image)
     if not values:
@@ -100,8 +107,13 @@ def joint_plot(values: dict[str, Tensor], *, size: tuple[int, int] = (720, 360))
         y = xy(0, v)[1]
         draw.line([left - 4, y, left, y], fill=(0, 0, 0))
         draw.text((4, y - 6), f"{v:.3g}", fill=(0, 0, 0))
-    draw.text((left + pw // 2 - 20, h - bottom + 12), "frame", fill=(0, 0, 0))
-    draw.text((left + pw + 4, h - bottom + 12), f"0..{frames - 1}", fill=(0, 0, 0))
+    ticks = sorted({round(k * (frames - 1) / 4) for k in range(5)})
+    for f in ticks:
+        x = xy(f, lo)[0]
+        draw.line([x, top + ph, x, top + ph + 4], fill=(0, 0, 0))
+        draw.text((x - 3 * len(str(f)), top + ph + 6), str(f), fill=(0, 0, 0))
+    draw.text((left + pw // 2 - 14, h - bottom + 22), "frame", fill=(0, 0, 0))
+    draw.text((left, 6), unit, fill=(0, 0, 0))
     for n, (name, v) in enumerate(series.items()):
         colour = tuple(int(c) for c in PALETTE[(n + 1) % len(PALETTE)])
         draw.line([xy(t, float(x)) for t, x in enumerate(v)], fill=colour, width=2)

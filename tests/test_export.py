@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from PIL import Image
 
 import artiseg
 from artiseg.cli import main
@@ -294,3 +295,27 @@ def test_a_part_too_uncertain_for_a_mesh_is_named(arm_model, caplog):
         meshes = part_meshes(posterior, arm.spacing, arm.origin)
     assert meshes[2] is None and meshes[0] is not None
     assert any("part 3 has no voxel of probability above 0.5" in r.getMessage() for r in caplog.records)
+
+
+def test_pictures_show_every_part_and_every_joint(arm_model):
+    from PIL import ImageDraw
+
+    from artiseg.render import PALETTE, joint_plot, segmentation_figure
+
+    arm, _, tree = arm_model
+    small = artiseg.make_arm(frames=5, grid=24)  # small tiles: the titles must still fit
+    fig = np.asarray(segmentation_figure(small.labels, small.poses, small.spacing, small.origin))
+    half = fig.shape[0] // 2
+    for part in (1, 2, 3):
+        colour = PALETTE[part].astype(np.uint8)
+        for rows in (fig[:half], fig[half:]):  # frame 0 and the last frame: every part drawn in its colour
+            assert (np.abs(rows.astype(int) - colour).max(-1) < 60).any(), part
+    title = ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength("frame 4, view along axis 2")
+    assert fig.shape[1] >= 3 * title  # three titles side by side without overlap
+    values = {"a": torch.linspace(0.0, 1.0, 9), "b": torch.linspace(1.0, 0.0, 9)}
+    plot = np.asarray(joint_plot(values)).astype(int)
+    for n, rises in enumerate((True, False)):  # 'a' rises left to right, 'b' falls
+        mask = np.abs(plot - PALETTE[n + 1]).max(-1) < 10
+        ys, xs = np.nonzero(mask[:, :540])  # the plot area, left of the legend
+        left, right = ys[xs < xs.min() + 5].mean(), ys[xs > xs.max() - 5].mean()
+        assert (left > right) == rises, (n, left, right)  # image rows grow downwards
