@@ -13,6 +13,7 @@ World units are the URDF's (metres); ``spacing`` is the grid pitch. Ground truth
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 from typing import Any
@@ -23,6 +24,8 @@ import torch
 from .checks import check_number
 from .errors import InputError
 from .synthetic import SyntheticSequence, TrueJoint, check_scene_size
+
+log = logging.getLogger("artiseg")
 
 __all__ = ["ROBOTS", "load_robot", "rigid_groups", "make_robot"]
 
@@ -240,6 +243,11 @@ def make_robot(
             volumes[t, idx[:, 0], idx[:, 1], idx[:, 2]] = True
             if t == 0:
                 labels[idx[:, 0], idx[:, 1], idx[:, 2]] = part_of[n] + 1
+    sizes = torch.bincount(labels.flatten(), minlength=len(groups) + 1)[1:]
+    small = [f"{groups[i][0]} ({int(n)})" for i, n in enumerate(sizes.tolist()) if n < 8]
+    if small:
+        log.warning("at %d^3 these parts of %s cover fewer than 8 voxels of frame 0, too few to segment: %s; use a "
+                    "finer grid", grid, name, ", ".join(small))  # fmt: skip
     # ground truth: each part moves with its first link
     poses = torch.empty(frames, len(groups), 4, 4, dtype=torch.float64)
     for g, links in enumerate(groups):

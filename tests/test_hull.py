@@ -8,9 +8,12 @@ import torch
 from PIL import Image
 
 from artiseg.errors import InputError
+from artiseg.grid import world_from_voxel
 from artiseg.hull import (
     Cameras,
     CarveOptions,
+    OutsideImage,
+    Unseen,
     camera_ring,
     carve,
     grid_box,
@@ -195,3 +198,30 @@ def test_folder_reads_alpha_masks_and_orders_frames_by_number(tmp_path):
         Image.fromarray(blank, "RGBA").save(tmp_path / "cam0" / f"{f}.png")
     m, *_ = load_silhouettes(tmp_path)
     assert not bool(m[:, 0].any()) and torch.equal(m[:, 1], masks[:, 1])
+
+
+def test_voxels_outside_an_image_or_seen_by_no_camera():
+    # Camera 0 sees the whole box, camera 1 (zoomed in) only its middle: outside camera 1's image, "ignore" lets
+    # camera 0 decide alone and "carve" removes the voxel. With camera 0 gone too, no camera sees those voxels.
+    occ = sphere_sequence(2)
+    centre = ORIGIN + SPACING * (N - 1) / 2
+    wide = camera_ring(2, centre=centre, radius=40.0, image_size=(96, 96), focal=150.0)
+    k = wide.K.clone()
+    k[1, :2, :2] *= 4.0  # camera 1 sees a quarter of camera 0's field
+    cams = Cameras(k, wide.Rt, (96, 96))
+    masks = render_silhouettes(occ, SPACING, ORIGIN, cams, subsamples=8)
+    bounds, resolution = grid_box((N, N, N), SPACING, ORIGIN)
+    _, _, vis = project(world_from_voxel(torch.stack(torch.meshgrid(*[torch.arange(N)] * 3, indexing="ij"), -1)
+                                         .reshape(-1, 3).double(), SPACING, ORIGIN), cams)  # fmt: skip
+    out1 = ~vis[1].reshape(N, N, N)
+    assert bool(out1.any()) and bool(vis[0].all())
+    ignore = carve(masks, cams, bounds, resolution).volumes[0]
+    strict = carve(masks, cams, bounds, resolution, options=CarveOptions(outside_image=OutsideImage.CARVE)).volumes[0]
+    assert bool(ignore[out1].any()) and not bool(strict[out1].any())  # only "carve" removes them
+    assert torch.equal(ignore[~out1], strict[~out1])  # where both cameras see, the two agree
+    assert bool(ignore[occ[0]].all())
+    # camera 1 alone: voxels outside its image are seen by no camera
+    one = Cameras(k[1:], wide.Rt[1:], (96, 96))
+    keep = carve(masks[:, 1:], one, bounds, resolution, options=CarveOptions(unseen=Unseen.KEEP)).volumes[0]
+    drop = carve(masks[:, 1:], one, bounds, resolution, options=CarveOptions(unseen=Unseen.CARVE)).volumes[0]
+    assert bool(keep[out1].all()) and not bool(drop[out1].any())

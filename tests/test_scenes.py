@@ -54,3 +54,16 @@ def test_true_joints_are_fixed_by_the_relative_motions():
             assert torch.allclose(rot, torch.eye(3, dtype=rot.dtype), atol=1e-6)
             step = trans / trans.norm()
             assert abs(float(step @ j.axis)) > 1 - 1e-6
+
+
+@pytest.mark.parametrize("name", ["a1", "mini_cheetah"])
+def test_legged_robots_load_with_one_part_per_moving_link_group(name, caplog):
+    with caplog.at_level("WARNING", logger="artiseg"):
+        coarse = make_robot(name, frames=2, grid=16)  # links of a voxel or two: named, not silently lost
+    assert any("too few to segment" in r.getMessage() for r in caplog.records)
+    assert coarse.labels.shape == (16, 16, 16)
+    s = make_robot(name, frames=3, grid=32)
+    parts = len(s.part_names)
+    assert parts == 13 and len(s.joints) == parts - 1  # a body and four legs of three moving links
+    assert sorted(torch.unique(s.labels).tolist()) == list(range(parts + 1))  # every part has voxels
+    assert not torch.equal(s.poses[-1, 0], s.poses[0, 0])  # the base moves too
