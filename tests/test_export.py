@@ -1,6 +1,7 @@
 """Exports: CSV, animated glTF (parsed back, and through trimesh), URDF (through yourdfpy), the CLI."""
 
 import json
+import math
 import struct
 from pathlib import Path
 
@@ -319,3 +320,46 @@ def test_pictures_show_every_part_and_every_joint(arm_model):
         ys, xs = np.nonzero(mask[:, :540])  # the plot area, left of the legend
         left, right = ys[xs < xs.min() + 5].mean(), ys[xs > xs.max() - 5].mean()
         assert (left > right) == rises, (n, left, right)  # image rows grow downwards
+
+
+def test_urdf_of_slider_ball_and_fixed_joints_reproduces_the_poses(tmp_path):
+    # A chain of four blocks: 1 -> 2 slides, 2 -> 3 turns about a point in all directions, 3 -> 4 moves with 3.
+    yourdfpy = pytest.importorskip("yourdfpy")
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    from artiseg.poses import to_matrix
+
+    labels = torch.zeros(10, 10, 34, dtype=torch.long)
+    for k in range(4):
+        labels[2:8, 2:8, 2 + 8 * k : 10 + 8 * k] = k + 1
+    spacing, origin = torch.full((3,), 0.5, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    eye = torch.eye(4, dtype=torch.float64)
+    centre = torch.tensor([2.5, 2.5, 9.0], dtype=torch.float64)  # between blocks 2 and 3
+    poses = eye.expand(T, 4, 4, 4).clone()
+    for t in range(T):
+        slide = to_matrix(torch.eye(3, dtype=torch.float64), torch.tensor([0.0, 0.1, 0.2], dtype=torch.float64) * t)
+        vec = [0.3 * math.sin(0.6 * t), 0.3 * (math.sin(0.6 * t + 2) - math.sin(2)), 0.04 * t]  # no one axis: a ball
+        rot = axis_angle_to_rotation_matrix(torch.tensor([vec], dtype=torch.float64))[0]
+        ball = to_matrix(rot, centre - rot @ centre)
+        poses[t, 1] = slide
+        poses[t, 2] = poses[t, 3] = slide @ ball
+    tree = kinematic_tree(poses, labels, spacing, origin)
+    assert sorted((j.parent, j.child, j.type.value) for j in tree.joints) == [
+        (1, 2, "slider"), (2, 3, "ball"), (3, 4, "rigid")]  # fmt: skip
+    posterior = torch.nn.functional.one_hot(labels, 5).permute(3, 0, 1, 2).float()
+    meshes = part_meshes(posterior, spacing, origin)
+    path = write_urdf(tmp_path, tree, meshes)
+    robot = yourdfpy.URDF.load(str(path), mesh_dir=str(tmp_path))
+    values = joint_values(tree)
+    assert sorted(robot.actuated_joint_names) == sorted(values)  # the fixed joint has no value
+
+    def link_poses(t):
+        robot.update_cfg({k: float(v[t]) for k, v in values.items()})
+        root = f"part_{tree.root}"
+        return [torch.from_numpy(np.array(robot.get_transform(f"part_{k}", root))) for k in (1, 2, 3, 4)]
+
+    rest = link_poses(0)
+    for t in (0, T // 2, T - 1):
+        for k, pose in enumerate(link_poses(t)):
+            predicted = tree.root_poses[t] @ pose @ torch.linalg.inv(rest[k])
+            assert torch.allclose(predicted, poses[t, k], atol=1e-6), (t, k)
