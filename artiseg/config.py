@@ -183,8 +183,9 @@ class ModelOptions:
             are refined, and where they are accurate a strict final test (``0`` margin, penalty ``3``, tolerance
             ``0.02``) gives label 0 most of the phantom volume: on the carved 64^3 arm 0.867 -> 0.904 accuracy (16 %
             -> 65 % of the phantom to label 0, 3 % of the object's voxels lost), carved xarm6 0.624 -> 0.652, panda
-            0.563 -> 0.607. On coarse grids, where the poses are off by a larger share of a voxel, it carves the
-            object instead (carved 32^3 arm 0.871 -> 0.775), hence not the default.
+            0.563 -> 0.607. On a coarser grid it carves the object instead (carved 32^3 arm 0.871 -> 0.775: there
+            even the true motions carry 30 % of the object's voxels outside some later binary hull, against 6.5 % at
+            64^3), hence not the default.
     """
 
     outlier_width: float = 24.0
