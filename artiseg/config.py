@@ -64,6 +64,13 @@ class InitMethod(str, enum.Enum):
     BEST = "best"  #: STAGED; if it left two touching parts moving as one, CLUSTERS too, and the more distinct
 
 
+class HullFinal(str, enum.Enum):
+    """The hull-consistency term of the final posterior (:class:`ModelOptions`)."""
+
+    SAME = "same"  #: as during EM (``hull_margin``, ``hull_penalty``, ``hull_tolerance``)
+    STRICT = "strict"  #: margin 0, three times ``hull_penalty``, tolerance 0.02: any step outside a later hull counts
+
+
 def _enum(kind: type[enum.Enum], value: Any, name: str) -> Any:
     if isinstance(value, kind):
         return value
@@ -178,14 +185,14 @@ class ModelOptions:
         hull_margin: how far outside (voxels) a moved voxel must land to count, for the hulls' discretisation.
         hull_tolerance: fraction of the frames in which a voxel may leave the hull for free (aliasing of the
             hulls, silhouette noise, pose error): object voxels leave it in a frame or two, phantom voxels in many.
-        hull_final_penalty, hull_final_margin, hull_final_tolerance: the same term for the final posterior, when
-            the term is on (``hull_penalty > 0``); by default as lenient as during EM. By then every frame's poses
-            are refined, and where they are accurate a strict final test (``0`` margin, penalty ``3``, tolerance
-            ``0.02``) gives label 0 most of the phantom volume: on the carved 64^3 arm 0.867 -> 0.904 accuracy (16 %
-            -> 65 % of the phantom to label 0, 3 % of the object's voxels lost), carved xarm6 0.624 -> 0.652, panda
-            0.563 -> 0.607. On a coarser grid it carves the object instead (carved 32^3 arm 0.871 -> 0.775: there
-            even the true motions carry 30 % of the object's voxels outside some later binary hull, against 6.5 % at
-            64^3), hence not the default.
+        hull_final: the term for the final posterior, when it is on (``hull_penalty > 0``): ``same`` (default) as
+            during EM, or ``strict`` (:class:`HullFinal`). By then every frame's poses are refined, and on the 64^3
+            benchmark the strict test gives label 0 most of the phantom volume: carved arm 0.867 -> 0.904 accuracy
+            (16 % -> 65 % of the phantom to label 0, 3 % of the object's voxels lost), carved xarm6 0.624 -> 0.652,
+            panda 0.563 -> 0.607. On a coarser grid it carves the object instead (carved 32^3 arm 0.871 -> 0.775:
+            there even the true motions carry 30 % of the object's voxels outside some later binary hull, against
+            6.5 % at 64^3), hence not the default. During EM the poses still move and a strict term would carve
+            true voxels and break the starts of robots.
     """
 
     outlier_width: float = 24.0
@@ -197,9 +204,7 @@ class ModelOptions:
     hull_penalty: float = 0.0
     hull_margin: float = 0.3
     hull_tolerance: float = 0.05
-    hull_final_penalty: float = 1.0
-    hull_final_margin: float = 0.3
-    hull_final_tolerance: float = 0.05
+    hull_final: HullFinal = HullFinal.SAME
 
     def __post_init__(self) -> None:
         _check_types("model", self)
@@ -208,9 +213,9 @@ class ModelOptions:
             outlier_width=(_positive, "> 0"), frame_outlier=(_fraction, "in [0, 1)"), sigma_min=(_positive, "> 0"),
             evidence_frames=(_non_negative, ">= 0"), beta_max=(_non_negative, ">= 0"), mrf_sweeps=(_at_least_one, ">= 1"),
             hull_penalty=(_non_negative, ">= 0"), hull_margin=(_non_negative, ">= 0"),
-            hull_tolerance=(_fraction, "in [0, 1)"), hull_final_penalty=(_non_negative, ">= 0"),
-            hull_final_margin=(_non_negative, ">= 0"), hull_final_tolerance=(_fraction, "in [0, 1)"),
+            hull_tolerance=(_fraction, "in [0, 1)"),
         )  # fmt: skip
+        object.__setattr__(self, "hull_final", _enum(HullFinal, self.hull_final, "model.hull_final"))
 
 
 @dataclasses.dataclass(frozen=True)

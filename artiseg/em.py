@@ -21,7 +21,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from .config import FitConfig, InitMethod
+from .config import FitConfig, HullFinal, InitMethod
 from .estep import e_step
 from .likelihood import frame_weights, hull_loglik, integrate_frames, outlier_loglik, robust_loglik
 from .mrf import NeighbourCounts
@@ -63,6 +63,9 @@ class _Engine:
         dev = problem.points.device
         self.em_frames = select_frames(self.frames, config.em.frame_stride, device=dev)
         self.em_problem = self._subproblem(self.em_frames)
+        if config.model.hull_final is HullFinal.STRICT and config.model.hull_penalty <= 0:
+            log.warning("model.hull_final=strict does nothing while the hull term is off (model.hull_penalty=0); "
+                        "it is for visual hulls: FitConfig.for_hulls(), artiseg fit --hulls")  # fmt: skip
 
     def _subproblem(self, frames: Tensor, problem: PoseProblem | None = None) -> PoseProblem:
         p = problem or self.problem
@@ -130,10 +133,9 @@ class _Engine:
         evidence = integrate_frames(ll, self.outlier, weights)
         if m.hull_penalty <= 0:
             return evidence
-        margin, penalty, tolerance = (
-            (m.hull_final_margin, m.hull_final_penalty, m.hull_final_tolerance) if final
-            else (m.hull_margin, m.hull_penalty, m.hull_tolerance)
-        )  # fmt: skip
+        margin, penalty, tolerance = m.hull_margin, m.hull_penalty, m.hull_tolerance
+        if final and m.hull_final is HullFinal.STRICT:
+            margin, penalty, tolerance = 0.0, 3.0 * m.hull_penalty, 0.02
         hull = hull_loglik(res + problem.ref_values, margin * self.voxel, penalty, self.frames - 1, tolerance)
         return torch.cat([evidence[:1], evidence[1:] + hull])
 

@@ -251,7 +251,7 @@ def test_bad_start(small_arm, labels, poses, match):
         )
 
 
-def test_the_final_hull_term_has_its_own_settings(small_arm, small_fit):
+def test_a_strict_final_hull_term_gives_label_0_more_phantom(small_arm, small_fit, caplog):
     import dataclasses
 
     from artiseg.hull import carve_synthetic
@@ -259,11 +259,12 @@ def test_the_final_hull_term_has_its_own_settings(small_arm, small_fit):
     arm = artiseg.make_arm(frames=41, grid=32)
     hulls = carve_synthetic(arm, 8)
     phantom = hulls[0] & (arm.labels == 0)
-    lenient = artiseg.FitConfig().for_hulls()
-    strict = dataclasses.replace(lenient, model=dataclasses.replace(
-        lenient.model, hull_final_penalty=3.0, hull_final_margin=0.0, hull_final_tolerance=0.02))  # fmt: skip
-    absorbed = [float((artiseg.fit(hulls, 3, config=c).labels[phantom] == 0).float().mean()) for c in (lenient, strict)]
+    same = artiseg.FitConfig().for_hulls()
+    strict = dataclasses.replace(same, model=dataclasses.replace(same.model, hull_final="strict"))
+    absorbed = [float((artiseg.fit(hulls, 3, config=c).labels[phantom] == 0).float().mean()) for c in (same, strict)]
     assert absorbed[1] > absorbed[0] + 0.3, absorbed  # measured 0.04 and 0.74
-    # with the hull term off (exact volumes) the final settings change nothing
+    # with the hull term off (exact volumes) it does nothing, and says so
     off = dataclasses.replace(strict, model=dataclasses.replace(strict.model, hull_penalty=0.0))
-    assert torch.equal(artiseg.fit(small_arm.volumes, 3, config=off).labels, small_fit.labels)
+    with caplog.at_level("WARNING", logger="artiseg"):
+        assert torch.equal(artiseg.fit(small_arm.volumes, 3, config=off).labels, small_fit.labels)
+    assert any("hull_final=strict does nothing" in r.getMessage() for r in caplog.records)
