@@ -16,7 +16,9 @@ from torch import Tensor
 
 from .errors import InputError, InputTypeError
 
-__all__ = ["check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "is_occupancy"]
+__all__ = [
+    "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "is_occupancy", "not_rotations",
+]  # fmt: skip
 
 
 def is_occupancy(volumes: Tensor) -> bool:
@@ -129,7 +131,7 @@ def check_parts(parts: object, n_voxels: int | None = None, *, min_voxels: int =
     """Check the number of parts R: an integer >= 1 that the object's ``n_voxels`` frame-0 voxels can hold (not
     checked when ``None``). Returns it as a Python int."""
     try:  # any integer: Python, numpy or a one-element integer tensor; not a bool
-        if isinstance(parts, (bool, np.bool_)):
+        if isinstance(parts, (bool, np.bool_)) or (isinstance(parts, Tensor) and parts.dtype == torch.bool):
             raise TypeError
         parts = operator.index(parts)  # type: ignore[call-overload]
     except (TypeError, ValueError, RuntimeError):
@@ -142,6 +144,14 @@ def check_parts(parts: object, n_voxels: int | None = None, *, min_voxels: int =
             f"({min_voxels} each), but it has {n_voxels}; use fewer parts or a finer grid"
         )
     return parts
+
+
+def not_rotations(rot: Tensor, tol: float = 1e-4) -> Tensor:
+    """``(...,)`` bool: which of the matrices ``(..., 3, 3)`` are not rotations (orthonormal within ``tol``,
+    determinant +1)."""
+    rot = rot.double()
+    eye = torch.eye(3, dtype=torch.float64, device=rot.device)
+    return ((rot.transpose(-1, -2) @ rot - eye).abs().amax(dim=(-1, -2)) > tol) | (torch.linalg.det(rot) <= 0)
 
 
 def _short(items: Sequence[int]) -> str:
@@ -179,8 +189,7 @@ def check_initial(
     if not bool(torch.isfinite(poses).all()):
         raise InputError("init_poses holds NaN or infinite values")
     rot = poses[..., :3, :3]
-    eye = torch.eye(3, dtype=torch.float64)
-    bad = ((rot.transpose(-1, -2) @ rot - eye).abs().amax(dim=(-1, -2)) > 1e-4) | (torch.linalg.det(rot) <= 0)
+    bad = not_rotations(rot)
     if bool(bad.any()):
         t, r = (int(i) for i in torch.nonzero(bad)[0])
         raise InputError(f"init_poses[{t}, {r}] is not a rigid motion: its 3x3 block is not a rotation "

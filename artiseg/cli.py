@@ -520,20 +520,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not _out_of_memory(err):
             raise
         print("artiseg: error: out of memory: the grid and frames need more memory than this machine has; use a "
-              "coarser resolution, fewer frames or another device (nothing was written)", file=sys.stderr)  # fmt: skip
+              "coarser resolution, fewer frames or another device (no file is left half written)", file=sys.stderr)  # fmt: skip
         return 2
     except KeyboardInterrupt:
-        print("artiseg: interrupted; nothing was written", file=sys.stderr)
+        print("artiseg: interrupted; no file is left half written", file=sys.stderr)
         return 130
 
 
 def _out_of_memory(err: BaseException) -> bool:
     """An allocation failure (numpy's MemoryError, torch's CPU allocator or CUDA out of memory)."""
     text = str(err)
+    cuda_oom = getattr(torch, "OutOfMemoryError", torch.cuda.OutOfMemoryError)  # torch.OutOfMemoryError: 2.5 on
     return (
-        isinstance(err, (MemoryError, torch.OutOfMemoryError))
-        or "can't allocate memory" in text
-        or ("out of memory" in text.lower())
+        isinstance(err, (MemoryError, cuda_oom)) or "can't allocate memory" in text or ("out of memory" in text.lower())
     )
 
 

@@ -146,7 +146,7 @@ def fit(
     posterior = grid.reshape(parts + 1, *volumes.shape[1:])
     labels = posterior.argmax(0)
     # Back to plain world coordinates: x = y + origin, so t_world = t + o - R o.
-    rot, trans = state.rotation.double(), state.translation.double()
+    rot, trans = _nearest_rotations(state.rotation.double()), state.translation.double()
     o = origin64.to(device)
     trans = trans + o - (rot @ o)
     poses = to_matrix(rot, trans)
@@ -172,6 +172,16 @@ def fit(
         converged=state.converged,
         timings=timings,
     )
+
+
+def _nearest_rotations(rot: Tensor) -> Tensor:
+    """The rotations nearest ``(..., 3, 3)`` matrices (SVD): float32 pose updates drift off orthonormality by about
+    1e-7 a frame, and a result file must hold exact rotations."""
+    u, _, vh = torch.linalg.svd(rot)
+    d = torch.linalg.det(u @ vh)
+    fix = torch.ones_like(rot[..., 0])
+    fix[..., 2] = d
+    return (u * fix[..., None, :]) @ vh
 
 
 class ArticulatedSegmenter(nn.Module):
@@ -222,6 +232,12 @@ class ArticulatedSegmenter(nn.Module):
     def set_extra_state(self, state: dict[str, Any]) -> None:
         self.parts = check_parts(state["parts"])
         self.config = config_from_dict(state["config"])
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:  # type: ignore[override]
+        super()._load_from_state_dict(state_dict, prefix, *args)
+        missing = args[2]  # args: local_metadata, strict, missing_keys, unexpected_keys, error_msgs
+        if prefix + "_extra_state" in missing:  # a checkpoint from before the state travelled: keep this module's
+            missing.remove(prefix + "_extra_state")
 
 
 def _check_config(config: object) -> FitConfig:

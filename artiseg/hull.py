@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
+import operator
 import re
 from pathlib import Path
 
@@ -23,6 +24,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .checks import not_rotations
 from .errors import InputError
 from .grid import voxel_centres, world_from_voxel
 from .volumes import VolumeSequence
@@ -108,9 +110,7 @@ class Cameras:
         bad = torch.nonzero(det.abs() < 1e-9).flatten().tolist()
         if bad:
             raise InputError(f"K of camera(s) {bad} is not invertible (determinant 0); check the focal lengths")
-        rot = rt[:, :, :3]
-        err = (rot @ rot.transpose(1, 2) - torch.eye(3, dtype=torch.float64)).abs().amax((1, 2))
-        bad = torch.nonzero((err > 1e-4) | (torch.linalg.det(rot) < 0)).flatten().tolist()
+        bad = torch.nonzero(not_rotations(rt[:, :, :3])).flatten().tolist()
         if bad:
             raise InputError(f"R of camera(s) {bad} is not a rotation (orthonormal, determinant +1)")
         h, w = (int(s) for s in self.image_size)
@@ -177,10 +177,15 @@ def camera_ring(
 def arm_cameras(sequence: object, count: int, image_size: int = 256) -> Cameras:
     """A ring of ``count`` cameras around a synthetic sequence's grid (square images of ``image_size`` pixels)
     that frames the whole grid, ring about array axis 2 (world z: the robots' up, the arm's length)."""
-    if isinstance(image_size, bool) or not isinstance(image_size, int) or image_size < 8:
-        raise InputError(f"image_size must be a whole number of pixels >= 8, got {image_size!r}")
-    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
-        raise InputError(f"the camera count must be a whole number >= 1, got {count!r}")
+    for what, value, low in (("image_size", image_size, 8), ("the camera count", count, 1)):
+        try:
+            ok = not isinstance(value, (bool, np.bool_)) and operator.index(value) >= low  # type: ignore[call-overload]
+        except TypeError:
+            ok = False
+        if not ok:
+            unit = " of pixels" if what == "image_size" else ""
+            raise InputError(f"{what} must be a whole number{unit} >= {low}, got {value!r}")
+    image_size, count = operator.index(image_size), operator.index(count)
     shape = torch.tensor(sequence.labels.shape, dtype=torch.float64)  # type: ignore[attr-defined]
     spacing = sequence.spacing.double()  # type: ignore[attr-defined]
     centre = sequence.origin.double() + spacing * (shape - 1) / 2  # type: ignore[attr-defined]
@@ -322,6 +327,9 @@ def carve(
     spacing = (bounds[1] - bounds[0]) / resolution.double()
     origin = bounds[0] + 0.5 * spacing
     shape = tuple(int(r) for r in resolution)
+    home = masks.device
+    if home.type == "mps":  # no float64 there: carve on the CPU, hand the hull back
+        masks = masks.cpu()
     dev = masks.device  # the whole carve runs there: projection, lookup and the result
     total = shape[0] * shape[1] * shape[2]
     sp_d, org_d = spacing.to(dev), origin.to(dev)
@@ -348,7 +356,7 @@ def carve(
         seen_any[start : start + n] = seen.reshape(n, s).any(-1)
     if not bool(seen_any.any()):
         raise InputError("no camera sees any voxel of the bounds box; check the cameras' poses and the bounds")
-    volumes = occupancy.reshape(t, *shape)
+    volumes = occupancy.reshape(t, *shape).to(home)
     empty = torch.nonzero(volumes.flatten(1).sum(1) == 0).flatten().tolist()
     if empty:
         raise InputError(
@@ -459,14 +467,15 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
         parts = {}
         for key, shape in (("K", (3, 3)), ("R", (3, 3)), ("t", (3,))):
             try:
-                parts[key] = np.asarray(cam[key], dtype=np.float64)
+                value = np.asarray(cam[key], dtype=np.float64)
             except (ValueError, KeyError, TypeError) as err:
                 raise InputError(f"{meta_path}: camera {name!r} has no valid {key!r} ({err.__class__.__name__}: "
                                  f"{err}); see the README") from None  # fmt: skip
-            if parts[key].shape != shape:
+            if value.size != int(np.prod(shape)):  # nested or flat, any layout of the right count (t as 3x1 too)
                 want = "x".join(map(str, shape))
-                raise InputError(f"{meta_path}: camera {name!r} has a {key!r} of shape {parts[key].shape}; it must "
+                raise InputError(f"{meta_path}: camera {name!r} has a {key!r} of shape {value.shape}; it must "
                                  f"be {want} (see the README)")  # fmt: skip
+            parts[key] = value.reshape(shape)
         if "name" not in cam:
             raise InputError(f"{meta_path}: camera {name} has no 'name' (the folder of its masks)")
         k_list.append(parts["K"])
@@ -477,13 +486,6 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
         bounds, resolution = torch.tensor(meta["bounds"], dtype=torch.float64), torch.tensor(meta["resolution"])
     except (ValueError, KeyError, TypeError) as err:
         raise invalid(err) from None
-    unlisted = sorted(
-        d.name for d in folder.iterdir()
-        if d.is_dir() and d.name not in names and any(p.suffix.lower() in _MASK_SUFFIXES for p in d.iterdir())
-    )  # fmt: skip
-    if unlisted:
-        raise InputError(f"{folder}: folder(s) {', '.join(unlisted)} hold masks but cameras.json has no camera of "
-                         "that name; add their calibration or move them out")  # fmt: skip
     frames: list[list[Path]] = []
     for name in names:
         sub = folder / name
@@ -501,6 +503,16 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
             raise InputError(
                 f"camera {name!r} and camera {names[0]!r} differ in frames: {', '.join(lacking[:5])}; every camera needs one mask per frame"
             )
+    # a folder beside the cameras that holds the same frames is a camera that cameras.json forgot; other folders
+    # (previews, exports, hidden ones) are not cameras
+    unlisted = sorted(
+        d.name for d in folder.iterdir()
+        if d.is_dir() and not d.name.startswith(".") and d.name not in names and stems[0]
+        and sorted(p.name for p in d.iterdir() if p.suffix.lower() in _MASK_SUFFIXES) == sorted(stems[0])
+    )  # fmt: skip
+    if unlisted:
+        raise InputError(f"{folder}: folder(s) {', '.join(unlisted)} hold the same frames as the cameras but "
+                         "cameras.json has no camera of that name; add their calibration or move them out")  # fmt: skip
     if not stems[0]:
         lossy = any(p.suffix.lower() in (".jpg", ".jpeg") for p in (folder / names[0]).iterdir())
         raise InputError(f"{folder / names[0]} holds no mask images ({', '.join(_MASK_SUFFIXES)})"

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import check_vector3
+from .checks import check_vector3, not_rotations
 from .errors import InputError, InputTypeError, ResultFileError
 from .io import save_npz_atomic
 from .volumes import read_npz
@@ -206,11 +206,9 @@ def _check_rigid(poses: Tensor, path: str | Path) -> None:
     """Refuse poses ``(T, R, 4, 4)`` that are not finite rigid motions (rotation, translation, last row 0 0 0 1)."""
     if not bool(torch.isfinite(poses).all()):
         raise ResultFileError(f"{path}: poses hold NaN or infinite values; the file is damaged")
-    rot = poses[..., :3, :3]
-    eye = torch.eye(3, dtype=poses.dtype)
     bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=poses.dtype)
-    rigid = ((rot @ rot.transpose(-1, -2) - eye).abs().amax((-1, -2)) < 1e-4) & (torch.linalg.det(rot) > 0)
-    rigid &= (poses[..., 3, :] - bottom).abs().amax(-1) < 1e-9
+    # a damaged file, not rounding: fits write exact rotations (1e-3 leaves room for other writers' float32)
+    rigid = ~not_rotations(poses[..., :3, :3], tol=1e-3) & ((poses[..., 3, :] - bottom).abs().amax(-1) < 1e-6)
     if not bool(rigid.all()):
         t, r = (int(i) for i in torch.nonzero(~rigid)[0])
         raise ResultFileError(

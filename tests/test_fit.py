@@ -72,6 +72,9 @@ def test_module_state_travels_in_the_state_dict(tmp_path):
     other = artiseg.ArticulatedSegmenter(5)
     other.load_state_dict(torch.load(tmp_path / "seg.pt"))  # plain data: loads with weights_only
     assert other.parts == 3 and other.config == seg.config
+    before = artiseg.ArticulatedSegmenter(4)
+    assert str(before.load_state_dict({})) == "<All keys matched successfully>"  # a checkpoint from before the state
+    assert before.parts == 4
     with pytest.raises(InputError, match="parts must be >= 1"):
         artiseg.ArticulatedSegmenter(0)
     with pytest.raises(InputTypeError, match="config must be a FitConfig"):
@@ -99,6 +102,18 @@ def test_one_part():
     arm = artiseg.make_arm(frames=9, grid=24)
     r = artiseg.fit(arm.volumes, 1)
     assert r.poses.shape == (9, 1, 4, 4) and int(r.labels.max()) == 1
+
+
+def test_results_hold_exact_rotations_and_old_files_load(small_fit, tmp_path):
+    from artiseg.checks import not_rotations
+
+    assert not bool(not_rotations(small_fit.poses[..., :3, :3], tol=1e-12).any())  # projected onto SO(3)
+    arrays = small_fit.arrays()
+    del arrays["format_version"]  # as written by the first releases, with float32 poses
+    arrays["poses"] = arrays["poses"].astype(np.float32)
+    np.savez(tmp_path / "old.npz", **arrays)
+    back = artiseg.FitResult.load(tmp_path / "old.npz")
+    assert torch.allclose(back.poses, small_fit.poses, atol=1e-5)
 
 
 def test_save_and_load_round_trip(small_fit, tmp_path):

@@ -157,7 +157,7 @@ def test_folder_round_trip_and_its_errors(tmp_path):
     Image.fromarray((masks[1, 2].numpy() * 255).astype(np.uint8)).save(tmp_path / "cam2" / "0001.png")
     meta = json.loads((tmp_path / "cameras.json").read_text())
     (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": meta["cameras"][:3]}))
-    with pytest.raises(InputError, match="folder.s. cam3 hold masks but cameras.json has no camera"):
+    with pytest.raises(InputError, match="folder.s. cam3 hold the same frames as the cameras but cameras.json"):
         load_silhouettes(tmp_path)
     bad = [dict(c) for c in meta["cameras"]]
     bad[1]["K"] = [[300.0, 0.0], [0.0, 300.0]]
@@ -167,9 +167,14 @@ def test_folder_round_trip_and_its_errors(tmp_path):
     (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": []}))
     with pytest.raises(InputError, match="lists no cameras"):
         load_silhouettes(tmp_path)
-    (tmp_path / "cameras.json").write_text(json.dumps(meta))
-    m, *_ = load_silhouettes(tmp_path)
-    assert torch.equal(m, masks)  # all mended: it reads again
+    (tmp_path / "preview").mkdir()  # a folder of other pictures is no camera
+    Image.fromarray(np.zeros((8, 8), np.uint8)).save(tmp_path / "preview" / "overlay.png")
+    cam = [dict(c) for c in meta["cameras"]]
+    cam[0]["t"] = [[v] for v in cam[0]["t"]]  # t as a 3x1 column, R as 9 numbers
+    cam[0]["R"] = [v for row in cam[0]["R"] for v in row]
+    (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": cam}))
+    m, c, *_ = load_silhouettes(tmp_path)
+    assert torch.equal(m, masks) and torch.allclose(c.Rt, cams.Rt)  # all mended: it reads again
 
 
 def test_folder_reads_alpha_masks_and_orders_frames_by_number(tmp_path):
