@@ -175,8 +175,8 @@ def fit(
 
 
 def _nearest_rotations(rot: Tensor) -> Tensor:
-    """The rotations nearest ``(..., 3, 3)`` matrices (SVD): float32 pose updates drift off orthonormality by about
-    1e-7 a frame, and a result file must hold exact rotations."""
+    """The rotations nearest ``(..., 3, 3)`` matrices (SVD): the float32 pose updates drift off orthonormality (up
+    to 4e-4 for the 64^3 arm's hand over 201 frames), and a result file must hold exact rotations."""
     u, _, vh = torch.linalg.svd(rot)
     d = torch.linalg.det(u @ vh)
     fix = torch.ones_like(rot[..., 0])
