@@ -60,6 +60,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
     parser.add_argument("--grid", type=int, default=64)
+    parser.add_argument("--frames", type=int, help="every case with this many frames (default: the case's own)")
     parser.add_argument("--cameras", type=int, default=8)
     parser.add_argument("--json")
     parser.add_argument("--markdown")
@@ -71,6 +72,7 @@ def main() -> int:
     machine = ""
     for name in args.cases:
         extra, frames = CASES[name]
+        frames = args.frames or frames
         for carved in (False, True):
             label = f"{name}, {'carved from ' + str(args.cameras) + ' cameras' if carved else 'exact volumes'}"
             r = run(

@@ -1,0 +1,47 @@
+"""The benchmark scripts run end to end on tiny cases and write what they promise (their figures are not tested:
+the benchmarks measure them at full size)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
+
+
+def run(script, *args):
+    p = subprocess.run([sys.executable, str(SCRIPTS / script), *args], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return p.stdout
+
+
+def test_bench_writes_its_figures(tmp_path):
+    out = tmp_path / "bench.json"
+    text = run("bench.py", "--grid", "24", "--frames", "9", "--json", str(out))
+    data = json.loads(out.read_text())
+    r = data["runs"]["default"]
+    assert 0.5 < r["accuracy"] <= 1 and 0 <= r["epe"] < 3 and r["wall_s"] > 0 and r["peak_rss_mb"] > 0
+    assert "issue 2 targets" in text and data["machine"]
+
+
+def test_bench_suite_writes_json_and_markdown(tmp_path):
+    js, md = tmp_path / "suite.json", tmp_path / "suite.md"
+    run("bench_suite.py", "--cases", "arm", "--grid", "24", "--frames", "9", "--cameras", "6", "--json", str(js),
+        "--markdown", str(md))  # fmt: skip
+    rows = json.loads(js.read_text())["rows"]
+    assert [r["case"] for r in rows] == ["arm, exact volumes", "arm, carved from 6 cameras"]
+    assert all("error" not in r and 0 < r["accuracy"] <= 1 and "from_truth" in r for r in rows)
+    assert rows[1]["phantom_absorbed"] is not None and rows[0].get("phantom_absorbed") is None
+    table = md.read_text().splitlines()
+    assert table[0].startswith("| case |") and len([line for line in table if line.startswith("| arm")]) == 2
+
+
+@pytest.mark.parametrize("cameras", [[], ["--cameras", "6"]])
+def test_bench_kinematics_writes_every_true_joint(tmp_path, cameras):
+    out = tmp_path / "kin.json"
+    run("bench_kinematics.py", "--grid", "24", "--frames", "9", *cameras, "--json", str(out))
+    (case,) = json.loads(out.read_text())
+    assert case["case"] == "arm" and len(case["joints"]) == 2 and 0 <= case["types_right"] <= 2
+    assert case["cameras"] == (6 if cameras else 0)
