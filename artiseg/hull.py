@@ -245,16 +245,17 @@ def render_silhouettes(
     """
     t = volumes.shape[0]
     h, w = cameras.image_size
-    dev = volumes.device
+    home = volumes.device
+    dev = torch.device("cpu") if home.type == "mps" else home  # no float64 on mps: render on the CPU
     out = torch.zeros(t, cameras.count, h * w, dtype=torch.bool, device=dev)
     spacing, origin = spacing.double().to(dev), origin.double().to(dev)
     for f in range(t):
-        pts, _ = voxel_centres(volumes[f].bool(), spacing, origin)
+        pts, _ = voxel_centres(volumes[f].bool().to(dev), spacing, origin)
         sub = _subpoints(pts, spacing, subsamples).reshape(-1, 3)
         row, col, vis = project(sub, cameras)
         for c in range(cameras.count):
             out[f, c, (row[c] * w + col[c])[vis[c]]] = True
-    return out.reshape(t, cameras.count, h, w)
+    return out.reshape(t, cameras.count, h, w).to(home)
 
 
 def carve(
