@@ -41,7 +41,7 @@ from torch import Tensor
 from .checks import check_number
 from .errors import InputError
 from .grid import voxel_centres
-from .mrf import neighbour_kernel
+from .mrf import grid_neighbour_counts
 from .poses import to_matrix, transform_points
 from .warp import move_labels
 
@@ -134,7 +134,7 @@ def contacts(labels: Tensor) -> dict[tuple[int, int], int]:
     labels = labels.cpu()
     parts = int(labels.max())
     onehot = torch.stack([(labels == i + 1) for i in range(parts)])
-    counts = _neighbour_counts(onehot)
+    counts = grid_neighbour_counts(onehot)
     out = {}
     for i in range(parts):
         for j in range(i + 1, parts):
@@ -142,12 +142,6 @@ def contacts(labels: Tensor) -> dict[tuple[int, int], int]:
             if n:
                 out[(i + 1, j + 1)] = n
     return out
-
-
-def _neighbour_counts(masks: Tensor) -> Tensor:
-    """``(N, D, H, W)`` float64: how many of each voxel's 26 neighbours lie in each bool mask ``(N, D, H, W)``."""
-    kernel = neighbour_kernel(dtype=torch.float64, device=masks.device)
-    return torch.nn.functional.conv3d(masks.double()[:, None], kernel, padding=1)[:, 0]
 
 
 def relative_motion(poses: Tensor, parent: int, child: int) -> Tensor:
@@ -310,7 +304,7 @@ def _contact_points(labels: Tensor, a: int, b: int, spacing: Tensor, origin: Ten
     """World points ``(N, 3)`` of the voxels of ``a`` and ``b`` that touch the other part."""
     out = []
     for me, other in ((a, b), (b, a)):
-        near = _neighbour_counts((labels == other)[None])[0] > 0
+        near = grid_neighbour_counts((labels == other)[None])[0] > 0
         pts, _ = voxel_centres((labels == me) & near, spacing, origin)
         out.append(pts)
     return torch.cat(out)

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["neighbour_kernel", "neighbour_counts", "mrf_log_prior", "NeighbourCounts"]
+__all__ = ["neighbour_kernel", "grid_neighbour_counts", "neighbour_counts", "mrf_log_prior", "NeighbourCounts"]
 
 
 def neighbour_kernel(*, dtype: torch.dtype = torch.float32, device: torch.device | None = None) -> Tensor:
@@ -21,6 +21,14 @@ def neighbour_kernel(*, dtype: torch.dtype = torch.float32, device: torch.device
     k = torch.ones(1, 1, 3, 3, 3, dtype=dtype, device=device)
     k[0, 0, 1, 1, 1] = 0
     return k
+
+
+def grid_neighbour_counts(grids: Tensor, kernel: Tensor | None = None) -> Tensor:
+    """``(C, D, H, W)``: for every voxel, the sum of each grid ``(C, D, H, W)`` (bool or float) over its 26
+    neighbours (a 3x3x3 convolution; float64 for bool input)."""
+    x = grids.double() if grids.dtype == torch.bool else grids
+    k = neighbour_kernel(dtype=x.dtype, device=x.device) if kernel is None else kernel.to(x.dtype)
+    return F.conv3d(x[:, None], k, padding=1)[:, 0]
 
 
 def neighbour_counts(prob: Tensor, flat: Tensor, shape: tuple[int, int, int], kernel: Tensor) -> Tensor:
@@ -38,7 +46,7 @@ def neighbour_counts(prob: Tensor, flat: Tensor, shape: tuple[int, int, int], ke
     c = prob.shape[0]
     grid = prob.new_zeros(c, shape[0] * shape[1] * shape[2])
     grid[:, flat] = prob
-    counts = F.conv3d(grid.reshape(c, 1, *shape), kernel.to(prob.dtype), padding=1)
+    counts = grid_neighbour_counts(grid.reshape(c, *shape), kernel)
     return counts.reshape(c, -1)[:, flat]
 
 
