@@ -175,8 +175,9 @@ def fit(
 
 
 def _nearest_rotations(rot: Tensor) -> Tensor:
-    """The rotations nearest ``(..., 3, 3)`` matrices (SVD): the float32 pose updates drift off orthonormality (up
-    to 4e-4 for the 64^3 arm's hand over 201 frames), and a result file must hold exact rotations."""
+    """The rotations nearest ``(..., 3, 3)`` matrices (SVD), in float64: the M-step keeps its float32 rotations
+    orthonormal to float32 rounding (about 2e-7, see :func:`~artiseg.poses.reorthonormalize`), and a result file holds
+    rotations exact to float64."""
     u, _, vh = torch.linalg.svd(rot)
     d = torch.linalg.det(u @ vh)
     fix = torch.ones_like(rot[..., 0])

@@ -31,7 +31,7 @@ from torch import Tensor
 
 from .config import PoseOptimizer
 from .mrf import mrf_log_prior
-from .poses import PoseField, apply_twist, transform_points
+from .poses import PoseField, apply_twist, reorthonormalize, transform_points
 from .warp import sample_points
 
 __all__ = [
@@ -285,6 +285,7 @@ def optimize_poses(
     Returns:
         The new rotation ``(T, K, 3, 3)``, translation ``(T, K, 3)`` and a :class:`PoseStepInfo`.
     """
+    rotation = reorthonormalize(rotation)  # the updates' float32 drift, once per call (not per trial step)
     index, w = pack_points(weights, min_weight)
     if frame_weights is not None:
         w = w * torch.gather(frame_weights, 2, index.expand(frame_weights.shape[0], -1, -1))

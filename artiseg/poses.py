@@ -18,6 +18,7 @@ __all__ = [
     "identity_poses",
     "transform_points",
     "apply_twist",
+    "reorthonormalize",
     "to_matrix",
     "from_matrix",
     "interpolate_poses",
@@ -60,6 +61,18 @@ def apply_twist(rotation: Tensor, translation: Tensor, twist: Tensor, pivot: Ten
     new_rot = rot @ rotation
     new_trans = (rot @ (translation - pivot).unsqueeze(-1)).squeeze(-1) + pivot + twist[..., 3:]
     return new_rot, new_trans
+
+
+def reorthonormalize(rotation: Tensor) -> Tensor:
+    """``(..., 3, 3)``: one Newton step towards the nearest rotations, ``R (3 I - R^T R) / 2``, which squares the
+    error of a nearly orthonormal ``R`` (cheap and differentiable; the SVD projection is exact but costlier).
+
+    A fit composes thousands of small float32 updates (and kornia's small-angle branch is first order only): left
+    alone, the 64^3 arm's hand drifted 4e-4 off orthonormal over 201 frames; the M-step applies this step to its
+    start, which holds the drift at float32 rounding."""
+    gram = rotation.transpose(-1, -2) @ rotation
+    eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device)
+    return rotation @ (1.5 * eye - 0.5 * gram)
 
 
 def to_matrix(rotation: Tensor, translation: Tensor) -> Tensor:

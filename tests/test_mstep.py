@@ -69,6 +69,21 @@ def test_recovers_known_motion_of_two_part_phantom(optimizer, iterations):
         assert bool(info.converged.all()) and int(info.iterations.max()) < iterations
 
 
+@pytest.mark.parametrize("optimizer", ["gauss_newton", "lbfgs", "adam"])
+def test_optimize_poses_returns_rotations_from_a_drifted_start(optimizer):
+    # a start 1e-4 off orthonormal, as float32 updates leave it after a long fit: the solver repairs it
+    occ, a0, b0, _, _ = phantom()
+    sdf = signed_distance(occ, smooth=0.6)
+    spacing, origin = torch.ones(3), torch.zeros(3)
+    pts, flat = voxel_centres(occ[0], spacing, origin)
+    problem = PoseProblem(sdf[1:], pts, sdf[0].flatten()[flat], spacing, origin)
+    weights = torch.stack([a0.flatten()[flat], b0.flatten()[flat]]).float()
+    rot, trans = identity_poses(1, 2, like=pts)
+    rot = rot + 1e-4 * torch.randn(rot.shape, generator=torch.Generator().manual_seed(0))
+    r, _, _ = optimize_poses(problem, rot, trans, weights, optimizer=PoseOptimizer(optimizer), iterations=3)
+    assert float((r.transpose(-1, -2) @ r - torch.eye(3)).abs().max()) < 1e-6
+
+
 def test_update_sigma_is_weighted_rms():
     res = torch.tensor([[[1.0, 3.0, 100.0]]])
     w = torch.tensor([[1.0, 1.0, 0.0]])

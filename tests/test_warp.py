@@ -1,6 +1,14 @@
 import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from artiseg.poses import PoseField, apply_twist, identity_poses, interpolate_poses, transform_points
+from artiseg.poses import (
+    PoseField,
+    apply_twist,
+    identity_poses,
+    interpolate_poses,
+    reorthonormalize,
+    transform_points,
+)
 from artiseg.warp import sample_points
 
 
@@ -40,6 +48,27 @@ def test_apply_twist_rotates_about_pivot():
     p = pivot + torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
     q = transform_points(r, t, p[:, :, None])[0, 0, 0]
     assert torch.allclose(q, pivot[0, 0] + torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), atol=1e-12)
+
+
+def test_reorthonormalize_squares_the_drift_of_composed_float32_updates():
+    # 3000 small float32 updates composed as the M-step composes them drift ~1.6e-5 off orthonormal (4e-4 for the
+    # 64^3 arm's hand over a whole fit); one step brings that to float32 rounding, and exact rotations stay put
+    g = torch.Generator().manual_seed(0)
+    rot, trans = identity_poses(1, 4, like=torch.zeros(1))
+    pivot = torch.zeros(1, 4, 3)
+    step = torch.tensor([1e-3] * 3 + [1e-2] * 3)
+    for _ in range(3000):
+        rot, trans = apply_twist(rot, trans, torch.randn(1, 4, 6, generator=g) * step, pivot)
+
+    def error(r):
+        return float((r.transpose(-1, -2) @ r - torch.eye(3)).abs().max())
+
+    assert error(rot) > 5e-6  # the drift is real
+    fixed = reorthonormalize(rot)
+    assert fixed.dtype == torch.float32 and error(fixed) < 5e-7
+    assert torch.allclose(fixed, rot, atol=1e-4)  # a correction, not a different rotation
+    exact = axis_angle_to_rotation_matrix(torch.randn(5, 3, dtype=torch.float64, generator=g))
+    assert torch.allclose(reorthonormalize(exact), exact, atol=1e-14)
 
 
 def test_interpolate_poses_hits_known_frames_and_halfway():
