@@ -26,11 +26,14 @@ from .checks import check_vector3, check_volumes, is_occupancy
 __all__ = ["signed_distance", "gaussian_smooth"]
 
 
-def _frame_sdf(frame: np.ndarray, occupancy: bool, spacing: np.ndarray, band: float, smooth: float) -> np.ndarray:
+def _frame_sdf(
+    frame: np.ndarray, occupancy: bool, spacing: np.ndarray, band: float, smooth: float, out: np.ndarray
+) -> None:
+    """Write one frame's signed distance into ``out`` (float32, the frame's shape)."""
     inside = frame > 0 if not occupancy else frame.astype(bool)
     h = 0.5 * float(spacing.min())
     band_world = band * float(spacing.min())
-    out = np.full(frame.shape, -band_world, dtype=np.float32)
+    out.fill(-band_world)
     # Crop to the object's box plus the band (and the smoothing support): the rest is clamped anyway.
     margin = int(np.ceil(band + 3 * smooth)) + 2
     nz = (
@@ -53,7 +56,6 @@ def _frame_sdf(frame: np.ndarray, occupancy: bool, spacing: np.ndarray, band: fl
     if smooth > 0:
         sdf = ndimage.gaussian_filter(sdf, sigma=[smooth * float(spacing.min()) / s for s in spacing], mode="nearest")
     out[box] = sdf
-    return out
 
 
 def signed_distance(
@@ -88,9 +90,11 @@ def signed_distance(
     occupancy = is_occupancy(volumes)
     frames = volumes.detach().cpu().numpy()
     workers = workers or min(torch.get_num_threads(), len(frames))
+    out = torch.empty(frames.shape, dtype=torch.float32)  # written in place: one copy of the fields, not two
+    dest = out.numpy()
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        out = list(pool.map(lambda f: _frame_sdf(f, occupancy, spacing_np, band, smooth), frames))
-    return torch.from_numpy(np.stack(out)).to(volumes.device)
+        list(pool.map(lambda t: _frame_sdf(frames[t], occupancy, spacing_np, band, smooth, dest[t]), range(len(frames))))
+    return out.to(volumes.device)
 
 
 def gaussian_smooth(fields: Tensor, sigma: float, spacing: Tensor | tuple[float, float, float] | float = 1.0) -> Tensor:
@@ -104,6 +108,17 @@ def gaussian_smooth(fields: Tensor, sigma: float, spacing: Tensor | tuple[float,
     if sigma <= 0:
         return fields
     sp = check_vector3(spacing, "spacing", positive=True)
+    # A few frames at a time into one preallocated result: the shifted copies then cost a chunk's memory, not four
+    # times the whole sequence's (the 128^3 arm's 201 frames are 1.7 GB a copy). Frames are independent, so the
+    # result is the same.
+    result = torch.empty_like(fields, memory_format=torch.contiguous_format)
+    chunk = max(1, (1 << 24) // max(fields[0].numel(), 1))  # about 64 MB of float32 a chunk
+    for start in range(0, fields.shape[0], chunk):
+        result[start : start + chunk] = _smooth_frames(fields[start : start + chunk], sigma, sp)
+    return result
+
+
+def _smooth_frames(fields: Tensor, sigma: float, sp: Tensor) -> Tensor:
     out = fields
     for axis in range(1, 4):  # a weighted sum of shifted copies along each grid axis
         s = sigma * float(sp.min()) / float(sp[axis - 1])
@@ -119,4 +134,4 @@ def gaussian_smooth(fields: Tensor, sigma: float, spacing: Tensor | tuple[float,
         for k in range(1, len(kernel)):
             acc.add_(padded.narrow(axis, k, n), alpha=float(kernel[k]))
         out = acc
-    return out.contiguous()
+    return out

@@ -88,6 +88,9 @@ class PoseStepInfo:
     cost: Tensor
 
 
+_GAUSS_NEWTON_POINTS = 1 << 21  # (frame, part, point) triples Gauss-Newton solves at once
+
+
 def pack_points(weights: Tensor, min_weight: float) -> tuple[Tensor, Tensor]:
     """For each part, the points whose weight reaches ``min_weight`` (times the part's largest weight).
 
@@ -290,9 +293,25 @@ def optimize_poses(
     if frame_weights is not None:
         w = w * torch.gather(frame_weights, 2, index.expand(frame_weights.shape[0], -1, -1))
     if optimizer is PoseOptimizer.GAUSS_NEWTON:
-        return _gauss_newton(
-            problem, rotation, translation, index, w,
-            iterations=iterations, damping=damping, tol=tol, robust_scale=robust_scale,
+        # Each (frame, part) is its own problem: solving the frames a chunk at a time gives the same poses (to
+        # float32 rounding: batched reductions round with the batch size) and bounds the solver's working memory
+        # (some 40 floats per frame, part and point: 0.9 GB at once for the 128^3 arm's 201 frames).
+        chunk = max(1, _GAUSS_NEWTON_POINTS // max(int(index.numel()), 1))
+        solved = [
+            _gauss_newton(
+                PoseProblem(problem.fields[s : s + chunk], problem.points, problem.ref_values, problem.spacing,
+                            problem.origin),
+                rotation[s : s + chunk], translation[s : s + chunk], index, w[s : s + chunk] if w.ndim == 3 else w,
+                iterations=iterations, damping=damping, tol=tol, robust_scale=robust_scale,
+            )
+            for s in range(0, rotation.shape[0], chunk)
+        ]  # fmt: skip
+        if len(solved) == 1:
+            return solved[0]
+        rots, transl, infos = zip(*solved, strict=True)
+        return torch.cat(rots), torch.cat(transl), PoseStepInfo(
+            torch.cat([i.iterations for i in infos]), torch.cat([i.converged for i in infos]),
+            torch.cat([i.cost for i in infos]),
         )  # fmt: skip
     return _torch_optimizer(
         problem, rotation, translation, index, w,

@@ -84,6 +84,37 @@ def test_optimize_poses_returns_rotations_from_a_drifted_start(optimizer):
     assert float((r.transpose(-1, -2) @ r - torch.eye(3)).abs().max()) < 1e-6
 
 
+@pytest.mark.parametrize("per_frame_weights", [False, True])
+def test_gauss_newton_solves_frames_in_chunks_with_the_same_result(monkeypatch, per_frame_weights):
+    import artiseg.mstep as mstep
+
+    occ, a0, b0, _, _ = phantom()
+    sdf = signed_distance(occ, smooth=0.6)
+    spacing, origin = torch.ones(3), torch.zeros(3)
+    pts, flat = voxel_centres(occ[0], spacing, origin)
+    fields = torch.cat([sdf[1:], sdf[1:].flip(1), sdf[:1]])  # three different frames
+    problem = PoseProblem(fields, pts, sdf[0].flatten()[flat], spacing, origin)
+    weights = torch.stack([a0.flatten()[flat], b0.flatten()[flat]]).float()
+    g = torch.Generator().manual_seed(3)
+    frame_weights = torch.rand(3, 2, len(pts), generator=g) if per_frame_weights else None
+    rot, trans = identity_poses(3, 2, like=pts)
+    trans = trans + torch.randn(3, 2, 3, generator=g)
+
+    def solve():
+        return optimize_poses(problem, rot, trans, weights, iterations=30, frame_weights=frame_weights)
+
+    whole = solve()
+    monkeypatch.setattr(mstep, "_GAUSS_NEWTON_POINTS", 1)  # one frame a chunk
+    chunked = solve()
+    # the same problems; batched float32 reductions round differently with the batch size (which can change when
+    # a (frame, part) meets the convergence test, hence not its iteration count)
+    moved = [transform_points(r, t, pts) for r, t in (whole[:2], chunked[:2])]
+    assert float((moved[0] - moved[1]).norm(dim=-1).max()) < 1e-3, "voxel"
+    assert torch.allclose(whole[2].cost, chunked[2].cost, rtol=1e-4, atol=1e-6)
+    assert whole[2].iterations.shape == chunked[2].iterations.shape == whole[2].converged.shape == (3, 2)
+    assert float((whole[1] - trans).abs().max()) > 0.1  # the solver moved: the comparison is not of two starts
+
+
 def test_update_sigma_is_weighted_rms():
     res = torch.tensor([[[1.0, 3.0, 100.0]]])
     w = torch.tensor([[1.0, 1.0, 0.0]])
