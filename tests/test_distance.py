@@ -51,3 +51,29 @@ def test_gaussian_smooth_matches_scipy():
     aniso = gaussian_smooth(x, 0.8, (1.0, 1.0, 2.0))
     ref = np.stack([ndimage.gaussian_filter(f.numpy(), (0.8, 0.8, 0.4), mode="nearest", truncate=3.75) for f in x])
     assert np.allclose(aniso.numpy(), ref, atol=1e-12)
+
+
+def test_half_voxel_offset_is_half_the_smallest_spacing():
+    # S = edt - h inside and -(edt - h) outside with h = min(spacing) / 2: along an axis of spacing 1 the surface
+    # voxel reads +0.5 and its outside neighbour -0.5, also when another axis is twice as coarse
+    sdf = signed_distance(box_sequence(frames=2), spacing=(1.0, 1.0, 2.0))
+    assert sdf[0, 4, 8, 8] == pytest.approx(0.5)
+    assert sdf[0, 3, 8, 8] == pytest.approx(-0.5)
+    assert sdf[0, 8, 11, 8] == pytest.approx(0.5)
+    assert sdf[0, 8, 12, 8] == pytest.approx(-0.5)
+
+
+def test_smoothing_of_the_signed_distance_is_isotropic_in_world_units():
+    # smooth is in voxels of the smallest spacing: sigma (0.8, 0.8, 0.4) samples on a (1, 1, 2) grid, replicated borders
+    import numpy as np
+    from scipy import ndimage
+
+    spacing = (1.0, 1.0, 2.0)
+    occ = box_sequence(frames=2)
+    occ[0, 4:6, 4:7, 4:5] = False  # a notch, so the field is not smooth already
+    raw = signed_distance(occ, spacing=spacing)[0].double().numpy()
+    ours = signed_distance(occ, spacing=spacing, smooth=0.8)[0].numpy()
+    ref = ndimage.gaussian_filter(raw, (0.8, 0.8, 0.4), mode="nearest")
+    assert np.abs(ours - ref).max() < 1e-5
+    iso = ndimage.gaussian_filter(raw, 0.8, mode="nearest")
+    assert np.abs(iso - ref).max() > 1e-2  # the test tells the two apart

@@ -363,3 +363,76 @@ def test_urdf_of_slider_ball_and_fixed_joints_reproduces_the_poses(tmp_path):
         for k, pose in enumerate(link_poses(t)):
             predicted = tree.root_poses[t] @ pose @ torch.linalg.inv(rest[k])
             assert torch.allclose(predicted, poses[t, k], atol=1e-6), (t, k)
+
+
+def _track(doc, blob, node, path_name, width):
+    ch = next(c for c in doc["animations"][0]["channels"] if c["target"] == {"node": node, "path": path_name})
+    acc = doc["accessors"][doc["animations"][0]["samplers"][ch["sampler"]]["output"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    data = blob[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
+    return np.frombuffer(data, dtype=np.float32).reshape(-1, width)
+
+
+def test_glb_rotation_track_is_xyzw_of_frame_from_ref(arm_model, tmp_path):
+    # glTF's rotation is (x, y, z, w) (scalar last); the node's animated rotation is the pose's own R, not R^T
+    from scipy.spatial.transform import Rotation
+
+    arm, meshes, _ = arm_model
+    doc, blob = read_glb(write_glb(tmp_path / "m.glb", meshes, arm.poses, fps=10))
+    for node in range(3):
+        quat = _track(doc, blob, node, "rotation", 4)
+        assert quat.shape == (T, 4)
+        assert np.allclose(quat[0], [0, 0, 0, 1], atol=1e-6)  # identity at frame 0
+        bent = Rotation.from_quat(quat[-1].astype(np.float64)).as_matrix()  # scipy's from_quat is x, y, z, w
+        assert np.allclose(bent, arm.poses[-1, node, :3, :3].numpy(), atol=1e-5), node
+
+
+def test_motion_csv_quaternions_rebuild_the_rotations(arm_model, tmp_path):
+    # CSV columns qw, qx, qy, qz (scalar first) are the quaternion of frame_from_ref's R itself (not its conjugate)
+    from scipy.spatial.transform import Rotation
+
+    arm, _, _ = arm_model
+    table = np.loadtxt(write_motion_csv(tmp_path / "m.csv", arm.poses), delimiter=",", skiprows=1)
+    for row in table[table[:, 0] == T - 1]:
+        qw, qx, qy, qz = row[2:6]
+        rot = Rotation.from_quat([qx, qy, qz, qw]).as_matrix()
+        assert np.allclose(rot, arm.poses[T - 1, int(row[1]) - 1, :3, :3].numpy(), atol=1e-7), row[1]
+        assert np.allclose(row[6:], arm.poses[T - 1, int(row[1]) - 1, :3, 3].numpy(), atol=1e-7)
+
+
+def test_part_meshes_sit_on_the_voxels_in_world_units():
+    # marching cubes at 0.5 of a one-hot box: the surface lies half a voxel outside the outermost voxel centres,
+    # world = origin + spacing * index (the one-voxel padding undone), also with an anisotropic grid
+    labels = torch.zeros(10, 12, 8, dtype=torch.long)
+    labels[2:7, 3:9, 1:5] = 1
+    spacing = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
+    origin = torch.tensor([10.0, -3.0, 4.0], dtype=torch.float64)
+    posterior = torch.nn.functional.one_hot(labels, 2).permute(3, 0, 1, 2).float()
+    (mesh,) = part_meshes(posterior, spacing, origin)
+    lo = (origin + spacing * torch.tensor([2.0, 3.0, 1.0], dtype=torch.float64) - spacing / 2).numpy()
+    hi = (origin + spacing * torch.tensor([6.0, 8.0, 4.0], dtype=torch.float64) + spacing / 2).numpy()
+    sp = spacing.numpy()
+    assert np.all(np.abs(mesh.bounds[0] - lo) < 0.2 * sp) and np.all(np.abs(mesh.bounds[1] - hi) < 0.2 * sp)
+
+
+def test_urdf_visual_origin_puts_each_stl_on_its_frame0_world_mesh(arm_model, tmp_path):
+    # each link frame sits at its joint point at rest (frame 0) and the visual/collision origin is -point, so the
+    # link's rest transform times the visual origin maps the STL's vertices onto the part's frame-0 world mesh
+    yourdfpy = pytest.importorskip("yourdfpy")
+    arm, meshes, tree = arm_model
+    path = write_urdf(tmp_path, tree, meshes)
+    robot = yourdfpy.URDF.load(str(path), mesh_dir=str(tmp_path))
+    values = joint_values(tree)
+    robot.update_cfg({k: float(v[0]) for k, v in values.items()})
+    assert torch.allclose(tree.root_poses[0], torch.eye(4, dtype=tree.root_poses.dtype))  # root link = world at rest
+    for part in (1, 2, 3):
+        link = robot.link_map[f"part_{part}"]
+        assert len(link.visuals) == 1 and len(link.collisions) == 1
+        rest = np.array(robot.get_transform(f"part_{part}", f"part_{tree.root}"))
+        for geo in (link.visuals[0], link.collisions[0]):
+            stl = trimesh.load(tmp_path / geo.geometry.mesh.filename, force="mesh")
+            placed = trimesh.transform_points(np.asarray(stl.vertices), rest @ geo.origin)
+            world = meshes[part - 1]
+            assert np.allclose(np.sort(placed, axis=0), np.sort(np.asarray(world.vertices), axis=0), atol=1e-4), part
+        if part != tree.root:
+            assert np.abs(rest[:3, 3]).max() > 1.0  # a real offset: the link frame is away from the world origin

@@ -69,3 +69,19 @@ def test_voxel_centres_order_and_values():
     pts, flat = voxel_centres(mask, SPACING, ORIGIN)
     assert flat.tolist() == [1 * 20 + 2 * 5 + 3, 2 * 20 + 0 + 1]
     assert torch.allclose(pts[0], ORIGIN + SPACING * torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+
+
+def test_rotation_warp_reads_the_input_at_rotation_times_x():
+    # out(x) = vol(R x + t) with R itself, not R^T: a 90-degree turn about world axis 2 through the grid's centre.
+    # Axes 0 and 1 share a spacing so the turn maps voxel centres onto voxel centres; axis 2's spacing differs.
+    spacing = torch.tensor([1.0, 1.0, 2.0], dtype=torch.float64)
+    vol = torch.zeros(1, 9, 9, 9, dtype=torch.float64)
+    vol[0, 6, 5, 3] = 1.0  # (+2, +1) from the centre (4, 4) in the axis-0/1 plane
+    turn = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    centre = world_from_voxel(torch.full((3,), 4.0, dtype=torch.float64), spacing, ORIGIN)
+    t = (centre - turn @ centre)[None]
+    # R (q - c) = p - c  =>  q - c = R^T (2, 1) = (1, -2): the voxel is read at output (5, 2, 3)
+    for mode in ("bilinear", "nearest"):
+        out = warp_volume(vol, turn[None], t, spacing, ORIGIN, mode=mode)
+        assert torch.nonzero(out[0] > 1e-9).tolist() == [[5, 2, 3]], mode
+        assert out[0, 5, 2, 3] == pytest.approx(1.0, abs=1e-12)

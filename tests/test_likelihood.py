@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from artiseg.likelihood import hull_loglik, integrate_frames, robust_loglik
+from artiseg.likelihood import gaussian_loglik, hull_loglik, integrate_frames, robust_loglik
 
 
 def test_hull_loglik_counts_frames_outside_beyond_the_tolerance():
@@ -38,3 +38,36 @@ def test_robust_loglik_caps_a_frame_misfit_and_integrate_adds_label_zero():
     assert float(inlier[0, 0, 0]) > 0.95 and float(inlier[0, 0, 1]) < 1e-6
     ev = integrate_frames(ll, math.log(1 / 24), torch.ones(1))
     assert ev.shape == (2, 2) and float(ev[0, 0]) == pytest.approx(math.log(1 / 24))
+
+
+def test_gaussian_loglik_closed_form_with_sigma_not_one():
+    # pins log N(r; 0, sigma^2) = -0.5 log(2 pi) - log(sigma) - r^2 / (2 sigma^2), sigma in world units (not sigma^2)
+    res = torch.tensor([[[2.0, 0.0]]], dtype=torch.float64)  # (T=1, R=1, P=2)
+    sigma = torch.full((1, 1), 2.0, dtype=torch.float64)
+    ll = gaussian_loglik(res, sigma)
+    assert float(ll[0, 0, 0]) == pytest.approx(-0.5 * math.log(2 * math.pi) - math.log(2.0) - 0.5, abs=1e-12)
+    assert float(ll[0, 0, 1]) == pytest.approx(-0.5 * math.log(2 * math.pi) - math.log(2.0), abs=1e-12)
+
+
+def test_robust_loglik_is_the_weighted_mixture_of_inlier_and_outlier():
+    # pins the mixture (1 - eps) N(r; 0, sigma^2) + eps / w, and the inlier responsibility as its first term's share
+    res = torch.zeros(1, 1, 1, dtype=torch.float64)
+    sigma = torch.ones(1, 1, dtype=torch.float64)
+    outlier = math.log(1 / 24)
+    ll, inlier = robust_loglik(res, sigma, 0.2, outlier)
+    gauss = 1 / math.sqrt(2 * math.pi)  # N(0; 0, 1)
+    mix = 0.8 * gauss + 0.2 / 24
+    assert float(ll) == pytest.approx(math.log(mix), abs=1e-12)
+    assert float(inlier) == pytest.approx(0.8 * gauss / mix, abs=1e-12)
+
+
+def test_integrate_frames_sums_label_zero_over_the_weighted_frames():
+    # pins row 0 (label 0) = sum_t w_t * outlier, the same weighted sum over frames as the parts' rows
+    out = math.log(1 / 24)
+    ll = torch.full((3, 2, 5), -1.5, dtype=torch.float64)  # (T=3, R=2, P=5)
+    ev = integrate_frames(ll, out, torch.ones(3, dtype=torch.float64))
+    torch.testing.assert_close(ev[0], torch.full((5,), 3 * out, dtype=torch.float64))
+    torch.testing.assert_close(ev[1:], torch.full((2, 5), -4.5, dtype=torch.float64))
+    ev = integrate_frames(ll.new_full((4, 2, 5), -1.5), out, torch.full((4,), 0.5, dtype=torch.float64))
+    torch.testing.assert_close(ev[0], torch.full((5,), 2 * out, dtype=torch.float64))
+    torch.testing.assert_close(ev[1:], torch.full((2, 5), -3.0, dtype=torch.float64))

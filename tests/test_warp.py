@@ -91,3 +91,54 @@ def test_pose_field_owns_parameters_and_starts_at_base():
     assert torch.allclose(r, rot) and torch.allclose(t, trans)
     (r.sum() + t.sum()).backward()
     assert field.twist.grad is not None and field.twist.grad.shape == (3, 2, 6)
+
+
+def _rot(vec):
+    return axis_angle_to_rotation_matrix(torch.tensor([vec], dtype=torch.float64))[0]
+
+
+def test_apply_twist_composes_on_the_left_of_a_non_identity_pose():
+    # pins the left update about the pivot: new(x) = exp(omega) (old(x) - c) + c + v, old(x) = R x + t
+    rot = _rot([0.4, -0.3, 0.9])[None, None]
+    trans = torch.tensor([[[1.0, -2.0, 0.5]]], dtype=torch.float64)
+    pivot = torch.tensor([[[0.5, 1.5, -1.0]]], dtype=torch.float64)
+    twist = torch.tensor([[[0.7, 0.2, -0.5, 0.3, -0.1, 0.4]]], dtype=torch.float64)
+    r, t = apply_twist(rot, trans, twist, pivot)
+    x = torch.tensor([[[0.0, 0.0, 0.0], [1.0, 2.0, 3.0], [-2.0, 0.5, 1.0]]], dtype=torch.float64)[None]  # (1, 1, 3, 3)
+    old = transform_points(rot, trans, x)
+    expected = (old - pivot[..., None, :]) @ _rot([0.7, 0.2, -0.5]).T + pivot[..., None, :] + twist[..., None, 3:]
+    torch.testing.assert_close(transform_points(r, t, x), expected, atol=1e-12, rtol=0)
+
+
+def test_interpolate_poses_from_a_non_identity_start():
+    # pins the geodesic in world axes: rot(w) = exp(w log(r1 r0^T)) r0 (relative rotation on the left of r0)
+    r0 = _rot([0.8, 0.0, 0.0])
+    r1 = _rot([0.0, 0.9, 0.0]) @ r0
+    rot = torch.stack([r0[None], r1[None]])
+    trans = torch.zeros(2, 1, 3, dtype=torch.float64)
+    r, _ = interpolate_poses(torch.tensor([0, 2]), rot, trans, 3)
+    torch.testing.assert_close(r[0, 0], r0, atol=1e-12, rtol=0)
+    torch.testing.assert_close(r[2, 0], r1, atol=1e-9, rtol=0)
+    torch.testing.assert_close(r[1, 0], _rot([0.0, 0.45, 0.0]) @ r0, atol=1e-9, rtol=0)
+
+
+def test_move_labels_moves_by_frame_from_ref():
+    # pins move_labels' poses as frame_from_ref: a label voxel at x_0 lands at R x_0 + t in the moved labelling
+    from artiseg.grid import world_from_voxel
+    from artiseg.poses import to_matrix
+    from artiseg.warp import move_labels
+
+    spacing = torch.tensor([1.0, 1.0, 2.0], dtype=torch.float64)
+    origin = torch.tensor([3.0, -2.0, 1.0], dtype=torch.float64)
+    labels = torch.zeros(12, 12, 12, dtype=torch.long)
+    labels[6, 6, 5] = labels[7, 6, 5] = 1  # an L of three voxels, no symmetry the poses below could hide in
+    labels[6, 7, 5] = 1
+    eye = torch.eye(3, dtype=torch.float64)
+    shift = to_matrix(eye, torch.tensor([2.0, 0.0, 0.0], dtype=torch.float64))[None]  # +2 voxels along axis 0
+    moved = move_labels(labels, shift, spacing, origin)
+    assert sorted(map(tuple, torch.nonzero(moved).tolist())) == [(8, 6, 5), (8, 7, 5), (9, 6, 5)]
+    # 90 degrees about world axis 2 through voxel (6, 6, 5): (a, b, c) -> (-b, a, c) relative to that centre
+    turn = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    centre = world_from_voxel(torch.tensor([6.0, 6.0, 5.0], dtype=torch.float64), spacing, origin)
+    moved = move_labels(labels, to_matrix(turn, centre - turn @ centre)[None], spacing, origin)
+    assert sorted(map(tuple, torch.nonzero(moved).tolist())) == [(5, 6, 5), (6, 6, 5), (6, 7, 5)]
