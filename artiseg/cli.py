@@ -7,6 +7,7 @@ Every user error prints one line ``artiseg: error: ...`` on stderr and exits wit
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
 import math
@@ -16,10 +17,12 @@ import shutil
 import sys
 import tempfile
 import time
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
+import numpy as np
 import torch
 
 from . import __version__
@@ -32,7 +35,7 @@ log = logging.getLogger("artiseg")
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:  # one line, exit 2 (argparse prints the usage too)
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+        self.exit(2, f"artiseg: error: {message} (see {self.prog} --help)\n")  # the prefix of every error
 
 
 def _device(name: str) -> torch.device:
@@ -69,7 +72,7 @@ def _is_silhouettes(path: str) -> bool:
     p = Path(path)
     if p.is_dir():
         return True
-    if p.suffix == ".npz" and p.is_file():
+    if p.suffix.lower() == ".npz" and p.is_file():
         import zipfile
 
         try:
@@ -80,9 +83,26 @@ def _is_silhouettes(path: str) -> bool:
     return False
 
 
+def _check_out(out: str, *inputs: str | None) -> None:
+    """Before the work: the output file can be written, and it is none of the inputs (which it would replace)."""
+    from .io import check_output_file
+
+    target = Path(out).resolve()
+    for given in inputs:
+        if given and Path(given).exists() and Path(given).resolve() == target:
+            raise InputError(
+                f"--out {out} is the input {given}: writing it would replace the input; choose another name"
+            )
+    check_output_file(out)
+
+
 def _carve_options(args: argparse.Namespace) -> Any:
     from .hull import CarveOptions
 
+    if args.subsamples < 1:  # the flags' names, not CarveOptions' fields
+        raise InputError(f"--subsamples must be >= 1 (points per voxel edge), got {args.subsamples}")
+    if args.tolerance < 0:
+        raise InputError(f"--tolerance must be >= 0 cameras that may disagree, got {args.tolerance}")
     return CarveOptions(unseen=args.unseen, outside_image=args.outside_image, tolerance=args.tolerance,
                         subsamples=args.subsamples)  # fmt: skip
 
@@ -109,6 +129,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
     config = _config(args)
     device = _device(args.device)
+    _check_out(args.out, args.input, args.start)
     hulls = args.hulls or _is_silhouettes(args.input)
     if hulls and not _overrides(args.set, "model.hull_penalty"):
         config = config.for_hulls()
@@ -119,6 +140,14 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         start = FitResult.load(args.start)
         if start.parts != args.parts:
             raise InputError(f"--start {args.start} has {start.parts} parts but --parts is {args.parts}")
+    if not _is_silhouettes(args.input):
+        given = [flag for flag, value, default in (
+            ("--tolerance", args.tolerance, 0), ("--unseen", args.unseen, "carve"),
+            ("--outside-image", args.outside_image, "ignore"), ("--subsamples", args.subsamples, 1),
+        ) if value != default]  # fmt: skip
+        if given:
+            raise InputError(f"{', '.join(given)}: carving options, but {args.input} holds volumes, not silhouettes; "
+                             "drop them (carve elsewhere with artiseg carve)")  # fmt: skip
     seq = _load_input(args.input, args, device)
     init_labels = init_poses = None
     if start is not None:
@@ -150,6 +179,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     from .io import save_npz_atomic
     from .synthetic import make_arm
 
+    _check_out(args.out)
     if args.kind == "robot":
         from .scenes import ROBOTS, make_robot
 
@@ -162,7 +192,10 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         arm = make_robot(args.name, frames=args.frames, grid=args.grid, amplitude=args.amplitude, seed=args.seed)
     else:
         if args.name:
-            raise InputError(f"synth arm takes no name (got {args.name!r}); for a robot: synth robot {args.name}")
+            from .scenes import ROBOTS
+
+            hint = f"for a robot: synth robot {args.name}" if args.name in ROBOTS else f"robots: {', '.join(ROBOTS)}"
+            raise InputError(f"synth arm takes no name (got {args.name!r}); {hint}")
         arm = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise or 0.0,
                        spacing=1.0 if args.spacing is None else args.spacing, seed=args.seed)  # fmt: skip
     arrays = arm.arrays()
@@ -185,7 +218,9 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 def _cmd_carve(args: argparse.Namespace) -> int:
     from .volumes import save_volumes
 
-    seq = _carve(args.silhouettes, args, _device(args.device))
+    device = _device(args.device)
+    _check_out(args.out, args.silhouettes)
+    seq = _carve(args.silhouettes, args, device)
     out = save_volumes(args.out, seq)
     print(f"wrote {out}: {seq.frames} visual hulls of {'x'.join(map(str, seq.shape))} voxels")
     return 0
@@ -200,18 +235,32 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
     truth = read_npz(truth_path)
     if "gt_labels" not in truth:
         raise InputError(f"{truth_path} has no key 'gt_labels' (found: {', '.join(sorted(truth))})")
-    gt_labels = torch.from_numpy(truth["gt_labels"]).long()
+    raw = truth["gt_labels"]
+    if raw.dtype.kind not in "iub":
+        raise InputError(f"{truth_path}: gt_labels must be integer part labels, got {raw.dtype}")
+    gt_labels = torch.from_numpy(raw.astype(np.int64))
+    if gt_labels.numel() and int(gt_labels.min()) < 0:
+        raise InputError(f"{truth_path}: gt_labels holds negative labels (down to {int(gt_labels.min())}); "
+                         "0 is no part, 1..R the parts")  # fmt: skip
     gt_poses = torch.from_numpy(truth["gt_poses"]).double() if "gt_poses" in truth else None
     if gt_labels.shape != result.labels.shape:
         raise InputError(
             f"ground truth grid {tuple(gt_labels.shape)} differs from the result's {tuple(result.labels.shape)}"
         )
+    for key, mine in (("spacing", result.spacing), ("origin", result.origin)):
+        if key in truth:  # the same voxels must be the same places, or the scores compare different worlds
+            theirs = torch.as_tensor(np.asarray(truth[key], dtype=np.float64)).reshape(-1)
+            if theirs.shape != (3,) or not torch.allclose(theirs, mine.double().cpu(), rtol=1e-6, atol=1e-9):
+                raise InputError(f"{truth_path} has {key} {theirs.tolist()} but the result {mine.tolist()}: "
+                                 "they are not on the same grid (was the result fitted from this file?)")  # fmt: skip
     note = None
     if gt_poses is None:
         note = f"{truth_path} has no gt_poses"
     elif gt_poses.shape != result.poses.shape:  # other part or frame counts: the labels can still be scored
-        (t, r), (tt, tr) = result.poses.shape[:2], gt_poses.shape[:2]
-        note = f"the result has {r} parts and {t} frames, the ground truth {tr} parts and {tt} frames"
+        (t, r), g = result.poses.shape[:2], tuple(gt_poses.shape)
+        theirs = (f"the ground truth {g[1]} parts and {g[0]} frames" if len(g) == 4 and g[2:] == (4, 4)
+                  else f"the ground truth's gt_poses has shape {g}, not (frames, parts, 4, 4)")  # fmt: skip
+        note = f"the result has {r} parts and {t} frames, {theirs}"
         gt_poses = None
     scores = evaluate(result.labels, gt_labels, poses=result.poses if gt_poses is not None else None,
                       true_poses=gt_poses, spacing=result.spacing, origin=result.origin).as_dict()  # fmt: skip
@@ -261,6 +310,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     device = _device(args.device)
     config = _config(args)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {args.out} is a file; the demo writes a folder: give a folder name")
+    for name in ("result.npz", "input.npz", "segmentation.png", "part_1.ply", "part_2.ply", "part_3.ply"):
+        _check_out(str(out / name))  # before the fit: a folder in the way, or a folder this process cannot write
     print(f"artiseg {__version__} demo: the paper's 3-part arm, {args.frames} frames of {args.grid}^3, on {device}")
     tic = time.perf_counter()
     arm = make_arm(frames=args.frames, grid=args.grid, seed=args.seed, noise=args.noise)
@@ -275,11 +328,24 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print(f"machine         {platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
     from .io import save_npz_atomic
 
-    paths = [result.save(out / "result.npz"), save_npz_atomic(out / "input.npz", arm.arrays())]
-    paths.append(save_png(segmentation_figure(result.labels.cpu(), result.poses.cpu(), result.spacing, result.origin),
-                          out / "segmentation.png"))  # fmt: skip
-    paths += save_meshes(part_meshes(result.posterior.cpu(), result.spacing, result.origin), out)
-    print("wrote " + ", ".join(str(p) for p in paths))
+    # Every file is made in a hidden folder inside ``out`` first, then renamed into place: a failure on the way
+    # leaves ``out`` as it was (files of an earlier demo with the same names are replaced at the end).
+    stage = Path(tempfile.mkdtemp(prefix=".artiseg-demo.", dir=out))
+    try:
+        result.save(stage / "result.npz")
+        save_npz_atomic(stage / "input.npz", arm.arrays())
+        save_png(segmentation_figure(result.labels.cpu(), result.poses.cpu(), result.spacing, result.origin),
+                 stage / "segmentation.png")  # fmt: skip
+        save_meshes(part_meshes(result.posterior.cpu(), result.spacing, result.origin), stage)
+        names = sorted(p.name for p in stage.iterdir())
+        for name in names:
+            if (out / name).is_dir():
+                raise IsADirectoryError(errno.EISDIR, "a folder is in the way of the output file", str(out / name))
+        for name in names:
+            os.replace(stage / name, out / name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    print("wrote " + ", ".join(str(out / n) for n in names))
     return 0
 
 
@@ -310,6 +376,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if empty:
         raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
     check_number(args.fps, "--fps", low=0.0, strict=True, unit="frames per second")  # before the work
+    check_number(args.tolerance, "--tolerance", low=0.0, unit="voxels")
+    if args.smooth < 0:
+        raise InputError(f"--smooth must be >= 0 smoothing iterations, got {args.smooth}")
+    if not 0.0 < args.decimate <= 1.0:
+        raise InputError(f"--decimate must be the fraction of faces to keep, in (0, 1], got {args.decimate}")
+    if not formats:
+        raise InputError(f"--mesh-format {args.mesh_format!r} names no format; choose from ply, obj, glb, stl")
     out = Path(args.out).resolve()
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {args.out} is a file; the export writes a folder: give a folder name")
@@ -413,11 +486,15 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def add_carve_options(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--tolerance", type=int, default=0, help="cameras that may disagree (noisy silhouettes)")
-        p.add_argument("--unseen", default="carve", choices=["carve", "keep"], help="voxels no camera sees")
+        what = "; silhouette input only" if p.prog.endswith(" fit") else ""
+        p.add_argument("--tolerance", type=int, default=0,
+                       help=f"cameras that may disagree, for noisy silhouettes (default 0{what})")  # fmt: skip
+        p.add_argument("--unseen", default="carve", choices=["carve", "keep"],
+                       help=f"voxels no camera sees (default carve{what})")  # fmt: skip
         p.add_argument("--outside-image", default="ignore", choices=["ignore", "carve"],
-                       help="how a camera votes on voxels outside its image")  # fmt: skip
-        p.add_argument("--subsamples", type=int, default=1, help="test s^3 points per voxel (thin parts)")
+                       help=f"how a camera votes on voxels outside its image (default ignore{what})")  # fmt: skip
+        p.add_argument("--subsamples", type=int, default=1,
+                       help=f"test s^3 points per voxel, for thin parts (default 1{what})")  # fmt: skip
 
     def add_fit_options(p: argparse.ArgumentParser) -> None:
         p.add_argument("--config", help="TOML file of options (see configs/default.toml)")
@@ -443,14 +520,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", choices=["arm", "robot"], help="the paper's arm, or a bundled robot (needs artiseg[scenes])")
     p.add_argument("name", nargs="?", help="robot: panda, xarm6, a1 or mini_cheetah")
     p.add_argument("--out", "-o", required=True, type=_npz_path, help="sequence .npz")
-    p.add_argument("--frames", type=int, default=201)
-    p.add_argument("--grid", type=int, default=64)
-    p.add_argument("--amplitude", type=float, default=1.0, help="scale of the joint angles")
+    p.add_argument("--frames", type=int, default=201, help="frames T (default 201)")
+    p.add_argument("--grid", type=int, default=64, help="voxels along each axis of the cubic grid (default 64)")
+    p.add_argument("--amplitude", type=float, default=1.0, help="scale of the joint angles (default 1)")
     p.add_argument("--noise", type=float, help="arm: surface noise, voxels (default 0)")
     p.add_argument("--spacing", type=float, help="arm: voxel size in world units (default 1)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--seed", type=int, default=0, help="random seed: the arm's noise, a robot's joint directions (default 0)"
+    )
     p.add_argument("--cameras", type=int, default=0, help="also render silhouettes from a ring of this many cameras")
-    p.add_argument("--image-size", type=int, default=256, help="camera images are this many pixels square")
+    p.add_argument(
+        "--image-size", type=int, default=256, help="camera images are this many pixels square (default 256)"
+    )
     p.set_defaults(run=_cmd_synth)
 
     p = sub.add_parser("carve", help="carve visual hulls from calibrated silhouettes")
@@ -463,14 +544,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="score a result against ground truth")
     p.add_argument("result", help="result .npz from 'artiseg fit'")
     p.add_argument("truth", help=".npz with gt_labels (and gt_poses), e.g. from 'artiseg synth'")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the scores as JSON (null where not computed)")
     p.set_defaults(run=_cmd_eval)
 
     p = sub.add_parser("export", help="part meshes, kinematic structure (URDF), animated glTF, CSV and pictures")
     p.add_argument("result", help="result .npz from 'artiseg fit'")
     p.add_argument("--out", "-o", required=True, help="output folder")
     p.add_argument("--mesh-format", default="ply", help="comma-separated: ply, obj, glb, stl (default ply)")
-    p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the meshes")
+    p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the meshes (default 0)")
     p.add_argument(
         "--joint",
         action="append",
@@ -487,16 +568,17 @@ def build_parser() -> argparse.ArgumentParser:
         "--tolerance",
         type=float,
         default=0.5,
-        help="voxels by which a simpler joint may fit worse than the best one and still win",
+        help="voxels by which a simpler joint may fit worse than the best one and still win (default 0.5; not the "
+        "carving option of fit and carve, which counts cameras)",
     )
     p.set_defaults(run=_cmd_export)
 
     p = sub.add_parser("demo", help="generate the arm, fit it, print the scores, write result, picture and meshes")
     p.add_argument("--out", "-o", default="demo_out", help="output folder (default demo_out)")
-    p.add_argument("--frames", type=int, default=201)
-    p.add_argument("--grid", type=int, default=64)
-    p.add_argument("--noise", type=float, default=0.0)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--frames", type=int, default=201, help="frames T (default 201)")
+    p.add_argument("--grid", type=int, default=64, help="voxels along each axis of the cubic grid (default 64)")
+    p.add_argument("--noise", type=float, default=0.0, help="surface noise of each frame, voxels (default 0)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the noise (default 0)")
     add_fit_options(p)
     p.set_defaults(run=_cmd_demo)
     return parser
@@ -507,6 +589,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
                         format="%(name)s: %(message)s", stream=sys.stderr)  # fmt: skip
+    shown = warnings.showwarning
+    warnings.showwarning = _one_line_warning
     try:
         return int(args.run(args))
     except ArtisegError as err:
@@ -525,6 +609,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("artiseg: interrupted; no file is left half written", file=sys.stderr)
         return 130
+    finally:
+        warnings.showwarning = shown
+
+
+def _one_line_warning(message: Warning | str, category: type[Warning], *_: Any, **__: Any) -> None:
+    """A library warning on the command line: one line, without the Python source line it came from."""
+    print(f"artiseg: warning: {message}", file=sys.stderr)
 
 
 def _out_of_memory(err: BaseException) -> bool:

@@ -93,7 +93,9 @@ def signed_distance(
     out = torch.empty(frames.shape, dtype=torch.float32)  # written in place: one copy of the fields, not two
     dest = out.numpy()
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        list(pool.map(lambda t: _frame_sdf(frames[t], occupancy, spacing_np, band, smooth, dest[t]), range(len(frames))))
+        list(
+            pool.map(lambda t: _frame_sdf(frames[t], occupancy, spacing_np, band, smooth, dest[t]), range(len(frames)))
+        )
     return out.to(volumes.device)
 
 

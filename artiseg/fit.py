@@ -82,7 +82,8 @@ def fit(
     if volumes.is_floating_point() and bool(((volumes == 0) | (volumes == 1)).all()):
         warnings.warn(
             "float volumes are read as distances to the hull surface, and these hold only 0 and 1: if they are "
-            "occupancy, pass volumes.bool() (a mask read as distances fits worse)",
+            "occupancy, pass volumes.bool(), or store them as bool or integers in a file (a mask read as distances "
+            "fits worse)",
             stacklevel=3,  # the caller's line, past the inference-mode decorator
         )
     spacing64 = check_vector3(1.0 if spacing is None else spacing, "spacing", positive=True)

@@ -479,6 +479,10 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
             parts[key] = value.reshape(shape)
         if "name" not in cam:
             raise InputError(f"{meta_path}: camera {name} has no 'name' (the folder of its masks)")
+        if name in names:
+            raise InputError(
+                f"{meta_path}: two cameras are named {name!r}; each camera needs its own name (and folder)"
+            )
         k_list.append(parts["K"])
         rt_list.append(np.concatenate([parts["R"], parts["t"][:, None]], axis=1))
         names.append(name)
@@ -498,6 +502,12 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
             )
         )
     stems = [[p.name for p in f] for f in frames]
+    for name, f in zip(names, frames, strict=True):
+        if not f:
+            sub = folder / name
+            lossy = any(p.suffix.lower() in (".jpg", ".jpeg") for p in sub.iterdir())
+            raise InputError(f"{sub} holds no mask images ({', '.join(_MASK_SUFFIXES)})"
+                             + ("; JPEG is lossy and blurs a mask's edge: save the masks as PNG" if lossy else ""))  # fmt: skip
     for name, s in zip(names, stems, strict=True):
         if s != stems[0]:
             lacking = sorted(set(stems[0]) ^ set(s))
@@ -514,10 +524,6 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
     if unlisted:
         raise InputError(f"{folder}: folder(s) {', '.join(unlisted)} hold the same frames as the cameras but "
                          "cameras.json has no camera of that name; add their calibration or move them out")  # fmt: skip
-    if not stems[0]:
-        lossy = any(p.suffix.lower() in (".jpg", ".jpeg") for p in (folder / names[0]).iterdir())
-        raise InputError(f"{folder / names[0]} holds no mask images ({', '.join(_MASK_SUFFIXES)})"
-                         + ("; JPEG is lossy and blurs a mask's edge: save the masks as PNG" if lossy else ""))  # fmt: skip
     images = []
     for f in frames:
         row = []

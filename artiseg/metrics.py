@@ -18,7 +18,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from .errors import InputError
+from .errors import InputError, InputTypeError
 from .grid import voxel_centres
 from .poses import transform_points
 
@@ -146,6 +146,14 @@ def end_point_error(
     return (total / count if count else float("nan")), per_part, worst
 
 
+def _labels(labels: Tensor, name: str) -> Tensor:
+    """A label grid as an integer tensor (numpy arrays welcome)."""
+    t = torch.as_tensor(labels)
+    if t.is_floating_point() or t.is_complex():
+        raise InputTypeError(f"{name} must hold integer part labels, got {t.dtype}")
+    return t.long() if t.dtype == torch.bool else t
+
+
 def evaluate(
     labels: Tensor,
     true_labels: Tensor,
@@ -155,15 +163,27 @@ def evaluate(
     spacing: Tensor | None = None,
     origin: Tensor | None = None,
 ) -> SegmentationScores:
-    """All scores of a fit (see :class:`SegmentationScores`); EPE needs both pose sets."""
+    """All scores of a fit (see :class:`SegmentationScores`).
+
+    The EPE needs both pose sets and the grid they are in: ``spacing`` and ``origin`` ``(3,)`` (a fit's
+    ``result.spacing`` and ``result.origin``), since it is in voxels and the poses in world units. Labels may be
+    tensors or numpy arrays.
+    """
+    labels, true_labels = _labels(labels, "labels"), _labels(true_labels, "true_labels")
+    if (poses is None) != (true_poses is None):
+        raise InputError("the EPE needs both poses and true_poses (or neither, to score the labels only)")
+    if poses is not None and (spacing is None or origin is None):
+        raise InputError("the EPE is in voxels and the poses in world units: pass spacing= and origin= too (a fit's "
+                         "result.spacing and result.origin)")  # fmt: skip
+    if poses is not None:
+        poses, true_poses = torch.as_tensor(poses), torch.as_tensor(true_poses)
+        spacing, origin = torch.as_tensor(spacing, dtype=torch.float64), torch.as_tensor(origin, dtype=torch.float64)
     parts = int(max(int(true_labels.max()), int(labels.max()), 1))
     if true_poses is not None:
         parts = max(parts, int(true_poses.shape[1]))
     acc, miou, ri, obj, matching = segmentation_scores(labels, true_labels, parts)
     epe, per_part, worst = float("nan"), [], float("nan")
-    if poses is not None and true_poses is not None:
-        spacing = spacing if spacing is not None else torch.ones(3, dtype=torch.float64)
-        origin = origin if origin is not None else torch.zeros(3, dtype=torch.float64)
+    if poses is not None and true_poses is not None and spacing is not None and origin is not None:
         if poses.shape[1] < parts:
             raise InputError(f"the fit has {poses.shape[1]} parts but the ground truth has {parts}")
         epe, per_part, worst = end_point_error(poses, true_poses, true_labels, matching, spacing, origin)

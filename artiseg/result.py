@@ -56,7 +56,8 @@ class FitResult:
         labels: ``(D, H, W)`` int64, 0 = no part, 1..R.
         posterior: ``(R + 1, D, H, W)`` float32, the probability of each label (outside the object: label 0).
         poses: ``(T, R, 4, 4)`` float64 ``frame_from_ref`` in world units; ``poses[0]`` is the identity.
-        spacing, origin: ``(3,)`` float64 of the grid.
+        spacing, origin: ``(3,)`` float64 of the grid, on the CPU whatever the device of the fit (grid metadata,
+            like a tensor's shape; :meth:`to` leaves them there).
         diagnostics: :class:`FrameDiagnostics`.
         alpha: ``(R + 1,)``, beta: float: the estimated MRF parameters.
         history: one dict per EM iteration.
@@ -87,7 +88,16 @@ class FitResult:
                 f"device={self.labels.device}, converged={self.converged})")  # fmt: skip
 
     def to(self, device: torch.device | str) -> FitResult:
-        """This result with every tensor on ``device`` (dtypes unchanged)."""
+        """This result with its tensors on ``device`` (dtypes unchanged; ``spacing`` and ``origin`` stay on the
+        CPU). A dtype is refused: labels are integers, and the posterior's float32 is what a result file holds."""
+        if isinstance(device, torch.dtype):
+            raise InputTypeError(f"FitResult.to takes a device, not a dtype ({device}): its tensors keep their dtypes")
+        try:
+            device = torch.device(device)
+        except (RuntimeError, TypeError):
+            raise InputTypeError(f"FitResult.to takes a device such as 'cpu' or 'cuda', got {device!r}") from None
+        if device.type == "meta":
+            raise InputError("FitResult.to('meta') would drop the result's data; use cpu or cuda")
 
         def move(x: Tensor) -> Tensor:
             return x.to(device)
@@ -96,7 +106,7 @@ class FitResult:
         diagnostics = FrameDiagnostics(move(d.loglik), move(d.sigma), move(d.iterations), move(d.converged))
         return dataclasses.replace(
             self, labels=move(self.labels), posterior=move(self.posterior), poses=move(self.poses),
-            spacing=move(self.spacing), origin=move(self.origin), diagnostics=diagnostics, alpha=move(self.alpha),
+            diagnostics=diagnostics, alpha=move(self.alpha),
         )  # fmt: skip
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -121,7 +131,9 @@ class FitResult:
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write the result to ``.npz`` atomically (never a half file)."""
+        """Write the result to ``.npz`` atomically (never a half file); the name must end in ``.npz``."""
+        if Path(path).suffix.lower() != ".npz":
+            raise InputError(f"{path}: a result is an .npz archive, so its name must end in .npz")
         return save_npz_atomic(path, self.arrays())
 
     @classmethod

@@ -242,8 +242,8 @@ class Starts:
         lam[1:] = torch.where(take, torch.zeros_like(lam[1:]), lam[1:])
         lam = torch.cat([lam, take.to(lam.dtype)[None]], dim=0)
         lam = lam / lam.sum(0, keepdim=True).clamp(min=1e-12)
-        log.info("part %d seeded with %d voxels (attached to part %s)", lam.shape[0] - 1, int(seed.sum()),
-                 None if parent is None else parent + 1)  # fmt: skip
+        log.info("part %d seeded with %d voxels (%s)", lam.shape[0] - 1, int(seed.sum()),
+                 "the first part" if parent is None else f"attached to part {parent + 1}")  # fmt: skip
         return dataclasses.replace(
             state,
             rotation=torch.cat([state.rotation, rot[:, None]], dim=1),

@@ -97,21 +97,25 @@ def _volume_tensor(array: np.ndarray, path: Path) -> Tensor:
         raise InputError(f"{path}: 'volumes' must be a numeric or bool array, got dtype {array.dtype}")
     if array.dtype.kind == "u" and array.dtype.itemsize > 1:
         array = array.astype(np.int64)
-    return torch.from_numpy(np.ascontiguousarray(array))
+    return torch.from_numpy(array if array.flags.c_contiguous else array.copy(order="C"))  # keeps a 0-d array 0-d
 
 
 def load_volumes(path: str | Path) -> VolumeSequence:
     """Load a volume sequence from ``.npz`` (keys above) or ``.npy``."""
     path = Path(path)
-    if path.suffix == ".npy":
+    if path.suffix.lower() == ".npy":
         if not path.is_file():
             raise ResultFileError(f"{path} does not exist or is not a file")
+        if zipfile.is_zipfile(path):
+            raise ResultFileError(f"{path} is a zip archive (an .npz of named arrays), not an .npy array: name it .npz")
         try:
             array = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as err:
-            raise ResultFileError(f"{path} is not a readable .npy file ({err})") from None
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+            raise ResultFileError(f"{path} is not a readable .npy file ({err.__class__.__name__}: {err})") from None
+        if not isinstance(array, np.ndarray):  # pragma: no cover - np.load gives an NpzFile only for zips, caught above
+            raise ResultFileError(f"{path} is not an .npy array")
         return VolumeSequence(_volume_tensor(array, path))
-    if path.suffix != ".npz":
+    if path.suffix.lower() != ".npz":
         raise InputError(f"{path}: expected a .npz or .npy file, got suffix {path.suffix!r}")
     arrays = read_npz(path)
     volumes = _volume_tensor(_require(arrays, "volumes", path), path)

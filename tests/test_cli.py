@@ -251,3 +251,87 @@ def test_files_that_are_not_npz_archives_are_named_as_such(arm_file, tmp_path):
     np.save(tmp_path / "tail.npy", np.frombuffer(b"x" * 10 + b"PK\x05\x06" + b"\0" * 18, np.uint8))
     p = run("eval", str(tmp_path / "tail.npy"), str(arm_file))
     assert p.returncode == 2 and "single array" in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+
+
+def test_outputs_are_checked_before_the_work_and_never_replace_an_input(arm_file, tmp_path, capsys, monkeypatch):
+
+    def boom(*args, **kwargs):
+        raise AssertionError("the fit ran before the output was checked")
+
+    monkeypatch.setattr(sys.modules["artiseg.fit"], "fit", boom)
+    before = arm_file.read_bytes()
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "demo").mkdir()
+    (tmp_path / "demo" / "part_2.ply").mkdir()  # a folder where the demo would write a mesh
+    cases = [
+        (["fit", str(arm_file), "--parts", "3", "--out", str(arm_file)], "would replace the input"),
+        (["fit", str(arm_file), "--parts", "3", "--out", str(tmp_path / "afile" / "r.npz")], "is a file, not a folder"),
+        (
+            ["fit", str(arm_file), "--parts", "3", "--out", str(tmp_path / "r.npz"), "--subsamples", "2"],
+            "carving options, but",
+        ),
+        (["carve", str(arm_file), "--out", str(arm_file)], "would replace the input"),
+        (["demo", "--out", str(tmp_path / "demo"), "--frames", "5", "--grid", "16"], "a folder is in the way"),
+        (["demo", "--out", str(tmp_path / "afile")], "is a file; the demo writes a folder"),
+    ]
+    for args, message in cases:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("artiseg: error:") and message in err[0], (args, err)
+    assert arm_file.read_bytes() == before
+    assert sorted(p.name for p in (tmp_path / "demo").iterdir()) == ["part_2.ply"]
+    assert not (tmp_path / "r.npz").exists()
+
+
+def test_a_demo_that_fails_on_the_way_leaves_its_folder_as_it_was(tmp_path, capsys, monkeypatch):
+    import artiseg.render
+
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+
+    def broken(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(artiseg.render, "save_png", broken)  # after result.npz and input.npz are written
+    assert main(["demo", "--out", str(out), "--frames", "5", "--grid", "16", "--quiet"]) == 2
+    assert "No space left" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["notes.txt"]  # no result.npz, no hidden stage left behind
+
+
+def test_misnamed_and_mismatched_files_are_one_line(arm_file, tmp_path, capsys):
+    import shutil
+
+    shutil.copy(arm_file, tmp_path / "arm.npy")  # an .npz archive under an .npy name
+    (tmp_path / "cut.npy").write_bytes(arm_file.read_bytes()[:100])  # a truncated zip
+    shutil.copy(arm_file, tmp_path / "ARM.NPZ")
+    other = dict(np.load(arm_file))
+    other["spacing"] = other["spacing"] * 2.0
+    np.savez(tmp_path / "other.npz", **other)
+    result = tmp_path / "r.npz"
+    assert main(["fit", str(tmp_path / "ARM.NPZ"), "--parts", "3", "--out", str(result), "--quiet",
+                 "--set", "em.iterations=1"]) == 0  # an upper-case suffix is still an .npz  # fmt: skip
+    capsys.readouterr()
+    cases = [
+        (["fit", str(tmp_path / "arm.npy"), "--parts", "3", "--out", str(tmp_path / "x.npz")], "name it .npz"),
+        (["fit", str(tmp_path / "cut.npy"), "--parts", "3", "--out", str(tmp_path / "x.npz")], "not a readable .npy"),
+        (["eval", str(result), str(tmp_path / "other.npz")], "not on the same grid"),
+        (["export", str(result), "--out", str(tmp_path / "e1"), "--mesh-format", ","], "names no format"),
+        (["export", str(result), "--out", str(tmp_path / "e2"), "--decimate", "0"], "--decimate must be"),
+        (["export", str(result), "--out", str(tmp_path / "e3"), "--smooth", "-1"], "--smooth must be"),
+    ]
+    for args, message in cases:
+        assert main(args) == 2, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("artiseg: error:") and message in err[0], (args, err)
+    assert not any((tmp_path / n).exists() for n in ("x.npz", "e1", "e2", "e3"))
+
+
+def test_library_warnings_are_one_line_on_the_command_line(arm_file, tmp_path):
+    vol = np.load(arm_file)["volumes"][:5]
+    np.savez(tmp_path / "f01.npz", volumes=(vol > 0).astype(np.float32))  # occupancy stored as float 0/1
+    p = run("fit", str(tmp_path / "f01.npz"), "--parts", "2", "--out", str(tmp_path / "r.npz"), "--quiet",
+            "--set", "em.iterations=1")  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("artiseg: warning: float volumes"), p.stderr

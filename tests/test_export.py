@@ -199,7 +199,7 @@ def test_cli_export_bad_input(result_file, tmp_path, capsys):
     assert "part(s) [3] have no voxels" in capsys.readouterr().err
     assert main(["export", str(result_file), "--out", str(tmp_path / "c"), "--mesh-format", "fbx"]) == 2
     assert main(["export", str(result_file), "--out", str(tmp_path / "d"), "--decimate", "1.5"]) == 2
-    assert "keep must be a fraction" in capsys.readouterr().err
+    assert "--decimate must be the fraction of faces to keep" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in "abcd")
 
 

@@ -17,7 +17,14 @@ def small_fit(small_arm):
 def test_small_arm_reaches_stated_accuracy(small_arm, small_fit):
     # 32^3 is half the benchmark's grid: the hand is 61 voxels, 3-4 voxels thick. Stated floor: 0.85 accuracy,
     # 1 voxel EPE (the 64^3 benchmark reaches 0.998 and 0.1; see scripts/bench.py).
-    s = evaluate(small_fit.labels, small_arm.labels, poses=small_fit.poses, true_poses=small_arm.poses)
+    s = evaluate(
+        small_fit.labels,
+        small_arm.labels,
+        poses=small_fit.poses,
+        true_poses=small_arm.poses,
+        spacing=small_arm.spacing,
+        origin=small_arm.origin,
+    )
     assert s.accuracy >= 0.85, s
     assert s.epe <= 1.0, s
 
@@ -54,7 +61,14 @@ def test_spacing_scales_the_world(small_arm, small_fit):
     assert (r.labels == small_fit.labels)[fg].float().mean() > 0.95
     world = small_arm.poses.clone()
     world[..., :3, 3] *= 2.0
-    s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=world, spacing=torch.full((3,), 2.0))
+    s = evaluate(
+        r.labels,
+        small_arm.labels,
+        poses=r.poses,
+        true_poses=world,
+        spacing=torch.full((3,), 2.0),
+        origin=torch.zeros(3),
+    )
     assert s.epe <= 1.0
 
 
@@ -192,7 +206,14 @@ def test_gpu_fit_matches_cpu(small_arm, small_fit):
     assert r.labels.is_cuda and r.poses.is_cuda
     agree = (r.labels.cpu() == small_fit.labels)[small_arm.volumes[0]].float().mean()
     assert agree > 0.95
-    s = evaluate(r.labels.cpu(), small_arm.labels, poses=r.poses.cpu(), true_poses=small_arm.poses)
+    s = evaluate(
+        r.labels.cpu(),
+        small_arm.labels,
+        poses=r.poses.cpu(),
+        true_poses=small_arm.poses,
+        spacing=small_arm.spacing,
+        origin=small_arm.origin,
+    )
     assert s.accuracy >= 0.85 and s.epe <= 1.0
 
 
@@ -214,7 +235,14 @@ def test_float_distance_input_fits_like_occupancy(small_arm, small_fit):
 
     v = torch.from_numpy(np.stack([ndimage.distance_transform_edt(f) for f in small_arm.volumes.numpy()])).float()
     r = artiseg.fit(v, 3)
-    s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=small_arm.poses)
+    s = evaluate(
+        r.labels,
+        small_arm.labels,
+        poses=r.poses,
+        true_poses=small_arm.poses,
+        spacing=small_arm.spacing,
+        origin=small_arm.origin,
+    )
     assert s.accuracy >= 0.85 and s.epe <= 1.0
 
 
@@ -230,7 +258,14 @@ def test_start_from_given_labels_and_poses(small_arm, small_fit):
                     init_poses=poses)  # fmt: skip
     s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=poses, spacing=torch.full((3,), spacing),
                  origin=origin)  # fmt: skip
-    staged = evaluate(small_fit.labels, small_arm.labels, poses=small_fit.poses, true_poses=small_arm.poses)
+    staged = evaluate(
+        small_fit.labels,
+        small_arm.labels,
+        poses=small_fit.poses,
+        true_poses=small_arm.poses,
+        spacing=small_arm.spacing,
+        origin=small_arm.origin,
+    )
     assert s.accuracy >= staged.accuracy - 0.01 and s.accuracy >= 0.9, s
     assert s.epe <= 0.5, s
     assert r.timings["start"] < small_fit.timings["start"]  # no staged start
@@ -283,3 +318,17 @@ def test_a_strict_final_hull_term_gives_label_0_more_phantom(small_arm, small_fi
     with caplog.at_level("WARNING", logger="artiseg"):
         assert torch.equal(artiseg.fit(small_arm.volumes, 3, config=off).labels, small_fit.labels)
     assert any("hull_final=strict does nothing" in r.getMessage() for r in caplog.records)
+
+
+def test_result_to_takes_a_device_and_save_an_npz_name(tmp_path, small_fit):
+    from artiseg.errors import InputError, InputTypeError
+
+    moved = small_fit.to("cpu")
+    assert moved.labels.dtype == torch.int64 and moved.spacing.dtype == torch.float64
+    with pytest.raises(InputTypeError, match="not a dtype"):
+        small_fit.to(torch.float32)
+    with pytest.raises(InputError, match="meta"):
+        small_fit.to("meta")
+    with pytest.raises(InputError, match="must end in .npz"):
+        small_fit.save(tmp_path / "result")
+    assert not (tmp_path / "result").exists()

@@ -175,6 +175,18 @@ def test_folder_round_trip_and_its_errors(tmp_path):
     (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": cam}))
     m, c, *_ = load_silhouettes(tmp_path)
     assert torch.equal(m, masks) and torch.allclose(c.Rt, cams.Rt)  # all mended: it reads again
+    twice = [dict(c) for c in meta["cameras"]]
+    twice[3]["name"] = "cam1"
+    (tmp_path / "cameras.json").write_text(json.dumps({**meta, "cameras": twice}))
+    with pytest.raises(InputError, match="two cameras are named 'cam1'"):
+        load_silhouettes(tmp_path)
+    (tmp_path / "cameras.json").write_text(json.dumps(meta))
+    for f in range(masks.shape[0]):  # a later camera saved as JPEG: its own folder is named, with the hint
+        png = tmp_path / "cam2" / f"{f:04d}.png"
+        Image.open(png).convert("L").save(png.with_suffix(".jpg"))
+        png.unlink()
+    with pytest.raises(InputError, match="cam2 holds no mask images.*JPEG is lossy"):
+        load_silhouettes(tmp_path)
 
 
 def test_folder_reads_alpha_masks_and_orders_frames_by_number(tmp_path):

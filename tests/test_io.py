@@ -1,5 +1,7 @@
 """Files: atomic writes, volume files in both formats."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -43,3 +45,16 @@ def test_wrong_suffix_and_misspelled_key(tmp_path):
     np.savez(tmp_path / "v.npz", volumez=box_sequence().numpy())
     with pytest.raises(InputError, match="did you mean 'volumez'"):
         load_volumes(tmp_path / "v.npz")
+
+
+def test_output_errors_name_the_output_not_a_temporary_file(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(NotADirectoryError, match="afile is a file, not a folder") as err:
+        save_npz_atomic(tmp_path / "afile" / "deeper" / "r.npz", {"a": np.zeros(1)})
+    assert err.value.filename == str(tmp_path / "afile" / "deeper" / "r.npz")
+    proc = Path("/proc")  # a folder no one can make files in, root included (Linux)
+    if not proc.is_dir():
+        pytest.skip("no /proc here")
+    with pytest.raises(OSError) as err:
+        save_npz_atomic(proc / "r.npz", {"a": np.zeros(1)})
+    assert err.value.filename == str(proc / "r.npz") and ".part" not in str(err.value)

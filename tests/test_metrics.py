@@ -1,6 +1,7 @@
 import pytest
 import torch
 
+from artiseg.errors import InputError, InputTypeError
 from artiseg.metrics import evaluate, segmentation_scores
 
 
@@ -46,7 +47,16 @@ def test_epe_of_a_known_translation():
     true_poses = torch.eye(4, dtype=torch.float64).expand(3, 1, 4, 4).clone()
     pred = true_poses.clone()
     pred[1:, 0, 0, 3] = 2.0  # 2 world units along axis 0 = 1 voxel at spacing 2
-    s = evaluate(labels, labels, poses=pred, true_poses=true_poses, spacing=torch.tensor([2.0, 1.0, 1.0]))
+    zero = torch.zeros(3)
+    s = evaluate(labels, labels, poses=pred, true_poses=true_poses, spacing=torch.tensor([2.0, 1.0, 1.0]), origin=zero)
     assert s.epe == pytest.approx(1.0) and s.epe_max == pytest.approx(1.0)
-    s0 = evaluate(labels, labels, poses=true_poses, true_poses=true_poses)
+    s0 = evaluate(labels, labels, poses=true_poses, true_poses=true_poses, spacing=torch.ones(3), origin=zero)
     assert s0.epe == 0.0
+    # numpy labels score the same; an EPE without the grid it is measured in is refused, not guessed
+    assert evaluate(labels.numpy(), labels.numpy()).accuracy == 1.0
+    with pytest.raises(InputError, match="spacing= and origin="):
+        evaluate(labels, labels, poses=pred, true_poses=true_poses)
+    with pytest.raises(InputError, match="both poses and true_poses"):
+        evaluate(labels, labels, poses=pred, spacing=torch.ones(3), origin=zero)
+    with pytest.raises(InputTypeError, match="integer part labels"):
+        evaluate(labels.float(), labels)

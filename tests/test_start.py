@@ -39,7 +39,14 @@ def test_distinctness_is_zero_for_parts_that_move_as_one():
 def test_cluster_start_fits_the_arm(small_arm):
     # On the arm the staged start is better (0.94 at this size); the cluster start is for long trees of small links.
     r = artiseg.fit(small_arm.volumes, 3, config=FitConfig(init=InitOptions(method="clusters")))
-    s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=small_arm.poses)
+    s = evaluate(
+        r.labels,
+        small_arm.labels,
+        poses=r.poses,
+        true_poses=small_arm.poses,
+        spacing=small_arm.spacing,
+        origin=small_arm.origin,
+    )
     assert len(torch.unique(r.labels)) == 4
     assert s.accuracy >= 0.6 and s.epe <= 1.0, s
 
