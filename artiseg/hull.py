@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import logging
 import math
 import operator
 import re
@@ -33,6 +34,8 @@ __all__ = [
     "Cameras", "Unseen", "OutsideImage", "CarveOptions", "camera_ring", "project", "render_silhouettes", "carve",
     "grid_box", "load_silhouettes", "arm_cameras", "carve_synthetic",
 ]  # fmt: skip
+
+log = logging.getLogger("artiseg")
 
 
 class Unseen(str, enum.Enum):
@@ -337,6 +340,7 @@ def carve(
     flat_masks = masks.reshape(t, c, h * w)
     occupancy = torch.zeros(t, total, dtype=torch.bool, device=dev)
     seen_any = torch.zeros(total, dtype=torch.bool, device=dev)
+    camera_sees = torch.zeros(c, dtype=torch.bool, device=dev)
     for start in range(0, total, chunk):
         flat = torch.arange(start, min(start + chunk, total), device=dev)
         index = torch.stack(torch.unravel_index(flat, shape), -1)  # (n, 3) voxel indices, C order
@@ -355,8 +359,16 @@ def carve(
             keep = keep & seen
         occupancy[:, start : start + n] = keep.reshape(t, n, s).any(-1)
         seen_any[start : start + n] = seen.reshape(n, s).any(-1)
+        camera_sees |= vis_d.any(1)
     if not bool(seen_any.any()):
         raise InputError("no camera sees any voxel of the bounds box; check the cameras' poses and the bounds")
+    blind = torch.nonzero(~camera_sees).flatten().tolist()
+    if blind:  # most often a camera-to-world pose given where world-to-camera is expected
+        log.warning(
+            "camera(s) %s see no voxel of the bounds box (it lies behind them or outside their images), so they "
+            "carve nothing; check that their R, t map world to camera (OpenCV: x right, y down, z forward) and the "
+            "bounds", ", ".join(map(str, blind)),
+        )  # fmt: skip
     volumes = occupancy.reshape(t, *shape).to(home)
     empty = torch.nonzero(volumes.flatten(1).sum(1) == 0).flatten().tolist()
     if empty:

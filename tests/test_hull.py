@@ -119,6 +119,25 @@ def test_bad_cameras():
         Cameras(k.expand(2, 3, 3), rt, (8, 8))
 
 
+def test_a_camera_that_sees_none_of_the_box_is_named(caplog):
+    # a camera-to-world pose given for camera 2 (the usual slip): it looks away from the box and carves nothing
+    occ = sphere_sequence()
+    cams = cameras(4)
+    masks = render_silhouettes(occ, SPACING, ORIGIN, cams)
+    bounds, resolution = grid_box((N, N, N), SPACING, ORIGIN)
+    rt = cams.Rt.clone()
+    rot, t = rt[2, :, :3], rt[2, :, 3]
+    rt[2] = torch.cat([rot.T, (-rot.T @ t)[:, None]], 1)
+    with caplog.at_level("WARNING", logger="artiseg"):
+        seq = carve(masks, Cameras(cams.K, rt, cams.image_size), bounds, resolution)
+    assert "camera(s) 2 see no voxel of the bounds box" in caplog.text and "world to camera" in caplog.text
+    assert bool((seq.volumes >= occ).all())  # the other three still carve a hull around the object
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="artiseg"):
+        carve(masks, cams, bounds, resolution)
+    assert "see no voxel" not in caplog.text
+
+
 def write_folder(tmp_path, masks, cams, bounds, resolution):
     meta = {"bounds": bounds.tolist(), "resolution": resolution.tolist(), "cameras": []}
     for c in range(cams.count):
