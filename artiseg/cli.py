@@ -483,6 +483,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="artiseg", description="Rigid parts and their motions from a time series of 3D volumes.")
     parser.add_argument("--version", action="version", version=f"artiseg {__version__}")
     parser.add_argument("-v", "--verbose", action="count", default=0, help="log more (-v info, -vv debug)")
+    # -v after the command too (artiseg fit ... -v); SUPPRESS keeps a -v given before it
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument(
+        "-v", "--verbose", action="count", default=argparse.SUPPRESS, help="log more (-v info, -vv debug)"
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     def add_carve_options(p: argparse.ArgumentParser) -> None:
@@ -502,7 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--device", default="cpu", help="cpu (default) or cuda")
         p.add_argument("--quiet", action="store_true", help="no progress bar")
 
-    p = sub.add_parser("fit", help="segment frame 0 into parts and recover their motions")
+    p = sub.add_parser("fit", parents=[common], help="segment frame 0 into parts and recover their motions")
     p.add_argument("input", help="volumes: .npz (key 'volumes', optional 'spacing', 'origin') or .npy (T, D, H, W); "
                    "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first")  # fmt: skip
     p.add_argument("--parts", "-R", type=int, required=True, help="number of rigid parts R")
@@ -516,7 +521,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_carve_options(p)
     p.set_defaults(run=_cmd_fit)
 
-    p = sub.add_parser("synth", help="generate a synthetic sequence with ground truth")
+    p = sub.add_parser("synth", parents=[common], help="generate a synthetic sequence with ground truth")
     p.add_argument("kind", choices=["arm", "robot"], help="the paper's arm, or a bundled robot (needs artiseg[scenes])")
     p.add_argument("name", nargs="?", help="robot: panda, xarm6, a1 or mini_cheetah")
     p.add_argument("--out", "-o", required=True, type=_npz_path, help="sequence .npz")
@@ -534,20 +539,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(run=_cmd_synth)
 
-    p = sub.add_parser("carve", help="carve visual hulls from calibrated silhouettes")
+    p = sub.add_parser("carve", parents=[common], help="carve visual hulls from calibrated silhouettes")
     p.add_argument("silhouettes", help=".npz with masks, K, Rt, bounds, resolution; or a folder with cameras.json")
     p.add_argument("--out", "-o", required=True, type=_npz_path, help="volumes .npz")
     add_carve_options(p)
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda: where the carving runs")
     p.set_defaults(run=_cmd_carve)
 
-    p = sub.add_parser("eval", help="score a result against ground truth")
+    p = sub.add_parser("eval", parents=[common], help="score a result against ground truth")
     p.add_argument("result", help="result .npz from 'artiseg fit'")
     p.add_argument("truth", help=".npz with gt_labels (and gt_poses), e.g. from 'artiseg synth'")
     p.add_argument("--json", action="store_true", help="print the scores as JSON (null where not computed)")
     p.set_defaults(run=_cmd_eval)
 
-    p = sub.add_parser("export", help="part meshes, kinematic structure (URDF), animated glTF, CSV and pictures")
+    p = sub.add_parser(
+        "export", parents=[common], help="part meshes, kinematic structure (URDF), animated glTF, CSV and pictures"
+    )
     p.add_argument("result", help="result .npz from 'artiseg fit'")
     p.add_argument("--out", "-o", required=True, help="output folder")
     p.add_argument("--mesh-format", default="ply", help="comma-separated: ply, obj, glb, stl (default ply)")
@@ -573,7 +580,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(run=_cmd_export)
 
-    p = sub.add_parser("demo", help="generate the arm, fit it, print the scores, write result, picture and meshes")
+    p = sub.add_parser(
+        "demo", parents=[common], help="generate the arm, fit it, print the scores, write result, picture and meshes"
+    )
     p.add_argument("--out", "-o", default="demo_out", help="output folder (default demo_out)")
     p.add_argument("--frames", type=int, default=201, help="frames T (default 201)")
     p.add_argument("--grid", type=int, default=64, help="voxels along each axis of the cubic grid (default 64)")

@@ -335,3 +335,12 @@ def test_library_warnings_are_one_line_on_the_command_line(arm_file, tmp_path):
     assert p.returncode == 0, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("artiseg: warning: float volumes"), p.stderr
+
+
+def test_verbose_goes_before_or_after_the_command():
+    from artiseg.cli import build_parser
+
+    parse = build_parser().parse_args
+    assert parse(["fit", "x.npz", "--parts", "2", "--out", "y.npz", "-v"]).verbose == 1
+    assert parse(["-vv", "fit", "x.npz", "--parts", "2", "--out", "y.npz"]).verbose == 2
+    assert parse(["fit", "x.npz", "--parts", "2", "--out", "y.npz"]).verbose == 0
