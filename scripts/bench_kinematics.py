@@ -44,7 +44,13 @@ def run_case(name: str, grid: int, frames: int, cameras: int) -> dict:
     parts = int(seq.poses.shape[1])
     result = artiseg.fit(volumes, parts, spacing=seq.spacing, origin=seq.origin, config=config)
     tic = time.perf_counter()
-    tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin)
+    try:
+        tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin)
+    except artiseg.InputError as err:  # e.g. a part the fit left without voxels: no tree, every joint missed
+        rows = [{"parent": tj.parent, "child": tj.child, "true_type": tj.type, "type": None} for tj in seq.joints]
+        return {"case": name, "cameras": cameras, "parts": parts, "frames": frames, "grid": grid,
+                "tree_edit_distance": len(rows), "types_right": 0, "joints": rows, "tree_s": 0.0,
+                "error": str(err)}  # fmt: skip
     elapsed = time.perf_counter() - tic
     matching = match_parts(result.labels, seq.labels, parts)
     true_of = {p: j + 1 for j, p in enumerate(matching)}
@@ -77,7 +83,7 @@ def report(r: dict) -> None:
     print(f"{r['case']} ({r['parts']} parts, {r['frames']} frames of {r['grid']}^3, "
           f"{'carved from ' + str(r['cameras']) + ' cameras' if r['cameras'] else 'exact volumes'}): "
           f"types right {r['types_right']}/{len(r['joints'])}, tree edit distance {r['tree_edit_distance']}, "
-          f"tree in {r['tree_s']:.2f} s")  # fmt: skip
+          f"tree in {r['tree_s']:.2f} s" + (f"; no tree: {r['error']}" if "error" in r else ""))  # fmt: skip
     for row in r["joints"]:
         head = f"  joint {row['parent']}-{row['child']} (true {row['true_type']}): "
         if row["type"] is None:

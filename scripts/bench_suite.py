@@ -4,6 +4,7 @@
     python scripts/bench_suite.py                     # every case, 64^3
     python scripts/bench_suite.py --cases arm xarm6   # some of them
     python scripts/bench_suite.py --json suite.json --markdown suite.md
+    python scripts/bench_suite.py --seeds 3            # also each robot scene with motion seeds 1, 2: the spread
 
 Per case: parts, frames, grid, accuracy, mean IoU, Rand index, EPE (voxels), fit time and peak memory (each fit in
 its own process, through scripts/bench.py), and what limits the case: the accuracy of the same EM started from the
@@ -32,10 +33,10 @@ CASES = {  # name: (bench.py arguments, frames)
 }
 
 
-def run(args: list[str]) -> dict:
+def run(args: list[str], from_truth: bool = True) -> dict:
     out = HERE / ".suite-case.json"
     proc = subprocess.run(
-        [sys.executable, str(HERE / "bench.py"), *args, "--from-truth", "--json", str(out)],
+        [sys.executable, str(HERE / "bench.py"), *args, *(["--from-truth"] if from_truth else []), "--json", str(out)],
         capture_output=True,
         text=True,
     )
@@ -62,6 +63,8 @@ def main() -> int:
     parser.add_argument("--grid", type=int, default=64)
     parser.add_argument("--frames", type=int, help="every case with this many frames (default: the case's own)")
     parser.add_argument("--cameras", type=int, default=8)
+    parser.add_argument("--seeds", type=int, default=1, help="robot scenes with motion seeds 0..N-1 (default 1): "
+                        "how much the figures move with the scene (the arm's motion has no seed)")  # fmt: skip
     parser.add_argument("--json")
     parser.add_argument("--markdown")
     args = parser.parse_args()
@@ -94,14 +97,53 @@ def main() -> int:
             else:
                 line = _line(row)
             print(line, flush=True)
+    spread = _spread(rows, args) if args.seeds > 1 else []
     print(f"machine: {machine}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine, "rows": rows}, indent=2))
+        Path(args.json).write_text(json.dumps({"machine": machine, "rows": rows, "seeds": spread}, indent=2))
     if args.markdown:
         lines = [header, "|" + " --- |" * 13]
         lines += [_line(row) for row in rows if "error" not in row]
+        if spread:
+            lines += ["", SPREAD_HEADER, "|" + " --- |" * 5, *(_spread_line(r) for r in spread)]
         Path(args.markdown).write_text("\n".join(lines) + f"\n\nMachine: {machine}\n")
     return 0
+
+
+SPREAD_HEADER = (
+    "| case | motion seeds | accuracy: mean (min-max) | object voxels right: mean | EPE (voxel): mean (min-max) |"
+)
+
+
+def _spread(rows: list[dict], args: argparse.Namespace) -> list[dict]:
+    """Every robot case again with motion seeds 1..N-1 (seed 0 is the table's row), and the spread of all N."""
+    print("\n" + SPREAD_HEADER + "\n" + "|" + " --- |" * 5, flush=True)
+    out = []
+    for row in rows:
+        name = row["case"].split(",")[0]
+        if name == "arm" or "error" in row:
+            continue
+        extra, frames = CASES[name]
+        carved = "carved" in row["case"]
+        runs = [row]
+        for seed in range(1, args.seeds):
+            r = run([*extra, "--frames", str(row["frames"]), "--grid", str(args.grid), "--seed", str(seed),
+                     *(["--cameras", str(args.cameras)] if carved else [])], from_truth=False)  # fmt: skip
+            if "error" not in r:
+                runs.append(r)
+        summary = {"case": row["case"], "seeds": len(runs)}
+        for key in ("accuracy", "object_accuracy", "epe"):
+            values = [float(r[key]) for r in runs]
+            summary[key] = {"mean": sum(values) / len(values), "min": min(values), "max": max(values), "all": values}
+        out.append(summary)
+        print(_spread_line(summary), flush=True)
+    return out
+
+
+def _spread_line(r: dict) -> str:
+    a, o, e = r["accuracy"], r["object_accuracy"], r["epe"]
+    return (f"| {r['case']} | {r['seeds']} | {a['mean']:.3f} ({a['min']:.3f}-{a['max']:.3f}) | {o['mean']:.3f} | "
+            f"{e['mean']:.2f} ({e['min']:.2f}-{e['max']:.2f}) |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -38,6 +38,20 @@ def test_bench_suite_writes_json_and_markdown(tmp_path):
     assert table[0].startswith("| case |") and len([line for line in table if line.startswith("| arm")]) == 2
 
 
+def test_bench_suite_spread_over_motion_seeds(tmp_path):
+    pytest.importorskip("yourdfpy")
+    js, md = tmp_path / "suite.json", tmp_path / "suite.md"
+    run("bench_suite.py", "--cases", "xarm6", "--grid", "24", "--frames", "5", "--cameras", "6", "--seeds", "2",
+        "--json", str(js), "--markdown", str(md))  # fmt: skip
+    data = json.loads(js.read_text())
+    assert [r["case"] for r in data["seeds"]] == ["xarm6, exact volumes", "xarm6, carved from 6 cameras"]
+    for row, spread in zip(data["rows"], data["seeds"], strict=True):
+        acc = spread["accuracy"]
+        assert spread["seeds"] == 2 and len(acc["all"]) == 2 and acc["all"][0] == row["accuracy"]
+        assert acc["min"] <= acc["mean"] <= acc["max"] and 0 < acc["min"]
+    assert "| motion seeds |" in md.read_text()
+
+
 @pytest.mark.parametrize("cameras", [[], ["--cameras", "6"]])
 def test_bench_kinematics_writes_every_true_joint(tmp_path, cameras):
     out = tmp_path / "kin.json"
