@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from . import __version__
-from .checks import check_number
+from .checks import check_number, check_vector3
 from .config import FitConfig, apply_overrides, load_config
 from .errors import ArtisegError, InputError
 
@@ -129,7 +129,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
     config = _config(args)
     device = _device(args.device)
-    _check_out(args.out, args.input, args.start)
+    _check_out(args.out, args.input)  # --out may be --start: refining a result in place is safe (read first)
     hulls = args.hulls or _is_silhouettes(args.input)
     if hulls and not _overrides(args.set, "model.hull_penalty"):
         config = config.for_hulls()
@@ -249,8 +249,8 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
         )
     for key, mine in (("spacing", result.spacing), ("origin", result.origin)):
         if key in truth:  # the same voxels must be the same places, or the scores compare different worlds
-            theirs = torch.as_tensor(np.asarray(truth[key], dtype=np.float64)).reshape(-1)
-            if theirs.shape != (3,) or not torch.allclose(theirs, mine.double().cpu(), rtol=1e-6, atol=1e-9):
+            theirs = check_vector3(truth[key], f"{truth_path}: {key}", positive=key == "spacing")  # as load_volumes
+            if not torch.allclose(theirs, mine.double().cpu(), rtol=1e-6, atol=1e-9):
                 raise InputError(f"{truth_path} has {key} {theirs.tolist()} but the result {mine.tolist()}: "
                                  "they are not on the same grid (was the result fitted from this file?)")  # fmt: skip
     note = None
@@ -328,8 +328,10 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     print(f"machine         {platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
     from .io import save_npz_atomic
 
-    # Every file is made in a hidden folder inside ``out`` first, then renamed into place: a failure on the way
-    # leaves ``out`` as it was (files of an earlier demo with the same names are replaced at the end).
+    # Every file is made in a hidden folder inside ``out`` first, then renamed into place: a failure while making
+    # them leaves ``out`` as it was. The renames at the end replace the files of an earlier demo of the same names
+    # (a rename failing half way, which a full disk cannot cause, would leave old and new files mixed).
+    out.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(prefix=".artiseg-demo.", dir=out))
     try:
         result.save(stage / "result.npz")
@@ -596,8 +598,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=[logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)],
-                        format="%(name)s: %(message)s", stream=sys.stderr)  # fmt: skip
+    handler = logging.StreamHandler(sys.stderr)  # on artiseg's logger: a host's logging setup stays as it is
+    handler.setFormatter(_OneLine())
+    logger = logging.getLogger("artiseg")
+    level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel([logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)])
     shown = warnings.showwarning
     warnings.showwarning = _one_line_warning
     try:
@@ -620,6 +626,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     finally:
         warnings.showwarning = shown
+        logger.removeHandler(handler)
+        logger.setLevel(level)
+
+
+class _OneLine(logging.Formatter):
+    """``artiseg: warning: ...`` for logged warnings and errors (as for ``warnings.warn``), ``artiseg: ...`` for
+    the -v progress lines."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        level = f"{record.levelname.lower()}: " if record.levelno >= logging.WARNING else ""
+        return f"artiseg: {level}{record.getMessage()}"
 
 
 def _one_line_warning(message: Warning | str, category: type[Warning], *_: Any, **__: Any) -> None:

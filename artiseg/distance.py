@@ -114,7 +114,7 @@ def gaussian_smooth(fields: Tensor, sigma: float, spacing: Tensor | tuple[float,
     # times the whole sequence's (the 128^3 arm's 201 frames are 1.7 GB a copy). Frames are independent, so the
     # result is the same.
     result = torch.empty_like(fields, memory_format=torch.contiguous_format)
-    chunk = max(1, (1 << 24) // max(fields[0].numel(), 1))  # about 64 MB of float32 a chunk
+    chunk = max(1, (1 << 24) // max(fields[0].numel() if len(fields) else 1, 1))  # about 64 MB of float32 a chunk
     for start in range(0, fields.shape[0], chunk):
         result[start : start + chunk] = _smooth_frames(fields[start : start + chunk], sigma, sp)
     return result

@@ -364,10 +364,11 @@ def carve(
         raise InputError("no camera sees any voxel of the bounds box; check the cameras' poses and the bounds")
     blind = torch.nonzero(~camera_sees).flatten().tolist()
     if blind:  # most often a camera-to-world pose given where world-to-camera is expected
+        effect = "carve every voxel" if options.outside_image is OutsideImage.CARVE else "carve nothing"
         log.warning(
-            "camera(s) %s see no voxel of the bounds box (it lies behind them or outside their images), so they "
-            "carve nothing; check that their R, t map world to camera (OpenCV: x right, y down, z forward) and the "
-            "bounds", ", ".join(map(str, blind)),
+            "camera(s) %s (0-based, in the calibration's order) see no voxel of the bounds box (it lies behind them "
+            "or outside their images), so they %s; check that their R, t map world to camera (OpenCV: x right, "
+            "y down, z forward) and the bounds", ", ".join(map(str, blind)), effect,
         )  # fmt: skip
     volumes = occupancy.reshape(t, *shape).to(home)
     empty = torch.nonzero(volumes.flatten(1).sum(1) == 0).flatten().tolist()

@@ -23,15 +23,14 @@ def current_umask() -> int:
 
 
 def check_output_file(path: str | Path) -> Path:
-    """Check, before any work, that a file can be written at ``path``: no folder in its place, and its folder is a
-    folder (made if missing, as ``mkdir -p``) that this process may write in. Raises ``OSError`` naming ``path``
-    or the part of it that is in the way."""
+    """Check, before any work, that a file can be written at ``path``, without making anything: no folder in its
+    place, the nearest existing folder above it is a folder, and this process can write there (a probe file, made
+    and removed: the one sure test of permissions, mount options and file system). Missing folders are made only
+    when the file is written (:func:`atomic_write`). Raises ``OSError`` naming ``path`` or what is in its way."""
     path = Path(path)
-    if path.is_dir():
-        raise IsADirectoryError(errno.EISDIR, "a folder is in the way of the output file", str(path))
-    _make_folder(path.parent, path)
-    try:  # the one sure test of a folder's permissions, mount options and file system: write a file there
-        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=path.parent)
+    above = _nearest_folder(path)
+    try:
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=above)
     except OSError as err:
         raise type(err)(err.errno, f"cannot write in the output's folder ({err.strerror})", str(path)) from None
     os.close(fd)
@@ -39,14 +38,17 @@ def check_output_file(path: str | Path) -> Path:
     return path
 
 
+def _nearest_folder(path: Path) -> Path:
+    """The nearest existing folder above ``path``, checking that nothing is in the way of ``path``."""
+    if path.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "a folder is in the way of the output file", str(path))
+    above = next(p for p in [path.parent, *path.parent.parents] if p.exists() or p == p.parent)
+    if not above.is_dir():
+        raise NotADirectoryError(errno.ENOTDIR, f"{above} is a file, not a folder, so it cannot hold", str(path))
+    return above
+
+
 def _make_folder(folder: Path, target: Path) -> None:
-    for above in [folder, *folder.parents]:  # the nearest existing ancestor must be a folder
-        if above.exists():
-            if not above.is_dir():
-                raise NotADirectoryError(
-                    errno.ENOTDIR, f"{above} is a file, not a folder, so it cannot hold", str(target)
-                )
-            break
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as err:  # name the output, not the folder mkdir tripped on
@@ -60,7 +62,9 @@ def atomic_write(path: str | Path, mode: str = "wb") -> Iterator[IO[Any]]:
     If the block raises (or the process dies), ``path`` is untouched and the temporary file is removed. A missing
     folder is made; errors name ``path``, not the temporary file.
     """
-    path = check_output_file(path)
+    path = Path(path)
+    _nearest_folder(path)
+    _make_folder(path.parent, path)
     try:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
     except OSError as err:

@@ -18,6 +18,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
+from .checks import check_vector3
 from .errors import InputError, InputTypeError
 from .grid import voxel_centres
 from .poses import transform_points
@@ -151,7 +152,7 @@ def _labels(labels: Tensor, name: str) -> Tensor:
     t = torch.as_tensor(labels)
     if t.is_floating_point() or t.is_complex():
         raise InputTypeError(f"{name} must hold integer part labels, got {t.dtype}")
-    return t.long() if t.dtype == torch.bool else t
+    return t.long()  # bool and unsigned integers too (torch reduces few of those)
 
 
 def evaluate(
@@ -177,7 +178,7 @@ def evaluate(
                          "result.spacing and result.origin)")  # fmt: skip
     if poses is not None:
         poses, true_poses = torch.as_tensor(poses), torch.as_tensor(true_poses)
-        spacing, origin = torch.as_tensor(spacing, dtype=torch.float64), torch.as_tensor(origin, dtype=torch.float64)
+        spacing, origin = check_vector3(spacing, "spacing", positive=True), check_vector3(origin, "origin")
     parts = int(max(int(true_labels.max()), int(labels.max()), 1))
     if true_poses is not None:
         parts = max(parts, int(true_poses.shape[1]))

@@ -106,7 +106,9 @@ def load_volumes(path: str | Path) -> VolumeSequence:
     if path.suffix.lower() == ".npy":
         if not path.is_file():
             raise ResultFileError(f"{path} does not exist or is not a file")
-        if zipfile.is_zipfile(path):
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+        if head == b"PK\x03\x04":  # a zip's first bytes (as np.load decides; is_zipfile scans the tail)
             raise ResultFileError(f"{path} is a zip archive (an .npz of named arrays), not an .npy array: name it .npz")
         try:
             array = np.load(path, allow_pickle=False)

@@ -314,7 +314,7 @@ def test_misnamed_and_mismatched_files_are_one_line(arm_file, tmp_path, capsys):
     capsys.readouterr()
     cases = [
         (["fit", str(tmp_path / "arm.npy"), "--parts", "3", "--out", str(tmp_path / "x.npz")], "name it .npz"),
-        (["fit", str(tmp_path / "cut.npy"), "--parts", "3", "--out", str(tmp_path / "x.npz")], "not a readable .npy"),
+        (["fit", str(tmp_path / "cut.npy"), "--parts", "3", "--out", str(tmp_path / "x.npz")], "is a zip archive"),
         (["eval", str(result), str(tmp_path / "other.npz")], "not on the same grid"),
         (["export", str(result), "--out", str(tmp_path / "e1"), "--mesh-format", ","], "names no format"),
         (["export", str(result), "--out", str(tmp_path / "e2"), "--decimate", "0"], "--decimate must be"),
@@ -344,3 +344,18 @@ def test_verbose_goes_before_or_after_the_command():
     assert parse(["fit", "x.npz", "--parts", "2", "--out", "y.npz", "-v"]).verbose == 1
     assert parse(["-vv", "fit", "x.npz", "--parts", "2", "--out", "y.npz"]).verbose == 2
     assert parse(["fit", "x.npz", "--parts", "2", "--out", "y.npz"]).verbose == 0
+
+
+def test_logged_warnings_are_one_line_and_a_scalar_spacing_is_the_same_grid(tmp_path, capsys):
+    vol = np.zeros((3, 12, 12, 12), bool)
+    vol[:, 3:9, 3:9, 3:9] = True
+    labels = np.zeros((12, 12, 12), np.int64)
+    labels[3:9, 3:9, 3:9] = 1
+    np.savez(tmp_path / "v.npz", volumes=vol, spacing=np.float64(2.0), origin=0.0, gt_labels=labels)
+    result = tmp_path / "r.npz"
+    args = ["fit", str(tmp_path / "v.npz"), "--parts", "1", "--out", str(result), "--quiet"]
+    assert main([*args, "--set", "model.hull_final=strict"]) == 0  # strict without the hull term: a logged warning
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and all(line.startswith("artiseg: warning: ") for line in err), err
+    assert main(["eval", str(result), str(tmp_path / "v.npz")]) == 0  # spacing 2 stored as one number
+    assert "voxel accuracy  1.0000" in capsys.readouterr().out

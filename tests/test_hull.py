@@ -130,7 +130,8 @@ def test_a_camera_that_sees_none_of_the_box_is_named(caplog):
     rt[2] = torch.cat([rot.T, (-rot.T @ t)[:, None]], 1)
     with caplog.at_level("WARNING", logger="artiseg"):
         seq = carve(masks, Cameras(cams.K, rt, cams.image_size), bounds, resolution)
-    assert "camera(s) 2 see no voxel of the bounds box" in caplog.text and "world to camera" in caplog.text
+    assert "camera(s) 2 (0-based" in caplog.text and "so they carve nothing" in caplog.text
+    assert "world to camera" in caplog.text
     assert bool((seq.volumes >= occ).all())  # the other three still carve a hull around the object
     caplog.clear()
     with caplog.at_level("WARNING", logger="artiseg"):

@@ -58,3 +58,16 @@ def test_output_errors_name_the_output_not_a_temporary_file(tmp_path):
     with pytest.raises(OSError) as err:
         save_npz_atomic(proc / "r.npz", {"a": np.zeros(1)})
     assert err.value.filename == str(proc / "r.npz") and ".part" not in str(err.value)
+
+
+def test_output_checks_make_nothing_and_npy_data_that_looks_like_a_zip_reads(tmp_path):
+    from artiseg.io import check_output_file
+
+    check_output_file(tmp_path / "a" / "b" / "r.npz")
+    assert list(tmp_path.iterdir()) == []  # no folder, no probe left: folders are made when the file is written
+    data = np.zeros((2, 4, 4, 4), np.float32)
+    data[:, 1:3, 1:3, 1:3] = 1.0
+    data.reshape(-1)[10] = np.frombuffer(b"PK\x05\x06", np.float32)[0]  # a zip's end-record bytes in the data
+    np.save(tmp_path / "v.npy", data)
+    assert (tmp_path / "v.npy").read_bytes().find(b"PK\x05\x06") > 0
+    assert load_volumes(tmp_path / "v.npy").volumes.shape == (2, 4, 4, 4)

@@ -53,7 +53,7 @@ def test_epe_of_a_known_translation():
     s0 = evaluate(labels, labels, poses=true_poses, true_poses=true_poses, spacing=torch.ones(3), origin=zero)
     assert s0.epe == 0.0
     # numpy labels score the same; an EPE without the grid it is measured in is refused, not guessed
-    assert evaluate(labels.numpy(), labels.numpy()).accuracy == 1.0
+    assert evaluate(labels.numpy(), labels.numpy().astype("uint16")).accuracy == 1.0
     with pytest.raises(InputError, match="spacing= and origin="):
         evaluate(labels, labels, poses=pred, true_poses=true_poses)
     with pytest.raises(InputError, match="both poses and true_poses"):
