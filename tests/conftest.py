@@ -23,3 +23,11 @@ def box_sequence(frames=3, size=16, lo=4, hi=12):
     occ = torch.zeros(frames, size, size, size, dtype=torch.bool)
     occ[:, lo:hi, lo:hi, lo:hi] = True
     return occ
+
+
+def arm_scores(result, arm):
+    """Every score of a fit against a synthetic sequence's ground truth, EPE in voxels of its grid."""
+    from artiseg.metrics import evaluate
+
+    return evaluate(result.labels.cpu(), arm.labels, poses=result.poses.cpu(), true_poses=arm.poses,
+                    spacing=arm.spacing, origin=arm.origin)  # fmt: skip

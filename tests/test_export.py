@@ -93,12 +93,18 @@ def test_glb_animation_round_trip(arm_model, tmp_path):
     assert sorted(len(g.vertices) for g in scene.geometry.values()) == sorted(len(m.vertices) for m in meshes)
 
 
-def test_urdf_loads_and_reproduces_the_poses(arm_model, tmp_path):
+@pytest.fixture
+def urdf_robot(arm_model, tmp_path):
+    """The arm's URDF as written and loaded by yourdfpy: ``(robot, joint values)``."""
     yourdfpy = pytest.importorskip("yourdfpy")
-    arm, meshes, tree = arm_model
+    _, meshes, tree = arm_model
     path = write_urdf(tmp_path, tree, meshes)
-    robot = yourdfpy.URDF.load(str(path), mesh_dir=str(tmp_path))
-    values = joint_values(tree)
+    return yourdfpy.URDF.load(str(path), mesh_dir=str(tmp_path)), joint_values(tree)
+
+
+def test_urdf_loads_and_reproduces_the_poses(arm_model, urdf_robot, tmp_path):
+    arm, meshes, tree = arm_model
+    robot, values = urdf_robot
     assert sorted(robot.actuated_joint_names) == sorted(values)
 
     def link_poses(t):
@@ -415,14 +421,11 @@ def test_part_meshes_sit_on_the_voxels_in_world_units():
     assert np.all(np.abs(mesh.bounds[0] - lo) < 0.2 * sp) and np.all(np.abs(mesh.bounds[1] - hi) < 0.2 * sp)
 
 
-def test_urdf_visual_origin_puts_each_stl_on_its_frame0_world_mesh(arm_model, tmp_path):
+def test_urdf_visual_origin_puts_each_stl_on_its_frame0_world_mesh(arm_model, urdf_robot, tmp_path):
     # each link frame sits at its joint point at rest (frame 0) and the visual/collision origin is -point, so the
     # link's rest transform times the visual origin maps the STL's vertices onto the part's frame-0 world mesh
-    yourdfpy = pytest.importorskip("yourdfpy")
     arm, meshes, tree = arm_model
-    path = write_urdf(tmp_path, tree, meshes)
-    robot = yourdfpy.URDF.load(str(path), mesh_dir=str(tmp_path))
-    values = joint_values(tree)
+    robot, values = urdf_robot
     robot.update_cfg({k: float(v[0]) for k, v in values.items()})
     assert torch.allclose(tree.root_poses[0], torch.eye(4, dtype=tree.root_poses.dtype))  # root link = world at rest
     for part in (1, 2, 3):

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import arm_scores
 
 import artiseg
 from artiseg.errors import InputError, InputTypeError, ResultFileError
@@ -17,14 +18,7 @@ def small_fit(small_arm):
 def test_small_arm_reaches_stated_accuracy(small_arm, small_fit):
     # 32^3 is half the benchmark's grid: the hand is 61 voxels, 3-4 voxels thick. Stated floor: 0.85 accuracy,
     # 1 voxel EPE (the 64^3 benchmark reaches 0.998 and 0.1; see scripts/bench.py).
-    s = evaluate(
-        small_fit.labels,
-        small_arm.labels,
-        poses=small_fit.poses,
-        true_poses=small_arm.poses,
-        spacing=small_arm.spacing,
-        origin=small_arm.origin,
-    )
+    s = arm_scores(small_fit, small_arm)
     assert s.accuracy >= 0.85, s
     assert s.epe <= 1.0, s
 
@@ -206,14 +200,7 @@ def test_gpu_fit_matches_cpu(small_arm, small_fit):
     assert r.labels.is_cuda and r.poses.is_cuda
     agree = (r.labels.cpu() == small_fit.labels)[small_arm.volumes[0]].float().mean()
     assert agree > 0.95
-    s = evaluate(
-        r.labels.cpu(),
-        small_arm.labels,
-        poses=r.poses.cpu(),
-        true_poses=small_arm.poses,
-        spacing=small_arm.spacing,
-        origin=small_arm.origin,
-    )
+    s = arm_scores(r, small_arm)
     assert s.accuracy >= 0.85 and s.epe <= 1.0
 
 
@@ -235,14 +222,7 @@ def test_float_distance_input_fits_like_occupancy(small_arm, small_fit):
 
     v = torch.from_numpy(np.stack([ndimage.distance_transform_edt(f) for f in small_arm.volumes.numpy()])).float()
     r = artiseg.fit(v, 3)
-    s = evaluate(
-        r.labels,
-        small_arm.labels,
-        poses=r.poses,
-        true_poses=small_arm.poses,
-        spacing=small_arm.spacing,
-        origin=small_arm.origin,
-    )
+    s = arm_scores(r, small_arm)
     assert s.accuracy >= 0.85 and s.epe <= 1.0
 
 
@@ -258,14 +238,7 @@ def test_start_from_given_labels_and_poses(small_arm, small_fit):
                     init_poses=poses)  # fmt: skip
     s = evaluate(r.labels, small_arm.labels, poses=r.poses, true_poses=poses, spacing=torch.full((3,), spacing),
                  origin=origin)  # fmt: skip
-    staged = evaluate(
-        small_fit.labels,
-        small_arm.labels,
-        poses=small_fit.poses,
-        true_poses=small_arm.poses,
-        spacing=small_arm.spacing,
-        origin=small_arm.origin,
-    )
+    staged = arm_scores(small_fit, small_arm)
     assert s.accuracy >= staged.accuracy - 0.01 and s.accuracy >= 0.9, s
     assert s.epe <= 0.5, s
     assert r.timings["start"] < small_fit.timings["start"]  # no staged start

@@ -42,14 +42,22 @@ def phantom():
     return occ, a0, b0, rot, trans
 
 
-@pytest.mark.parametrize("optimizer,iterations", [("gauss_newton", 15), ("lbfgs", 60), ("adam", 300)])
-def test_recovers_known_motion_of_two_part_phantom(optimizer, iterations):
-    occ, a0, b0, rot_true, trans_true = phantom()
+def phantom_problem(fields=None):
+    """The phantom's pose problem (frame 1's field, or ``fields``) and its two parts' weights ``(2, P)``."""
+    occ, a0, b0, _, _ = phantom()
     sdf = signed_distance(occ, smooth=0.6)
     spacing, origin = torch.ones(3), torch.zeros(3)
     pts, flat = voxel_centres(occ[0], spacing, origin)
-    problem = PoseProblem(sdf[1:], pts, sdf[0].flatten()[flat], spacing, origin)
-    weights = torch.stack([a0.flatten()[flat], b0.flatten()[flat]]).float()
+    fields = sdf[1:] if fields is None else fields(sdf)
+    problem = PoseProblem(fields, pts, sdf[0].flatten()[flat], spacing, origin)
+    return problem, torch.stack([a0.flatten()[flat], b0.flatten()[flat]]).float()
+
+
+@pytest.mark.parametrize("optimizer,iterations", [("gauss_newton", 15), ("lbfgs", 60), ("adam", 300)])
+def test_recovers_known_motion_of_two_part_phantom(optimizer, iterations):
+    _, _, _, rot_true, trans_true = phantom()
+    problem, weights = phantom_problem()
+    pts = problem.points
     rot, trans = identity_poses(1, 2, like=pts)
     r, t, info = optimize_poses(
         problem, rot, trans, weights, optimizer=PoseOptimizer(optimizer), iterations=iterations, lr=0.01
@@ -72,12 +80,8 @@ def test_recovers_known_motion_of_two_part_phantom(optimizer, iterations):
 @pytest.mark.parametrize("optimizer", ["gauss_newton", "lbfgs", "adam"])
 def test_optimize_poses_returns_rotations_from_a_drifted_start(optimizer):
     # a start 1e-4 off orthonormal, as float32 updates leave it after a long fit: the solver repairs it
-    occ, a0, b0, _, _ = phantom()
-    sdf = signed_distance(occ, smooth=0.6)
-    spacing, origin = torch.ones(3), torch.zeros(3)
-    pts, flat = voxel_centres(occ[0], spacing, origin)
-    problem = PoseProblem(sdf[1:], pts, sdf[0].flatten()[flat], spacing, origin)
-    weights = torch.stack([a0.flatten()[flat], b0.flatten()[flat]]).float()
+    problem, weights = phantom_problem()
+    pts = problem.points
     rot, trans = identity_poses(1, 2, like=pts)
     rot = rot + 1e-4 * torch.randn(rot.shape, generator=torch.Generator().manual_seed(0))
     r, _, _ = optimize_poses(problem, rot, trans, weights, optimizer=PoseOptimizer(optimizer), iterations=3)
@@ -88,13 +92,8 @@ def test_optimize_poses_returns_rotations_from_a_drifted_start(optimizer):
 def test_gauss_newton_solves_frames_in_chunks_with_the_same_result(monkeypatch, per_frame_weights):
     import artiseg.mstep as mstep
 
-    occ, a0, b0, _, _ = phantom()
-    sdf = signed_distance(occ, smooth=0.6)
-    spacing, origin = torch.ones(3), torch.zeros(3)
-    pts, flat = voxel_centres(occ[0], spacing, origin)
-    fields = torch.cat([sdf[1:], sdf[1:].flip(1), sdf[:1]])  # three different frames
-    problem = PoseProblem(fields, pts, sdf[0].flatten()[flat], spacing, origin)
-    weights = torch.stack([a0.flatten()[flat], b0.flatten()[flat]]).float()
+    problem, weights = phantom_problem(lambda sdf: torch.cat([sdf[1:], sdf[1:].flip(1), sdf[:1]]))  # 3 frames
+    pts = problem.points
     g = torch.Generator().manual_seed(3)
     frame_weights = torch.rand(3, 2, len(pts), generator=g) if per_frame_weights else None
     rot, trans = identity_poses(3, 2, like=pts)

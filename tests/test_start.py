@@ -1,13 +1,13 @@
 """The starts of EM: the cluster start, the distinctness that chooses between starts."""
 
 import torch
+from conftest import arm_scores
 
 import artiseg
 from artiseg.config import FitConfig, InitOptions
 from artiseg.distance import signed_distance
 from artiseg.em import _Engine
 from artiseg.grid import voxel_centres
-from artiseg.metrics import evaluate
 from artiseg.mstep import PoseProblem
 from artiseg.start import Starts, merge_clusters
 from artiseg.state import EMState
@@ -39,14 +39,7 @@ def test_distinctness_is_zero_for_parts_that_move_as_one():
 def test_cluster_start_fits_the_arm(small_arm):
     # On the arm the staged start is better (0.94 at this size); the cluster start is for long trees of small links.
     r = artiseg.fit(small_arm.volumes, 3, config=FitConfig(init=InitOptions(method="clusters")))
-    s = evaluate(
-        r.labels,
-        small_arm.labels,
-        poses=r.poses,
-        true_poses=small_arm.poses,
-        spacing=small_arm.spacing,
-        origin=small_arm.origin,
-    )
+    s = arm_scores(r, small_arm)
     assert len(torch.unique(r.labels)) == 4
     assert s.accuracy >= 0.6 and s.epe <= 1.0, s
 
