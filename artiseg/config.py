@@ -411,19 +411,24 @@ def parse_value(text: str) -> Any:
 
 def apply_overrides(config: FitConfig, items: list[str] | None) -> FitConfig:
     """``config`` with ``section.option=value`` items (``--set``) applied; every value checked as usual."""
-    data = config_to_dict(config)
+    values = {}
     for item in items or []:
         key, sep, value = item.partition("=")
-        section, dot, name = key.partition(".")
-        if not sep or not dot:
+        if not sep or "." not in key:
             raise ConfigError(f"--set expects section.option=value, got {item!r}")
-        data.setdefault(section, {})[name] = parse_value(value)
-    return config_from_dict(data)
+        values[key] = parse_value(value)  # a later item for the same option wins
+    return _with_options(config, values)
 
 
 def replace_option(config: FitConfig, dotted: str, value: Any) -> FitConfig:
-    """Return a copy of ``config`` with one option ``"section.name"`` set (used for command-line overrides)."""
-    section, _, name = dotted.partition(".")
+    """Return a copy of ``config`` with one option ``"section.name"`` set (checked as usual)."""
+    return _with_options(config, {dotted: value})
+
+
+def _with_options(config: FitConfig, values: dict[str, Any]) -> FitConfig:
+    """``config`` with ``{"section.name": value}`` set, all at once, then checked as a whole."""
     data = config_to_dict(config)
-    data.setdefault(section, {})[name] = value
+    for dotted, value in values.items():
+        section, _, name = dotted.partition(".")
+        data.setdefault(section, {})[name] = value
     return config_from_dict(data)

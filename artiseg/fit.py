@@ -27,7 +27,7 @@ from .em import run_em
 from .errors import InputTypeError
 from .grid import voxel_centres
 from .mstep import PoseProblem
-from .poses import to_matrix
+from .poses import nearest_rotations, to_matrix
 from .result import FitResult, FrameDiagnostics
 from .volumes import VolumeSequence
 
@@ -147,7 +147,7 @@ def fit(
     posterior = grid.reshape(parts + 1, *volumes.shape[1:])
     labels = posterior.argmax(0)
     # Back to plain world coordinates: x = y + origin, so t_world = t + o - R o.
-    rot, trans = _nearest_rotations(state.rotation.double()), state.translation.double()
+    rot, trans = nearest_rotations(state.rotation.double()), state.translation.double()  # exact to float64
     o = origin64.to(device)
     trans = trans + o - (rot @ o)
     poses = to_matrix(rot, trans)
@@ -173,17 +173,6 @@ def fit(
         converged=state.converged,
         timings=timings,
     )
-
-
-def _nearest_rotations(rot: Tensor) -> Tensor:
-    """The rotations nearest ``(..., 3, 3)`` matrices (SVD), in float64: the M-step keeps its float32 rotations
-    orthonormal to float32 rounding (about 2e-7, see :func:`~artiseg.poses.reorthonormalize`), and a result file holds
-    rotations exact to float64."""
-    u, _, vh = torch.linalg.svd(rot)
-    d = torch.linalg.det(u @ vh)
-    fix = torch.ones_like(rot[..., 0])
-    fix[..., 2] = d
-    return (u * fix[..., None, :]) @ vh
 
 
 class ArticulatedSegmenter(nn.Module):

@@ -19,6 +19,7 @@ __all__ = [
     "transform_points",
     "apply_twist",
     "reorthonormalize",
+    "nearest_rotations",
     "to_matrix",
     "from_matrix",
     "interpolate_poses",
@@ -73,6 +74,16 @@ def reorthonormalize(rotation: Tensor) -> Tensor:
     gram = rotation.transpose(-1, -2) @ rotation
     eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device)
     return rotation @ (1.5 * eye - 0.5 * gram)
+
+
+def nearest_rotations(rotation: Tensor) -> Tensor:
+    """``(..., 3, 3)``: the rotations nearest the matrices (SVD, Frobenius norm), exact to their dtype; a fit uses
+    it in float64 on its float32 rotations (which :func:`reorthonormalize` keeps at float32 rounding), so a
+    result file holds exact rotations."""
+    u, _, vh = torch.linalg.svd(rotation)
+    fix = torch.ones_like(rotation[..., 0])
+    fix[..., 2] = torch.linalg.det(u @ vh)
+    return (u * fix[..., None, :]) @ vh
 
 
 def to_matrix(rotation: Tensor, translation: Tensor) -> Tensor:
