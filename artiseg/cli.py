@@ -14,8 +14,10 @@ import math
 import os
 import platform
 import shutil
+import signal
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from collections.abc import Sequence
@@ -352,9 +354,17 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .export import joint_values, write_glb, write_motion_csv, write_motion_npz, write_urdf
+    from .export import (
+        joint_range,
+        joint_units,
+        joint_values,
+        write_glb,
+        write_motion_csv,
+        write_motion_npz,
+        write_urdf,
+    )
     from .io import atomic_write
-    from .kinematics import JointType, kinematic_tree
+    from .kinematics import JointType, check_tree_options, default_root, kinematic_tree
     from .meshes import part_meshes, save_meshes
     from .render import joint_plot, motion_gif, save_png, segmentation_figure
     from .result import FitResult
@@ -369,11 +379,18 @@ def _cmd_export(args: argparse.Namespace) -> int:
         part, sep, kind = item.partition("=")
         if not sep or not part.strip().isdigit():
             raise InputError(f"--joint expects PART=TYPE (e.g. 2=hinge), got {item!r}")
+        if int(part) in prefer:
+            raise InputError(f"--joint names part {int(part)} twice; give one type per part")
         try:
             prefer[int(part)] = JointType(kind.strip().lower())
         except ValueError:
             valid = ", ".join(t.value for t in JointType)
             raise InputError(f"--joint {item!r}: unknown joint type {kind.strip()!r}; choose one of {valid}") from None
+    try:  # before the meshes are built
+        root = args.root if args.root is not None else default_root(result.labels, result.parts)
+        check_tree_options(result.parts, root, prefer)
+    except InputError as err:
+        raise InputError(f"{err} (--root, --joint)") from None
     empty = [i for i in range(1, result.parts + 1) if int((result.labels == i).sum()) == 0]
     if empty:
         raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
@@ -416,7 +433,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
             "joints": [
                 {"parent": j.parent, "child": j.child, "type": j.type.value, "residuals_voxel": j.residuals,
                  "point": j.point.tolist(), "axis": j.axis.tolist(), "contact_voxels": j.contact,
-                 "range": [float(j.values.min()), float(j.values.max())]}
+                 "range": joint_range(j)}
                 for j in tree.joints
             ],
         }  # fmt: skip
@@ -425,7 +442,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         save_png(
             segmentation_figure(result.labels, result.poses, result.spacing, result.origin), stage / "segmentation.png"
         )
-        save_png(joint_plot(joint_values(tree)), stage / "joints.png")
+        save_png(joint_plot(joint_values(tree), units=joint_units(tree)), stage / "joints.png")
         motion_gif(result.labels, result.poses, result.spacing, result.origin, stage / "motion.gif", fps=args.fps)
         names = sorted(p.name for p in stage.iterdir())
         _publish(stage, out)
@@ -606,6 +623,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     logger.setLevel([logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)])
     shown = warnings.showwarning
     warnings.showwarning = _one_line_warning
+    # A `kill` (SIGTERM) unwinds like Ctrl-C, so that the half-built outputs in temporary files are removed too.
+    main_thread = threading.current_thread() is threading.main_thread()
+    term = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
     try:
         return int(args.run(args))
     except ArtisegError as err:
@@ -621,13 +641,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("artiseg: error: out of memory: the grid and frames need more memory than this machine has; use a "
               "coarser resolution, fewer frames or another device (no file is left half written)", file=sys.stderr)  # fmt: skip
         return 2
-    except KeyboardInterrupt:
-        print("artiseg: interrupted; no file is left half written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as err:
+        how = "terminated" if isinstance(err, _Terminated) else "interrupted"
+        print(f"artiseg: {how}; no file is left half written", file=sys.stderr)
+        return 143 if isinstance(err, _Terminated) else 130
     finally:
+        if main_thread:  # the handler before (None: one set outside Python; the default is the closest)
+            signal.signal(signal.SIGTERM, signal.SIG_DFL if term is None else term)
         warnings.showwarning = shown
         logger.removeHandler(handler)
         logger.setLevel(level)
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command runs so that every ``finally`` cleans up as for Ctrl-C."""
+
+
+def _terminate(signum: int, frame: Any) -> NoReturn:
+    raise _Terminated
 
 
 class _OneLine(logging.Formatter):

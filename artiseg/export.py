@@ -22,8 +22,9 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_
 from torch import Tensor
 
 from .io import atomic_write, save_npz_atomic
-from .kinematics import JointType, KinematicTree
-from .render import PALETTE
+from .kinematics import Joint, JointType, KinematicTree
+from .poses import unwrap_angles
+from .render import part_colours
 
 __all__ = [
     "motion_table",
@@ -31,6 +32,8 @@ __all__ = [
     "write_motion_npz",
     "write_glb",
     "joint_values",
+    "joint_range",
+    "joint_units",
     "write_urdf",
     "ball_euler",
 ]
@@ -119,7 +122,7 @@ def write_glb(path: str | Path, meshes: list[trimesh.Trimesh | None], poses: Ten
         if mesh is not None:
             pos = add(np.asarray(mesh.vertices, dtype=np.float32), "VEC3", target=34962, with_bounds=True)
             idx = add(np.asarray(mesh.faces, dtype=np.uint32).reshape(-1), "SCALAR", target=34963)
-            color = (PALETTE[(i + 1) % len(PALETTE)] / 255).tolist() + [1.0]
+            color = (part_colours(r)[i + 1] / 255).tolist() + [1.0]
             materials.append(
                 {"name": f"part_{i + 1}", "pbrMetallicRoughness": {"baseColorFactor": color, "metallicFactor": 0.0}}
             )
@@ -168,18 +171,37 @@ def _joint_names(joint) -> list[str]:  # type: ignore[no-untyped-def]
     return [f"{base}_{a}" for a in "xyz"] if joint.type is JointType.BALL else [base]
 
 
+def _joint_series(joint: Joint) -> dict[str, Tensor]:
+    """Per-frame values ``(T,)`` of one joint's URDF joints, by name (a ball joint's three Euler angles, unwrapped
+    over the frames; none for a fixed joint)."""
+    names = _joint_names(joint)
+    if joint.type is JointType.BALL:
+        euler = unwrap_angles(ball_euler(joint.values))
+        return {name: euler[:, k] for k, name in enumerate(names)}
+    if joint.type is JointType.RIGID:
+        return {}
+    return {names[0]: joint.values.double()}
+
+
 def joint_values(tree: KinematicTree) -> dict[str, Tensor]:
     """Per-frame values ``(T,)`` of every URDF joint, by name (fixed joints have none)."""
-    out: dict[str, Tensor] = {}
-    for joint in tree.joints:
-        names = _joint_names(joint)
-        if joint.type is JointType.BALL:
-            euler = ball_euler(joint.values)
-            for k, name in enumerate(names):
-                out[name] = euler[:, k]
-        elif joint.type is not JointType.RIGID:
-            out[names[0]] = joint.values.double()
-    return out
+    return {name: v for joint in tree.joints for name, v in _joint_series(joint).items()}
+
+
+def joint_range(joint: Joint) -> list[float] | list[list[float]]:
+    """The observed range of a joint's value, which the URDF's limits take: ``[min, max]`` (``[0, 0]`` for a rigid
+    joint), or for a ball joint one ``[min, max]`` per intrinsic x-y-z Euler angle."""
+    ranges = [[float(v.min()), float(v.max())] for v in _joint_series(joint).values()]
+    if joint.type is JointType.BALL:
+        return ranges
+    return ranges[0] if ranges else [0.0, 0.0]
+
+
+def joint_units(tree: KinematicTree) -> dict[str, str]:
+    """The unit of every URDF joint's values (:func:`joint_values`), by name: ``"rad"`` for angles, ``"world
+    units"`` for a slider's displacement."""
+    return {name: "world units" if j.type is JointType.SLIDER else "rad" for j in tree.joints
+            if j.type is not JointType.RIGID for name in _joint_names(j)}  # fmt: skip
 
 
 def _xyz(v: Tensor | np.ndarray) -> str:

@@ -31,7 +31,6 @@ import dataclasses
 import enum
 import logging
 
-import numpy as np
 import torch
 import trimesh
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_matrix_to_axis_angle
@@ -42,7 +41,7 @@ from .checks import check_number
 from .errors import InputError
 from .grid import voxel_centres
 from .mrf import grid_neighbour_counts
-from .poses import to_matrix, transform_points
+from .poses import to_matrix, transform_points, unwrap_angles
 from .warp import move_labels
 
 log = logging.getLogger("artiseg")
@@ -54,6 +53,8 @@ __all__ = [
     "contacts",
     "relative_motion",
     "fit_joint",
+    "check_tree_options",
+    "default_root",
     "kinematic_tree",
     "pose_parts",
     "PosedModel",
@@ -86,7 +87,7 @@ class Joint:
         axis: ``(3,)`` unit axis (hinge: rotation axis; slider: direction), zeros otherwise.
         values: ``(T,)`` joint value per frame (hinge: angle in radians about ``axis``; slider: displacement in
             world units), or ``(T, 3)`` rotation vectors for a ball joint, zeros for rigid.
-        contact: number of touching voxel pairs in frame 0.
+        contact: number of voxels of either part that touch the other part in frame 0 (26-neighbours).
     """
 
     parent: int
@@ -232,7 +233,7 @@ def fit_joint(
     res[JointType.BALL] = (_rms(moved, ball_model, spacing), p_ball, zeros, vec)
     # hinge: one axis for all rotations, angles about it, point on the axis nearest the contact
     axis = _principal(vec) if float(vec.norm()) > 0 else torch.tensor([1.0, 0, 0], dtype=torch.float64)
-    theta = vec @ axis
+    theta = unwrap_angles(vec @ axis)  # continuous through +-pi: a turn past half a circle keeps counting
     r_h = axis_angle_to_rotation_matrix(theta[:, None] * axis)
     a_h = (r_h - torch.eye(3, dtype=torch.float64)).reshape(-1, 3)
     # The fixed point is defined up to the axis: solve with a strong pull of its axial coordinate to the contact.
@@ -329,6 +330,26 @@ def _nearest_pair(labels: Tensor, inside: set[int], parts: int, spacing: Tensor)
     return best
 
 
+def check_tree_options(parts: int, root: int, prefer: dict[int, JointType | str] | None) -> None:
+    """Refuse a root or forced joint types that name no part of a model of ``parts`` parts, or the root.
+
+    Raises:
+        InputError: saying which part and what the parts are.
+    """
+    bad = sorted(k for k in (prefer or {}) if not 1 <= int(k) <= parts)
+    if bad:
+        raise InputError(f"joint type requested for part(s) {bad}, but the parts are 1..{parts}")
+    if not 1 <= root <= parts:
+        raise InputError(f"root part {root} does not exist: the parts are 1..{parts}")
+    if root in (prefer or {}):
+        raise InputError(f"part {root} is the root: it has no joint to a parent to give a type; choose another root")
+
+
+def default_root(labels: Tensor, parts: int) -> int:
+    """The root :func:`kinematic_tree` takes when given none: the part with the most voxels."""
+    return int(torch.bincount(labels.flatten().long().cpu(), minlength=parts + 1)[1 : parts + 1].argmax()) + 1
+
+
 @torch.inference_mode(False)  # the hinge refinement differentiates
 def kinematic_tree(
     poses: Tensor, labels: Tensor, spacing: Tensor, origin: Tensor, *, root: int | None = None, tolerance: float = 0.5,
@@ -347,17 +368,12 @@ def kinematic_tree(
     _check_tolerance(tolerance)
     check_number(misfit, "misfit", low=0.0, unit="voxels")
     parts = int(poses.shape[1])
+    if labels.numel() and int(labels.max()) > parts:
+        raise InputError(f"labels hold part {int(labels.max())} but the poses only {parts} parts; give the poses "
+                         "and labels of one fit")  # fmt: skip
     prefer = dict(prefer or {})
-    bad = sorted(k for k in prefer if not 1 <= int(k) <= parts)
-    if bad:
-        raise InputError(f"joint type requested for part(s) {bad}, but the parts are 1..{parts}")
-    sizes = [int((labels == i + 1).sum()) for i in range(parts)]
-    if root is None:
-        root = int(np.argmax(sizes)) + 1
-    if not 1 <= root <= parts:
-        raise InputError(f"root part {root} does not exist: the parts are 1..{parts}")
-    if root in prefer:
-        raise InputError(f"part {root} is the root: it has no joint to a parent to give a type; choose another root")
+    root = default_root(labels, parts) if root is None else root
+    check_tree_options(parts, root, prefer)
     touch = contacts(labels)
     fitted: dict[tuple[int, int], Joint] = {}
     tree: list[Joint] = []
@@ -384,7 +400,9 @@ def kinematic_tree(
             best = ((joint.residuals[joint.type.value], 0), joint)
         tree.append(best[1])
         inside.add(best[1].child)
-    for j in tree:
+    if poses.shape[0] < 2 and tree:
+        log.warning("one frame: there is no motion to tell the joints by, so every joint is rigid")
+    for j in tree if poses.shape[0] >= 2 else ():
         low = min(j.residuals.values())
         if low > misfit:
             log.warning("joint %d-%d: no joint model fits within %.2f voxel (best %.2f voxel RMS, taken: %s): the "
@@ -409,11 +427,27 @@ def pose_parts(tree: KinematicTree, values: dict[int, Tensor], root_pose: Tensor
         ``(R, 4, 4)`` ``frame_from_ref`` of every part (label ``i`` at index ``i - 1``).
     """
     parts = len(tree.joints) + 1
+    by_child = {j.child: j for j in tree.joints}
+    unknown = sorted(set(values) - set(by_child))
+    if unknown:
+        raise InputError(f"joint values given for part(s) {unknown}, which end no joint: the joints end in parts "
+                         f"{sorted(by_child)} (the root, part {tree.root}, has none)")  # fmt: skip
+    given: dict[int, Tensor] = {}
+    for child, value in values.items():
+        joint = by_child[child]
+        v = torch.as_tensor(value, dtype=torch.float64)
+        want = (3,) if joint.type is JointType.BALL else ()
+        if tuple(v.shape) != want:
+            what = "a rotation vector (3,)" if want else "one number"
+            raise InputError(f"the {joint.type.value} joint of part {child} takes {what}, got shape {tuple(v.shape)}")
+        if not bool(torch.isfinite(v).all()):
+            raise InputError(f"the joint value of part {child} must be finite, got {v.tolist()}")
+        given[child] = v
     out = torch.zeros(parts, 4, 4, dtype=torch.float64)
     out[tree.root - 1] = torch.eye(4, dtype=torch.float64) if root_pose is None else root_pose.double()
     for joint in tree.joints:
-        value = values.get(joint.child, joint.values[0])
-        out[joint.child - 1] = out[joint.parent - 1] @ joint.transform(torch.as_tensor(value, dtype=torch.float64))
+        value = given.get(joint.child, joint.values[0].double())
+        out[joint.child - 1] = out[joint.parent - 1] @ joint.transform(value)
     return out
 
 

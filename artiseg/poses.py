@@ -23,6 +23,7 @@ __all__ = [
     "to_matrix",
     "from_matrix",
     "interpolate_poses",
+    "unwrap_angles",
     "PoseField",
 ]
 
@@ -125,6 +126,16 @@ def interpolate_poses(known: Tensor, rotation: Tensor, translation: Tensor, fram
     rot = step @ r0
     trans = translation[lo] + (translation[hi] - translation[lo]) * w[:, None, None]
     return rot, trans
+
+
+def unwrap_angles(angles: Tensor) -> Tensor:
+    """Angles ``(T, ...)`` in radians made continuous over the frames (dim 0): a step of more than pi is taken the
+    short way round, so a turn past half a circle keeps counting instead of jumping by 2 pi."""
+    if angles.shape[0] < 2:
+        return angles.clone()
+    step = torch.diff(angles, dim=0)
+    wrapped = torch.remainder(step + torch.pi, 2 * torch.pi) - torch.pi
+    return torch.cat([angles[:1], angles[:1] + torch.cumsum(wrapped, dim=0)])
 
 
 class PoseField(nn.Module):

@@ -7,6 +7,8 @@ shows the recovered motion, not the input.
 
 from __future__ import annotations
 
+import colorsys
+import math
 from pathlib import Path
 
 import numpy as np
@@ -17,25 +19,41 @@ from .checks import check_number
 from .io import atomic_write
 from .warp import move_labels
 
-__all__ = ["PALETTE", "projection", "segmentation_figure", "joint_plot", "motion_gif", "save_png"]
+__all__ = ["PALETTE", "part_colours", "projection", "segmentation_figure", "joint_plot", "motion_gif", "save_png"]
 
 PALETTE = np.array(
     [
         (0, 0, 0), (230, 80, 60), (60, 140, 230), (90, 190, 90), (240, 190, 50), (170, 90, 200),
         (60, 200, 200), (240, 120, 180), (140, 110, 70), (150, 150, 150),
+        # Kelly's colours of maximum contrast that differ from the ones above by 50 or more in some channel
+        (243, 195, 0), (135, 86, 146), (243, 132, 0), (161, 202, 241), (190, 0, 50), (0, 136, 86), (0, 103, 165),
+        (249, 147, 121), (136, 45, 23), (141, 182, 0), (43, 61, 38),
     ],
     dtype=np.float64,
 )  # fmt: skip
 
 
+def part_colours(parts: int) -> np.ndarray:
+    """``(parts + 1, 3)`` float RGB colours in 0..255 by label: 0 black, parts 1..20 :data:`PALETTE`'s (no two
+    alike), and past them hues a golden-ratio turn apart; none is black or white."""
+    out = np.zeros((parts + 1, 3), dtype=np.float64)
+    out[: min(parts + 1, len(PALETTE))] = PALETTE[: parts + 1]
+    for k in range(len(PALETTE), parts + 1):
+        hue = (0.11 + 0.618034 * k) % 1.0
+        value = 0.85 if k % 2 else 0.65
+        out[k] = 255 * np.array(colorsys.hsv_to_rgb(hue, 0.75, value))
+    return out
+
+
 def projection(labels: np.ndarray, axis: int) -> np.ndarray:
-    """RGB ``(h, w, 3)`` uint8 view along ``axis``: the nearest labelled voxel, darker with depth."""
+    """RGB ``(h, w, 3)`` uint8 view along ``axis``: the nearest labelled voxel, darker with depth. Rows and columns
+    are the other two array axes, in order."""
     lab = np.moveaxis(labels, axis, 0)
     filled = lab > 0
     depth = np.where(filled.any(0), filled.argmax(0), 0)
     front = np.take_along_axis(lab, depth[None], 0)[0]
     shade = 1.0 - 0.6 * depth / max(lab.shape[0] - 1, 1)
-    rgb = PALETTE[front % len(PALETTE)] * shade[..., None]
+    rgb = part_colours(int(front.max(initial=0)))[front] * shade[..., None]
     rgb[front == 0] = 255
     return rgb.astype(np.uint8)
 
@@ -56,8 +74,13 @@ def segmentation_figure(
     title = "{}, view along axis {}"
     longest = title.format(f"frame {frames - 1}", 2)
     tw = max(tw, int(ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength(longest)) + 4)  # titles never overlap
-    pad, top = 8, 18
-    image = Image.new("RGB", (3 * tw + 4 * pad, 2 * (th + top) + 3 * pad), "white")
+    pad, top = 8, 30
+    parts = int(poses.shape[1])
+    colours = part_colours(parts)
+    per_line = max(1, (3 * tw + 2 * pad) // _KEY_WIDTH)
+    key_lines = -(-parts // per_line)
+    height = 2 * (th + top) + 3 * pad + 14 * key_lines
+    image = Image.new("RGB", (3 * tw + 4 * pad, height), "white")
     draw = ImageDraw.Draw(image)
     for r, ((name, _), row) in enumerate(zip(rows, tiles, strict=True)):
         y = pad + r * (th + top + pad)
@@ -67,7 +90,18 @@ def segmentation_figure(
             image.paste(img, (x, y + top))
             draw.rectangle([x, y + top, x + img.width - 1, y + top + img.height - 1], outline=(200, 200, 200))
             draw.text((x, y + 2), title.format(name, c), fill=(0, 0, 0))
+            down, across = (a for a in range(3) if a != c)
+            draw.text((x, y + 14), f"down: axis {down}, across: axis {across}", fill=(90, 90, 90))
+    y0 = 2 * (th + top) + 2 * pad + 2
+    for k in range(1, parts + 1):  # the key: which colour is which part
+        x = pad + ((k - 1) % per_line) * _KEY_WIDTH
+        y = y0 + 14 * ((k - 1) // per_line)
+        draw.rectangle([x, y + 1, x + 9, y + 10], fill=tuple(int(v) for v in colours[k]))
+        draw.text((x + 13, y), f"part {k}", fill=(0, 0, 0))
     return image
+
+
+_KEY_WIDTH = 64  # pixels per entry of a figure's colour key
 
 
 def save_png(image: Image.Image, path: str | Path) -> Path:
@@ -77,47 +111,73 @@ def save_png(image: Image.Image, path: str | Path) -> Path:
     return Path(path)
 
 
+def nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
+    """About ``count`` round tick values (steps of 1, 2 or 5 times a power of ten) covering ``[lo, hi]``."""
+    span = max(hi - lo, 1e-12)
+    raw = span / max(count - 1, 1)
+    power = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * power for m in (1, 2, 5, 10) if m * power >= raw)
+    first, last = math.floor(lo / step + 1e-9), math.ceil(hi / step - 1e-9)
+    return [round(k * step, 12) for k in range(first, max(last, first + 1) + 1)]
+
+
 def joint_plot(
-    values: dict[str, Tensor], *, size: tuple[int, int] = (720, 360),
-    unit: str = "angle (rad) / displacement (world units)",
+    values: dict[str, Tensor], *, units: dict[str, str] | None = None, size: tuple[int, int] = (720, 300),
+    title: str = "joint values over the frames",
 ) -> Image.Image:  # fmt: skip
-    """A line plot of each joint's value over the frames (one colour per joint, with a legend; ``unit`` labels the
-    value axis)."""
-    w, h = size
-    left, right, top, bottom = 60, 170, 24, 40
-    image = Image.new("RGB", size, "white")
+    """Line plots of each joint's value over the frames: one panel per unit (``units[name]``, default ``"rad"``:
+    angles and displacements get their own axes), one colour per joint, with a legend. ``size`` is the width and
+    the height of one panel, in pixels."""
+    units = dict(units or {})
+    w, panel_h = size
+    left, right, top, gap = 64, 170, 26, 30
+    series = {k: v.detach().cpu().double().numpy() for k, v in values.items()}
+    groups: dict[str, list[str]] = {}
+    for name in series:
+        groups.setdefault(units.get(name, "rad"), []).append(name)
+    panels = max(1, len(groups))
+    h = top + panels * panel_h + (panels - 1) * gap + 10  # a panel: the plot and 40 pixels of frame axis below
+    image = Image.new("RGB", (w, h), "white")
     draw = ImageDraw.Draw(image)
-    if not values:
+    draw.text((left, 6), title, fill=(0, 0, 0))
+    if not series:
         draw.text((left, h // 2), "no movable joint", fill=(0, 0, 0))
         return image
-    series = {k: v.detach().cpu().double().numpy() for k, v in values.items()}
-    lo = min(float(v.min()) for v in series.values())
-    hi = max(float(v.max()) for v in series.values())
-    if hi - lo < 1e-9:
-        lo, hi = lo - 1, hi + 1
     frames = max(len(v) for v in series.values())
-    pw, ph = w - left - right, h - top - bottom
+    colours = part_colours(len(series))
+    order = list(series)
+    pw = w - left - right
+    ph = panel_h - 40
+    for p, (unit, names) in enumerate(groups.items()):
+        y_top = top + p * (ph + 40 + gap)
+        lo = min(float(series[n].min()) for n in names)
+        hi = max(float(series[n].max()) for n in names)
+        if hi - lo < 1e-9:
+            lo, hi = lo - 1, hi + 1
+        ticks = nice_ticks(lo, hi)
+        lo, hi = min(lo, ticks[0]), max(hi, ticks[-1])
 
-    def xy(t: float, v: float) -> tuple[float, float]:
-        return left + pw * t / max(frames - 1, 1), top + ph * (1 - (v - lo) / (hi - lo))
+        def xy(t: float, v: float, lo: float = lo, hi: float = hi, y_top: int = y_top) -> tuple[float, float]:
+            return left + pw * t / max(frames - 1, 1), y_top + ph * (1 - (v - lo) / (hi - lo))
 
-    draw.rectangle([left, top, left + pw, top + ph], outline=(120, 120, 120))
-    for k in range(5):
-        v = lo + (hi - lo) * k / 4
-        y = xy(0, v)[1]
-        draw.line([left - 4, y, left, y], fill=(0, 0, 0))
-        draw.text((4, y - 6), f"{v:.3g}", fill=(0, 0, 0))
-    ticks = sorted({round(k * (frames - 1) / 4) for k in range(5)})
-    for f in ticks:
-        x = xy(f, lo)[0]
-        draw.line([x, top + ph, x, top + ph + 4], fill=(0, 0, 0))
-        draw.text((x - 3 * len(str(f)), top + ph + 6), str(f), fill=(0, 0, 0))
-    draw.text((left + pw // 2 - 14, h - bottom + 22), "frame", fill=(0, 0, 0))
-    draw.text((left, 6), unit, fill=(0, 0, 0))
-    for n, (name, v) in enumerate(series.items()):
-        colour = tuple(int(c) for c in PALETTE[(n + 1) % len(PALETTE)])
-        draw.line([xy(t, float(x)) for t, x in enumerate(v)], fill=colour, width=2)
-        draw.text((left + pw + 10, top + 14 * n), name, fill=colour)
+        for v in ticks:
+            y = xy(0, v)[1]
+            draw.line([left - 4, y, left, y], fill=(0, 0, 0))
+            draw.line([left + 1, y, left + pw - 1, y], fill=(235, 235, 235))
+            draw.text((4, y - 6), f"{v:g}", fill=(0, 0, 0))
+        draw.rectangle([left, y_top, left + pw, y_top + ph], outline=(120, 120, 120))
+        for f in sorted({round(k * (frames - 1) / 4) for k in range(5)}):
+            x = xy(f, lo)[0]
+            draw.line([x, y_top + ph, x, y_top + ph + 4], fill=(0, 0, 0))
+            draw.text((x - 3 * len(str(f)), y_top + ph + 6), str(f), fill=(0, 0, 0))
+        draw.text((left + pw // 2 - 14, y_top + ph + 20), "frame", fill=(0, 0, 0))
+        label = {"rad": "angle (rad)"}.get(unit, f"displacement ({unit})")
+        draw.text((left + pw + 10, y_top - 14), label, fill=(0, 0, 0))
+        for row, name in enumerate(names):
+            n = order.index(name) + 1
+            colour = tuple(int(0.8 * c) for c in colours[n])  # a shade darker: light hues stay visible on white
+            draw.line([xy(t, float(x)) for t, x in enumerate(series[name])], fill=colour, width=2)
+            draw.text((left + pw + 10, y_top + 14 * row), name, fill=colour)
     return image
 
 

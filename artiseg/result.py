@@ -167,10 +167,15 @@ class FitResult:
         _check_rigid(poses, path)
         if not bool(torch.isfinite(posterior).all()) or bool((posterior < 0).any() | (posterior > 1).any()):
             raise ResultFileError(f"{path}: posterior must hold probabilities in [0, 1]; the file is damaged")
-        if labels.ndim != 3 or posterior.shape != (poses.shape[1] + 1, *labels.shape):
+        if labels.ndim != 3 or posterior.ndim != 4 or posterior.shape[1:] != labels.shape:
             raise ResultFileError(
-                f"{path}: labels {tuple(labels.shape)} and posterior {tuple(posterior.shape)} do not fit "
-                f"{poses.shape[1]} parts"
+                f"{path}: labels {tuple(labels.shape)} and posterior {tuple(posterior.shape)} must be (D, H, W) and "
+                "(R + 1, D, H, W) on one grid; the file is damaged"
+            )
+        if posterior.shape[0] != poses.shape[1] + 1:
+            raise ResultFileError(
+                f"{path}: poses {tuple(poses.shape)} hold {poses.shape[1]} parts but posterior "
+                f"{tuple(posterior.shape)} holds {posterior.shape[0] - 1} (and label 0); the file is damaged"
             )
         t, r = poses.shape[:2]
         if labels.numel() and (int(labels.min()) < 0 or int(labels.max()) > r):

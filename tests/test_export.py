@@ -181,10 +181,38 @@ def test_cli_export_forced_joint_type(result_file, tmp_path, capsys, caplog):
         (["--joint", f"{child}=screw"], "unknown joint type 'screw'"),
         (["--joint", f"{root}=hinge"], f"part {root} is the root"),
         (["--root", "7"], "root part 7 does not exist"),
+        (["--joint", f"{child}=hinge", "--joint", f"{child}=ball"], f"--joint names part {child} twice"),
     ):
         assert main(["export", str(result_file), "--out", str(tmp_path / "bad"), *args]) == 2
         assert message in capsys.readouterr().err
         assert not (tmp_path / "bad").exists()
+
+
+def test_cli_export_checks_the_tree_options_before_building_meshes(result_file, tmp_path, monkeypatch, capsys):
+    import artiseg.meshes
+
+    def no_meshes(*args, **kwargs):
+        raise AssertionError("meshes built before the options were checked")
+
+    monkeypatch.setattr(artiseg.meshes, "part_meshes", no_meshes)
+    assert main(["export", str(result_file), "--out", str(tmp_path / "x"), "--root", "7"]) == 2
+    assert "root part 7 does not exist: the parts are 1..3 (--root, --joint)" in capsys.readouterr().err
+
+
+def test_cli_export_killed_midway_leaves_nothing(result_file, tmp_path, monkeypatch, capsys):
+    import os
+    import signal
+
+    import artiseg.export
+
+    def killed(*args, **kwargs):  # `kill PID` while the export is under way
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr(artiseg.export, "write_glb", killed)
+    assert main(["export", str(result_file), "--out", str(tmp_path / "x")]) == 143
+    assert "terminated; no file is left half written" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # neither the folder nor its hidden staging folder
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler before is back
 
 
 def _export(result_file, out, extra):
@@ -203,10 +231,15 @@ def test_cli_export_bad_input(result_file, tmp_path, capsys):
     np.savez(tmp_path / "gap.npz", **arrays)
     assert main(["export", str(tmp_path / "gap.npz"), "--out", str(tmp_path / "b")]) == 2
     assert "part(s) [3] have no voxels" in capsys.readouterr().err
+    arrays = dict(np.load(result_file))
+    arrays["poses"] = arrays["poses"][:, :2]
+    np.savez(tmp_path / "few.npz", **arrays)
+    assert main(["export", str(tmp_path / "few.npz"), "--out", str(tmp_path / "e")]) == 2
+    assert "2, 4, 4) hold 2 parts but posterior (4, " in capsys.readouterr().err
     assert main(["export", str(result_file), "--out", str(tmp_path / "c"), "--mesh-format", "fbx"]) == 2
     assert main(["export", str(result_file), "--out", str(tmp_path / "d"), "--decimate", "1.5"]) == 2
     assert "--decimate must be the fraction of faces to keep" in capsys.readouterr().err
-    assert not any((tmp_path / n).exists() for n in "abcd")
+    assert not any((tmp_path / n).exists() for n in "abcde")
 
 
 def test_cli_export_replaces_a_folder_whole_or_not_at_all(result_file, tmp_path, capsys):
@@ -322,10 +355,43 @@ def test_pictures_show_every_part_and_every_joint(arm_model):
     values = {"a": torch.linspace(0.0, 1.0, 9), "b": torch.linspace(1.0, 0.0, 9)}
     plot = np.asarray(joint_plot(values)).astype(int)
     for n, rises in enumerate((True, False)):  # 'a' rises left to right, 'b' falls
-        mask = np.abs(plot - PALETTE[n + 1]).max(-1) < 10
+        mask = np.abs(plot - 0.8 * PALETTE[n + 1]).max(-1) < 10
         ys, xs = np.nonzero(mask[:, :540])  # the plot area, left of the legend
         left, right = ys[xs < xs.min() + 5].mean(), ys[xs > xs.max() - 5].mean()
         assert (left > right) == rises, (n, left, right)  # image rows grow downwards
+
+
+def test_thirteen_parts_get_thirteen_distinct_colours_and_a_key():
+    from artiseg.render import part_colours, segmentation_figure
+
+    colours = part_colours(13)
+    assert colours.shape == (14, 3) and (colours[0] == 0).all()
+    parts = colours[1:]
+    assert len({tuple(c) for c in parts.round().astype(int)}) == 13  # none repeats
+    assert (parts.max(1) > 60).all() and (parts.min(1) < 230).all()  # none black, none white
+    gap = np.abs(parts[:, None] - parts[None]).max(-1) + 1000 * np.eye(13)
+    assert gap.min() > 25  # told apart by eye
+    labels = torch.zeros(8, 8, 26, dtype=torch.long)
+    for k in range(13):
+        labels[2:6, 2:6, 2 * k : 2 * k + 2] = k + 1
+    poses = torch.eye(4, dtype=torch.float64).expand(2, 13, 4, 4)
+    fig = np.asarray(segmentation_figure(labels, poses, torch.ones(3), torch.zeros(3))).astype(int)
+    key = fig[-40:]  # the colour key under the tiles
+    for k in range(1, 14):
+        assert (np.abs(key - colours[k]).max(-1) < 2).any(), k
+
+
+def test_joint_plot_gives_angles_and_displacements_their_own_axes():
+    from artiseg.render import PALETTE, joint_plot
+
+    values = {"hinge": torch.linspace(0.0, 1.0, 9), "slider": torch.linspace(0.0, 0.01, 9)}
+    one = joint_plot({"hinge": values["hinge"]})
+    two = joint_plot(values, units={"slider": "world units"})
+    assert two.height > 1.8 * one.height - 60  # a second panel
+    plot = np.asarray(two).astype(int)
+    rows = [np.nonzero((np.abs(plot - 0.8 * c).max(-1) < 10)[:, 70:540].any(1))[0] for c in PALETTE[1:3]]
+    assert rows[0].max() < rows[1].min()  # the hinge's line in the upper panel, the slider's in the lower
+    assert np.ptp(rows[1]) > 100  # the slider's 0.01 spans its own panel instead of a flat line on the angles' axis
 
 
 def test_urdf_of_slider_ball_and_fixed_joints_reproduces_the_poses(tmp_path):

@@ -59,6 +59,17 @@ def test_hinge_is_found_with_its_axis_and_point():
     assert j.residuals["hinge"] < 1e-6 and j.residuals["rigid"] > 1.0
 
 
+def test_a_hinge_turning_past_half_a_circle_counts_on_instead_of_wrapping():
+    axis = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    point = torch.tensor([6.0, 6.0, 10.0], dtype=torch.float64)
+    step = math.radians(270) / (T - 1)  # 0 -> 270 degrees: axis-angle alone jumps from +pi to -pi on the way
+    poses = poses_with_child(lambda t: about(axis_angle_to_rotation_matrix((axis * step * t)[None])[0], point))
+    j = fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN)
+    assert j.type is JointType.HINGE
+    sign = float(j.axis @ axis)
+    assert torch.allclose(sign * j.values, step * torch.arange(T, dtype=torch.float64), atol=1e-6)
+
+
 def test_slider_rigid_and_ball():
     d = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
     eye = torch.eye(3, dtype=torch.float64)
@@ -207,3 +218,29 @@ def test_tree_of_tensors_on_the_fit_device():
     on = kinematic_tree(arm.poses.to(dev), arm.labels.to(dev), arm.spacing.to(dev), arm.origin.to(dev))
     assert [(j.parent, j.child, j.type) for j in on.joints] == [(j.parent, j.child, j.type) for j in cpu.joints]
     assert all(torch.allclose(a.axis, b.axis) for a, b in zip(on.joints, cpu.joints, strict=True))
+
+
+def test_forward_kinematics_refuses_values_it_cannot_use():
+    arm = make_arm(frames=T, grid=32)
+    tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+    with pytest.raises(InputError, match=r"part\(s\) \[7\], which end no joint"):
+        pose_parts(tree, {7: 0.5})
+    with pytest.raises(InputError, match="hinge joint of part 2 takes one number, got shape \\(3,\\)"):
+        pose_parts(tree, {2: [0.1, 0.2, 0.3]})
+    with pytest.raises(InputError, match="must be finite"):
+        pose_parts(tree, {3: float("nan")})
+
+
+def test_a_tree_refuses_labels_of_more_parts_than_the_poses():
+    arm = make_arm(frames=T, grid=32)
+    with pytest.raises(InputError, match="labels hold part 3 but the poses only 2 parts"):
+        kinematic_tree(arm.poses[:, :2], arm.labels, arm.spacing, arm.origin)
+
+
+def test_one_frame_says_there_is_no_motion_instead_of_calling_each_joint_rigid(caplog):
+    arm = make_arm(frames=T, grid=32)
+    with caplog.at_level("WARNING", logger="artiseg"):
+        tree = kinematic_tree(arm.poses[:1], arm.labels, arm.spacing, arm.origin)
+    messages = [r.getMessage() for r in caplog.records]
+    assert all(j.type is JointType.RIGID for j in tree.joints)
+    assert messages == ["one frame: there is no motion to tell the joints by, so every joint is rigid"]
