@@ -16,6 +16,7 @@ import math
 import numbers
 import sys
 import typing
+import warnings
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -61,7 +62,7 @@ class InitMethod(str, enum.Enum):
     STAGED = "staged"  #: add one part at a time where the current parts leave voxels unexplained
     KMEANS = "kmeans"  #: k-means split of the frame-0 voxels, then tracking of each cluster
     CLUSTERS = "clusters"  #: many small clusters tracked, touching ones merged by motion down to R
-    BEST = "best"  #: STAGED; if it left two touching parts moving as one, CLUSTERS too, and the more distinct
+    BEST = "best"  #: STAGED; if it guessed two or more parts, CLUSTERS too, and the one EM ends higher on
 
 
 class HullFinal(str, enum.Enum):
@@ -281,12 +282,10 @@ class InitOptions:
     """How the parts are started apart.
 
     Attributes:
-        method: ``"best"`` (default): ``"staged"``, and when that leaves two touching parts moving within
-            ``redundant`` voxels of each other (a part spent on half of a rigid link), ``"clusters"`` as well; the
-            start whose touching parts move more distinctly is kept. Or one of ``"staged"``, ``"clusters"``,
-            ``"kmeans"``.
-        redundant: see ``method``: RMS distance in voxels, over the EM frames and the pair's voxels, between where
-            two touching parts' motions carry them.
+        method: ``"best"`` (default): ``"staged"``, and when it had to guess two or more parts (nothing left
+            unexplained: it split the worst-fitting part), ``"clusters"`` as well, each run to convergence; the one
+            whose EM ends at the higher expected log-likelihood is kept (on the benchmark's robots the clusters
+            start, with motions far closer to the truth). Or one of ``"staged"``, ``"clusters"``, ``"kmeans"``.
         track_stride: initial motions are tracked frame to frame on every ``track_stride``-th frame, each
             warm-started from the last, and interpolated in between.
         track_iterations: Gauss-Newton iterations per tracked frame.
@@ -311,7 +310,6 @@ class InitOptions:
     split_fraction: float = 0.3
     min_part_voxels: float = 0.03
     clusters_per_part: int = 5
-    redundant: float = 1.5
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -322,7 +320,7 @@ class InitOptions:
             track_stride=(_at_least_one, ">= 1"), track_iterations=(_at_least_one, ">= 1"),
             robust_scale=(_positive, "> 0"), inlier_threshold=(_positive, "> 0"), seed_radius=(_positive, "> 0"),
             split_fraction=(_open_fraction, "in (0, 1)"), min_part_voxels=(_open_fraction, "in (0, 1)"),
-            clusters_per_part=(_at_least_one, ">= 1"), redundant=(_non_negative, ">= 0"),
+            clusters_per_part=(_at_least_one, ">= 1"),
         )  # fmt: skip
 
 
@@ -348,6 +346,11 @@ def _section_types() -> dict[str, type]:
     return {f.name: f.default_factory for f in dataclasses.fields(FitConfig)}  # type: ignore[misc]
 
 
+_RETIRED = {  # options that earlier versions had: read with a warning, so that old configs and modules still load
+    ("init", "redundant"): "init.method=best judges its two starts by EM's likelihood now",
+}
+
+
 def config_from_dict(data: Mapping[str, Any]) -> FitConfig:
     """Build a :class:`FitConfig` from nested mappings ``{"em": {"iterations": 10}, ...}``.
 
@@ -363,6 +366,10 @@ def config_from_dict(data: Mapping[str, Any]) -> FitConfig:
             raise ConfigError(f"config section [{section}] must be a table of options, got {values!r}")
         cls = sections[section]
         valid = {f.name for f in dataclasses.fields(cls)}
+        values = dict(values)
+        for key in [k for k in values if (section, k) in _RETIRED]:  # a config or saved module from before
+            warnings.warn(f"option {section}.{key} is no longer used ({_RETIRED[section, key]}); ignored", stacklevel=2)
+            del values[key]
         for key in values:
             if key not in valid:
                 raise ConfigError(

@@ -7,8 +7,8 @@ prior (:mod:`artiseg.likelihood`, :mod:`artiseg.estep`). Given the posterior the
 M-step solves every (frame, part) motion at once, batched (:mod:`artiseg.mstep`).
 
 EM needs the parts started apart (:mod:`artiseg.start`); :func:`run_em` starts them (``init.method``; ``best``
-tries a second start when the first leaves two touching parts moving as one), runs EM to convergence, and
-refines every frame's poses once more with the final posterior.
+runs a second start when the first had to guess parts, and keeps the one EM ends higher on), runs EM to
+convergence, and refines every frame's poses once more with the final posterior.
 """
 
 from __future__ import annotations
@@ -33,6 +33,8 @@ from .state import EMState, select_frames
 __all__ = ["EMState", "run_em", "select_frames"]
 
 log = logging.getLogger("artiseg")
+
+_GUESSES = 2  # init.method=best: the cluster start runs too when the staged start guessed this many parts
 
 
 class _Engine:
@@ -222,18 +224,21 @@ def run_em(
     method = config.init.method
     first = InitMethod.STAGED if method is InitMethod.BEST else method
     state = _start_and_converge(engine, starts, first, initial, timings)
-    if method is InitMethod.BEST and initial is None and parts > 1:
-        # The staged start can spend a part on half of a rigid link of a long tree (its own motion fits the noise,
-        # so the likelihood is no judge): when two touching parts move within `init.redundant` voxels of each
-        # other, the clusters start is tried too, and the start whose touching parts move more distinctly wins.
-        distinct = starts.distinctness(state)
-        log.info("start staged: touching parts move at least %.2f voxel apart", distinct)
-        if distinct < config.init.redundant:
-            other = _start_and_converge(engine, starts, InitMethod.CLUSTERS, None, timings)
-            other_distinct = starts.distinctness(other)
-            log.info("start clusters: touching parts move at least %.2f voxel apart", other_distinct)
-            if other_distinct > distinct:
-                state = other
+    if method is InitMethod.BEST and initial is None and starts.guessed >= _GUESSES:
+        # The staged start seeds each part where the motions found so far leave voxels unexplained; with nothing
+        # left unexplained it guesses (splits the worst part at its far end). One guess, the last link of a chain,
+        # is safe; with more its allocation is doubtful (robots: 2-8 guesses), so the cluster start runs too and the
+        # start EM ends higher on, by its own objective (the expected log-likelihood), wins. On the benchmark's
+        # robots from exact volumes that is the cluster start on all 12 scenes, with motions far closer to the truth (EPE
+        # 0.4-1.7 voxel over 12 scenes, against 0.4-8.2 when the more distinct start won). The likelihood does not
+        # judge a staged start that did not guess: on the 32^3 arm a part spent on the elbow's non-rigid region
+        # fits better than the hand does (0.66 accuracy against 0.95).
+        other = _start_and_converge(engine, starts, InitMethod.CLUSTERS, None, timings)
+        score, other_score = _objective(state), _objective(other)
+        log.info("start staged (%d parts guessed): expected log-likelihood %.1f; start clusters: %.1f",
+                 starts.guessed, score, other_score)  # fmt: skip
+        if other_score > score:
+            state = other
     tic = time.perf_counter()
     state = engine.finish(state)
     timings["finish"] = time.perf_counter() - tic
@@ -252,6 +257,11 @@ def _start_and_converge(
     state = _converge(engine, state)
     timings["em"] += time.perf_counter() - tic
     return state
+
+
+def _objective(state: EMState) -> float:
+    """EM's objective at a converged state: the expected log-likelihood of its last iteration (-inf before any)."""
+    return state.history[-1]["expected_loglik"] if state.history else float("-inf")
 
 
 def _converge(engine: _Engine, state: EMState) -> EMState:

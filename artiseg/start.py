@@ -12,9 +12,9 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
 * **kmeans** -- R k-means clusters of the frame-0 voxels, each tracked.
 * **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R
   (:func:`merge_clusters`): on long trees of small links the staged start can spend a part on half of a rigid link.
-* **best** (the default, chosen in :func:`artiseg.em.run_em`) -- staged and, when two of its touching parts move
-  within ``init.redundant`` voxels of each other (:meth:`Starts.distinctness`), clusters as well; the start whose
-  touching parts move more distinctly wins.
+* **best** (the default, chosen in :func:`artiseg.em.run_em`) -- staged and, when it guessed two or more parts
+  (:attr:`Starts.guessed`), clusters as well, each run to convergence; the one whose EM ends at the higher expected
+  log-likelihood wins.
 * a given segmentation (and, optionally, poses): ``fit(init_labels=, init_poses=)``.
 """
 
@@ -40,6 +40,8 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["Starts", "kmeans", "merge_clusters"]
 
 log = logging.getLogger("artiseg")
+
+_CLUSTER_STEPS = 40  # the cluster start tracks at least this many steps over the sequence
 
 
 def merge_clusters(cost: np.ndarray, touch: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
@@ -109,6 +111,7 @@ class Starts:
         self.flat, self.shape, self.sigma_min = engine.flat, engine.shape, engine.sigma_min
         self.em_frames, self.em_problem, self.progress = engine.em_frames, engine.em_problem, engine.progress
         self.zscores: list[Tensor] = []  # (P,) misfit of every part started so far, as it was tracked
+        self.guessed = 0  # parts the last staged start seeded by splitting a part, with nothing left unexplained
 
     def track(
         self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None, stride: int | None = None
@@ -218,6 +221,7 @@ class Starts:
                 extent = float((mine_pts - tip).norm(dim=-1).max())
                 ball = (pts - tip).norm(dim=-1) <= self.config.init.split_fraction * extent
             log.info("nothing left unexplained: splitting part %d at its far end", worst + 1)
+            self.guessed += 1
             return inside & ball, worst
         seed = self._compact(region)
         touching = self.counts(region.to(p.dtype)[None])[0] > 0
@@ -286,6 +290,7 @@ class Starts:
         if method is InitMethod.CLUSTERS:
             return self._cluster_start(state)
         self.zscores = []
+        self.guessed = 0
         for k in range(self.parts):
             state = self.add_part(state)
             self.progress(f"part {k + 1}/{self.parts}")
@@ -296,28 +301,6 @@ class Starts:
     def _touching(self, onehot: Tensor) -> Tensor:
         """``(K, K)`` bool: which of the voxel sets ``onehot`` ``(K, P)`` share a 26-neighbour boundary."""
         return (onehot @ (self.counts(onehot) > 0).to(onehot.dtype).T) > 0
-
-    def distinctness(self, state: EMState) -> float:
-        """How distinct the motions of touching parts are: the smallest, over touching pairs, of the RMS distance
-        (voxels) between where the two parts' motions carry the pair's voxels, over the EM frames. Near 0: two
-        parts that move as one (a part wasted on half of a rigid body)."""
-        fr = self.em_frames
-        lam = state.posterior
-        own = lam.argmax(0) - 1
-        k = lam.shape[0] - 1
-        pts = self.problem.points
-        rot, trans = state.rotation[fr], state.translation[fr]
-        onehot = torch.nn.functional.one_hot(own + 1, k + 1).T[1:].to(pts.dtype)  # (K, P), label 0 dropped
-        touch = self._touching(onehot)
-        best = float("inf")
-        for a in range(k):
-            for b in range(a + 1, k):
-                if not bool(touch[a, b]):
-                    continue
-                sel = pts[(own == a) | (own == b)]
-                gap = (rot[:, a] - rot[:, b]) @ sel.T + (trans[:, a] - trans[:, b])[:, :, None]  # (F, 3, n)
-                best = min(best, float((gap.norm(dim=1) / self.voxel).pow(2).mean().sqrt()))
-        return best
 
     def _kmeans_start(self, state: EMState) -> EMState:
         pts = self.problem.points
@@ -335,8 +318,10 @@ class Starts:
         clusters = max(self.parts, min(self.config.init.clusters_per_part * self.parts, n // 8))
         assign = kmeans(pts, clusters, self.config.init.seed)
         onehot = torch.nn.functional.one_hot(assign, clusters).T.to(pts.dtype)  # (C, P)
-        # Small clusters far down a chain move a lot between frames and nothing carries their warm start: every frame.
-        rot, trans = self.track(state.rotation, state.translation, onehot, None, stride=1)
+        # Small clusters far down a chain move a lot between tracked frames and nothing carries their warm start:
+        # at least _CLUSTER_STEPS steps over the sequence (every frame of a short one), every `track_stride`-th at most.
+        stride = max(1, min(self.config.init.track_stride, (self.frames - 1) // _CLUSTER_STEPS))
+        rot, trans = self.track(state.rotation, state.translation, onehot, None, stride=stride)
         fr = self.em_frames
         with torch.no_grad():
             sq = torch.zeros_like(onehot)  # (C motions, P): mean squared residual over the EM frames, frame by frame

@@ -68,3 +68,9 @@ def test_option_types_are_checked(options, message):
     with pytest.raises(ConfigError, match=message):
         config_from_dict(options)
     assert config_from_dict({"model": {"beta_max": 2}}).model.beta_max == 2  # an integer for a float is fine
+
+
+def test_a_retired_option_is_read_with_a_warning_so_old_configs_still_load():
+    with pytest.warns(UserWarning, match="option init.redundant is no longer used"):
+        config = config_from_dict({"init": {"redundant": 1.5, "seed": 3}})
+    assert config.init.seed == 3

@@ -1,10 +1,12 @@
-"""The starts of EM: the cluster start, the distinctness that chooses between starts."""
+"""The starts of EM: the cluster start, and how init.method=best chooses between starts."""
 
+import pytest
 import torch
 from conftest import arm_scores
 
 import artiseg
-from artiseg.config import FitConfig, InitOptions
+from artiseg import em
+from artiseg.config import FitConfig, InitMethod, InitOptions
 from artiseg.distance import signed_distance
 from artiseg.em import _Engine
 from artiseg.grid import voxel_centres
@@ -20,20 +22,26 @@ def _starts(volumes, parts):
     return Starts(_Engine(problem, flat, tuple(volumes.shape[1:]), parts, FitConfig(), 1.0, None)), pts
 
 
-def test_distinctness_is_zero_for_parts_that_move_as_one():
+@pytest.mark.parametrize(("winner", "guessed", "kept"), [("staged", 2, 1), ("clusters", 2, 2), ("clusters", 1, 1)])
+def test_best_keeps_the_start_that_em_ends_higher_on_when_the_staged_start_guessed(monkeypatch, winner, guessed, kept):
     vol = torch.zeros(3, 16, 16, 16, dtype=torch.bool)
-    vol[:, 4:12, 4:12, 3:8] = True
-    vol[:, 4:12, 4:12, 8:13] = True
+    vol[:, 4:12, 4:12, 3:13] = True
     starts, pts = _starts(vol, 2)
-    labels = (pts[:, 2] >= 8).long() + 1
-    lam = torch.cat([torch.zeros(1, len(pts)), torch.nn.functional.one_hot(labels - 1, 2).T.float()])
-    rot = torch.eye(3).expand(3, 2, 3, 3).clone()
-    trans = torch.zeros(3, 2, 3)
-    state = EMState(rot, trans, torch.ones(3, 2), torch.zeros(3), torch.zeros(()), lam)
-    assert starts.distinctness(state) == 0.0
-    trans[1:, 1] = torch.tensor([0.0, 3.0, 0.0])  # part 2 moves 3 voxels away in frames 1 and 2
-    state = EMState(rot, trans, torch.ones(3, 2), torch.zeros(3), torch.zeros(()), lam)
-    assert abs(starts.distinctness(state) - 3.0) < 1e-4  # every EM frame (here: the last) sees 3 voxels
+    engine = starts.engine
+
+    def converged(engine, starts, method, initial, timings):  # each start's EM ends at a known objective
+        starts.guessed = guessed  # parts the staged start seeded by splitting (nothing left unexplained)
+        lam = torch.zeros(3, len(pts))
+        lam[1 if method is InitMethod.STAGED else 2] = 1.0
+        score = 10.0 if method.value == winner else 5.0
+        rot, trans = torch.eye(3).expand(3, 2, 3, 3).clone(), torch.zeros(3, 2, 3)
+        return EMState(rot, trans, torch.ones(3, 2), torch.zeros(3), torch.zeros(()), lam,
+                       history=[{"expected_loglik": score}])  # fmt: skip
+
+    monkeypatch.setattr(em, "_start_and_converge", converged)
+    monkeypatch.setattr(em._Engine, "finish", lambda self, state: state)
+    state = em.run_em(engine.problem, engine.flat, engine.shape, 2, FitConfig(), voxel=1.0)
+    assert int(state.posterior[:, 0].argmax()) == kept  # one guess: the staged start stands, unjudged
 
 
 def test_cluster_start_fits_the_arm(small_arm):
@@ -76,3 +84,20 @@ def test_merge_clusters_folds_an_isolated_cluster_instead_of_keeping_it():
         touch[i, i + 1] = touch[i + 1, i] = True
     labels, _ = merge_clusters(cost, touch, 2)
     assert labels[0] == labels[1] == labels[2] != labels[3] == labels[4] == labels[5]
+
+
+@pytest.mark.parametrize(("frames", "stride"), [(41, 1), (81, 2), (201, 4)])
+def test_cluster_start_tracks_at_least_forty_steps(monkeypatch, frames, stride):
+    vol = torch.zeros(frames, 12, 12, 12, dtype=torch.bool)
+    vol[:, 3:9, 3:9, 2:10] = True
+    starts, pts = _starts(vol, 2)
+    seen = []
+
+    def track(self, rotation, translation, weights, parent, stride=None):
+        seen.append(stride)
+        raise StopIteration  # the stride is all this test needs
+
+    monkeypatch.setattr(Starts, "track", track)
+    with pytest.raises(StopIteration):
+        starts.start(InitMethod.CLUSTERS)
+    assert seen == [stride]  # every frame of a short sequence, every track_stride-th (4) of a long one
