@@ -423,7 +423,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         for fmt in formats:
             save_meshes(meshes, stage, file_type=fmt)
         tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin, tolerance=args.tolerance,
-                              root=args.root, prefer=prefer)  # fmt: skip
+                              root=root, prefer=prefer)  # fmt: skip
         write_urdf(stage, tree, meshes)
         write_glb(stage / "motion.glb", meshes, result.poses, fps=args.fps)
         write_motion_csv(stage / "motion.csv", result.poses)
@@ -623,9 +623,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     logger.setLevel([logging.WARNING, logging.INFO, logging.DEBUG][min(args.verbose, 2)])
     shown = warnings.showwarning
     warnings.showwarning = _one_line_warning
-    # A `kill` (SIGTERM) unwinds like Ctrl-C, so that the half-built outputs in temporary files are removed too.
-    main_thread = threading.current_thread() is threading.main_thread()
-    term = signal.signal(signal.SIGTERM, _terminate) if main_thread else None
+    # A `kill` (SIGTERM) unwinds like Ctrl-C, so that the half-built outputs in temporary files are removed too;
+    # only where SIGTERM has its default action (a host program's own handler, or an ignored SIGTERM, stays).
+    ours = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    if ours:
+        signal.signal(signal.SIGTERM, _terminate)
     try:
         return int(args.run(args))
     except ArtisegError as err:
@@ -646,8 +648,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"artiseg: {how}; no file is left half written", file=sys.stderr)
         return 143 if isinstance(err, _Terminated) else 130
     finally:
-        if main_thread:  # the handler before (None: one set outside Python; the default is the closest)
-            signal.signal(signal.SIGTERM, signal.SIG_DFL if term is None else term)
+        if ours:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
         warnings.showwarning = shown
         logger.removeHandler(handler)
         logger.setLevel(level)

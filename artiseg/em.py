@@ -228,9 +228,10 @@ def run_em(
         # The staged start seeds each part where the motions found so far leave voxels unexplained; with nothing
         # left unexplained it guesses (splits the worst part at its far end). One guess, the last link of a chain,
         # is safe; with more its allocation is doubtful (robots: 2-8 guesses), so the cluster start runs too and the
-        # start EM ends higher on, by its own objective (the expected log-likelihood), wins. On the benchmark's
-        # robots from exact volumes that is the cluster start on all 12 scenes, with motions far closer to the
-        # truth (EPE 0.4-1.7 voxel, against 0.4-8.2 when the more distinct start won). The likelihood does not
+        # start that ends at the higher expected log-likelihood of the data (the term the M-step maximises; the
+        # prior's terms left out) wins. On the benchmark's robots from exact volumes that is the cluster start on
+        # all 12 scenes, with motions far closer to the truth (EPE 0.4-1.7 voxel, against 0.4-8.2 under the earlier
+        # rule, which kept the start whose touching parts moved more distinctly). The likelihood does not
         # judge a staged start that did not guess: on the 32^3 arm a part spent on the elbow's non-rigid region
         # fits better than the hand does (0.66 accuracy against 0.95).
         other = _start_and_converge(engine, starts, InitMethod.CLUSTERS, None, timings)

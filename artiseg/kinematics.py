@@ -401,7 +401,7 @@ def kinematic_tree(
         tree.append(best[1])
         inside.add(best[1].child)
     if poses.shape[0] < 2 and tree:
-        log.warning("one frame: there is no motion to tell the joints by, so every joint is rigid")
+        log.warning("one frame: there is no motion to tell the joints by, so every joint not forced is rigid")
     for j in tree if poses.shape[0] >= 2 else ():
         low = min(j.residuals.values())
         if low > misfit:

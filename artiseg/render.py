@@ -25,17 +25,18 @@ PALETTE = np.array(
     [
         (0, 0, 0), (230, 80, 60), (60, 140, 230), (90, 190, 90), (240, 190, 50), (170, 90, 200),
         (60, 200, 200), (240, 120, 180), (140, 110, 70), (150, 150, 150),
-        # Kelly's colours of maximum contrast that differ from the ones above by 50 or more in some channel
-        (243, 195, 0), (135, 86, 146), (243, 132, 0), (161, 202, 241), (190, 0, 50), (0, 136, 86), (0, 103, 165),
-        (249, 147, 121), (136, 45, 23), (141, 182, 0), (43, 61, 38),
+        # Kelly's and Trubetskoy's colours of maximum contrast at least 70 apart (RGB distance) from all before them
+        (243, 132, 0), (161, 202, 241), (190, 0, 50), (0, 136, 86), (0, 103, 165), (96, 78, 151), (136, 45, 23),
+        (141, 182, 0), (43, 61, 38), (0, 0, 128), (240, 50, 230),
     ],
     dtype=np.float64,
 )  # fmt: skip
 
 
 def part_colours(parts: int) -> np.ndarray:
-    """``(parts + 1, 3)`` float RGB colours in 0..255 by label: 0 black, parts 1..20 :data:`PALETTE`'s (no two
-    alike), and past them hues a golden-ratio turn apart; none is black or white."""
+    """``(parts + 1, 3)`` float RGB colours in 0..255 by label: 0 black, parts 1..20 :data:`PALETTE`'s (at least 60
+    apart in RGB), and past them hues a golden-ratio turn apart (these may resemble earlier ones); none is black or
+    white."""
     out = np.zeros((parts + 1, 3), dtype=np.float64)
     out[: min(parts + 1, len(PALETTE))] = PALETTE[: parts + 1]
     for k in range(len(PALETTE), parts + 1):
@@ -135,8 +136,9 @@ def joint_plot(
     groups: dict[str, list[str]] = {}
     for name in series:
         groups.setdefault(units.get(name, "rad"), []).append(name)
-    panels = max(1, len(groups))
-    h = top + panels * panel_h + (panels - 1) * gap + 10  # a panel: the plot and 40 pixels of frame axis below
+    # A panel: the plot, tall enough for its legend (14 pixels a name), and 40 pixels of frame axis below.
+    heights = [max(panel_h - 40, 14 * len(names) + 4) for names in groups.values()] or [panel_h - 40]
+    h = top + sum(heights) + 40 * len(heights) + (len(heights) - 1) * gap + 10
     image = Image.new("RGB", (w, h), "white")
     draw = ImageDraw.Draw(image)
     draw.text((left, 6), title, fill=(0, 0, 0))
@@ -147,9 +149,8 @@ def joint_plot(
     colours = part_colours(len(series))
     order = list(series)
     pw = w - left - right
-    ph = panel_h - 40
-    for p, (unit, names) in enumerate(groups.items()):
-        y_top = top + p * (ph + 40 + gap)
+    y_top = top
+    for (unit, names), ph in zip(groups.items(), heights, strict=True):
         lo = min(float(series[n].min()) for n in names)
         hi = max(float(series[n].max()) for n in names)
         if hi - lo < 1e-9:
@@ -157,7 +158,9 @@ def joint_plot(
         ticks = nice_ticks(lo, hi)
         lo, hi = min(lo, ticks[0]), max(hi, ticks[-1])
 
-        def xy(t: float, v: float, lo: float = lo, hi: float = hi, y_top: int = y_top) -> tuple[float, float]:
+        def xy(
+            t: float, v: float, lo: float = lo, hi: float = hi, y_top: int = y_top, ph: int = ph
+        ) -> tuple[float, float]:
             return left + pw * t / max(frames - 1, 1), y_top + ph * (1 - (v - lo) / (hi - lo))
 
         for v in ticks:
@@ -178,6 +181,7 @@ def joint_plot(
             colour = tuple(int(0.8 * c) for c in colours[n])  # a shade darker: light hues stay visible on white
             draw.line([xy(t, float(x)) for t, x in enumerate(series[name])], fill=colour, width=2)
             draw.text((left + pw + 10, y_top + 14 * row), name, fill=colour)
+        y_top += ph + 40 + gap
     return image
 
 

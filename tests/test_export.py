@@ -208,11 +208,36 @@ def test_cli_export_killed_midway_leaves_nothing(result_file, tmp_path, monkeypa
     def killed(*args, **kwargs):  # `kill PID` while the export is under way
         os.kill(os.getpid(), signal.SIGTERM)
 
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        pytest.skip("SIGTERM has a handler in this test process: artiseg leaves it alone")
     monkeypatch.setattr(artiseg.export, "write_glb", killed)
     assert main(["export", str(result_file), "--out", str(tmp_path / "x")]) == 143
     assert "terminated; no file is left half written" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []  # neither the folder nor its hidden staging folder
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handler before is back
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the default action is back
+
+
+def test_cli_leaves_a_host_programs_sigterm_handler_alone(result_file, tmp_path, monkeypatch):
+    import signal
+
+    import artiseg.export
+
+    def host(signum, frame):  # pragma: no cover - never called
+        pass
+
+    seen, real = [], artiseg.export.write_glb
+
+    def write_glb(*args, **kwargs):
+        seen.append(signal.getsignal(signal.SIGTERM))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(artiseg.export, "write_glb", write_glb)
+    before = signal.signal(signal.SIGTERM, host)
+    try:
+        assert main(["export", str(result_file), "--out", str(tmp_path / "x")]) == 0
+        assert seen == [host] and signal.getsignal(signal.SIGTERM) is host  # during the export and after
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def _export(result_file, out, extra):
@@ -369,8 +394,8 @@ def test_thirteen_parts_get_thirteen_distinct_colours_and_a_key():
     parts = colours[1:]
     assert len({tuple(c) for c in parts.round().astype(int)}) == 13  # none repeats
     assert (parts.max(1) > 60).all() and (parts.min(1) < 230).all()  # none black, none white
-    gap = np.abs(parts[:, None] - parts[None]).max(-1) + 1000 * np.eye(13)
-    assert gap.min() > 25  # told apart by eye
+    gap = np.linalg.norm(parts[:, None] - parts[None], axis=-1) + 1000 * np.eye(13)
+    assert gap.min() >= 60  # told apart by eye (two yellows were 50 apart in one channel only)
     labels = torch.zeros(8, 8, 26, dtype=torch.long)
     for k in range(13):
         labels[2:6, 2:6, 2 * k : 2 * k + 2] = k + 1
@@ -392,6 +417,39 @@ def test_joint_plot_gives_angles_and_displacements_their_own_axes():
     rows = [np.nonzero((np.abs(plot - 0.8 * c).max(-1) < 10)[:, 70:540].any(1))[0] for c in PALETTE[1:3]]
     assert rows[0].max() < rows[1].min()  # the hinge's line in the upper panel, the slider's in the lower
     assert np.ptp(rows[1]) > 100  # the slider's 0.01 spans its own panel instead of a flat line on the angles' axis
+
+
+def test_joint_plot_legend_of_many_joints_fits_in_its_panel():
+    from artiseg.render import joint_plot
+
+    values = {f"joint_{k}_x": torch.linspace(0.0, 0.1 * k, 9) for k in range(36)}  # twelve ball joints
+    plot = joint_plot(values)
+    assert plot.height >= 26 + 14 * 36 + 40  # every legend row inside the image
+
+
+def test_joint_ranges_and_units_follow_the_urdf_joints():
+    from artiseg.export import joint_range, joint_units
+    from artiseg.kinematics import Joint, JointType, KinematicTree
+
+    def joint(kind, values, child):
+        return Joint(parent=1, child=child, type=kind, residuals={}, point=torch.zeros(3, dtype=torch.float64),
+                     axis=torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64), values=values, contact=1)  # fmt: skip
+
+    turn = torch.tensor([0.0, 3.0, 3.3 - 2 * math.pi, 3.6 - 2 * math.pi], dtype=torch.float64)  # past +pi
+    ball = torch.zeros(4, 3, dtype=torch.float64)
+    ball[:, 0] = turn  # a turn about x past half a circle: its Euler x angle is unwrapped too
+    hinge, slider = (
+        joint(JointType.HINGE, torch.tensor([0.0, 0.2, 0.5]), 2),
+        joint(JointType.SLIDER, torch.tensor([0.0, -0.1]), 3),
+    )
+    rigid, ball_joint = joint(JointType.RIGID, torch.zeros(3), 4), joint(JointType.BALL, ball, 5)
+    assert joint_range(hinge) == pytest.approx([0.0, 0.5]) and joint_range(slider) == pytest.approx([-0.1, 0.0])
+    assert joint_range(rigid) == [0.0, 0.0]
+    x, y, z = joint_range(ball_joint)
+    assert x == pytest.approx([0.0, 3.6]) and y == pytest.approx([0.0, 0.0], abs=1e-9)
+    tree = KinematicTree(root=1, joints=[hinge, slider, rigid, ball_joint], root_poses=torch.eye(4)[None])
+    assert joint_units(tree) == {"joint_1_2": "rad", "joint_1_3": "world units", "joint_1_5_x": "rad",
+                                 "joint_1_5_y": "rad", "joint_1_5_z": "rad"}  # fmt: skip
 
 
 def test_urdf_of_slider_ball_and_fixed_joints_reproduces_the_poses(tmp_path):

@@ -243,4 +243,4 @@ def test_one_frame_says_there_is_no_motion_instead_of_calling_each_joint_rigid(c
         tree = kinematic_tree(arm.poses[:1], arm.labels, arm.spacing, arm.origin)
     messages = [r.getMessage() for r in caplog.records]
     assert all(j.type is JointType.RIGID for j in tree.joints)
-    assert messages == ["one frame: there is no motion to tell the joints by, so every joint is rigid"]
+    assert messages == ["one frame: there is no motion to tell the joints by, so every joint not forced is rigid"]
