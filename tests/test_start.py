@@ -101,3 +101,15 @@ def test_cluster_start_tracks_at_least_forty_steps(monkeypatch, frames, stride):
     with pytest.raises(StopIteration):
         starts.start(InitMethod.CLUSTERS)
     assert seen == [stride]  # every frame of a short sequence, every track_stride-th (4) of a long one
+
+
+def test_the_staged_start_counts_the_parts_it_had_to_guess():
+    # One rigid block that does not move, fitted with 3 parts: the first part explains every voxel, so the other two
+    # are seeded by splitting a part at its far end (nothing left unexplained), each a guess.
+    vol = torch.zeros(5, 12, 12, 20, dtype=torch.bool)
+    vol[:, 3:9, 3:9, 2:18] = True
+    starts, _ = _starts(vol, 3)
+    starts.start(InitMethod.STAGED)
+    assert starts.guessed == 2
+    starts.start(InitMethod.CLUSTERS)
+    assert starts.guessed == 2  # only the staged start counts
