@@ -261,7 +261,8 @@ def _start_and_converge(
 
 
 def _objective(state: EMState) -> float:
-    """EM's objective at a converged state: the expected log-likelihood of its last iteration (-inf before any)."""
+    """How well a converged state explains the data: the expected log-likelihood of its last EM iteration, the
+    prior's terms left out (-inf before any iteration)."""
     return state.history[-1]["expected_loglik"] if state.history else float("-inf")
 
 

@@ -200,8 +200,9 @@ def joint_range(joint: Joint) -> list[float] | list[list[float]]:
 def joint_units(tree: KinematicTree) -> dict[str, str]:
     """The unit of every URDF joint's values (:func:`joint_values`), by name: ``"rad"`` for angles, ``"world
     units"`` for a slider's displacement."""
-    return {name: "world units" if j.type is JointType.SLIDER else "rad" for j in tree.joints
-            if j.type is not JointType.RIGID for name in _joint_names(j)}  # fmt: skip
+    return {
+        name: "world units" if j.type is JointType.SLIDER else "rad" for j in tree.joints for name in _joint_series(j)
+    }
 
 
 def _xyz(v: Tensor | np.ndarray) -> str:

@@ -400,9 +400,17 @@ def kinematic_tree(
             best = ((joint.residuals[joint.type.value], 0), joint)
         tree.append(best[1])
         inside.add(best[1].child)
-    if poses.shape[0] < 2 and tree:
-        log.warning("one frame: there is no motion to tell the joints by, so every joint not forced is rigid")
-    for j in tree if poses.shape[0] >= 2 else ():
+    if poses.shape[0] < 2:
+        if tree:
+            log.warning("one frame: there is no motion to tell the joints by, so every joint not forced is rigid")
+    else:
+        _warn_misfits(tree, misfit, prefer)
+    return KinematicTree(root=root, joints=tree, root_poses=poses[:, root - 1].double().cpu())
+
+
+def _warn_misfits(tree: list[Joint], misfit: float, prefer: dict[int, JointType | str]) -> None:
+    """Warn of the joints no model fits within ``misfit`` voxels, and of rigid ones that were not forced."""
+    for j in tree:
         low = min(j.residuals.values())
         if low > misfit:
             log.warning("joint %d-%d: no joint model fits within %.2f voxel (best %.2f voxel RMS, taken: %s): the "
@@ -411,7 +419,6 @@ def kinematic_tree(
         elif j.type is JointType.RIGID and prefer.get(j.child) is None:
             log.warning("joint %d-%d is rigid (residual %.2f voxel): the two parts move as one and are probably one "
                         "part; fit with one part fewer", j.parent, j.child, j.residuals["rigid"])  # fmt: skip
-    return KinematicTree(root=root, joints=tree, root_poses=poses[:, root - 1].double().cpu())
 
 
 def pose_parts(tree: KinematicTree, values: dict[int, Tensor], root_pose: Tensor | None = None) -> Tensor:
