@@ -7,6 +7,13 @@ as an error, and so does a part label on a voxel the truth leaves empty (the pha
 ``object_accuracy`` leaves those out: the fraction of the true object's voxels given the right part, which tells
 how well the parts were found apart from how much phantom volume label 0 took. EPE is in voxels: the
 displacement is divided by the spacing, axis by axis, before its norm.
+
+What the data can decide (:func:`evidence_margin`): a voxel's true part is told from the others only by how much
+worse the other parts' motions explain it. A link that turns about its own axis of symmetry (a motor housing
+coaxial with its joint, a round base under a yawing shoulder, a flange that rolls) looks the same under its
+neighbour's motion, and nothing in the volumes says which of the two it follows. ``decidable_accuracy`` scores
+only the voxels whose true motion fits better than every other part's true motion by ``DECIDABLE_MARGIN``; the
+rest are left to the prior, and no method that sees only the volumes can be held to them.
 """
 
 from __future__ import annotations
@@ -18,12 +25,24 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from .checks import check_vector3
+from .checks import check_vector3, check_volumes
+from .distance import signed_distance
 from .errors import InputError, InputTypeError
 from .grid import voxel_centres
 from .poses import transform_points
+from .warp import sample_points
 
-__all__ = ["SegmentationScores", "match_parts", "segmentation_scores", "end_point_error", "evaluate"]
+__all__ = [
+    "DECIDABLE_MARGIN",
+    "SegmentationScores",
+    "match_parts",
+    "segmentation_scores",
+    "end_point_error",
+    "evidence_margin",
+    "evaluate",
+]
+
+DECIDABLE_MARGIN = 1.0  # voxel^2: a voxel is decidable when every other part's true motion misfits it by this much
 
 
 @dataclasses.dataclass
@@ -40,6 +59,9 @@ class SegmentationScores:
         epe_per_part: ``(R,)`` the same per true part.
         epe_max: largest end-point error of any voxel in any frame.
         matching: ``matching[j]`` is the predicted label matched to true part ``j + 1``.
+        decidable_fraction: fraction of the true object's voxels that the data decide (evidence margin at least
+            :data:`DECIDABLE_MARGIN`; NaN unless :func:`evaluate` was given ``margin``).
+        decidable_accuracy: fraction of those voxels with the right (matched) label (NaN likewise).
     """
 
     accuracy: float
@@ -50,6 +72,8 @@ class SegmentationScores:
     epe_per_part: list[float]
     epe_max: float
     matching: list[int]
+    decidable_fraction: float = float("nan")
+    decidable_accuracy: float = float("nan")
 
     def as_dict(self) -> dict[str, object]:
         return dataclasses.asdict(self)
@@ -147,6 +171,66 @@ def end_point_error(
     return (total / count if count else float("nan")), per_part, worst
 
 
+def evidence_margin(
+    volumes: Tensor,
+    true_labels: Tensor,
+    true_poses: Tensor,
+    *,
+    spacing: Tensor | float = 1.0,
+    origin: Tensor | float = 0.0,
+    smooth: float = 0.6,
+) -> Tensor:
+    r"""How clearly the volumes tell each frame-0 voxel's true part, in voxel\ :sup:`2`.
+
+    Under the true motions, the residual of a part at a voxel is :math:`r_{tj}(y) = S_t(F_{tj} y) - S_0(y)` (the
+    data term of :mod:`artiseg.likelihood`, in voxels). The margin of a voxel of true part :math:`i` is
+    :math:`\min_{j \ne i} \sum_t r_{tj}(y)^2 - \sum_t r_{ti}(y)^2` over frames ``1..T-1``: how much worse the
+    best other part's motion explains it. Near 0 (or below) the data cannot say which of the two it follows.
+
+    Args:
+        volumes: ``(T, D, H, W)`` the scene's volumes (occupancy or distances), as given to :func:`artiseg.fit`.
+        true_labels: ``(D, H, W)`` labels 0..R of frame 0.
+        true_poses: ``(T, R, 4, 4)`` ``frame_from_ref``, world units.
+        spacing, origin: ``(3,)`` (or scalars) of the grid.
+        smooth: Gaussian smoothing of the distance fields, voxels (the fit's ``distance.final_smooth``).
+
+    Returns:
+        ``(D, H, W)`` float64: the margin at every object voxel, NaN where the true label is 0 (and ``inf``
+        everywhere in a one-part scene).
+    """
+    volumes = check_volumes(volumes)
+    true_labels = _labels(true_labels, "true_labels").cpu()
+    true_poses = torch.as_tensor(true_poses).double().cpu()
+    spacing64 = check_vector3(spacing, "spacing", positive=True)
+    origin64 = check_vector3(origin, "origin")
+    if true_labels.shape != volumes.shape[1:]:
+        raise InputError(f"true_labels of shape {tuple(true_labels.shape)} do not match the volumes' grid "
+                         f"{tuple(volumes.shape[1:])}")  # fmt: skip
+    if true_poses.ndim != 4 or true_poses.shape[0] != volumes.shape[0] or true_poses.shape[2:] != (4, 4):
+        raise InputError(f"true_poses must be (T={volumes.shape[0]}, R, 4, 4), got {tuple(true_poses.shape)}")
+    parts = int(true_poses.shape[1])
+    if int(true_labels.max()) > parts:
+        raise InputError(f"true_labels reach {int(true_labels.max())} but true_poses hold {parts} parts")
+    out = torch.full(true_labels.shape, float("nan"), dtype=torch.float64)
+    obj = true_labels > 0
+    if not bool(obj.any()):
+        return out
+    fields = signed_distance(volumes.cpu(), spacing64, smooth=smooth).double()
+    pts, flat = voxel_centres(obj, spacing64, origin64)
+    ref = fields[0].flatten()[flat]
+    sq = torch.zeros(parts, len(pts), dtype=torch.float64)
+    voxel = float(spacing64.min())
+    for t in range(1, volumes.shape[0]):  # one frame at a time: (R, P) instead of (T, R, P)
+        moved = transform_points(true_poses[t, :, :3, :3], true_poses[t, :, :3, 3], pts)  # (R, P, 3)
+        sampled = sample_points(fields[t : t + 1], moved.reshape(1, -1, 3), spacing64, origin64).reshape(parts, -1)
+        sq += ((sampled - ref) / voxel) ** 2
+    own = true_labels.flatten()[flat] - 1
+    mine = sq.gather(0, own[None])[0]
+    others = sq.scatter(0, own[None], float("inf")).amin(0)
+    out.view(-1)[flat] = others - mine
+    return out
+
+
 def _labels(labels: Tensor, name: str) -> Tensor:
     """A label grid as an integer tensor (numpy arrays welcome)."""
     t = torch.as_tensor(labels)
@@ -163,8 +247,12 @@ def evaluate(
     true_poses: Tensor | None = None,
     spacing: Tensor | None = None,
     origin: Tensor | None = None,
+    margin: Tensor | None = None,
 ) -> SegmentationScores:
     """All scores of a fit (see :class:`SegmentationScores`).
+
+    ``margin`` ``(D, H, W)`` (:func:`evidence_margin` of the scene) adds the scores over the voxels the data
+    decide.
 
     The EPE needs both pose sets and the grid they are in: ``spacing`` and ``origin`` ``(3,)`` (a fit's
     ``result.spacing`` and ``result.origin``), since it is in voxels and the poses in world units. Labels may be
@@ -183,9 +271,24 @@ def evaluate(
     if true_poses is not None:
         parts = max(parts, int(true_poses.shape[1]))
     acc, miou, ri, obj, matching = segmentation_scores(labels, true_labels, parts)
+    decidable_fraction = decidable_accuracy = float("nan")
+    if margin is not None:
+        margin = torch.as_tensor(margin).cpu()
+        if margin.shape != true_labels.shape:
+            raise InputError(f"margin of shape {tuple(margin.shape)} does not match the labels "
+                             f"{tuple(true_labels.shape)}: pass evidence_margin() of the same scene")  # fmt: skip
+        relabel = torch.zeros(parts + 1, dtype=torch.long)
+        for j, m in enumerate(matching):
+            relabel[m] = j + 1
+        t = true_labels.cpu()
+        decided = (t > 0) & (margin >= DECIDABLE_MARGIN)
+        decidable_fraction = float(decided.sum() / (t > 0).sum().clamp(min=1))
+        right = relabel[labels.cpu()][decided] == t[decided]
+        decidable_accuracy = float(right.double().mean()) if bool(decided.any()) else float("nan")
     epe, per_part, worst = float("nan"), [], float("nan")
     if poses is not None and true_poses is not None and spacing is not None and origin is not None:
         if poses.shape[1] < parts:
             raise InputError(f"the fit has {poses.shape[1]} parts but the ground truth has {parts}")
         epe, per_part, worst = end_point_error(poses, true_poses, true_labels, matching, spacing, origin)
-    return SegmentationScores(acc, miou, ri, obj, epe, per_part, worst, matching)
+    return SegmentationScores(acc, miou, ri, obj, epe, per_part, worst, matching, decidable_fraction,
+                              decidable_accuracy)  # fmt: skip

@@ -56,6 +56,7 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
     from artiseg.config import apply_overrides
     from artiseg.distance import signed_distance
     from artiseg.grid import voxel_centres
+    from artiseg.metrics import evidence_margin
     from artiseg.warp import sample_points, warp_volume
 
     data = dict(np.load(path))
@@ -71,8 +72,11 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
     wall = time.perf_counter() - tic
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     gt, gt_poses = torch.from_numpy(data["gt_labels"]), torch.from_numpy(data["gt_poses"])
+    # What the data decide: voxels whose true motion fits better than every other part's (artiseg.metrics)
+    margin = evidence_margin(vol.cpu(), gt, gt_poses, spacing=spacing, origin=origin,
+                             smooth=config.distance.final_smooth)  # fmt: skip
     scores = artiseg.evaluate(result.labels.cpu(), gt, poses=result.poses.cpu(), true_poses=gt_poses,
-                              spacing=spacing, origin=origin)  # fmt: skip
+                              spacing=spacing, origin=origin, margin=margin)  # fmt: skip
     out = {"wall_s": wall, "peak_rss_mb": peak / 1024, "peak_rss_over_start_mb": (peak - base) / 1024,
            "timings": result.timings, "em_iterations": len(result.history), **scores.as_dict()}  # fmt: skip
     if device == "cuda":
@@ -81,9 +85,9 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
         truth = artiseg.fit(vol, parts, spacing=spacing, origin=origin, config=config, init_labels=gt,
                             init_poses=gt_poses)  # fmt: skip
         ts = artiseg.evaluate(truth.labels.cpu(), gt, poses=truth.poses.cpu(), true_poses=gt_poses, spacing=spacing,
-                              origin=origin)  # fmt: skip
+                              origin=origin, margin=margin)  # fmt: skip
         out["from_truth"] = {"accuracy": ts.accuracy, "mean_iou": ts.mean_iou, "epe": ts.epe,
-                             "object_accuracy": ts.object_accuracy}  # fmt: skip
+                             "object_accuracy": ts.object_accuracy, "decidable_accuracy": ts.decidable_accuracy}  # fmt: skip
     phantom = (vol[0].cpu() != 0) & (gt == 0)
     if bool(phantom.any()):  # carved hulls: how much phantom volume label 0 absorbed
         out["phantom_voxels"] = int(phantom.sum())
@@ -200,10 +204,12 @@ def main() -> int:
             if "phantom_absorbed" in r:
                 print(f"{'':48s} label 0 took {r['phantom_absorbed']:.0%} of the {r['phantom_voxels']} phantom voxels;"
                       f" {r['object_accuracy']:.4f} of the true object's voxels have the right part")  # fmt: skip
+            print(f"{'':48s} the data decide {r['decidable_fraction']:.0%} of the object's voxels (their true motion "
+                  f"fits them better than any other part's); accuracy on those {r['decidable_accuracy']:.4f}")  # fmt: skip
             if "from_truth" in r:
                 ft = r["from_truth"]
                 print(f"{'  started from the truth':48s} acc {ft['accuracy']:.4f}  mIoU {ft['mean_iou']:.4f}  "
-                      f"EPE {ft['epe']:.3f}")  # fmt: skip
+                      f"EPE {ft['epe']:.3f}  on the decided voxels {ft['decidable_accuracy']:.4f}")  # fmt: skip
     d = rows["default"]
     print("timings (default): " + ", ".join(f"{k} {v:.2f} s" for k, v in d["timings"].items()))
     print(f"raw work: one grid_sample pass over {d['samples']:,} samples (T x R x P) takes {d['grid_sample_s']:.3f} s "

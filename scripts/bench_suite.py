@@ -8,8 +8,11 @@
 
 Per case: parts, frames, grid, accuracy, mean IoU, Rand index, EPE (voxels), fit time and peak memory (each fit in
 its own process, through scripts/bench.py), and what limits the case: the accuracy of the same EM started from the
-true labels and poses (``from truth``: the start is not the limit when the two agree) and, for carved hulls, the
-fraction of phantom voxels that label 0 took. ``object voxels right`` is the fraction of the true object's voxels
+true labels and poses (``from truth``: the start is not the limit when the two agree); the fraction of the object's
+voxels that the data decide (their true motion fits them better than any other part's true motion, by
+``artiseg.metrics.DECIDABLE_MARGIN``; the rest, such as a link turning about its own axis of symmetry, look the same
+under a neighbour's motion) and the accuracy on those, of the fit and (in brackets) from the truth; and, for carved
+hulls, the fraction of phantom voxels that label 0 took. ``object voxels right`` is the fraction of the true object's voxels
 given the right part: accuracy with the phantom volume left out (see :mod:`artiseg.metrics`). Carved cases fit with the hull-consistency term, as ``artiseg fit``
 does for silhouettes. Targets (issue 3, 2-core CPU, 64^3): carved arm >= 0.97 accuracy;
 every robot >= 0.95 accuracy and EPE <= 1 voxel, exact and carved; each case fitted in under 2 minutes.
@@ -48,12 +51,13 @@ def run(args: list[str], from_truth: bool = True) -> dict:
 
 
 def _line(row: dict) -> str:
-    truth = row.get("from_truth", {}).get("accuracy")
+    truth = row.get("from_truth", {})
     phantom = row.get("phantom_absorbed")
+    ft = "" if not truth else f"{truth['accuracy']:.4f} ({truth['decidable_accuracy']:.4f})"
     return (f"| {row['case']} | {row['parts']} | {row['frames']} | {row['grid']} | {row['accuracy']:.4f} | "
             f"{row['object_accuracy']:.4f} | "
             f"{row['mean_iou']:.4f} | {row['rand_index']:.4f} | {row['epe']:.3f} | {row['wall_s']:.1f} | "
-            f"{row['peak_rss_mb']:.0f} | {'' if truth is None else f'{truth:.4f}'} | "
+            f"{row['peak_rss_mb']:.0f} | {row['decidable_fraction']:.0%} | {row['decidable_accuracy']:.4f} | {ft} | "
             f"{'' if phantom is None else f'{phantom:.0%}'} |")  # fmt: skip
 
 
@@ -70,8 +74,9 @@ def main() -> int:
     args = parser.parse_args()
     rows = []
     header = ("| case | parts | frames | grid | accuracy | object voxels right | mean IoU | Rand index | EPE (voxel) "
-              "| fit (s) | peak (MB) | from truth: accuracy | phantom to label 0 |")  # fmt: skip
-    print(header + "\n" + "|" + " --- |" * 13, flush=True)
+              "| fit (s) | peak (MB) | decided by the data | accuracy there | from truth: accuracy (there) "
+              "| phantom to label 0 |")  # fmt: skip
+    print(header + "\n" + "|" + " --- |" * 15, flush=True)
     machine = ""
     for name in args.cases:
         extra, frames = CASES[name]
@@ -93,7 +98,7 @@ def main() -> int:
             row = {"case": label, "parts": parts, "frames": frames, "grid": args.grid, **r}
             rows.append(row)
             if "error" in r:
-                line = f"| {label} | | {frames} | {args.grid} | error: {r['error']} | | | | | | | | |"
+                line = f"| {label} | | {frames} | {args.grid} | error: {r['error']} | | | | | | | | | | |"
             else:
                 line = _line(row)
             print(line, flush=True)
@@ -102,22 +107,23 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine, "rows": rows, "seeds": spread}, indent=2))
     if args.markdown:
-        lines = [header, "|" + " --- |" * 13]
+        lines = [header, "|" + " --- |" * 15]
         lines += [_line(row) for row in rows if "error" not in row]
         if spread:
-            lines += ["", SPREAD_HEADER, "|" + " --- |" * 5, *(_spread_line(r) for r in spread)]
+            lines += ["", SPREAD_HEADER, "|" + " --- |" * 7, *(_spread_line(r) for r in spread)]
         Path(args.markdown).write_text("\n".join(lines) + f"\n\nMachine: {machine}\n")
     return 0
 
 
 SPREAD_HEADER = (
-    "| case | motion seeds | accuracy: mean (min-max) | object voxels right: mean | EPE (voxel): mean (min-max) |"
+    "| case | motion seeds | accuracy: mean (min-max) | object voxels right: mean | EPE (voxel): mean (min-max) "
+    "| decided by the data: mean | accuracy there: mean |"
 )
 
 
 def _spread(rows: list[dict], args: argparse.Namespace) -> list[dict]:
     """Every robot case again with motion seeds 1..N-1 (seed 0 is the table's row), and the spread of all N."""
-    print("\n" + SPREAD_HEADER + "\n" + "|" + " --- |" * 5, flush=True)
+    print("\n" + SPREAD_HEADER + "\n" + "|" + " --- |" * 7, flush=True)
     out = []
     for row in rows:
         name = row["case"].split(",")[0]
@@ -132,7 +138,7 @@ def _spread(rows: list[dict], args: argparse.Namespace) -> list[dict]:
             if "error" not in r:
                 runs.append(r)
         summary = {"case": row["case"], "seeds": len(runs)}
-        for key in ("accuracy", "object_accuracy", "epe"):
+        for key in ("accuracy", "object_accuracy", "epe", "decidable_fraction", "decidable_accuracy"):
             values = [float(r[key]) for r in runs]
             summary[key] = {"mean": sum(values) / len(values), "min": min(values), "max": max(values), "all": values}
         out.append(summary)
@@ -143,7 +149,8 @@ def _spread(rows: list[dict], args: argparse.Namespace) -> list[dict]:
 def _spread_line(r: dict) -> str:
     a, o, e = r["accuracy"], r["object_accuracy"], r["epe"]
     return (f"| {r['case']} | {r['seeds']} | {a['mean']:.3f} ({a['min']:.3f}-{a['max']:.3f}) | {o['mean']:.3f} | "
-            f"{e['mean']:.2f} ({e['min']:.2f}-{e['max']:.2f}) |")  # fmt: skip
+            f"{e['mean']:.2f} ({e['min']:.2f}-{e['max']:.2f}) | {r['decidable_fraction']['mean']:.0%} | "
+            f"{r['decidable_accuracy']['mean']:.3f} |")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -60,3 +60,71 @@ def test_epe_of_a_known_translation():
         evaluate(labels, labels, poses=pred, spacing=torch.ones(3), origin=zero)
     with pytest.raises(InputTypeError, match="integer part labels"):
         evaluate(labels.float(), labels)
+
+
+def _ball_and_block(frames=4, spin=0.4):
+    """A ball (part 2) spinning about its own centre beside a block (part 1) that stays put, 20^3, unit voxels; the
+    spin's axis misses the block."""
+    import math
+
+    idx = torch.stack(torch.meshgrid(*[torch.arange(20.0)] * 3, indexing="ij"), -1)
+    ball = (idx - torch.tensor([13.0, 10.0, 10.0])).norm(dim=-1) <= 4.5
+    block = (idx[..., 0] >= 2) & (idx[..., 0] <= 6) & (idx[..., 1] >= 6) & (idx[..., 1] <= 14)
+    block &= (idx[..., 2] >= 6) & (idx[..., 2] <= 14)
+    labels = torch.zeros(20, 20, 20, dtype=torch.long)
+    labels[block], labels[ball] = 1, 2
+    volumes = (ball | block).expand(frames, -1, -1, -1).clone()  # the spinning ball looks the same in every frame
+    poses = torch.eye(4, dtype=torch.float64).repeat(frames, 2, 1, 1)
+    centre = torch.tensor([13.0, 10.0, 10.0], dtype=torch.float64)
+    for t in range(frames):
+        a = spin * t
+        rot = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]],
+                           dtype=torch.float64)  # fmt: skip
+        poses[t, 1, :3, :3] = rot
+        poses[t, 1, :3, 3] = centre - rot @ centre
+    return volumes, labels, poses
+
+
+def test_evidence_margin_finds_what_a_symmetric_part_hides():
+    from artiseg.metrics import DECIDABLE_MARGIN, evidence_margin
+
+    volumes, labels, poses = _ball_and_block()
+    margin = evidence_margin(volumes, labels, poses)
+    assert margin.shape == labels.shape and margin.dtype == torch.float64
+    assert bool(torch.isnan(margin[labels == 0]).all())
+    # The block would move under the ball's spin: decided. The ball looks the same under the block's (no) motion.
+    assert bool((margin[labels == 1] >= DECIDABLE_MARGIN).float().mean() > 0.9)
+    assert float(margin[labels == 2].abs().max()) < DECIDABLE_MARGIN
+    # scoring over the decided voxels: a labelling that gives the whole ball to the block is right on all of them
+    pred = labels.clone()
+    pred[labels == 2] = 1
+    scores = evaluate(pred, labels, margin=margin)
+    decided = ((labels > 0) & (margin >= DECIDABLE_MARGIN)).sum() / (labels > 0).sum()
+    assert scores.decidable_fraction == pytest.approx(float(decided))
+    assert scores.decidable_accuracy == 1.0 and scores.accuracy < 0.8
+    assert torch.isnan(torch.tensor(evaluate(pred, labels).decidable_accuracy))  # no margin, no such score
+
+
+def test_evidence_margin_grows_with_the_relative_motion():
+    from artiseg.metrics import evidence_margin
+
+    medians = []
+    for spin in (0.05, 0.2, 0.4):
+        volumes, labels, poses = _ball_and_block(spin=spin)
+        block = labels == 1
+        medians.append(float(evidence_margin(volumes, labels, poses)[block].median()))
+    assert medians[0] < medians[1] < medians[2]
+
+
+def test_evidence_margin_refuses_mismatched_input():
+    from artiseg.metrics import evidence_margin
+
+    volumes, labels, poses = _ball_and_block()
+    with pytest.raises(InputError, match="do not match the volumes"):
+        evidence_margin(volumes, labels[:10], poses)
+    with pytest.raises(InputError, match="true_poses must be"):
+        evidence_margin(volumes, labels, poses[:2])
+    with pytest.raises(InputError, match="true_poses hold 1 parts"):
+        evidence_margin(volumes, labels, poses[:, :1])
+    with pytest.raises(InputError, match="margin of shape"):
+        evaluate(labels, labels, margin=torch.zeros(3, 3, 3))

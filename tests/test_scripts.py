@@ -34,6 +34,8 @@ def test_bench_suite_writes_json_and_markdown(tmp_path):
     assert [r["case"] for r in rows] == ["arm, exact volumes", "arm, carved from 6 cameras"]
     assert all("error" not in r and 0 < r["accuracy"] <= 1 and "from_truth" in r for r in rows)
     assert rows[1]["phantom_absorbed"] is not None and rows[0].get("phantom_absorbed") is None
+    assert all(0 < r["decidable_fraction"] <= 1 and 0 <= r["decidable_accuracy"] <= 1 for r in rows)
+    assert all(0 <= r["from_truth"]["decidable_accuracy"] <= 1 for r in rows)
     table = md.read_text().splitlines()
     assert table[0].startswith("| case |") and len([line for line in table if line.startswith("| arm")]) == 2
 
@@ -50,6 +52,7 @@ def test_bench_suite_spread_over_motion_seeds(tmp_path):
         assert spread["seeds"] == 2 and len(acc["all"]) == 2 and acc["all"][0] == row["accuracy"]
         assert acc["min"] <= acc["mean"] <= acc["max"] and 0 < acc["min"]
     assert "| motion seeds |" in md.read_text()
+    assert all(0 < s["decidable_fraction"]["mean"] <= 1 for s in data["seeds"])
 
 
 @pytest.mark.parametrize("cameras", [[], ["--cameras", "6"]])
