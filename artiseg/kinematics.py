@@ -350,6 +350,9 @@ def default_root(labels: Tensor, parts: int) -> int:
     return int(torch.bincount(labels.flatten().long().cpu(), minlength=parts + 1)[1 : parts + 1].argmax()) + 1
 
 
+_PARSIMONY = 0.1  # kinematic_tree: weight of a joint's relative motion against its residual (both voxels RMS)
+
+
 @torch.inference_mode(False)  # the hinge refinement differentiates
 def kinematic_tree(
     poses: Tensor, labels: Tensor, spacing: Tensor, origin: Tensor, *, root: int | None = None, tolerance: float = 0.5,
@@ -357,8 +360,11 @@ def kinematic_tree(
 ) -> KinematicTree:  # fmt: skip
     """A spanning tree over the touching parts, best-fitting joints first (Prim's algorithm).
 
-    The root is ``root`` or the part with the most voxels. Edges are weighted by the chosen joint's residual
-    (lower first), ties broken by the contact size; a part that touches none of the tree is joined to the part
+    The root is ``root`` or the part with the most voxels. Edges are weighted by the chosen joint's residual plus
+    :data:`_PARSIMONY` times the child's motion relative to the parent (its rigid residual), lower first, ties
+    broken by the contact size. Of two joints that fit alike the one with less relative motion wins, as a true
+    parent's does: a motion relative to a grandparent or a sibling composes several joints (a gripper's finger
+    slides 4 cm against the hand, 8 cm against the other finger, which it touches over a wider face). A part that touches none of the tree is joined to the part
     whose voxels come nearest, with a warning. ``prefer`` forces the type of the joint that ends in a part
     (``{child: "hinge"}``); a forced type that does not fit within ``tolerance`` is kept, with a warning. A
     joint whose best model still misfits by more than ``misfit`` voxels RMS is kept too, with a warning: its two
@@ -389,7 +395,7 @@ def kinematic_tree(
                     poses, labels, par, chi, spacing, origin, tolerance=tolerance, prefer=prefer.get(chi)
                 )
             joint = fitted[(par, chi)]
-            key = (joint.residuals[joint.type.value], -n)
+            key = (joint.residuals[joint.type.value] + _PARSIMONY * joint.residuals[JointType.RIGID.value], -n)
             if best is None or key < best[0]:
                 best = (key, joint)
         if best is None:  # the rest touches nothing in the tree: join the nearest part to it, and say so

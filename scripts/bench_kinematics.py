@@ -5,6 +5,7 @@
     python scripts/bench_kinematics.py --cameras 8           # from hulls carved from 8 cameras
     python scripts/bench_kinematics.py --robot xarm6         # a robot scene of the benchmark suite (41 frames)
     python scripts/bench_kinematics.py --all --json kin.json # the arm and the four robots
+    python scripts/bench_kinematics.py --all --from-truth    # the true labels and motions, no fit: the joint fits alone
 
 Fitted parts are matched to the true ones (Hungarian, as in artiseg.metrics). Per true joint: the type chosen for
 the fitted joint between the matched parts (if the tree has one), the position error (voxels from the true joint
@@ -25,7 +26,7 @@ from pathlib import Path
 CASES = {"arm": 201, "xarm6": 41, "panda": 41, "a1": 41, "mini_cheetah": 41}
 
 
-def run_case(name: str, grid: int, frames: int, cameras: int) -> dict:
+def run_case(name: str, grid: int, frames: int, cameras: int, from_truth: bool = False) -> dict:
     import artiseg
     from artiseg.kinematics import JointType, kinematic_tree
     from artiseg.metrics import match_parts
@@ -42,17 +43,21 @@ def run_case(name: str, grid: int, frames: int, cameras: int) -> dict:
 
         volumes, config = carve_synthetic(seq, cameras), config.for_hulls()
     parts = int(seq.poses.shape[1])
-    result = artiseg.fit(volumes, parts, spacing=seq.spacing, origin=seq.origin, config=config)
+    if from_truth:  # what the joint fits make of a perfect segmentation and perfect motions
+        labels, poses = seq.labels, seq.poses
+    else:
+        result = artiseg.fit(volumes, parts, spacing=seq.spacing, origin=seq.origin, config=config)
+        labels, poses = result.labels, result.poses
     tic = time.perf_counter()
     try:
-        tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin)
+        tree = kinematic_tree(poses, labels, seq.spacing, seq.origin)
     except artiseg.InputError as err:  # e.g. a part the fit left without voxels: no tree, every joint missed
         rows = [{"parent": tj.parent, "child": tj.child, "true_type": tj.type, "type": None} for tj in seq.joints]
         return {"case": name, "cameras": cameras, "parts": parts, "frames": frames, "grid": grid,
-                "tree_edit_distance": len(rows), "types_right": 0, "joints": rows, "tree_s": 0.0,
+                "from_truth": from_truth, "tree_edit_distance": len(rows), "types_right": 0, "joints": rows, "tree_s": 0.0,
                 "error": str(err)}  # fmt: skip
     elapsed = time.perf_counter() - tic
-    matching = match_parts(result.labels, seq.labels, parts)
+    matching = match_parts(labels, seq.labels, parts)
     true_of = {p: j + 1 for j, p in enumerate(matching)}
     fitted = {tuple(sorted((true_of[j.parent], true_of[j.child]))): j for j in tree.joints}
     voxel = float(seq.spacing.min())
@@ -75,13 +80,14 @@ def run_case(name: str, grid: int, frames: int, cameras: int) -> dict:
         rows.append({**row, "type": j.type.value, "position_voxel": pos, "axis_deg": ang, "residuals": j.residuals})
     missing = sum(r["type"] is None for r in rows)
     right = sum(r["type"] == r["true_type"] for r in rows)
-    return {"case": name, "cameras": cameras, "parts": parts, "frames": frames, "grid": grid,
+    return {"case": name, "cameras": cameras, "parts": parts, "frames": frames, "grid": grid, "from_truth": from_truth,
             "tree_edit_distance": missing, "types_right": right, "joints": rows, "tree_s": elapsed}  # fmt: skip
 
 
 def report(r: dict) -> None:
     print(f"{r['case']} ({r['parts']} parts, {r['frames']} frames of {r['grid']}^3, "
-          f"{'carved from ' + str(r['cameras']) + ' cameras' if r['cameras'] else 'exact volumes'}): "
+          f"{'carved from ' + str(r['cameras']) + ' cameras' if r['cameras'] else 'exact volumes'}"
+          f"{', true labels and motions' if r.get('from_truth') else ''}): "
           f"types right {r['types_right']}/{len(r['joints'])}, tree edit distance {r['tree_edit_distance']}, "
           f"tree in {r['tree_s']:.2f} s" + (f"; no tree: {r['error']}" if "error" in r else ""))  # fmt: skip
     for row in r["joints"]:
@@ -100,12 +106,15 @@ def main() -> int:
     parser.add_argument("--grid", type=int, default=64)
     parser.add_argument("--frames", type=int, help="default: 201 for the arm, 41 for a robot")
     parser.add_argument("--cameras", type=int, default=0)
+    parser.add_argument("--from-truth", action="store_true", help="no fit: the joints of the true labels and motions")
     parser.add_argument("--json")
     args = parser.parse_args()
+    if args.from_truth and args.cameras:
+        parser.error("--from-truth uses the true labels and motions, not the volumes: leave out --cameras")
     names = list(CASES) if args.all else [args.robot or "arm"]
     out = []
     for name in names:
-        r = run_case(name, args.grid, args.frames or CASES[name], args.cameras)
+        r = run_case(name, args.grid, args.frames or CASES[name], args.cameras, args.from_truth)
         report(r)
         out.append(r)
     if args.json:

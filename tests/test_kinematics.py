@@ -244,3 +244,32 @@ def test_one_frame_says_there_is_no_motion_instead_of_calling_each_joint_rigid(c
     messages = [r.getMessage() for r in caplog.records]
     assert all(j.type is JointType.RIGID for j in tree.joints)
     assert messages == ["one frame: there is no motion to tell the joints by, so every joint not forced is rigid"]
+
+
+def test_a_finger_hangs_from_the_hand_not_from_the_finger_it_touches_more():
+    # A hand (part 1) and two fingers that slide apart (parts 2 and 3, a mimic pair): finger 3 touches finger 2
+    # over a wider face than it touches the hand. Both fingers share a small wobble (a fit's pose noise), so the
+    # finger-to-finger slider fits exactly and the hand-to-finger one nearly, but finger 3 moves half as much
+    # relative to the hand: the hand is its parent.
+    labels = torch.zeros(12, 16, 12, dtype=torch.long)
+    labels[2:10, 2:14, 1:4] = 1  # the palm
+    labels[3:9, 4:8, 4:10] = 2  # finger 2
+    labels[3:9, 8:12, 4:10] = 3  # finger 3, against finger 2 over a 6 x 6 face, the palm over 6 x 4
+    assert contacts(labels)[(2, 3)] > contacts(labels)[(1, 3)]
+    poses = torch.eye(4, dtype=torch.float64).expand(T, 3, 4, 4).clone()
+    s = torch.linspace(0, 1.5, T, dtype=torch.float64)
+    wobble = axis_angle_to_rotation_matrix(0.01 * torch.sin(torch.arange(T, dtype=torch.float64))[:, None]
+                                           * torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))  # fmt: skip
+    centre = torch.tensor([6.0, 8.0, 3.0], dtype=torch.float64)
+    for t in range(T):
+        w = about(wobble[t], centre)
+        for part, sign in ((1, -1.0), (2, 1.0)):
+            slide = torch.eye(4, dtype=torch.float64)
+            slide[1, 3] = sign * s[t]
+            poses[t, part] = w @ slide
+    assert fit_joint(poses, labels, 2, 3, SPACING, ORIGIN).residuals["slider"] < 1e-9
+    assert fit_joint(poses, labels, 1, 3, SPACING, ORIGIN).residuals["slider"] > 1e-3
+    tree = kinematic_tree(poses, labels, SPACING, ORIGIN, root=1)
+    assert sorted((j.parent, j.child, j.type) for j in tree.joints) == [
+        (1, 2, JointType.SLIDER), (1, 3, JointType.SLIDER),
+    ]  # fmt: skip

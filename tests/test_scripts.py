@@ -62,3 +62,14 @@ def test_bench_kinematics_writes_every_true_joint(tmp_path, cameras):
     (case,) = json.loads(out.read_text())
     assert case["case"] == "arm" and len(case["joints"]) == 2 and 0 <= case["types_right"] <= 2
     assert case["cameras"] == (6 if cameras else 0)
+
+
+def test_bench_kinematics_from_the_truth_scores_the_joint_fits_alone(tmp_path):
+    out = tmp_path / "kin.json"
+    run("bench_kinematics.py", "--grid", "24", "--frames", "9", "--from-truth", "--json", str(out))
+    (case,) = json.loads(out.read_text())
+    assert case["from_truth"] and case["types_right"] == 2 and case["tree_edit_distance"] == 0
+    assert all(j["position_voxel"] < 0.01 and j["axis_deg"] < 0.1 for j in case["joints"])
+    p = subprocess.run([sys.executable, str(SCRIPTS / "bench_kinematics.py"), "--from-truth", "--cameras", "6"],
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert p.returncode == 2 and "leave out --cameras" in p.stderr
