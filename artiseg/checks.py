@@ -17,7 +17,8 @@ from torch import Tensor
 from .errors import InputError, InputTypeError
 
 __all__ = [
-    "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "is_occupancy", "not_rotations",
+    "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "check_poses", "is_occupancy",
+    "not_rotations",
 ]  # fmt: skip
 
 
@@ -158,6 +159,27 @@ def _short(items: Sequence[int]) -> str:
     return ", ".join(map(str, items[:8])) + (", ..." if len(items) > 8 else "")
 
 
+def check_poses(poses: object, frames: int, parts: int, name: str) -> Tensor:
+    """Check ``frame_from_ref`` poses ``(T, R, 4, 4)`` of ``frames`` frames and ``parts`` parts: finite rigid
+    motions, the identity in frame 0; returns them as float64 on the CPU."""
+    poses = torch.as_tensor(poses).double().cpu()
+    if tuple(poses.shape) != (frames, parts, 4, 4):
+        raise InputError(f"{name} must be (T, R, 4, 4) = {(frames, parts, 4, 4)}, got {tuple(poses.shape)}")
+    if not bool(torch.isfinite(poses).all()):
+        raise InputError(f"{name} holds NaN or infinite values")
+    bad = not_rotations(poses[..., :3, :3])
+    if bool(bad.any()):
+        t, r = (int(i) for i in torch.nonzero(bad)[0])
+        raise InputError(f"{name}[{t}, {r}] is not a rigid motion: its 3x3 block is not a rotation "
+                         "(orthonormal, determinant +1)")  # fmt: skip
+    if not torch.allclose(poses[0], torch.eye(4, dtype=torch.float64).expand(parts, 4, 4), atol=1e-6):
+        raise InputError(f"{name}[0] must be the identity for every part: poses map frame 0 to frame t, so frame 0 "
+                         "does not move; divide by frame 0 (poses @ inverse(poses[0])) if yours start elsewhere")  # fmt: skip
+    if not bool((poses[..., 3, :] == torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)).all()):
+        raise InputError(f"{name} must be rigid 4x4 matrices with last row (0, 0, 0, 1)")
+    return poses
+
+
 def check_initial(
     labels: Tensor | None, poses: Tensor | None, occupied: Tensor, frames: int, parts: int, origin: Tensor
 ) -> tuple[Tensor | None, Tensor | None]:
@@ -183,22 +205,8 @@ def check_initial(
         raise InputError(f"init_labels gives part(s) {empty} no voxel of frame 0's object; every part needs some")
     if poses is None:
         return labels.long(), None
-    poses = torch.as_tensor(poses).double().cpu()
-    if tuple(poses.shape) != (shape[0], parts, 4, 4):
-        raise InputError(f"init_poses must be (T, R, 4, 4) = {(shape[0], parts, 4, 4)}, got {tuple(poses.shape)}")
-    if not bool(torch.isfinite(poses).all()):
-        raise InputError("init_poses holds NaN or infinite values")
+    poses = check_poses(poses, shape[0], parts, "init_poses")
     rot = poses[..., :3, :3]
-    bad = not_rotations(rot)
-    if bool(bad.any()):
-        t, r = (int(i) for i in torch.nonzero(bad)[0])
-        raise InputError(f"init_poses[{t}, {r}] is not a rigid motion: its 3x3 block is not a rotation "
-                         "(orthonormal, determinant +1)")  # fmt: skip
-    if not torch.allclose(poses[0], torch.eye(4, dtype=torch.float64).expand(parts, 4, 4), atol=1e-6):
-        raise InputError("init_poses[0] must be the identity for every part: poses map frame 0 to frame t, so frame 0 "
-                         "does not move; divide by frame 0 (poses @ inverse(poses[0])) if yours start elsewhere")  # fmt: skip
-    if not bool((poses[..., 3, :] == torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)).all()):
-        raise InputError("init_poses must be rigid 4x4 matrices with last row (0, 0, 0, 1)")
     rel = poses.clone()
     rel[..., :3, 3] = poses[..., :3, 3] + rot @ origin - origin  # relative to the origin: t + R o - o
     return labels.long(), rel

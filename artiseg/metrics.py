@@ -25,7 +25,7 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from .checks import check_vector3, check_volumes
+from .checks import check_number, check_poses, check_vector3, check_volumes
 from .distance import signed_distance
 from .errors import InputError, InputTypeError
 from .grid import voxel_centres
@@ -60,7 +60,8 @@ class SegmentationScores:
         epe_max: largest end-point error of any voxel in any frame.
         matching: ``matching[j]`` is the predicted label matched to true part ``j + 1``.
         decidable_fraction: fraction of the true object's voxels that the data decide (evidence margin at least
-            :data:`DECIDABLE_MARGIN`; NaN unless :func:`evaluate` was given ``margin``).
+            ``threshold``, :data:`DECIDABLE_MARGIN` by default; NaN unless :func:`evaluate` was given ``margin``,
+            or if it decides none).
         decidable_accuracy: fraction of those voxels with the right (matched) label (NaN likewise).
     """
 
@@ -95,6 +96,14 @@ def match_parts(pred: Tensor, true: Tensor, parts: int) -> list[int]:
     return out
 
 
+def _relabel(matching: list[int], parts: int) -> np.ndarray:
+    """``(R + 1,)`` the true part each predicted label is matched to (0 for label 0 and unmatched labels)."""
+    relabel = np.zeros(parts + 1, dtype=np.int64)
+    for j, m in enumerate(matching):
+        relabel[m] = j + 1
+    return relabel
+
+
 def _rand_index(table: np.ndarray) -> float:
     n = table.sum()
     if n < 2:
@@ -120,10 +129,7 @@ def segmentation_scores(pred: Tensor, true: Tensor, parts: int) -> tuple[float, 
     if p.min() < 0 or t.min() < 0 or p.max() > parts or t.max() > parts:
         raise InputError(f"labels must lie in 0..{parts}")
     matching = match_parts(pred, true, parts)
-    relabel = np.zeros(parts + 1, dtype=np.int64)
-    for j, m in enumerate(matching):
-        relabel[m] = j + 1
-    p = relabel[p]
+    p = _relabel(matching, parts)[p]
     obj = t > 0
     object_accuracy = float((p[obj] == t[obj]).mean()) if obj.any() else 1.0
     fg = (p > 0) | obj
@@ -179,6 +185,7 @@ def evidence_margin(
     spacing: Tensor | float = 1.0,
     origin: Tensor | float = 0.0,
     smooth: float = 0.6,
+    band: float = 6.0,
 ) -> Tensor:
     r"""How clearly the volumes tell each frame-0 voxel's true part, in voxel\ :sup:`2`.
 
@@ -193,37 +200,42 @@ def evidence_margin(
         true_poses: ``(T, R, 4, 4)`` ``frame_from_ref``, world units.
         spacing, origin: ``(3,)`` (or scalars) of the grid.
         smooth: Gaussian smoothing of the distance fields, voxels (the fit's ``distance.final_smooth``).
+        band: outside distances are clamped at this many voxels (the fit's ``distance.band``).
 
     Returns:
-        ``(D, H, W)`` float64: the margin at every object voxel, NaN where the true label is 0 (and ``inf``
-        everywhere in a one-part scene).
+        ``(D, H, W)`` float64 on the CPU: the margin at every object voxel, NaN where the true label is 0 (all NaN
+        for an empty object; ``inf`` on the object of a one-part scene).
     """
     volumes = check_volumes(volumes)
     true_labels = _labels(true_labels, "true_labels").cpu()
-    true_poses = torch.as_tensor(true_poses).double().cpu()
     spacing64 = check_vector3(spacing, "spacing", positive=True)
     origin64 = check_vector3(origin, "origin")
+    check_number(smooth, "smooth", low=0.0, unit="voxels")
+    check_number(band, "band", low=0.0, strict=True, unit="voxels")
     if true_labels.shape != volumes.shape[1:]:
         raise InputError(f"true_labels of shape {tuple(true_labels.shape)} do not match the volumes' grid "
-                         f"{tuple(volumes.shape[1:])}")  # fmt: skip
-    if true_poses.ndim != 4 or true_poses.shape[0] != volumes.shape[0] or true_poses.shape[2:] != (4, 4):
-        raise InputError(f"true_poses must be (T={volumes.shape[0]}, R, 4, 4), got {tuple(true_poses.shape)}")
-    parts = int(true_poses.shape[1])
-    if int(true_labels.max()) > parts:
-        raise InputError(f"true_labels reach {int(true_labels.max())} but true_poses hold {parts} parts")
+                         f"{tuple(volumes.shape[1:])}: pass the labels of frame 0 of the same scene")  # fmt: skip
+    shape = torch.as_tensor(true_poses).shape
+    parts = int(shape[1]) if len(shape) == 4 else 0
+    true_poses = check_poses(true_poses, volumes.shape[0], parts, "true_poses")
+    if int(true_labels.min()) < 0 or int(true_labels.max()) > parts:
+        raise InputError(f"true_labels must lie in 0..{parts} (the parts of true_poses), got "
+                         f"{int(true_labels.min())}..{int(true_labels.max())}: pass the labels and poses of one "
+                         "scene")  # fmt: skip
     out = torch.full(true_labels.shape, float("nan"), dtype=torch.float64)
     obj = true_labels > 0
     if not bool(obj.any()):
         return out
-    fields = signed_distance(volumes.cpu(), spacing64, smooth=smooth).double()
+    fields = signed_distance(volumes.cpu(), spacing64, band=band, smooth=smooth)  # float32, as the fit samples
     pts, flat = voxel_centres(obj, spacing64, origin64)
-    ref = fields[0].flatten()[flat]
+    sp32, o32 = spacing64.float(), origin64.float()
+    ref = fields[0].flatten()[flat].double()
     sq = torch.zeros(parts, len(pts), dtype=torch.float64)
     voxel = float(spacing64.min())
     for t in range(1, volumes.shape[0]):  # one frame at a time: (R, P) instead of (T, R, P)
-        moved = transform_points(true_poses[t, :, :3, :3], true_poses[t, :, :3, 3], pts)  # (R, P, 3)
-        sampled = sample_points(fields[t : t + 1], moved.reshape(1, -1, 3), spacing64, origin64).reshape(parts, -1)
-        sq += ((sampled - ref) / voxel) ** 2
+        moved = transform_points(true_poses[t, :, :3, :3], true_poses[t, :, :3, 3], pts)  # (R, P, 3), float64
+        sampled = sample_points(fields[t : t + 1], moved.reshape(1, -1, 3).float(), sp32, o32).reshape(parts, -1)
+        sq += ((sampled.double() - ref) / voxel) ** 2
     own = true_labels.flatten()[flat] - 1
     mine = sq.gather(0, own[None])[0]
     others = sq.scatter(0, own[None], float("inf")).amin(0)
@@ -248,11 +260,12 @@ def evaluate(
     spacing: Tensor | None = None,
     origin: Tensor | None = None,
     margin: Tensor | None = None,
+    threshold: float = DECIDABLE_MARGIN,
 ) -> SegmentationScores:
     """All scores of a fit (see :class:`SegmentationScores`).
 
     ``margin`` ``(D, H, W)`` (:func:`evidence_margin` of the scene) adds the scores over the voxels the data
-    decide.
+    decide: those whose margin reaches ``threshold`` voxel^2 (both scores stay NaN if none does).
 
     The EPE needs both pose sets and the grid they are in: ``spacing`` and ``origin`` ``(3,)`` (a fit's
     ``result.spacing`` and ``result.origin``), since it is in voxels and the poses in world units. Labels may be
@@ -277,14 +290,15 @@ def evaluate(
         if margin.shape != true_labels.shape:
             raise InputError(f"margin of shape {tuple(margin.shape)} does not match the labels "
                              f"{tuple(true_labels.shape)}: pass evidence_margin() of the same scene")  # fmt: skip
-        relabel = torch.zeros(parts + 1, dtype=torch.long)
-        for j, m in enumerate(matching):
-            relabel[m] = j + 1
         t = true_labels.cpu()
-        decided = (t > 0) & (margin >= DECIDABLE_MARGIN)
-        decidable_fraction = float(decided.sum() / (t > 0).sum().clamp(min=1))
-        right = relabel[labels.cpu()][decided] == t[decided]
-        decidable_accuracy = float(right.double().mean()) if bool(decided.any()) else float("nan")
+        if not bool((torch.isnan(margin) == (t == 0)).all()):
+            raise InputError("margin is NaN off the true object and a number on it: pass evidence_margin() of the "
+                             "same scene and true labels")  # fmt: skip
+        decided = (t > 0) & (margin >= threshold)
+        relabel = torch.from_numpy(_relabel(matching, parts))
+        if bool(decided.any()):
+            decidable_fraction = float(decided.sum() / (t > 0).sum())
+            decidable_accuracy = float((relabel[labels.cpu()][decided] == t[decided]).double().mean())
     epe, per_part, worst = float("nan"), [], float("nan")
     if poses is not None and true_poses is not None and spacing is not None and origin is not None:
         if poses.shape[1] < parts:

@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -65,8 +67,6 @@ def test_epe_of_a_known_translation():
 def _ball_and_block(frames=4, spin=0.4):
     """A ball (part 2) spinning about its own centre beside a block (part 1) that stays put, 20^3, unit voxels; the
     spin's axis misses the block."""
-    import math
-
     idx = torch.stack(torch.meshgrid(*[torch.arange(20.0)] * 3, indexing="ij"), -1)
     ball = (idx - torch.tensor([13.0, 10.0, 10.0])).norm(dim=-1) <= 4.5
     block = (idx[..., 0] >= 2) & (idx[..., 0] <= 6) & (idx[..., 1] >= 6) & (idx[..., 1] <= 14)
@@ -95,14 +95,13 @@ def test_evidence_margin_finds_what_a_symmetric_part_hides():
     # The block would move under the ball's spin: decided. The ball looks the same under the block's (no) motion.
     assert bool((margin[labels == 1] >= DECIDABLE_MARGIN).float().mean() > 0.9)
     assert float(margin[labels == 2].abs().max()) < DECIDABLE_MARGIN
-    # scoring over the decided voxels: a labelling that gives the whole ball to the block is right on all of them
-    pred = labels.clone()
-    pred[labels == 2] = 1
+    # scoring over the decided voxels: a labelling that gives the whole ball to the block (renumbered) is right
+    # on all of them
+    pred = torch.where(labels > 0, 2, 0)
     scores = evaluate(pred, labels, margin=margin)
-    decided = ((labels > 0) & (margin >= DECIDABLE_MARGIN)).sum() / (labels > 0).sum()
-    assert scores.decidable_fraction == pytest.approx(float(decided))
     assert scores.decidable_accuracy == 1.0 and scores.accuracy < 0.8
-    assert torch.isnan(torch.tensor(evaluate(pred, labels).decidable_accuracy))  # no margin, no such score
+    assert 0 < scores.decidable_fraction < float((labels == 1).sum() / (labels > 0).sum()) + 1e-9
+    assert math.isnan(evaluate(pred, labels).decidable_accuracy)  # no margin, no such score
 
 
 def test_evidence_margin_grows_with_the_relative_motion():
@@ -124,7 +123,64 @@ def test_evidence_margin_refuses_mismatched_input():
         evidence_margin(volumes, labels[:10], poses)
     with pytest.raises(InputError, match="true_poses must be"):
         evidence_margin(volumes, labels, poses[:2])
-    with pytest.raises(InputError, match="true_poses hold 1 parts"):
+    with pytest.raises(InputError, match=r"true_labels must lie in 0..1 \(the parts of true_poses\)"):
         evidence_margin(volumes, labels, poses[:, :1])
+    bad = poses.clone()
+    bad[2, 1, 0, 3] = float("nan")
+    with pytest.raises(InputError, match="true_poses holds NaN"):
+        evidence_margin(volumes, labels, bad)
+    with pytest.raises(InputError, match=r"true_poses\[0\] must be the identity"):
+        evidence_margin(volumes, labels, poses @ poses[1:2].inverse())
+    with pytest.raises(InputError, match="smooth must be"):
+        evidence_margin(volumes, labels, poses, smooth=-1.0)
     with pytest.raises(InputError, match="margin of shape"):
         evaluate(labels, labels, margin=torch.zeros(3, 3, 3))
+    with pytest.raises(InputError, match="same scene and true labels"):
+        evaluate(labels, labels, margin=torch.zeros(labels.shape, dtype=torch.float64))
+
+
+def test_evidence_margin_in_world_units_on_a_skewed_grid():
+    # Part 2 really slides one voxel along the second axis each frame; the grid has unequal spacing and an
+    # origin off zero. Its true motion fits it (margin > 0); the inverse motion, a convention mix-up, does not.
+    from artiseg.metrics import evidence_margin
+
+    spacing, origin = torch.tensor([2.0, 1.0, 1.5]), torch.tensor([5.0, -3.0, 1.0])
+    frames = 4
+    labels = torch.zeros(12, 20, 12, dtype=torch.long)
+    labels[3:9, 2:7, 3:9] = 1
+    labels[3:9, 8:12, 3:9] = 2
+    volumes = torch.zeros(frames, 12, 20, 12, dtype=torch.bool)
+    poses = torch.eye(4, dtype=torch.float64).repeat(frames, 2, 1, 1)
+    for t in range(frames):
+        volumes[t][labels == 1] = True
+        volumes[t][torch.roll(labels == 2, t, 1)] = True
+        poses[t, 1, 1, 3] = t * float(spacing[1])
+    margin = evidence_margin(volumes, labels, poses, spacing=spacing, origin=origin)
+    assert float(margin[labels == 2].median()) > 0.5
+    inverse = poses.clone()
+    inverse[:, 1, 1, 3] *= -1
+    assert float(evidence_margin(volumes, labels, inverse, spacing=spacing, origin=origin)[labels == 2].median()) < 0
+
+
+def test_evidence_margin_of_one_part_and_of_an_empty_object():
+    from artiseg.metrics import evidence_margin
+
+    volumes, labels, poses = _ball_and_block()
+    one = evidence_margin(volumes, (labels > 0).long(), poses[:, :1])
+    assert bool(torch.isinf(one[labels > 0]).all()) and bool(torch.isnan(one[labels == 0]).all())
+    empty = evidence_margin(volumes, torch.zeros_like(labels), poses)
+    assert bool(torch.isnan(empty).all())
+    scores = evaluate(torch.zeros_like(labels), torch.zeros_like(labels), margin=empty)
+    assert math.isnan(scores.decidable_fraction) and math.isnan(scores.decidable_accuracy)
+
+
+def test_decidable_scores_follow_the_matching():
+    # Predicted labels renumbered, plus a predicted part that matches nothing: the decided voxels are scored
+    # after the Hungarian matching, and the unmatched part counts as wrong.
+    true = torch.tensor([1, 1, 1, 1, 2, 2, 2, 2, 0]).reshape(1, 1, 9)
+    pred = torch.tensor([2, 2, 2, 3, 1, 1, 1, 1, 0]).reshape(1, 1, 9)
+    margin = torch.tensor([5.0, 5.0, 0.0, 5.0, 5.0, 0.0, 0.0, 5.0, float("nan")], dtype=torch.float64).reshape(1, 1, 9)
+    scores = evaluate(pred, true, margin=margin)
+    assert scores.decidable_fraction == pytest.approx(5 / 8)
+    assert scores.decidable_accuracy == pytest.approx(4 / 5)  # the decided voxel labelled 3 is wrong
+    assert math.isnan(evaluate(pred, true, margin=margin, threshold=10.0).decidable_accuracy)  # none decided
