@@ -167,6 +167,12 @@ def _rms(a: Tensor, b: Tensor, spacing: Tensor) -> float:
     return float((a - b).pow(2).sum(-1).mean().sqrt()) / float(spacing.min())
 
 
+def _check_finite(poses: Tensor) -> None:
+    if not bool(torch.isfinite(poses).all()):
+        raise InputError("poses hold NaN or infinite values: there is no relative motion to fit a joint to; check "
+                         "the fit (result.diagnostics) or the file they came from")  # fmt: skip
+
+
 def _check_tolerance(tolerance: float) -> None:
     check_number(tolerance, "the joint tolerance", low=0.0, unit="voxels")
 
@@ -194,6 +200,7 @@ def fit_joint(
         InputError: a part without voxels, or labels out of range.
     """
     _check_tolerance(tolerance)
+    _check_finite(poses)
     spacing, origin = spacing.double().cpu(), origin.double().cpu()
     pts, _ = voxel_centres(labels.cpu() == child, spacing, origin)
     if len(pts) == 0:
@@ -350,7 +357,7 @@ def default_root(labels: Tensor, parts: int) -> int:
     return int(torch.bincount(labels.flatten().long().cpu(), minlength=parts + 1)[1 : parts + 1].argmax()) + 1
 
 
-_PARSIMONY = 0.1  # kinematic_tree: weight of a joint's relative motion against its residual (both voxels RMS)
+_TIE = 0.05  # kinematic_tree: joints whose residuals differ by less than this (voxels RMS) fit alike
 
 
 @torch.inference_mode(False)  # the hinge refinement differentiates
@@ -360,17 +367,19 @@ def kinematic_tree(
 ) -> KinematicTree:  # fmt: skip
     """A spanning tree over the touching parts, best-fitting joints first (Prim's algorithm).
 
-    The root is ``root`` or the part with the most voxels. Edges are weighted by the chosen joint's residual plus
-    :data:`_PARSIMONY` times the child's motion relative to the parent (its rigid residual), lower first, ties
-    broken by the contact size. Of two joints that fit alike the one with less relative motion wins, as a true
-    parent's does: a motion relative to a grandparent or a sibling composes several joints (a gripper's finger
-    slides 4 cm against the hand, 8 cm against the other finger, which it touches over a wider face). A part that touches none of the tree is joined to the part
-    whose voxels come nearest, with a warning. ``prefer`` forces the type of the joint that ends in a part
+    The root is ``root`` or the part with the most voxels. Each part outside the tree that touches it picks its
+    parent among the tree's parts it touches: the best-fitting joint (the chosen model's residual), where joints
+    within 0.05 voxel of that part's best one count as fitting alike, and of those the one with less relative
+    motion wins (the child's rigid residual), then the larger contact. A motion relative to a sibling or a
+    grandparent composes several joints: a gripper's finger slides 4 cm against the hand and 8 cm against the
+    other finger, which it touches over a wider face. Each step adds the part whose picked joint fits best. A
+    part that touches none of the tree is joined to the part whose voxels come nearest, with a warning. ``prefer`` forces the type of the joint that ends in a part
     (``{child: "hinge"}``); a forced type that does not fit within ``tolerance`` is kept, with a warning. A
     joint whose best model still misfits by more than ``misfit`` voxels RMS is kept too, with a warning: its two
     parts do not move as two rigid links joined by one of the models (a part that mixes links, most often).
     """
     poses, labels, spacing, origin = poses.cpu(), labels.cpu(), spacing.cpu(), origin.cpu()
+    _check_finite(poses)
     _check_tolerance(tolerance)
     check_number(misfit, "misfit", low=0.0, unit="voxels")
     parts = int(poses.shape[1])
@@ -385,7 +394,7 @@ def kinematic_tree(
     tree: list[Joint] = []
     inside = {root}
     while len(inside) < parts:
-        best = None
+        candidates = []
         for (i, j), n in touch.items():
             if (i in inside) == (j in inside):
                 continue
@@ -394,18 +403,22 @@ def kinematic_tree(
                 fitted[(par, chi)] = fit_joint(
                     poses, labels, par, chi, spacing, origin, tolerance=tolerance, prefer=prefer.get(chi)
                 )
-            joint = fitted[(par, chi)]
-            key = (joint.residuals[joint.type.value] + _PARSIMONY * joint.residuals[JointType.RIGID.value], -n)
-            if best is None or key < best[0]:
-                best = (key, joint)
+            candidates.append((fitted[(par, chi)], n))
+        best = None
+        for child in sorted({j.child for j, _ in candidates}):
+            own = [(j, n) for j, n in candidates if j.child == child]
+            low = min(j.residuals[j.type.value] for j, _ in own) + _TIE
+            joint = min(((j, n) for j, n in own if j.residuals[j.type.value] <= low),
+                        key=lambda c: (c[0].residuals[JointType.RIGID.value], -c[1]))[0]  # fmt: skip
+            if best is None or joint.residuals[joint.type.value] < best.residuals[best.type.value]:
+                best = joint
         if best is None:  # the rest touches nothing in the tree: join the nearest part to it, and say so
             par, chi, gap = _nearest_pair(labels, inside, parts, spacing)
             log.warning("part %d touches none of parts %s in frame 0 (nearest voxels %.1f voxel apart); joined to part %d",
                         chi, sorted(inside), gap, par)  # fmt: skip
-            joint = fit_joint(poses, labels, par, chi, spacing, origin, tolerance=tolerance, prefer=prefer.get(chi))
-            best = ((joint.residuals[joint.type.value], 0), joint)
-        tree.append(best[1])
-        inside.add(best[1].child)
+            best = fit_joint(poses, labels, par, chi, spacing, origin, tolerance=tolerance, prefer=prefer.get(chi))
+        tree.append(best)
+        inside.add(best.child)
     if poses.shape[0] < 2:
         if tree:
             log.warning("one frame: there is no motion to tell the joints by, so every joint not forced is rigid")

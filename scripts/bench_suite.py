@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -140,7 +141,8 @@ def _spread(rows: list[dict], args: argparse.Namespace) -> list[dict]:
         summary = {"case": row["case"], "seeds": len(runs)}
         for key in ("accuracy", "object_accuracy", "epe", "decidable_fraction", "decidable_accuracy"):
             values = [float(r[key]) for r in runs]
-            summary[key] = {"mean": sum(values) / len(values), "min": min(values), "max": max(values), "all": values}
+            finite = [v for v in values if not math.isnan(v)] or [float("nan")]  # NaN: a score the case lacks
+            summary[key] = {"mean": sum(finite) / len(finite), "min": min(finite), "max": max(finite), "all": values}
         out.append(summary)
         print(_spread_line(summary), flush=True)
     return out

@@ -268,8 +268,17 @@ def test_a_finger_hangs_from_the_hand_not_from_the_finger_it_touches_more():
             slide[1, 3] = sign * s[t]
             poses[t, part] = w @ slide
     assert fit_joint(poses, labels, 2, 3, SPACING, ORIGIN).residuals["slider"] < 1e-9
-    assert fit_joint(poses, labels, 1, 3, SPACING, ORIGIN).residuals["slider"] > 1e-3
+    assert 1e-3 < fit_joint(poses, labels, 1, 3, SPACING, ORIGIN).residuals["slider"] < 0.05  # fit alike
     tree = kinematic_tree(poses, labels, SPACING, ORIGIN, root=1)
     assert sorted((j.parent, j.child, j.type) for j in tree.joints) == [
         (1, 2, JointType.SLIDER), (1, 3, JointType.SLIDER),
     ]  # fmt: skip
+
+
+def test_poses_with_nan_are_refused():
+    poses = poses_with_child(lambda t: torch.eye(4, dtype=torch.float64))
+    poses[3, 1, 0, 0] = float("nan")
+    with pytest.raises(InputError, match="NaN or infinite"):
+        kinematic_tree(poses, two_blocks(), SPACING, ORIGIN)
+    with pytest.raises(InputError, match="NaN or infinite"):
+        fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN)
