@@ -373,10 +373,11 @@ def kinematic_tree(
     motion wins (the child's rigid residual), then the larger contact. A motion relative to a sibling or a
     grandparent composes several joints: a gripper's finger slides 4 cm against the hand and 8 cm against the
     other finger, which it touches over a wider face. Each step adds the part whose picked joint fits best. A
-    part that touches none of the tree is joined to the part whose voxels come nearest, with a warning. ``prefer`` forces the type of the joint that ends in a part
-    (``{child: "hinge"}``); a forced type that does not fit within ``tolerance`` is kept, with a warning. A
-    joint whose best model still misfits by more than ``misfit`` voxels RMS is kept too, with a warning: its two
-    parts do not move as two rigid links joined by one of the models (a part that mixes links, most often).
+    part that touches none of the tree is joined to the part whose voxels come nearest, with a warning.
+    ``prefer`` forces the type of the joint that ends in a part (``{child: "hinge"}``); a forced type that does
+    not fit within ``tolerance`` is kept, with a warning. A joint whose best model still misfits by more than
+    ``misfit`` voxels RMS is kept too, with a warning: its two parts do not move as two rigid links joined by one
+    of the models (a part that mixes links, most often).
     """
     poses, labels, spacing, origin = poses.cpu(), labels.cpu(), spacing.cpu(), origin.cpu()
     _check_finite(poses)

@@ -215,9 +215,11 @@ def evidence_margin(
     if true_labels.shape != volumes.shape[1:]:
         raise InputError(f"true_labels of shape {tuple(true_labels.shape)} do not match the volumes' grid "
                          f"{tuple(volumes.shape[1:])}: pass the labels of frame 0 of the same scene")  # fmt: skip
-    shape = torch.as_tensor(true_poses).shape
-    parts = int(shape[1]) if len(shape) == 4 else 0
-    true_poses = check_poses(true_poses, volumes.shape[0], parts, "true_poses")
+    shape = tuple(torch.as_tensor(true_poses).shape)
+    if len(shape) != 4:
+        raise InputError(f"true_poses must be (T, R, 4, 4) with T = {volumes.shape[0]} frames, got {shape}")
+    true_poses = check_poses(true_poses, volumes.shape[0], shape[1], "true_poses")
+    parts = shape[1]
     if int(true_labels.min()) < 0 or int(true_labels.max()) > parts:
         raise InputError(f"true_labels must lie in 0..{parts} (the parts of true_poses), got "
                          f"{int(true_labels.min())}..{int(true_labels.max())}: pass the labels and poses of one "

@@ -74,7 +74,7 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
     gt, gt_poses = torch.from_numpy(data["gt_labels"]), torch.from_numpy(data["gt_poses"])
     # What the data decide: voxels whose true motion fits better than every other part's (artiseg.metrics)
     margin = evidence_margin(vol.cpu(), gt, gt_poses, spacing=spacing, origin=origin,
-                             smooth=config.distance.final_smooth)  # fmt: skip
+                             smooth=config.distance.final_smooth, band=config.distance.band)  # fmt: skip
     scores = artiseg.evaluate(result.labels.cpu(), gt, poses=result.poses.cpu(), true_poses=gt_poses,
                               spacing=spacing, origin=origin, margin=margin)  # fmt: skip
     out = {"wall_s": wall, "peak_rss_mb": peak / 1024, "peak_rss_over_start_mb": (peak - base) / 1024,
