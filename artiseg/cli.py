@@ -229,7 +229,7 @@ def _cmd_carve(args: argparse.Namespace) -> int:
 
 
 def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
-    from .metrics import evaluate
+    from .metrics import evaluate, evidence_margin
     from .result import FitResult
     from .volumes import read_npz
 
@@ -264,10 +264,19 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
                   else f"the ground truth's gt_poses has shape {g}, not (frames, parts, 4, 4)")  # fmt: skip
         note = f"the result has {r} parts and {t} frames, {theirs}"
         gt_poses = None
+    margin, why = None, note or f"{truth_path} has no volumes"
+    if gt_poses is not None and "volumes" in truth:  # a scene file (artiseg synth): what its volumes can decide
+        try:
+            margin = evidence_margin(torch.from_numpy(truth["volumes"]), gt_labels, gt_poses, spacing=result.spacing,
+                                     origin=result.origin)  # fmt: skip
+        except InputError as err:
+            why = f"{truth_path}: {err}"
     scores = evaluate(result.labels, gt_labels, poses=result.poses if gt_poses is not None else None,
-                      true_poses=gt_poses, spacing=result.spacing, origin=result.origin).as_dict()  # fmt: skip
+                      true_poses=gt_poses, spacing=result.spacing, origin=result.origin, margin=margin).as_dict()  # fmt: skip
     if note:
         scores["epe_not_computed"] = note
+    if margin is None:
+        scores["decidable_not_computed"] = why
     return scores
 
 
@@ -276,6 +285,10 @@ def _print_scores(scores: dict[str, Any]) -> None:
     print(f"mean IoU        {scores['mean_iou']:.4f}")
     print(f"Rand index      {scores['rand_index']:.4f}")
     print(f"object voxels   {scores['object_accuracy']:.4f} with the right part (of the true object's voxels)")
+    if "decidable_not_computed" not in scores and math.isfinite(scores["decidable_accuracy"]):
+        print(f"decided voxels  {scores['decidable_accuracy']:.4f} with the right part, of the "
+              f"{scores['decidable_fraction']:.0%} of the object that the volumes decide (their true motion fits them "
+              "better than any other part's; artiseg.metrics.evidence_margin)")  # fmt: skip
     if "epe_not_computed" in scores:
         print(f"mean EPE        not computed: {scores['epe_not_computed']}")
         return

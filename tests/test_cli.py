@@ -34,6 +34,9 @@ def test_round_trip(arm_file, tmp_path, capsys):
     assert main(["eval", str(out), str(arm_file), "--json"]) == 0
     scores = json.loads(capsys.readouterr().out)
     assert scores["accuracy"] > 0.8 and scores["epe"] < 1.5
+    assert 0.5 < scores["decidable_fraction"] <= 1 and scores["decidable_accuracy"] >= scores["accuracy"] - 0.05
+    assert main(["eval", str(out), str(arm_file)]) == 0
+    assert "decided voxels" in capsys.readouterr().out
 
 
 def test_fit_can_start_from_a_previous_result(arm_file, tmp_path, capsys):
@@ -231,6 +234,7 @@ def test_eval_scores_the_labels_of_a_fit_with_another_part_count(arm_file, tmp_p
     scores = json.loads(capsys.readouterr().out)
     assert 0.3 < scores["accuracy"] < 1.0 and scores["epe"] is None
     assert "2 parts" in scores["epe_not_computed"] and "3 parts" in scores["epe_not_computed"]
+    assert scores["decidable_accuracy"] is None and "2 parts" in scores["decidable_not_computed"]
     assert main(["eval", str(out), str(arm_file)]) == 0
     assert "mean EPE        not computed" in capsys.readouterr().out
 
