@@ -282,3 +282,17 @@ def test_poses_with_nan_are_refused():
         kinematic_tree(poses, two_blocks(), SPACING, ORIGIN)
     with pytest.raises(InputError, match="NaN or infinite"):
         fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN)
+
+
+def test_of_two_parents_alike_in_fit_and_motion_the_wider_contact_wins():
+    # Part 3 slides against parts 1 and 2, which do not move: the same joint to either, with the same relative
+    # motion. It touches part 1 over a 6 x 6 face and part 2 over 6 x 2: part 1 is its parent.
+    labels = torch.zeros(12, 16, 14, dtype=torch.long)
+    labels[3:9, 2:8, 1:4] = 1
+    labels[3:9, 8:10, 1:4] = 2
+    labels[3:9, 2:10, 4:8] = 3  # over part 1 (y 2..7) and part 2 (y 8..9)
+    assert contacts(labels)[(1, 3)] > contacts(labels)[(2, 3)]
+    poses = torch.eye(4, dtype=torch.float64).expand(T, 3, 4, 4).clone()
+    poses[:, 2, 0, 3] = torch.linspace(0, 2, T, dtype=torch.float64)
+    tree = kinematic_tree(poses, labels, SPACING, ORIGIN, root=1)
+    assert tree.parent_of(3) == 1 and tree.parent_of(2) == 1
