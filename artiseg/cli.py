@@ -191,8 +191,11 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         if unused:
             raise InputError(f"{' and '.join(unused)}: synth arm only; a robot keeps its URDF's units (metres) "
                              "and has exact volumes")  # fmt: skip
-        arm = make_robot(args.name, frames=args.frames, grid=args.grid, amplitude=args.amplitude, seed=args.seed)
+        arm = make_robot(args.name, frames=args.frames, grid=args.grid, amplitude=args.amplitude, seed=args.seed,
+                         staggered=args.staggered)  # fmt: skip
     else:
+        if args.staggered:
+            raise InputError("--staggered: synth robot only; the arm's joints follow the paper's motion")
         if args.name:
             from .scenes import ROBOTS
 
@@ -562,6 +565,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--amplitude", type=float, default=1.0, help="scale of the joint angles (default 1)")
     p.add_argument("--noise", type=float, help="arm: surface noise, voxels (default 0)")
     p.add_argument("--spacing", type=float, help="arm: voxel size in world units (default 1)")
+    p.add_argument("--staggered", action="store_true", help="robot: each joint sweeps over its own stretch of the "
+                   "sequence instead of all in step")  # fmt: skip
     p.add_argument(
         "--seed", type=int, default=0, help="random seed: the arm's noise, a robot's joint directions (default 0)"
     )

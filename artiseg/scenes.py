@@ -152,6 +152,7 @@ def make_robot(
     moving_base: bool = True,
     seed: int = 0,
     max_angle: float = 1.6,
+    staggered: bool = False,
 ) -> SyntheticSequence:
     """A bundled robot moving along smooth joint trajectories, voxelised with ground truth.
 
@@ -164,7 +165,11 @@ def make_robot(
             sequence, too little to tell the parts apart; hence the wide default.
         max_angle: the largest sweep of a revolute joint, rad.
         moving_base: the base turns and shifts a little as well.
-        seed: chooses each joint's direction of motion.
+        seed: chooses each joint's direction of motion (and, staggered, its timing).
+        staggered: each joint sweeps over its own stretch of the sequence (starting in the first 40 %, ending in
+            the last 40 %, chosen by ``seed``) instead of all joints over the whole of it. In step, joints that
+            turn about one line by the same angle move their links identically (the mini cheetah's right front
+            and hind abductors), and nothing in their motion tells the two apart.
     """
     check_scene_size(frames, grid)
     check_number(amplitude, "amplitude", low=0.0)
@@ -186,13 +191,21 @@ def make_robot(
         e = s + (1 if rng.uniform() < 0.5 else -1) * amplitude * half
         start.append(float(np.clip(s, lo, hi)))
         end.append(float(np.clip(e, lo, hi)))
-    ease = 0.5 - 0.5 * np.cos(np.pi * np.linspace(0, 1, frames))
+    time = np.linspace(0, 1, frames)
+    ease = 0.5 - 0.5 * np.cos(np.pi * time)  # (T,): the base, and every joint unless staggered
+    if staggered:  # a generator of its own: the joints' directions stay those of the same seed in step
+        timing = np.random.default_rng([seed, 1])
+        begin, finish = timing.uniform(0.0, 0.4, len(joints)), timing.uniform(0.6, 1.0, len(joints))
+        u = np.clip((time[:, None] - begin) / (finish - begin), 0.0, 1.0)
+        joint_ease = 0.5 - 0.5 * np.cos(np.pi * u)  # (T, J)
+    else:
+        joint_ease = np.repeat(ease[:, None], len(joints), 1)
     meshes = {link.name: _link_mesh(robot, link) for link in robot.robot.links}
     # link poses in every frame (base frame), then the moving base
     link_poses = {n: np.empty((frames, 4, 4)) for n, m in meshes.items() if m is not None}
     base = np.repeat(np.eye(4)[None], frames, 0)
     for t in range(frames):
-        q = np.asarray(start) + ease[t] * (np.asarray(end) - np.asarray(start))
+        q = np.asarray(start) + joint_ease[t] * (np.asarray(end) - np.asarray(start))
         robot.update_cfg(q)
         if moving_base:
             ang = 0.35 * ease[t]

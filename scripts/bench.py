@@ -148,6 +148,7 @@ def main() -> int:
     parser.add_argument("--cameras", type=int, default=0, help="fit hulls carved from this many cameras' silhouettes")
     parser.add_argument("--robot", help="a robot scene instead of the arm: panda, xarm6, a1, mini_cheetah")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--staggered", action="store_true", help="robot: each joint sweeps over its own stretch")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--compare", action="store_true", help="also run the alternatives")
     parser.add_argument("--set", action="append", default=[], help="option override for the default run")
@@ -170,7 +171,7 @@ def main() -> int:
     if args.robot:
         from artiseg.scenes import make_robot
 
-        arm = make_robot(args.robot, frames=args.frames, grid=args.grid, seed=args.seed)
+        arm = make_robot(args.robot, frames=args.frames, grid=args.grid, seed=args.seed, staggered=args.staggered)
     else:
         arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed, amplitude=args.amplitude)
     if args.cameras:

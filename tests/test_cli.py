@@ -187,6 +187,12 @@ def test_bad_synthetic_cameras(extra, pattern, tmp_path, capsys):
     assert pattern in capsys.readouterr().err and not out.exists()
 
 
+def test_staggered_is_for_robots(tmp_path, capsys):
+    out = tmp_path / "s.npz"
+    assert main(["synth", "arm", "--out", str(out), "--frames", "3", "--grid", "16", "--staggered"]) == 2
+    assert "--staggered: synth robot only" in capsys.readouterr().err and not out.exists()
+
+
 def test_a_grid_too_large_for_memory_is_one_line(tmp_path, capsys):
     sil = tmp_path / "sil.npz"
     assert main(["synth", "arm", "--out", str(sil), "--frames", "3", "--grid", "16", "--cameras", "4",

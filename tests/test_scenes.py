@@ -67,3 +67,16 @@ def test_legged_robots_load_with_one_part_per_moving_link_group(name, caplog):
     assert parts == 13 and len(s.joints) == parts - 1  # a body and four legs of three moving links
     assert sorted(torch.unique(s.labels).tolist()) == list(range(parts + 1))  # every part has voxels
     assert not torch.equal(s.poses[-1, 0], s.poses[0, 0])  # the base moves too
+
+
+def test_staggered_joints_keep_their_sweeps_but_not_their_timing():
+    # In step, the mini cheetah's right front and hind abductors turn about one line by the same angle: their
+    # links move identically. Staggered, each joint has its own stretch of the sequence; the end pose is the same.
+    together = make_robot("mini_cheetah", frames=9, grid=32)
+    staggered = make_robot("mini_cheetah", frames=9, grid=32, staggered=True)
+    fr, hr = together.part_names.index("abduct_fr"), together.part_names.index("abduct_hr")
+    assert torch.allclose(together.poses[:, fr], together.poses[:, hr], atol=1e-9)
+    assert not torch.allclose(staggered.poses[:, fr], staggered.poses[:, hr], atol=1e-3)
+    assert together.part_names == staggered.part_names
+    assert torch.allclose(together.poses[-1], staggered.poses[-1], atol=1e-9)  # every sweep ends where it did
+    assert not torch.allclose(together.poses[4], staggered.poses[4], atol=1e-3)
