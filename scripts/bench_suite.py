@@ -51,6 +51,16 @@ def run(args: list[str], from_truth: bool = True) -> dict:
     return {"machine": data["machine"], **data["runs"]["default"]}
 
 
+def _columns(header: str) -> int:
+    """The number of columns of a markdown table's header row."""
+    return header.count("|") - 1
+
+
+def _rule(header: str) -> str:
+    """The markdown rule under a header row: one ``---`` per column."""
+    return "|" + " --- |" * _columns(header)
+
+
 def _line(row: dict) -> str:
     truth = row.get("from_truth", {})
     phantom = row.get("phantom_absorbed")
@@ -77,7 +87,7 @@ def main() -> int:
     header = ("| case | parts | frames | grid | accuracy | object voxels right | mean IoU | Rand index | EPE (voxel) "
               "| fit (s) | peak (MB) | decided by the data | accuracy there | from truth: accuracy (there) "
               "| phantom to label 0 |")  # fmt: skip
-    print(header + "\n" + "|" + " --- |" * 15, flush=True)
+    print(header + "\n" + _rule(header), flush=True)
     machine = ""
     for name in args.cases:
         extra, frames = CASES[name]
@@ -99,7 +109,8 @@ def main() -> int:
             row = {"case": label, "parts": parts, "frames": frames, "grid": args.grid, **r}
             rows.append(row)
             if "error" in r:
-                line = f"| {label} | | {frames} | {args.grid} | error: {r['error']} | | | | | | | | | | |"
+                cells = [label, "", str(frames), str(args.grid), f"error: {r['error']}"]
+                line = "| " + " | ".join(cells + [""] * (_columns(header) - len(cells))) + " |"
             else:
                 line = _line(row)
             print(line, flush=True)
@@ -108,10 +119,10 @@ def main() -> int:
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine, "rows": rows, "seeds": spread}, indent=2))
     if args.markdown:
-        lines = [header, "|" + " --- |" * 15]
+        lines = [header, _rule(header)]
         lines += [_line(row) for row in rows if "error" not in row]
         if spread:
-            lines += ["", SPREAD_HEADER, "|" + " --- |" * 7, *(_spread_line(r) for r in spread)]
+            lines += ["", SPREAD_HEADER, _rule(SPREAD_HEADER), *(_spread_line(r) for r in spread)]
         Path(args.markdown).write_text("\n".join(lines) + f"\n\nMachine: {machine}\n")
     return 0
 
@@ -124,7 +135,7 @@ SPREAD_HEADER = (
 
 def _spread(rows: list[dict], args: argparse.Namespace) -> list[dict]:
     """Every robot case again with motion seeds 1..N-1 (seed 0 is the table's row), and the spread of all N."""
-    print("\n" + SPREAD_HEADER + "\n" + "|" + " --- |" * 7, flush=True)
+    print("\n" + SPREAD_HEADER + "\n" + _rule(SPREAD_HEADER), flush=True)
     out = []
     for row in rows:
         name = row["case"].split(",")[0]
