@@ -6,8 +6,8 @@ surface moves. The modules follow the data flow:
 
 ``hull`` (silhouettes to volumes) -> ``grid`` (conventions) -> ``volumes`` / ``distance`` -> ``poses`` /
 ``warp`` -> ``likelihood`` + ``mrf`` -> ``estep`` -> ``mstep`` -> ``state`` / ``start`` (the starts) -> ``em``
-(integration over frames) -> ``fit`` -> ``result``, ``metrics``, ``render``, ``meshes``, ``kinematics``,
-``export``.
+(integration over frames) -> ``fit`` -> ``result``, ``metrics``, ``render``, ``meshes``, ``kinematics`` ->
+``articulate``, ``export``.
 
 Example:
     >>> import artiseg

@@ -126,6 +126,35 @@ def _load_input(path: str, args: argparse.Namespace, device: torch.device) -> An
     return seq
 
 
+def _refine_input(path: str, result: Any) -> torch.Tensor:
+    """The volumes ``(T, D, H, W)`` of ``export --refine``: the input ``result`` was fitted on, checked against it."""
+    from .hull import carve, load_silhouettes
+    from .volumes import load_volumes
+
+    if _is_silhouettes(path):
+        masks, cameras, bounds, resolution = load_silhouettes(path)
+        seq = carve(masks, cameras, bounds, resolution)
+    else:
+        seq = load_volumes(path)
+    grid = tuple(seq.volumes.shape[1:])
+    same = (
+        grid == tuple(result.labels.shape)
+        and torch.allclose(seq.spacing.double(), result.spacing.double(), rtol=1e-6, atol=0.0)
+        and torch.allclose(
+            seq.origin.double(), result.origin.double(), rtol=1e-6, atol=1e-9 * float(result.spacing.max())
+        )
+    )
+    if not same:
+        raise InputError(f"--refine {path}: its grid ({grid}, spacing {seq.spacing.tolist()}, origin "
+                         f"{seq.origin.tolist()}) is not the result's ({tuple(result.labels.shape)}, spacing "
+                         f"{result.spacing.tolist()}, origin {result.origin.tolist()}); give the input the result was "
+                         "fitted on")  # fmt: skip
+    if seq.volumes.shape[0] != result.poses.shape[0]:
+        raise InputError(f"--refine {path} holds {seq.volumes.shape[0]} frames but the result {result.poses.shape[0]}; "
+                         "give the input the result was fitted on")  # fmt: skip
+    return seq.volumes
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     from .fit import fit
 
@@ -411,6 +440,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if empty:
         raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
     check_number(args.fps, "--fps", low=0.0, strict=True, unit="frames per second")  # before the work
+    refine_on = _refine_input(args.refine, result) if args.refine else None
     check_number(args.tolerance, "--tolerance", low=0.0, unit="voxels")
     if args.smooth < 0:
         raise InputError(f"--smooth must be >= 0 smoothing iterations, got {args.smooth}")
@@ -440,12 +470,22 @@ def _cmd_export(args: argparse.Namespace) -> int:
             save_meshes(meshes, stage, file_type=fmt)
         tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin, tolerance=args.tolerance,
                               root=root, prefer=prefer)  # fmt: skip
+        poses, refit = result.poses, None
+        if refine_on is not None:
+            from .articulate import fit_articulated
+
+            art = fit_articulated(tree, refine_on, result.posterior, result.spacing, result.origin,
+                                  free_poses=result.poses)  # fmt: skip
+            tree, poses = art.tree, art.poses
+            refit = {"input": str(args.refine), "data_term_voxel2": {
+                "free_poses": art.loss_free, "tree_as_fitted": art.loss_start, "refitted": art.loss}}  # fmt: skip
         write_urdf(stage, tree, meshes)
-        write_glb(stage / "motion.glb", meshes, result.poses, fps=args.fps)
-        write_motion_csv(stage / "motion.csv", result.poses)
-        write_motion_npz(stage / "motion.npz", result.poses, tree)
+        write_glb(stage / "motion.glb", meshes, poses, fps=args.fps)
+        write_motion_csv(stage / "motion.csv", poses)
+        write_motion_npz(stage / "motion.npz", poses, tree)
         summary = {
             "root": tree.root,
+            "refit": refit,
             "joints": [
                 {"parent": j.parent, "child": j.child, "type": j.type.value, "residuals_voxel": j.residuals,
                  "point": j.point.tolist(), "axis": j.axis.tolist(), "contact_voxels": j.contact,
@@ -455,17 +495,19 @@ def _cmd_export(args: argparse.Namespace) -> int:
         }  # fmt: skip
         with atomic_write(stage / "kinematics.json", "w") as fh:
             json.dump(summary, fh, indent=2)
-        save_png(
-            segmentation_figure(result.labels, result.poses, result.spacing, result.origin), stage / "segmentation.png"
-        )
+        save_png(segmentation_figure(result.labels, poses, result.spacing, result.origin), stage / "segmentation.png")
         save_png(joint_plot(joint_values(tree), units=joint_units(tree)), stage / "joints.png")
-        motion_gif(result.labels, result.poses, result.spacing, result.origin, stage / "motion.gif", fps=args.fps)
+        motion_gif(result.labels, poses, result.spacing, result.origin, stage / "motion.gif", fps=args.fps)
         names = sorted(p.name for p in stage.iterdir())
         _publish(stage, out)
     finally:
         shutil.rmtree(stage, ignore_errors=True)  # gone already when ``out`` was new
     for j in tree.joints:
         print(f"joint {j.parent}-{j.child}: {j.type.value} (residual {j.residuals[j.type.value]:.3f} voxel)")
+    if refit is not None:
+        d = refit["data_term_voxel2"]
+        print(f"joints refitted to {args.refine}: data term {d['tree_as_fitted']:.4f} -> {d['refitted']:.4f} voxel^2 "
+              f"(the free poses: {d['free_poses']:.4f})")  # fmt: skip
     print(f"wrote {len(names)} files to {out}: {', '.join(names)}")
     return 0
 
@@ -606,6 +648,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--decimate", type=float, default=1.0, metavar="KEEP",
                    help="keep this fraction of each mesh's faces (quadric decimation; 1 = none)")  # fmt: skip
     p.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation")
+    p.add_argument("--refine", metavar="INPUT",
+                   help="refit the joints (one axis and point each for all frames) and the root's motion to INPUT, the "
+                   "volumes or silhouettes (carved with the default options) the result was fitted on; the motion "
+                   "written is then the tree's forward kinematics (artiseg.articulate)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true",
                    help="replace the content of a non-empty --out folder: every file in it is deleted")  # fmt: skip
     p.add_argument(

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
+from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from PIL import Image
 
 import artiseg
@@ -265,6 +266,42 @@ def test_cli_export_bad_input(result_file, tmp_path, capsys):
     assert main(["export", str(result_file), "--out", str(tmp_path / "d"), "--decimate", "1.5"]) == 2
     assert "--decimate must be the fraction of faces to keep" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in "abcde")
+
+
+def test_cli_export_refines_the_joints_to_the_input(result_file, tmp_path, capsys):
+    out = tmp_path / "refined"
+    arm = result_file.parent / "arm.npz"
+    assert main(["export", str(result_file), "--out", str(out), "--refine", str(arm)]) == 0
+    assert f"joints refitted to {arm}" in capsys.readouterr().out
+    summary = json.loads((out / "kinematics.json").read_text())
+    d = summary["refit"]["data_term_voxel2"]
+    assert d["refitted"] <= d["tree_as_fitted"] and d["free_poses"] > 0
+    poses = np.load(out / "motion.npz")["poses"]
+    free = artiseg.FitResult.load(result_file).poses.numpy()
+    assert np.allclose(poses[0], np.eye(4)) and not np.allclose(poses, free)
+    for j in summary["joints"]:  # the motion written is the tree's: a hinge's child turns about its one axis
+        if j["type"] != "hinge":
+            continue
+        rel = np.linalg.inv(poses[:, j["parent"] - 1]) @ poses[:, j["child"] - 1]
+        w = rotation_matrix_to_axis_angle(torch.from_numpy(rel[1:, :3, :3].copy())).numpy()
+        big = np.linalg.norm(w, axis=1) > 0.05
+        cos = np.abs(w[big] @ np.array(j["axis"])) / np.linalg.norm(w[big], axis=1)
+        assert big.any() and cos.min() > 1 - 1e-6
+    plain = json.loads((_export(result_file, tmp_path / "plain", []) / "kinematics.json").read_text())
+    assert plain["refit"] is None
+
+
+def test_cli_export_refuses_to_refine_to_another_input(result_file, tmp_path, capsys):
+    other = tmp_path / "other.npz"
+    assert main(["synth", "arm", "--out", str(other), "--frames", "21", "--grid", "24"]) == 0
+    assert main(["export", str(result_file), "--out", str(tmp_path / "a"), "--refine", str(other)]) == 2
+    assert "is not the result's" in capsys.readouterr().err
+    short = tmp_path / "short.npz"
+    assert main(["synth", "arm", "--out", str(short), "--frames", "9", "--grid", "32"]) == 0
+    assert main(["export", str(result_file), "--out", str(tmp_path / "b"), "--refine", str(short)]) == 2
+    assert "holds 9 frames but the result 21" in capsys.readouterr().err
+    assert main(["export", str(result_file), "--out", str(tmp_path / "c"), "--refine", str(tmp_path / "none.npz")]) == 2
+    assert not any((tmp_path / n).exists() for n in "abc")
 
 
 def test_cli_export_replaces_a_folder_whole_or_not_at_all(result_file, tmp_path, capsys):

@@ -58,10 +58,19 @@ def test_bench_suite_spread_over_motion_seeds(tmp_path):
 @pytest.mark.parametrize("cameras", [[], ["--cameras", "6"]])
 def test_bench_kinematics_writes_every_true_joint(tmp_path, cameras):
     out = tmp_path / "kin.json"
-    run("bench_kinematics.py", "--grid", "24", "--frames", "9", *cameras, "--json", str(out))
+    refine = [] if cameras else ["--refine"]
+    run("bench_kinematics.py", "--grid", "24", "--frames", "9", *cameras, *refine, "--json", str(out))
     (case,) = json.loads(out.read_text())
     assert case["case"] == "arm" and len(case["joints"]) == 2 and 0 <= case["types_right"] <= 2
     assert case["cameras"] == (6 if cameras else 0)
+    if refine:  # the same joints, refitted to the volumes: scored alike, and the data term no worse
+        f = case["refined"]
+        assert [(j["parent"], j["child"], j["type"]) for j in f["joints"]] == [
+            (j["parent"], j["child"], j["type"]) for j in case["joints"]
+        ]
+        assert f["loss"] <= f["loss_start"] and f["loss_free"] > 0
+    else:
+        assert "refined" not in case
 
 
 def test_bench_kinematics_from_the_truth_scores_the_joint_fits_alone(tmp_path):

@@ -1,0 +1,291 @@
+r"""The kinematic model fitted to the volumes: one axis and point per joint, shared by every frame.
+
+:func:`~artiseg.kinematics.kinematic_tree` fits each joint to the relative motion of two part poses that EM
+estimated freely, frame by frame. Where a link is nearly symmetric about some line (a cylinder turning about its
+own axis changes no voxel), its free pose is poorly determined about that line, and the joint fit inherits the
+error as a tilted axis. Here the tree's model is fitted to the volumes themselves. Its parameters are
+
+* the root's pose in every frame (a small motion on top of the given one),
+* per joint, the constants of its type (hinge: axis :math:`a` and a point :math:`p` on it; slider: direction
+  :math:`a`; ball: centre :math:`p`; rigid: none), shared by all frames,
+* per joint and frame, its value :math:`q_t` (hinge angle, slider displacement, ball rotation vector),
+
+and the part poses follow by forward kinematics, parents before children:
+:math:`F_{\mathrm{child}}(t) = F_{\mathrm{parent}}(t)\, X_j(q_t)` (``frame_from_ref``, world units; frame 0 is the
+identity, :math:`q_0 = 0`). They minimise the robust data term of the likelihood over frames :math:`1..T-1`:
+
+.. math:: L = \frac{1}{(T - 1) \sum w} \sum_{t \ge 1} \sum_i \sum_{y \in \Omega_i} w_i(y)\,
+          \rho\big(S_t(F_{ti}\, y) - S_0(y)\big), \qquad \rho(r) = \tfrac{c^2}{2} \log\big(1 + (r / c)^2\big)
+
+with :math:`S_t` the signed distance fields (as the final EM step smooths them), :math:`\Omega_i` the frame-0
+voxels where part :math:`i`'s posterior :math:`w_i > 0.5`, and the Cauchy scale :math:`c` (voxels), so that voxels
+the segmentation gave the wrong part pull little. LBFGS starts from the tree's own values. One axis for all frames
+is what a free pose cannot give: a tilt about a link's symmetry line that no single frame sees, the sequence
+does. :math:`L` is reported in voxels squared, for the given free poses, the tree as given, and the refit.
+
+Measured (``scripts/bench_kinematics.py --refine``, README): hinge axes closer to the truth on most joints of the
+fitted robots, at a small cost in :math:`L` against the free poses (the model has fewer degrees of freedom).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+from torch import Tensor
+
+from .checks import check_number, check_poses, check_volumes
+from .distance import signed_distance
+from .errors import InputError
+from .grid import world_from_voxel
+from .kinematics import Joint, JointType, KinematicTree
+from .poses import apply_twist, to_matrix, transform_points
+from .warp import sample_points
+
+__all__ = ["ArticulatedFit", "fit_articulated"]
+
+
+@dataclasses.dataclass
+class ArticulatedFit:
+    """The kinematic model refitted to the volumes (:func:`fit_articulated`).
+
+    Attributes:
+        tree: the given tree with every joint's point, axis and values and the root's poses refitted (types,
+            residuals and contacts as given: the residuals are still those of the free poses' joint fits).
+        poses: ``(T, R, 4, 4)`` float64 ``frame_from_ref`` of every part by forward kinematics on ``tree``.
+        loss_free: the data term :math:`L` (voxel^2) of the given free poses; NaN if none were given.
+        loss_start: :math:`L` of the tree as given.
+        loss: :math:`L` of the refit (at most ``loss_start``).
+    """
+
+    tree: KinematicTree
+    poses: Tensor
+    loss_free: float
+    loss_start: float
+    loss: float
+
+
+def _part_points(posterior: Tensor, spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Each part's frame-0 voxels (posterior > 0.5), padded to one length: points ``(R, n, 3)``, weights ``(R, n)``
+    (0 on padding) and flat voxel indices ``(R, n)``."""
+    parts = posterior.shape[0] - 1
+    flat_post = posterior.reshape(parts + 1, -1)
+    own = [torch.nonzero(flat_post[i + 1] > 0.5).squeeze(1) for i in range(parts)]
+    empty = [i + 1 for i, idx in enumerate(own) if len(idx) == 0]
+    if empty:
+        raise InputError(f"part(s) {empty} have no voxel with posterior above 0.5; there is nothing to fit them to")
+    n = max(len(idx) for idx in own)
+    index = torch.stack([torch.cat([idx, idx.new_zeros(n - len(idx))]) for idx in own])
+    weight = torch.stack(
+        [torch.cat([flat_post[i + 1, idx], flat_post.new_zeros(n - len(idx))]) for i, idx in enumerate(own)]
+    )
+    voxel = torch.stack(torch.unravel_index(index.cpu(), tuple(posterior.shape[1:])), -1)  # (R, n, 3)
+    return world_from_voxel(voxel.double(), spacing, origin).to(posterior.device), weight, index
+
+
+class _Model:
+    """The tree's parameters as tensors that LBFGS moves, and forward kinematics on them (frames 1..T-1)."""
+
+    def __init__(self, tree: KinematicTree, centroid: Tensor, voxel: float, *, dtype: torch.dtype, device) -> None:  # type: ignore[no-untyped-def]
+        self.tree, self.voxel = tree, voxel
+        kw = {"dtype": dtype, "device": device}
+        self.root_rot = tree.root_poses[1:, :3, :3].to(**kw)
+        self.root_trans = tree.root_poses[1:, :3, 3].to(**kw)
+        self.pivot = centroid.to(**kw)
+        frames = self.root_rot.shape[0]
+        self.twist = torch.zeros(frames, 6, **kw, requires_grad=True)
+        self.params: dict[int, dict[str, Tensor]] = {}
+        for j in tree.joints:
+            q: dict[str, Tensor] = {}
+            if j.type in (JointType.HINGE, JointType.SLIDER):
+                q["axis"] = j.axis.to(**kw).clone()
+            if j.type in (JointType.HINGE, JointType.BALL):
+                q["point"] = (j.point.to(**kw) / voxel).clone()
+            if j.type is JointType.SLIDER:
+                q["value"] = (j.values[1:].to(**kw) / voxel).clone()
+            elif j.type is not JointType.RIGID:
+                q["value"] = j.values[1:].to(**kw).clone()
+            self.params[j.child] = {k: v.requires_grad_(True) for k, v in q.items()}
+
+    def tensors(self) -> list[Tensor]:
+        return [self.twist] + [v for q in self.params.values() for v in q.values()]
+
+    def relative(self, joint: Joint) -> tuple[Tensor, Tensor]:
+        """``X_j(q_t)``: rotation ``(T-1, 3, 3)`` and translation ``(T-1, 3)``."""
+        q = self.params[joint.child]
+        frames = self.twist.shape[0]
+        eye = torch.eye(3, dtype=self.twist.dtype, device=self.twist.device).expand(frames, 3, 3)
+        if joint.type is JointType.RIGID:
+            return eye, self.twist.new_zeros(frames, 3)
+        if joint.type is JointType.SLIDER:
+            unit = q["axis"] / q["axis"].norm()
+            return eye, (q["value"] * self.voxel)[:, None] * unit
+        vec = q["value"][:, None] * (q["axis"] / q["axis"].norm()) if joint.type is JointType.HINGE else q["value"]
+        rot = axis_angle_to_rotation_matrix(vec)
+        p = q["point"] * self.voxel
+        return rot, p - rot @ p
+
+    def poses(self) -> tuple[Tensor, Tensor]:
+        """Rotations ``(T-1, R, 3, 3)`` and translations ``(T-1, R, 3)`` of every part."""
+        parts = len(self.tree.joints) + 1
+        rot: list[Tensor | None] = [None] * parts
+        trans: list[Tensor | None] = [None] * parts
+        centre = (self.root_rot @ self.pivot) + self.root_trans  # the root's centroid where frame t sees it
+        r, t = apply_twist(self.root_rot, self.root_trans, self.twist * self._twist_scale(), centre)
+        rot[self.tree.root - 1], trans[self.tree.root - 1] = r, t
+        for joint in self.tree.joints:
+            xr, xt = self.relative(joint)
+            pr, pt = rot[joint.parent - 1], trans[joint.parent - 1]
+            rot[joint.child - 1] = pr @ xr  # type: ignore[operator]
+            trans[joint.child - 1] = (pr @ xt[..., None]).squeeze(-1) + pt  # type: ignore[operator]
+        return torch.stack(rot, 1), torch.stack(trans, 1)  # type: ignore[arg-type]
+
+    def _twist_scale(self) -> Tensor:
+        """Rotation in radians, translation in voxels: one scale of step for LBFGS."""
+        one = self.twist.new_ones(3)
+        return torch.cat([one, one * self.voxel])
+
+    def joints(self) -> list[Joint]:
+        """The tree's joints with the refitted constants and values (float64, CPU; frame 0's value 0)."""
+        out = []
+        for j in self.tree.joints:
+            q = {k: v.detach().double().cpu() for k, v in self.params[j.child].items()}
+            point, axis = j.point.double().cpu(), j.axis.double().cpu()
+            values = j.values.double().cpu().clone()
+            if "value" in q:
+                values[0] = 0.0
+                values[1:] = q["value"] * (self.voxel if j.type is JointType.SLIDER else 1.0)
+            if "axis" in q:
+                unit = q["axis"] / q["axis"].norm()
+                if float(unit @ axis) < 0:  # keep the given direction: flip the axis and the values with it
+                    unit, values = -unit, -values
+                axis = unit
+            if "point" in q:
+                p = q["point"] * self.voxel
+                if j.type is JointType.HINGE:  # the point on the axis nearest the given one (by the contact)
+                    off = j.point.double().cpu() - p
+                    p = p + (off @ axis) * axis
+                point = p
+            out.append(dataclasses.replace(j, point=point, axis=axis, values=values))
+        return out
+
+
+def fit_articulated(
+    tree: KinematicTree,
+    volumes: Tensor,
+    posterior: Tensor,
+    spacing: Tensor,
+    origin: Tensor,
+    *,
+    free_poses: Tensor | None = None,
+    smooth: float = 0.6,
+    band: float = 6.0,
+    scale: float = 0.5,
+    iterations: int = 100,
+) -> ArticulatedFit:
+    """Refit a kinematic tree's joints and root motion to the volumes (see the module docstring).
+
+    Args:
+        tree: from :func:`~artiseg.kinematics.kinematic_tree` on the same fit.
+        volumes: ``(T, D, H, W)`` the fit's input (occupancy or distances), on the device to run on.
+        posterior: ``(R + 1, D, H, W)`` the fit's frame-0 posterior.
+        spacing, origin: ``(3,)`` of the grid.
+        free_poses: ``(T, R, 4, 4)`` the fit's poses, only to report their data term for comparison.
+        smooth, band: of the signed distance fields, in voxels (the fit's ``distance.final_smooth`` and ``band``).
+        scale: the Cauchy scale :math:`c` of the residuals, in voxels.
+        iterations: most LBFGS iterations.
+
+    Returns:
+        An :class:`ArticulatedFit`.
+
+    Raises:
+        InputError: volumes, posterior and tree that disagree in frames, grid or parts; a part without voxels.
+
+    Example:
+        >>> from artiseg.kinematics import kinematic_tree
+        >>> from artiseg.synthetic import make_arm
+        >>> arm = make_arm(frames=5, grid=20)
+        >>> post = torch.nn.functional.one_hot(arm.labels, 4).permute(3, 0, 1, 2).float()
+        >>> tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+        >>> fit = fit_articulated(tree, arm.volumes, post, arm.spacing, arm.origin, iterations=5)
+        >>> fit.poses.shape, fit.loss <= fit.loss_start
+        (torch.Size([5, 3, 4, 4]), True)
+    """
+    volumes = check_volumes(volumes)
+    frames, grid = int(volumes.shape[0]), tuple(volumes.shape[1:])
+    parts = len(tree.joints) + 1
+    if posterior.ndim != 4 or tuple(posterior.shape) != (parts + 1, *grid):
+        raise InputError(f"posterior must be (R + 1, D, H, W) = {(parts + 1, *grid)} for the tree's {parts} parts "
+                         f"and the volumes' grid, got {tuple(posterior.shape)}")  # fmt: skip
+    counts = {int(tree.root_poses.shape[0]), *(int(j.values.shape[0]) for j in tree.joints)}
+    if counts != {frames}:
+        raise InputError(f"the tree holds poses and joint values of {sorted(counts)} frames but the volumes have "
+                         f"{frames}; give the tree of a fit of these volumes")  # fmt: skip
+    check_poses(tree.root_poses[:, None], frames, 1, "the tree's root poses")
+    if free_poses is not None:
+        free_poses = check_poses(free_poses, frames, parts, "free_poses")
+    for name, value, low in (("smooth", smooth, 0.0), ("band", band, 0.0), ("scale", scale, 0.0)):
+        check_number(value, name, low=low, strict=name != "smooth", unit="voxels")
+    if frames < 2:
+        raise InputError("one frame: there is no motion to fit the joints to; give at least 2 frames")
+    dev = volumes.device
+    spacing64, origin64 = spacing.double().cpu(), origin.double().cpu()
+    voxel = float(spacing64.min())
+    fields = signed_distance(volumes, spacing64, band=band, smooth=smooth).float()
+    sp, org = spacing64.float().to(dev), origin64.float().to(dev)
+    points, weight, index = _part_points(posterior.float().to(dev), spacing64, origin64)
+    points = points.float()
+    ref = fields[0].flatten()[index]  # (R, n)
+    total = float(weight.sum()) * (frames - 1)
+    c = scale * voxel
+
+    def loss_of(rot: Tensor, trans: Tensor) -> Tensor:
+        moved = transform_points(rot, trans, points)  # (T-1, R, n, 3)
+        r = sample_points(fields[1:], moved, sp, org) - ref
+        return (weight * (0.5 * c * c) * torch.log1p((r / c) ** 2)).sum() / (total * voxel**2)
+
+    root_pts = points[tree.root - 1][weight[tree.root - 1] > 0]
+    model = _Model(tree, root_pts.mean(0), voxel, dtype=torch.float32, device=dev)
+    with torch.no_grad():
+        start = float(loss_of(*model.poses()))
+        free = float("nan")
+        if free_poses is not None:
+            fp = free_poses[1:].to(device=dev, dtype=torch.float32)
+            free = float(loss_of(fp[..., :3, :3], fp[..., :3, 3]))
+    opt = torch.optim.LBFGS(
+        model.tensors(), lr=1.0, max_iter=iterations, history_size=20, line_search_fn="strong_wolfe"
+    )
+
+    def closure() -> Tensor:
+        opt.zero_grad()
+        value = loss_of(*model.poses())
+        value.backward()
+        return value
+
+    with torch.enable_grad():
+        opt.step(closure)
+    with torch.no_grad():
+        rot, trans = model.poses()
+        loss = float(loss_of(rot, trans))
+    if not loss <= start:  # LBFGS's line search only accepts descent; this guards NaN all the same
+        return ArticulatedFit(tree, _all_poses(tree), free, start, start)
+    fitted = KinematicTree(tree.root, model.joints(), _root_poses(rot, trans, tree.root))
+    return ArticulatedFit(fitted, _all_poses(fitted), free, start, loss)
+
+
+def _root_poses(rot: Tensor, trans: Tensor, root: int) -> Tensor:
+    """``(T, 4, 4)``: the identity in frame 0, then the root's refitted poses."""
+    m = to_matrix(rot[:, root - 1].double().cpu(), trans[:, root - 1].double().cpu())
+    return torch.cat([torch.eye(4, dtype=torch.float64)[None], m])
+
+
+def _all_poses(tree: KinematicTree) -> Tensor:
+    """``(T, R, 4, 4)`` every part's poses by forward kinematics on the tree, in float64."""
+    frames = tree.root_poses.shape[0]
+    parts = len(tree.joints) + 1
+    out = torch.zeros(frames, parts, 4, 4, dtype=torch.float64)
+    out[:, tree.root - 1] = tree.root_poses.double().cpu()
+    for j in tree.joints:
+        out[:, j.child - 1] = out[:, j.parent - 1] @ j.transform(j.values.double().cpu())
+    return out
