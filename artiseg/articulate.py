@@ -181,7 +181,7 @@ def fit_articulated(
     free_poses: Tensor | None = None,
     smooth: float = 0.6,
     band: float = 6.0,
-    scale: float = 0.5,
+    scale: float = 0.25,
     iterations: int = 100,
 ) -> ArticulatedFit:
     """Refit a kinematic tree's joints and root motion to the volumes (see the module docstring).

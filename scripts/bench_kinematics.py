@@ -13,6 +13,8 @@ the fitted joint between the matched parts (if the tree has one), the position e
 origin to the recovered hinge axis, or to the ball centre; none for sliders), the axis error (degrees) and the
 residuals; per case: joint types right, the tree edit distance (true edges missing from the recovered tree, each
 needing one edit). Targets (issue 4): types right, position <= 1 voxel, axis <= 2 degrees, edit distance 0.
+With --refine, the same for the tree refitted to the volumes (artiseg.articulate), with its data term and the
+end-point error (EPE, voxels, as in artiseg.metrics) of the free poses and of the refitted tree's motion.
 """
 
 from __future__ import annotations
@@ -100,8 +102,14 @@ def run_case(name: str, grid: int, frames: int, cameras: int, from_truth: bool =
         tic = time.perf_counter()
         art = fit_articulated(tree, volumes, posterior, seq.spacing, seq.origin, free_poses=poses,
                               smooth=config.distance.final_smooth, band=config.distance.band)  # fmt: skip
+        elapsed = time.perf_counter() - tic
+        # the motion itself: end-point error of the free poses and of the tree's forward kinematics
+        epe = [artiseg.evaluate(labels, seq.labels, poses=p, true_poses=seq.poses, spacing=seq.spacing,
+                                origin=seq.origin) for p in (poses, art.poses)]  # fmt: skip
         out["refined"] = {"joints": joint_rows(art.tree, seq, true_of), "loss_free": art.loss_free,
-                          "loss_start": art.loss_start, "loss": art.loss, "refine_s": time.perf_counter() - tic}  # fmt: skip
+                          "loss_start": art.loss_start, "loss": art.loss, "refine_s": elapsed,
+                          "epe_free": epe[0].epe, "epe_max_free": epe[0].epe_max, "epe": epe[1].epe,
+                          "epe_max": epe[1].epe_max}  # fmt: skip
     return out
 
 
@@ -127,7 +135,8 @@ def report(r: dict) -> None:
     if "refined" in r:
         f = r["refined"]
         print(f"  refit in {f['refine_s']:.1f} s; data term (voxel^2): free poses {f['loss_free']:.4f}, "
-              f"tree as fitted {f['loss_start']:.4f}, refitted {f['loss']:.4f}")  # fmt: skip
+              f"tree as fitted {f['loss_start']:.4f}, refitted {f['loss']:.4f}; EPE (voxel): free poses "
+              f"{f['epe_free']:.3f} (max {f['epe_max_free']:.2f}), refitted {f['epe']:.3f} (max {f['epe_max']:.2f})")  # fmt: skip
 
 
 def main() -> int:

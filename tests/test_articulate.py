@@ -65,17 +65,17 @@ def test_a_tilted_hinge_axis_and_a_shifted_point_are_fitted_back_to_the_volumes(
     labels, volumes, poses, axis, point, sp, org = hinged_blocks()
     tree = kinematic_tree(poses, labels, sp, org)
     assert tree.joints[0].type is JointType.HINGE and angle(tree.joints[0].axis, axis) < 1e-6
-    bad = dataclasses.replace(tree, joints=[tilted(tree.joints[0], 8.0, 1.0)])
-    assert angle(bad.joints[0].axis, axis) > 7.9
+    bad = dataclasses.replace(tree, joints=[tilted(tree.joints[0], 15.0, 2.0)])
+    assert angle(bad.joints[0].axis, axis) > 14.9
     fit = fit_articulated(bad, volumes, one_hot(labels, 2), sp, org, free_poses=poses, iterations=50)
     assert fit.loss < 0.7 * fit.loss_start
     j = fit.tree.joints[0]
-    # Back from 8 degrees to within 4: the data term's own optimum lies about 3 degrees from the true axis here
-    # (started from the truth, the refit moves there: the voxels alias), and 1 voxel to within 0.5.
-    assert angle(j.axis, axis) < 4.0, angle(j.axis, axis)
+    # Back from 15 degrees to within 5.5, and from 2 voxels to within 0.5: the data term's own optimum lies 4.5
+    # degrees from the true axis here (started from the truth, the refit moves there: the voxels alias).
+    assert angle(j.axis, axis) < 5.5, angle(j.axis, axis)
     off = point - j.point
     assert float((off - (off @ j.axis) * j.axis).norm()) < 0.5  # the true point lies near the refitted axis
-    assert abs(float(j.values[-1]) - 1.0) < 0.08  # the angle at the end: 1 rad (within 4.6 degrees, as the axis)
+    assert abs(float(j.values[-1]) - 1.0) < 0.1  # the angle at the end: 1 rad (within 5.7 degrees, as the axis)
 
 
 def test_the_poses_are_forward_kinematics_on_the_refitted_tree(arm):
