@@ -35,12 +35,12 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
-from .checks import check_number, check_poses, check_volumes
+from .checks import check_number, check_poses, check_vector3, check_volumes
 from .distance import signed_distance
 from .errors import InputError
 from .grid import world_from_voxel
 from .kinematics import Joint, JointType, KinematicTree
-from .poses import apply_twist, to_matrix, transform_points
+from .poses import apply_twist, nearest_rotations, to_matrix, transform_points
 from .warp import sample_points
 
 __all__ = ["ArticulatedFit", "fit_articulated"]
@@ -67,31 +67,40 @@ class ArticulatedFit:
 
 
 def _part_points(posterior: Tensor, spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Each part's frame-0 voxels (posterior > 0.5), padded to one length: points ``(R, n, 3)``, weights ``(R, n)``
-    (0 on padding) and flat voxel indices ``(R, n)``."""
+    """Each part's frame-0 voxels (the labels: the posterior's argmax), padded to one length: points ``(R, n, 3)``
+    relative to ``origin`` (float32 stays exact far from the world's origin), weights ``(R, n)`` (the part's
+    posterior; 0 on padding) and flat voxel indices ``(R, n)``."""
     parts = posterior.shape[0] - 1
     flat_post = posterior.reshape(parts + 1, -1)
-    own = [torch.nonzero(flat_post[i + 1] > 0.5).squeeze(1) for i in range(parts)]
+    labels = flat_post.argmax(0)
+    own = [torch.nonzero(labels == i + 1).squeeze(1) for i in range(parts)]
     empty = [i + 1 for i, idx in enumerate(own) if len(idx) == 0]
     if empty:
-        raise InputError(f"part(s) {empty} have no voxel with posterior above 0.5; there is nothing to fit them to")
+        raise InputError(f"part(s) {empty} have no voxels in the posterior's labels; there is nothing to fit them to")
     n = max(len(idx) for idx in own)
     index = torch.stack([torch.cat([idx, idx.new_zeros(n - len(idx))]) for idx in own])
     weight = torch.stack(
         [torch.cat([flat_post[i + 1, idx], flat_post.new_zeros(n - len(idx))]) for i, idx in enumerate(own)]
     )
     voxel = torch.stack(torch.unravel_index(index.cpu(), tuple(posterior.shape[1:])), -1)  # (R, n, 3)
-    return world_from_voxel(voxel.double(), spacing, origin).to(posterior.device), weight, index
+    local = world_from_voxel(voxel.double(), spacing, origin) - origin
+    return local.to(posterior.device), weight, index
 
 
 class _Model:
-    """The tree's parameters as tensors that LBFGS moves, and forward kinematics on them (frames 1..T-1)."""
+    """The tree's parameters as tensors that LBFGS moves, and forward kinematics on them (frames 1..T-1).
 
-    def __init__(self, tree: KinematicTree, centroid: Tensor, voxel: float, *, dtype: torch.dtype, device) -> None:  # type: ignore[no-untyped-def]
-        self.tree, self.voxel = tree, voxel
-        kw = {"dtype": dtype, "device": device}
-        self.root_rot = tree.root_poses[1:, :3, :3].to(**kw)
-        self.root_trans = tree.root_poses[1:, :3, 3].to(**kw)
+    Everything is held relative to the grid's ``origin`` :math:`o` (float32 stays exact far from the world's
+    origin): a pose :math:`(R, \tau)` is held as :math:`(R, R o + \tau - o)` and a joint point :math:`p` as
+    :math:`p - o`; axes and joint values do not change.
+    """
+
+    def __init__(self, tree: KinematicTree, centroid: Tensor, voxel: float, origin: Tensor, *, device) -> None:  # type: ignore[no-untyped-def]
+        self.tree, self.voxel, self.origin = tree, voxel, origin.double().cpu()
+        kw = {"dtype": torch.float32, "device": device}
+        root = tree.root_poses[1:].double().cpu()
+        self.root_rot = root[:, :3, :3].to(**kw)
+        self.root_trans = (root[:, :3, :3] @ self.origin + root[:, :3, 3] - self.origin).to(**kw)
         self.pivot = centroid.to(**kw)
         frames = self.root_rot.shape[0]
         self.twist = torch.zeros(frames, 6, **kw, requires_grad=True)
@@ -99,14 +108,14 @@ class _Model:
         for j in tree.joints:
             q: dict[str, Tensor] = {}
             if j.type in (JointType.HINGE, JointType.SLIDER):
-                q["axis"] = j.axis.to(**kw).clone()
+                q["axis"] = j.axis.double().cpu().to(**kw)
             if j.type in (JointType.HINGE, JointType.BALL):
-                q["point"] = (j.point.to(**kw) / voxel).clone()
+                q["point"] = ((j.point.double().cpu() - self.origin) / voxel).to(**kw)
             if j.type is JointType.SLIDER:
-                q["value"] = (j.values[1:].to(**kw) / voxel).clone()
+                q["value"] = (j.values[1:].double().cpu() / voxel).to(**kw)
             elif j.type is not JointType.RIGID:
-                q["value"] = j.values[1:].to(**kw).clone()
-            self.params[j.child] = {k: v.requires_grad_(True) for k, v in q.items()}
+                q["value"] = j.values[1:].double().cpu().to(**kw)
+            self.params[j.child] = {k: v.clone().requires_grad_(True) for k, v in q.items()}
 
     def tensors(self) -> list[Tensor]:
         return [self.twist] + [v for q in self.params.values() for v in q.values()]
@@ -127,12 +136,14 @@ class _Model:
         return rot, p - rot @ p
 
     def poses(self) -> tuple[Tensor, Tensor]:
-        """Rotations ``(T-1, R, 3, 3)`` and translations ``(T-1, R, 3)`` of every part."""
+        """Rotations ``(T-1, R, 3, 3)`` and translations ``(T-1, R, 3)`` of every part (relative to the origin)."""
         parts = len(self.tree.joints) + 1
         rot: list[Tensor | None] = [None] * parts
         trans: list[Tensor | None] = [None] * parts
         centre = (self.root_rot @ self.pivot) + self.root_trans  # the root's centroid where frame t sees it
-        r, t = apply_twist(self.root_rot, self.root_trans, self.twist * self._twist_scale(), centre)
+        one = self.twist.new_ones(3)
+        step = self.twist * torch.cat([one, one * self.voxel])  # radians and voxels: one scale of step for LBFGS
+        r, t = apply_twist(self.root_rot, self.root_trans, step, centre)
         rot[self.tree.root - 1], trans[self.tree.root - 1] = r, t
         for joint in self.tree.joints:
             xr, xt = self.relative(joint)
@@ -141,10 +152,13 @@ class _Model:
             trans[joint.child - 1] = (pr @ xt[..., None]).squeeze(-1) + pt  # type: ignore[operator]
         return torch.stack(rot, 1), torch.stack(trans, 1)  # type: ignore[arg-type]
 
-    def _twist_scale(self) -> Tensor:
-        """Rotation in radians, translation in voxels: one scale of step for LBFGS."""
-        one = self.twist.new_ones(3)
-        return torch.cat([one, one * self.voxel])
+    def root_poses(self) -> Tensor:
+        """``(T, 4, 4)`` float64 world poses of the root: the identity in frame 0, then the refitted ones (their
+        rotations projected onto the nearest rotations, so that they are exact)."""
+        rot, trans = self.poses()
+        r = nearest_rotations(rot[:, self.tree.root - 1].detach().double().cpu())
+        t = trans[:, self.tree.root - 1].detach().double().cpu() - r @ self.origin + self.origin
+        return torch.cat([torch.eye(4, dtype=torch.float64)[None], to_matrix(r, t)])
 
     def joints(self) -> list[Joint]:
         """The tree's joints with the refitted constants and values (float64, CPU; frame 0's value 0)."""
@@ -162,15 +176,42 @@ class _Model:
                     unit, values = -unit, -values
                 axis = unit
             if "point" in q:
-                p = q["point"] * self.voxel
-                if j.type is JointType.HINGE:  # the point on the axis nearest the given one (by the contact)
-                    off = j.point.double().cpu() - p
-                    p = p + (off @ axis) * axis
+                p = q["point"] * self.voxel + self.origin
+                if j.type is JointType.HINGE:  # the point of the new axis level with the given one along it
+                    p = p + ((point - p) @ axis) * axis
                 point = p
             out.append(dataclasses.replace(j, point=point, axis=axis, values=values))
         return out
 
 
+def _check_tree(tree: KinematicTree, frames: int) -> None:
+    """The tree's structure and numbers: a root among the parts, each part the child of one joint whose parent came
+    before, values of the right shape for every joint type, finite constants."""
+    parts = len(tree.joints) + 1
+    if not isinstance(tree.root, int) or not 1 <= tree.root <= parts:
+        raise InputError(f"the tree's root must be one of its parts 1..{parts}, got {tree.root!r}")
+    placed = {tree.root}
+    for j in tree.joints:
+        if j.child in placed or not 1 <= j.child <= parts:
+            raise InputError(f"the tree's joint {j.parent}-{j.child} ends in part {j.child}, which is the root, out "
+                             f"of 1..{parts} or the child of another joint: each part but the root ends one joint")  # fmt: skip
+        if j.parent not in placed:
+            raise InputError(f"the tree's joint {j.parent}-{j.child} comes before a joint that places part "
+                             f"{j.parent}: list parents before children, as kinematic_tree does")  # fmt: skip
+        placed.add(j.child)
+        want = (frames, 3) if j.type is JointType.BALL else (frames,)
+        if tuple(j.values.shape) != want:
+            raise InputError(f"the {JointType(j.type).value} joint {j.parent}-{j.child} must hold values {want} "
+                             f"for the volumes' {frames} frames, got {tuple(j.values.shape)}")  # fmt: skip
+        for name, v in (("values", j.values), ("point", j.point), ("axis", j.axis)):
+            if not bool(torch.isfinite(torch.as_tensor(v)).all()):
+                raise InputError(f"the joint {j.parent}-{j.child}'s {name} must be finite")
+        if j.type in (JointType.HINGE, JointType.SLIDER) and float(torch.as_tensor(j.axis).norm()) < 1e-9:
+            raise InputError(f"the {JointType(j.type).value} joint {j.parent}-{j.child} has no axis (zero vector)")
+    check_poses(tree.root_poses[:, None], frames, 1, "the tree's root poses")
+
+
+@torch.inference_mode(False)  # LBFGS differentiates: a caller's inference mode must not reach it
 def fit_articulated(
     tree: KinematicTree,
     volumes: Tensor,
@@ -189,18 +230,20 @@ def fit_articulated(
     Args:
         tree: from :func:`~artiseg.kinematics.kinematic_tree` on the same fit.
         volumes: ``(T, D, H, W)`` the fit's input (occupancy or distances), on the device to run on.
-        posterior: ``(R + 1, D, H, W)`` the fit's frame-0 posterior.
+        posterior: ``(R + 1, D, H, W)`` the fit's frame-0 posterior; each part's voxels are its labels (argmax),
+            weighted by their posterior.
         spacing, origin: ``(3,)`` of the grid.
         free_poses: ``(T, R, 4, 4)`` the fit's poses, only to report their data term for comparison.
         smooth, band: of the signed distance fields, in voxels (the fit's ``distance.final_smooth`` and ``band``).
         scale: the Cauchy scale :math:`c` of the residuals, in voxels.
-        iterations: most LBFGS iterations.
+        iterations: most LBFGS iterations (at least 1).
 
     Returns:
         An :class:`ArticulatedFit`.
 
     Raises:
-        InputError: volumes, posterior and tree that disagree in frames, grid or parts; a part without voxels.
+        InputError: volumes, posterior and tree that disagree in frames, grid or parts; a tree whose joints do not
+            form a tree; NaN; a part without voxels.
 
     Example:
         >>> from artiseg.kinematics import kinematic_tree
@@ -215,44 +258,49 @@ def fit_articulated(
     volumes = check_volumes(volumes)
     frames, grid = int(volumes.shape[0]), tuple(volumes.shape[1:])
     parts = len(tree.joints) + 1
+    posterior = torch.as_tensor(posterior)
     if posterior.ndim != 4 or tuple(posterior.shape) != (parts + 1, *grid):
         raise InputError(f"posterior must be (R + 1, D, H, W) = {(parts + 1, *grid)} for the tree's {parts} parts "
                          f"and the volumes' grid, got {tuple(posterior.shape)}")  # fmt: skip
+    if not bool(torch.isfinite(posterior).all()):
+        raise InputError("posterior holds NaN or infinite values")
     counts = {int(tree.root_poses.shape[0]), *(int(j.values.shape[0]) for j in tree.joints)}
     if counts != {frames}:
         raise InputError(f"the tree holds poses and joint values of {sorted(counts)} frames but the volumes have "
                          f"{frames}; give the tree of a fit of these volumes")  # fmt: skip
-    check_poses(tree.root_poses[:, None], frames, 1, "the tree's root poses")
+    _check_tree(tree, frames)
+    spacing64 = check_vector3(spacing, "spacing", positive=True)
+    origin64 = check_vector3(origin, "origin")
     if free_poses is not None:
         free_poses = check_poses(free_poses, frames, parts, "free_poses")
     for name, value, low in (("smooth", smooth, 0.0), ("band", band, 0.0), ("scale", scale, 0.0)):
         check_number(value, name, low=low, strict=name != "smooth", unit="voxels")
-    if frames < 2:
-        raise InputError("one frame: there is no motion to fit the joints to; give at least 2 frames")
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+        raise InputError(f"iterations must be a whole number >= 1, got {iterations!r}")
     dev = volumes.device
-    spacing64, origin64 = spacing.double().cpu(), origin.double().cpu()
     voxel = float(spacing64.min())
     fields = signed_distance(volumes, spacing64, band=band, smooth=smooth).float()
-    sp, org = spacing64.float().to(dev), origin64.float().to(dev)
+    sp, zero = spacing64.float().to(dev), torch.zeros(3, dtype=torch.float32, device=dev)
     points, weight, index = _part_points(posterior.float().to(dev), spacing64, origin64)
-    points = points.float()
+    points = points.float()  # relative to the origin, as the fields' grid below
     ref = fields[0].flatten()[index]  # (R, n)
     total = float(weight.sum()) * (frames - 1)
     c = scale * voxel
 
     def loss_of(rot: Tensor, trans: Tensor) -> Tensor:
         moved = transform_points(rot, trans, points)  # (T-1, R, n, 3)
-        r = sample_points(fields[1:], moved, sp, org) - ref
+        r = sample_points(fields[1:], moved, sp, zero) - ref
         return (weight * (0.5 * c * c) * torch.log1p((r / c) ** 2)).sum() / (total * voxel**2)
 
     root_pts = points[tree.root - 1][weight[tree.root - 1] > 0]
-    model = _Model(tree, root_pts.mean(0), voxel, dtype=torch.float32, device=dev)
+    model = _Model(tree, root_pts.mean(0), voxel, origin64, device=dev)
     with torch.no_grad():
         start = float(loss_of(*model.poses()))
         free = float("nan")
         if free_poses is not None:
-            fp = free_poses[1:].to(device=dev, dtype=torch.float32)
-            free = float(loss_of(fp[..., :3, :3], fp[..., :3, 3]))
+            fp = free_poses[1:]
+            local = fp[..., :3, :3] @ origin64 + fp[..., :3, 3] - origin64
+            free = float(loss_of(fp[..., :3, :3].to(dev, torch.float32), local.to(dev, torch.float32)))
     opt = torch.optim.LBFGS(
         model.tensors(), lr=1.0, max_iter=iterations, history_size=20, line_search_fn="strong_wolfe"
     )
@@ -266,26 +314,20 @@ def fit_articulated(
     with torch.enable_grad():
         opt.step(closure)
     with torch.no_grad():
-        rot, trans = model.poses()
-        loss = float(loss_of(rot, trans))
+        loss = float(loss_of(*model.poses()))
     if not loss <= start:  # LBFGS's line search only accepts descent; this guards NaN all the same
         return ArticulatedFit(tree, _all_poses(tree), free, start, start)
-    fitted = KinematicTree(tree.root, model.joints(), _root_poses(rot, trans, tree.root))
+    fitted = KinematicTree(tree.root, model.joints(), model.root_poses())
     return ArticulatedFit(fitted, _all_poses(fitted), free, start, loss)
 
 
-def _root_poses(rot: Tensor, trans: Tensor, root: int) -> Tensor:
-    """``(T, 4, 4)``: the identity in frame 0, then the root's refitted poses."""
-    m = to_matrix(rot[:, root - 1].double().cpu(), trans[:, root - 1].double().cpu())
-    return torch.cat([torch.eye(4, dtype=torch.float64)[None], m])
-
-
 def _all_poses(tree: KinematicTree) -> Tensor:
-    """``(T, R, 4, 4)`` every part's poses by forward kinematics on the tree, in float64."""
+    """``(T, R, 4, 4)`` every part's poses by forward kinematics on the tree, in float64 on the CPU."""
     frames = tree.root_poses.shape[0]
     parts = len(tree.joints) + 1
     out = torch.zeros(frames, parts, 4, 4, dtype=torch.float64)
     out[:, tree.root - 1] = tree.root_poses.double().cpu()
     for j in tree.joints:
-        out[:, j.child - 1] = out[:, j.parent - 1] @ j.transform(j.values.double().cpu())
+        cpu = dataclasses.replace(j, point=j.point.double().cpu(), axis=j.axis.double().cpu())
+        out[:, j.child - 1] = out[:, j.parent - 1] @ cpu.transform(j.values.double().cpu())
     return out

@@ -440,7 +440,6 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if empty:
         raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
     check_number(args.fps, "--fps", low=0.0, strict=True, unit="frames per second")  # before the work
-    refine_on = _refine_input(args.refine, result) if args.refine else None
     check_number(args.tolerance, "--tolerance", low=0.0, unit="voxels")
     if args.smooth < 0:
         raise InputError(f"--smooth must be >= 0 smoothing iterations, got {args.smooth}")
@@ -457,6 +456,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         if Path(args.result).resolve().is_relative_to(out):
             raise InputError(f"{args.result} lies inside --out {args.out}, whose old content --overwrite deletes; "
                              "export to another folder")  # fmt: skip
+    refine_on = _refine_input(args.refine, result) if args.refine else None  # the costly check, last
     # Build everything in a hidden folder on the target's file system (inside it if it exists: it may be a mount
     # point or the working directory), then move it in: an interrupted export changes nothing.
     if out.is_dir():
@@ -478,7 +478,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
                                   free_poses=result.poses)  # fmt: skip
             tree, poses = art.tree, art.poses
             refit = {"input": str(args.refine), "data_term_voxel2": {
-                "free_poses": art.loss_free, "tree_as_fitted": art.loss_start, "refitted": art.loss}}  # fmt: skip
+                "free_poses": art.loss_free, "tree_as_fitted": art.loss_start, "refitted": art.loss},
+                "residuals_voxel": "of the joint fits to the free poses, before the refit"}  # fmt: skip
         write_urdf(stage, tree, meshes)
         write_glb(stage / "motion.glb", meshes, poses, fps=args.fps)
         write_motion_csv(stage / "motion.csv", poses)
@@ -507,7 +508,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if refit is not None:
         d = refit["data_term_voxel2"]
         print(f"joints refitted to {args.refine}: data term {d['tree_as_fitted']:.4f} -> {d['refitted']:.4f} voxel^2 "
-              f"(the free poses: {d['free_poses']:.4f})")  # fmt: skip
+              f"(the free poses: {d['free_poses']:.4f}); the residuals above are of the free poses")  # fmt: skip
     print(f"wrote {len(names)} files to {out}: {', '.join(names)}")
     return 0
 
@@ -650,8 +651,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation")
     p.add_argument("--refine", metavar="INPUT",
                    help="refit the joints (one axis and point each for all frames) and the root's motion to INPUT, the "
-                   "volumes or silhouettes (carved with the default options) the result was fitted on; the motion "
-                   "written is then the tree's forward kinematics (artiseg.articulate)")  # fmt: skip
+                   "volumes or silhouettes (carved with the default options) the result was fitted on, with the "
+                   "default distance options (final_smooth 0.6, band 6); the motion written is then the tree's "
+                   "forward kinematics (artiseg.articulate)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true",
                    help="replace the content of a non-empty --out folder: every file in it is deleted")  # fmt: skip
     p.add_argument(

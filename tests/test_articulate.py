@@ -38,27 +38,39 @@ def tilted(joint, degrees, shift):
     return dataclasses.replace(joint, axis=turn @ joint.axis, point=joint.point + shift * off)
 
 
-def hinged_blocks(frames=6):
-    """A box (part 1) that turns and shifts a little, and a box (part 2) hinged to it about a skew axis, 57 degrees
-    at the end: labels, occupancy volumes ``(T, 24, 24, 28)`` (the frame-0 labels moved onto the grid), poses,
-    the true axis and a point on it."""
+def blocks(relative, frames=6):
+    """A box (part 1) that turns and shifts a little, and a box (part 2) on top of it whose motion relative to it is
+    ``relative(s)`` ``(4, 4)`` for s from 0 to 1: labels, occupancy volumes ``(T, 24, 24, 28)`` (the frame-0 labels
+    moved onto the grid), poses ``(T, 2, 4, 4)``, spacing 1 and origin 0."""
     sp, org = torch.ones(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
     labels = torch.zeros(24, 24, 28, dtype=torch.long)
     labels[6:16, 7:17, 2:12] = 1
     labels[8:14, 9:13, 12:24] = 2
-    axis = torch.tensor([0.9, 0.3, 0.1], dtype=torch.float64)
-    axis = axis / axis.norm()
-    point = torch.tensor([11.0, 11.0, 12.0], dtype=torch.float64)
     poses = torch.eye(4, dtype=torch.float64).expand(frames, 2, 4, 4).clone()
     centre = torch.tensor([11.0, 11.0, 8.0], dtype=torch.float64)
     for t in range(1, frames):
         s = t / (frames - 1)
         base = axis_angle_to_rotation_matrix(torch.tensor([[0.0, 0.0, 0.15 * s]], dtype=torch.float64))[0]
         poses[t, 0] = to_matrix(base, centre - base @ centre + torch.tensor([0.5 * s, 0.0, 0.0], dtype=torch.float64))
-        rot = axis_angle_to_rotation_matrix((s * axis)[None])[0]
-        poses[t, 1] = poses[t, 0] @ to_matrix(rot, point - rot @ point)
+        poses[t, 1] = poses[t, 0] @ relative(s)
     volumes = torch.stack([move_labels(labels, poses[t], sp, org) > 0 for t in range(frames)])
-    return labels, volumes, poses, axis, point, sp, org
+    return labels, volumes, poses, sp, org
+
+
+AXIS = torch.tensor([0.9, 0.3, 0.1], dtype=torch.float64) / math.sqrt(0.91)
+POINT = torch.tensor([11.0, 11.0, 12.0], dtype=torch.float64)
+
+
+def about(vec, point):
+    rot = axis_angle_to_rotation_matrix(vec[None])[0]
+    return to_matrix(rot, point - rot @ point)
+
+
+def hinged_blocks(frames=6):
+    """The blocks hinged about a skew axis, 57 degrees (1 rad) at the end: labels, volumes, poses, the true axis and
+    a point on it, spacing, origin."""
+    labels, volumes, poses, sp, org = blocks(lambda s: about(s * AXIS, POINT), frames)
+    return labels, volumes, poses, AXIS, POINT, sp, org
 
 
 def test_a_tilted_hinge_axis_and_a_shifted_point_are_fitted_back_to_the_volumes():
@@ -131,3 +143,103 @@ def test_inputs_that_disagree_are_refused(arm):
         fit_articulated(tree, arm.volumes, post, arm.spacing, arm.origin, scale=0.0)
     with pytest.raises(InputError, match="free_poses"):
         fit_articulated(tree, arm.volumes, post, arm.spacing, arm.origin, free_poses=arm.poses[:, :2])
+
+
+def test_a_slider_with_a_tilted_direction_and_short_values_is_fitted_back():
+    d = torch.tensor([0.2, 0.3, 0.93], dtype=torch.float64)
+    d = d / d.norm()
+    labels, volumes, poses, sp, org = blocks(lambda s: to_matrix(torch.eye(3, dtype=torch.float64), 4.0 * s * d))
+    tree = kinematic_tree(poses, labels, sp, org, prefer={2: "slider"})
+    j = tree.joints[0]
+    assert j.type is JointType.SLIDER and angle(j.axis, d) < 1.0
+    bad = dataclasses.replace(tilted(j, 12.0, 0.0), values=0.7 * j.values)
+    fit = fit_articulated(dataclasses.replace(tree, joints=[bad]), volumes, one_hot(labels, 2), sp, org, iterations=50)
+    j = fit.tree.joints[0]
+    assert angle(j.axis, d) < 4.0, angle(j.axis, d)
+    # world units (here voxels): 2.8 given, 4 true; the box slides along its own faces, so the volumes change in
+    # steps of a voxel, and started from the truth the refit ends at 4.3
+    assert abs(float(j.values[-1]) - 4.0) < 0.6, j.values
+
+
+def test_a_ball_joints_centre_moved_off_is_fitted_back():
+    def turn(s):
+        return about(torch.tensor([0.9 * s, 0.6 * math.sin(3 * s), 0.3 * s], dtype=torch.float64), POINT)
+
+    labels, volumes, poses, sp, org = blocks(turn, frames=7)
+    tree = kinematic_tree(poses, labels, sp, org, prefer={2: "ball"})
+    j = tree.joints[0]
+    assert j.type is JointType.BALL and float((j.point - POINT).norm()) < 0.1
+    off = torch.tensor([1.5, -1.0, 1.0], dtype=torch.float64)
+    bad = dataclasses.replace(j, point=j.point + off)
+    fit = fit_articulated(dataclasses.replace(tree, joints=[bad]), volumes, one_hot(labels, 2), sp, org)
+    assert fit.loss < 0.7 * fit.loss_start
+    # 2.1 voxels off to within 0.9 (started from the truth, the refit moves 0.3 away)
+    assert float((fit.tree.joints[0].point - POINT).norm()) < 0.9, fit.tree.joints[0].point
+
+
+def test_the_refit_does_not_depend_on_where_the_grid_lies_in_the_world():
+    labels, volumes, poses, axis, point, sp, org = hinged_blocks()
+    tree = kinematic_tree(poses, labels, sp, org)
+    bad = dataclasses.replace(tree, joints=[tilted(tree.joints[0], 15.0, 2.0)])
+    near = fit_articulated(bad, volumes, one_hot(labels, 2), sp, org, iterations=30)
+    o = torch.tensor([3.0e4, -2.0e4, 1.0e4], dtype=torch.float64)  # the same scene, the grid far from the origin
+    shift = to_matrix(torch.eye(3, dtype=torch.float64), o)
+    far_tree = dataclasses.replace(
+        bad, joints=[dataclasses.replace(bad.joints[0], point=bad.joints[0].point + o)],
+        root_poses=shift @ bad.root_poses @ torch.linalg.inv(shift),
+    )  # fmt: skip
+    far = fit_articulated(far_tree, volumes, one_hot(labels, 2), sp, org + o, iterations=30)
+    assert (
+        abs(far.loss - near.loss) < 1e-3 * near.loss and angle(far.tree.joints[0].axis, near.tree.joints[0].axis) < 0.05
+    )
+    assert float((far.tree.joints[0].point - o - near.tree.joints[0].point).norm()) < 0.02
+    assert torch.allclose(torch.linalg.inv(shift) @ far.poses @ shift, near.poses, atol=1e-3)
+    # the hinge point stays level with the given one along the axis
+    j, given = near.tree.joints[0], bad.joints[0]
+    assert abs(float((j.point - given.point) @ j.axis)) < 1e-6
+
+
+def test_a_tree_that_is_not_a_tree_or_holds_nan_is_refused(arm):
+    tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+    post = one_hot(arm.labels, 3)
+
+    def call(t, **kw):
+        return fit_articulated(t, arm.volumes, post, arm.spacing, arm.origin, **kw)
+
+    with pytest.raises(InputError, match="list parents before children"):
+        call(dataclasses.replace(tree, joints=tree.joints[::-1]))
+    with pytest.raises(InputError, match="root must be one of its parts 1..3"):
+        call(dataclasses.replace(tree, root=7))
+    twice = [tree.joints[0], dataclasses.replace(tree.joints[1], child=tree.joints[0].child)]
+    with pytest.raises(InputError, match="each part but the root ends one joint"):
+        call(dataclasses.replace(tree, joints=twice))
+    nan = dataclasses.replace(tree.joints[1], values=tree.joints[1].values * float("nan"))
+    with pytest.raises(InputError, match="values must be finite"):
+        call(dataclasses.replace(tree, joints=[tree.joints[0], nan]))
+    ball = dataclasses.replace(tree.joints[1], type=JointType.BALL)  # angles where a ball joint holds vectors
+    with pytest.raises(InputError, match=r"ball joint .* must hold values \(9, 3\)"):
+        call(dataclasses.replace(tree, joints=[tree.joints[0], ball]))
+    with pytest.raises(InputError, match="iterations must be a whole number"):
+        call(tree, iterations=0)
+    with pytest.raises(InputError, match="posterior holds NaN"):
+        fit_articulated(tree, arm.volumes, post * float("nan"), arm.spacing, arm.origin)
+
+
+def test_one_part_and_inference_mode(arm):
+    labels = (arm.labels > 0).long()
+    tree = kinematic_tree(arm.poses[:, :1], labels, arm.spacing, arm.origin)
+    assert tree.joints == []
+    with torch.inference_mode():  # a caller's inference mode does not reach the optimiser
+        fit = fit_articulated(tree, arm.volumes, one_hot(labels, 1), arm.spacing, arm.origin, iterations=10)
+    assert fit.poses.shape == (9, 1, 4, 4) and fit.loss <= fit.loss_start
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_on_cuda_as_on_the_cpu():
+    labels, volumes, poses, axis, point, sp, org = hinged_blocks()
+    tree = kinematic_tree(poses, labels, sp, org)
+    bad = dataclasses.replace(tree, joints=[tilted(tree.joints[0], 15.0, 2.0)])
+    cpu = fit_articulated(bad, volumes, one_hot(labels, 2), sp, org, iterations=30)
+    gpu = fit_articulated(bad, volumes.cuda(), one_hot(labels, 2).cuda(), sp, org, iterations=30)
+    assert gpu.poses.device.type == "cpu" and abs(gpu.loss - cpu.loss) < 1e-2 * cpu.loss
+    assert angle(gpu.tree.joints[0].axis, cpu.tree.joints[0].axis) < 0.5
