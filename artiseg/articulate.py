@@ -18,13 +18,15 @@ identity, :math:`q_0 = 0`). They minimise the robust data term of the likelihood
           \rho\big(S_t(F_{ti}\, y) - S_0(y)\big), \qquad \rho(r) = \tfrac{c^2}{2} \log\big(1 + (r / c)^2\big)
 
 with :math:`S_t` the signed distance fields (as the final EM step smooths them), :math:`\Omega_i` the frame-0
-voxels where part :math:`i`'s posterior :math:`w_i > 0.5`, and the Cauchy scale :math:`c` (voxels), so that voxels
-the segmentation gave the wrong part pull little. LBFGS starts from the tree's own values. One axis for all frames
+voxels labelled :math:`i` (the posterior's argmax), :math:`w_i` their posterior, and the Cauchy scale :math:`c`
+(voxels), so that voxels the segmentation gave the wrong part pull little. LBFGS starts from the tree's own values. One axis for all frames
 is what a free pose cannot give: a tilt about a link's symmetry line that no single frame sees, the sequence
 does. :math:`L` is reported in voxels squared, for the given free poses, the tree as given, and the refit.
 
-Measured (``scripts/bench_kinematics.py --refine``, README): hinge axes closer to the truth on most joints of the
-fitted robots, at a small cost in :math:`L` against the free poses (the model has fewer degrees of freedom).
+Measured (``scripts/bench_kinematics.py --refine``, README "Refitting the tree to the volumes"): where the
+segmentation finds the links, the hinge axes and the motion come closer to the truth; where a part mixes links,
+one joint model cannot follow the mixture and the refit moves the axes further off. Hence it is not part of
+:func:`~artiseg.fit.fit`; ``artiseg export --refine`` runs it.
 """
 
 from __future__ import annotations
@@ -51,8 +53,10 @@ class ArticulatedFit:
     """The kinematic model refitted to the volumes (:func:`fit_articulated`).
 
     Attributes:
-        tree: the given tree with every joint's point, axis and values and the root's poses refitted (types,
-            residuals and contacts as given: the residuals are still those of the free poses' joint fits).
+        tree: the given tree with the root's poses and every joint's values refitted, and its constants: a hinge's
+            axis and point (the point on the new axis level with the given one along it), a slider's axis, a ball
+            joint's centre (types, residuals, contacts and the other points as given: the residuals are still
+            those of the joint fits to the free poses).
         poses: ``(T, R, 4, 4)`` float64 ``frame_from_ref`` of every part by forward kinematics on ``tree``.
         loss_free: the data term :math:`L` (voxel^2) of the given free poses; NaN if none were given.
         loss_start: :math:`L` of the tree as given.
