@@ -291,6 +291,16 @@ def test_cli_export_refines_the_joints_to_the_input(result_file, tmp_path, capsy
     assert plain["refit"] is None
 
 
+def test_cli_export_refines_to_silhouettes_carved_as_the_fit_carved_them(tmp_path, capsys):
+    scene = tmp_path / "sil.npz"
+    assert main(["synth", "arm", "--out", str(scene), "--frames", "9", "--grid", "24", "--cameras", "6"]) == 0
+    assert main(["fit", str(scene), "-R", "3", "--out", str(tmp_path / "r.npz"), "--quiet"]) == 0  # carves first
+    out = tmp_path / "m"
+    assert main(["export", str(tmp_path / "r.npz"), "--out", str(out), "--refine", str(scene)]) == 0
+    d = json.loads((out / "kinematics.json").read_text())["refit"]["data_term_voxel2"]
+    assert d["refitted"] <= d["tree_as_fitted"]
+
+
 def test_cli_export_refuses_to_refine_to_another_input(result_file, tmp_path, capsys):
     other = tmp_path / "other.npz"
     assert main(["synth", "arm", "--out", str(other), "--frames", "21", "--grid", "24"]) == 0
