@@ -289,6 +289,19 @@ def test_cli_export_refines_the_joints_to_the_input(result_file, tmp_path, capsy
         assert big.any() and cos.min() > 1 - 1e-6
     plain = json.loads((_export(result_file, tmp_path / "plain", []) / "kinematics.json").read_text())
     assert plain["refit"] is None
+    yourdfpy = pytest.importorskip("yourdfpy")  # the URDF reproduces the written motion exactly, not up to residuals
+    robot = yourdfpy.URDF.load(str(out / "artiseg_model.urdf"), mesh_dir=str(out))
+    arrays = np.load(out / "motion.npz")
+    root = int(arrays["root"])
+
+    def link_poses(t):
+        robot.update_cfg({k: float(arrays[k][t]) for k in robot.actuated_joint_names})
+        return [np.array(robot.get_transform(f"part_{k}", f"part_{root}")) for k in (1, 2, 3)]
+
+    rest = link_poses(0)
+    for t in (5, 20):
+        for k, pose in enumerate(link_poses(t)):
+            assert np.allclose(arrays["root_poses"][t] @ pose @ np.linalg.inv(rest[k]), poses[t, k], atol=1e-6)
 
 
 def test_cli_export_refines_to_silhouettes_carved_as_the_fit_carved_them(tmp_path, capsys):
