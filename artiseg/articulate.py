@@ -32,6 +32,7 @@ one joint model cannot follow the mixture and the refit moves the axes further o
 from __future__ import annotations
 
 import dataclasses
+import numbers
 
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
@@ -192,7 +193,7 @@ def _check_tree(tree: KinematicTree, frames: int) -> None:
     """The tree's structure and numbers: a root among the parts, each part the child of one joint whose parent came
     before, values of the right shape for every joint type, finite constants."""
     parts = len(tree.joints) + 1
-    if not isinstance(tree.root, int) or not 1 <= tree.root <= parts:
+    if isinstance(tree.root, bool) or not isinstance(tree.root, numbers.Integral) or not 1 <= tree.root <= parts:
         raise InputError(f"the tree's root must be one of its parts 1..{parts}, got {tree.root!r}")
     placed = {tree.root}
     for j in tree.joints:

@@ -100,8 +100,12 @@ def run_case(name: str, grid: int, frames: int, cameras: int, from_truth: bool =
         from artiseg.articulate import fit_articulated
 
         tic = time.perf_counter()
-        art = fit_articulated(tree, volumes, posterior, seq.spacing, seq.origin, free_poses=poses,
-                              smooth=config.distance.final_smooth, band=config.distance.band)  # fmt: skip
+        try:
+            art = fit_articulated(tree, volumes, posterior, seq.spacing, seq.origin, free_poses=poses,
+                                  smooth=config.distance.final_smooth, band=config.distance.band)  # fmt: skip
+        except artiseg.InputError as err:  # the case's other figures stand; say why there is no refit
+            out["refine_error"] = str(err)
+            return out
         elapsed = time.perf_counter() - tic
         # the motion itself: end-point error of the free poses and of the tree's forward kinematics
         epe = [artiseg.evaluate(labels, seq.labels, poses=p, true_poses=seq.poses, spacing=seq.spacing,
@@ -118,7 +122,8 @@ def report(r: dict) -> None:
           f"{'carved from ' + str(r['cameras']) + ' cameras' if r['cameras'] else 'exact volumes'}"
           f"{', true labels and motions' if r.get('from_truth') else ''}): "
           f"types right {r['types_right']}/{len(r['joints'])}, tree edit distance {r['tree_edit_distance']}, "
-          f"tree in {r['tree_s']:.2f} s" + (f"; no tree: {r['error']}" if "error" in r else ""))  # fmt: skip
+          f"tree in {r['tree_s']:.2f} s" + (f"; no tree: {r['error']}" if "error" in r else "")
+          + (f"; no refit: {r['refine_error']}" if "refine_error" in r else ""))  # fmt: skip
     refined = {(j["parent"], j["child"]): j for j in r["refined"]["joints"]} if "refined" in r else {}
     for row in r["joints"]:
         head = f"  joint {row['parent']}-{row['child']} (true {row['true_type']}): "
