@@ -19,12 +19,13 @@ identity, :math:`q_0 = 0`). They minimise the robust data term of the likelihood
 
 with :math:`S_t` the signed distance fields (as the final EM step smooths them), :math:`\Omega_i` the frame-0
 voxels labelled :math:`i` (the posterior's argmax), :math:`w_i` their posterior, and the Cauchy scale :math:`c`
-(voxels), so that voxels the segmentation gave the wrong part pull little. LBFGS starts from the tree's own values. One axis for all frames
-is what a free pose cannot give: a tilt about a link's symmetry line that no single frame sees, the sequence
-does. :math:`L` is reported in voxels squared, for the given free poses, the tree as given, and the refit.
+(voxels), so that voxels the segmentation gave the wrong part pull little. LBFGS starts from the tree's own
+values. One axis for all frames is what a free pose cannot give: a tilt about a link's symmetry line that no single
+frame sees, the sequence does. :math:`L` is reported in voxels squared, for the given free poses, the tree as
+given, and the refit.
 
 Measured (``scripts/bench_kinematics.py --refine``, README "Refitting the tree to the volumes"): where the
-segmentation finds the links, the hinge axes and the motion come closer to the truth; where a part mixes links,
+segmentation finds the links, the median hinge axis error and the motion's error fall; where a part mixes links,
 one joint model cannot follow the mixture and the refit moves the axes further off. Hence it is not part of
 :func:`~artiseg.fit.fit`; ``artiseg export --refine`` runs it.
 """
@@ -39,9 +40,10 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
 from .checks import check_number, check_poses, check_vector3, check_volumes
+from .config import DistanceOptions
 from .distance import signed_distance
 from .errors import InputError
-from .grid import world_from_voxel
+from .grid import voxel_centres
 from .kinematics import Joint, JointType, KinematicTree
 from .poses import apply_twist, nearest_rotations, to_matrix, transform_points
 from .warp import sample_points
@@ -71,36 +73,38 @@ class ArticulatedFit:
     loss: float
 
 
-def _part_points(posterior: Tensor, spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+def _part_points(posterior: Tensor, spacing: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Each part's frame-0 voxels (the labels: the posterior's argmax), padded to one length: points ``(R, n, 3)``
-    relative to ``origin`` (float32 stays exact far from the world's origin), weights ``(R, n)`` (the part's
+    relative to the grid origin (float32 stays exact far from the world's origin), weights ``(R, n)`` (the part's
     posterior; 0 on padding) and flat voxel indices ``(R, n)``."""
     parts = posterior.shape[0] - 1
-    flat_post = posterior.reshape(parts + 1, -1)
-    labels = flat_post.argmax(0)
-    own = [torch.nonzero(labels == i + 1).squeeze(1) for i in range(parts)]
-    empty = [i + 1 for i, idx in enumerate(own) if len(idx) == 0]
+    labels = posterior.argmax(0)
+    zero = torch.zeros(3, dtype=torch.float64)
+    own = [voxel_centres((labels == i + 1).cpu(), spacing, zero) for i in range(parts)]
+    empty = [i + 1 for i, (pts, _) in enumerate(own) if len(pts) == 0]
     if empty:
         raise InputError(f"part(s) {empty} have no voxels in the posterior's labels; there is nothing to fit them to")
-    n = max(len(idx) for idx in own)
-    index = torch.stack([torch.cat([idx, idx.new_zeros(n - len(idx))]) for idx in own])
-    weight = torch.stack(
-        [torch.cat([flat_post[i + 1, idx], flat_post.new_zeros(n - len(idx))]) for i, idx in enumerate(own)]
-    )
-    voxel = torch.stack(torch.unravel_index(index.cpu(), tuple(posterior.shape[1:])), -1)  # (R, n, 3)
-    local = world_from_voxel(voxel.double(), spacing, origin) - origin
-    return local.to(posterior.device), weight, index
+    n = max(len(pts) for pts, _ in own)
+    points = torch.stack([torch.cat([pts, pts.new_zeros(n - len(pts), 3)]) for pts, _ in own])
+    index = torch.stack([torch.cat([idx, idx.new_zeros(n - len(idx))]) for _, idx in own]).to(posterior.device)
+    flat = posterior.reshape(parts + 1, -1)
+    weight = torch.stack([flat[i + 1, index[i]] for i in range(parts)])
+    for i, (pts, _) in enumerate(own):
+        weight[i, len(pts) :] = 0.0
+    return points.to(posterior.device), weight, index
 
 
 class _Model:
-    """The tree's parameters as tensors that LBFGS moves, and forward kinematics on them (frames 1..T-1).
+    r"""The tree's parameters as tensors that LBFGS moves, and forward kinematics on them (frames 1..T-1).
 
     Everything is held relative to the grid's ``origin`` :math:`o` (float32 stays exact far from the world's
     origin): a pose :math:`(R, \tau)` is held as :math:`(R, R o + \tau - o)` and a joint point :math:`p` as
     :math:`p - o`; axes and joint values do not change.
     """
 
-    def __init__(self, tree: KinematicTree, centroid: Tensor, voxel: float, origin: Tensor, *, device) -> None:  # type: ignore[no-untyped-def]
+    def __init__(
+        self, tree: KinematicTree, centroid: Tensor, voxel: float, origin: Tensor, *, device: torch.device
+    ) -> None:
         self.tree, self.voxel, self.origin = tree, voxel, origin.double().cpu()
         kw = {"dtype": torch.float32, "device": device}
         root = tree.root_poses[1:].double().cpu()
@@ -189,31 +193,58 @@ class _Model:
         return out
 
 
-def _check_tree(tree: KinematicTree, frames: int) -> None:
+def _check_tree(tree: KinematicTree, frames: int) -> KinematicTree:
     """The tree's structure and numbers: a root among the parts, each part the child of one joint whose parent came
-    before, values of the right shape for every joint type, finite constants."""
+    before, known joint types, a point and an axis of 3 numbers, values of the right shape for the volumes' frames,
+    finite numbers. Returns the tree with its types as :class:`JointType` and its tensors float64 on the CPU."""
     parts = len(tree.joints) + 1
-    if isinstance(tree.root, bool) or not isinstance(tree.root, numbers.Integral) or not 1 <= tree.root <= parts:
+
+    def part(value: object) -> int | None:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            return None
+        return int(value)
+
+    root = part(tree.root)
+    if root is None or not 1 <= root <= parts:
         raise InputError(f"the tree's root must be one of its parts 1..{parts}, got {tree.root!r}")
-    placed = {tree.root}
+    placed, joints = {root}, []
     for j in tree.joints:
-        if j.child in placed or not 1 <= j.child <= parts:
-            raise InputError(f"the tree's joint {j.parent}-{j.child} ends in part {j.child}, which is the root, out "
-                             f"of 1..{parts} or the child of another joint: each part but the root ends one joint")  # fmt: skip
-        if j.parent not in placed:
-            raise InputError(f"the tree's joint {j.parent}-{j.child} comes before a joint that places part "
-                             f"{j.parent}: list parents before children, as kinematic_tree does")  # fmt: skip
-        placed.add(j.child)
-        want = (frames, 3) if j.type is JointType.BALL else (frames,)
-        if tuple(j.values.shape) != want:
-            raise InputError(f"the {JointType(j.type).value} joint {j.parent}-{j.child} must hold values {want} "
-                             f"for the volumes' {frames} frames, got {tuple(j.values.shape)}")  # fmt: skip
-        for name, v in (("values", j.values), ("point", j.point), ("axis", j.axis)):
-            if not bool(torch.isfinite(torch.as_tensor(v)).all()):
-                raise InputError(f"the joint {j.parent}-{j.child}'s {name} must be finite")
-        if j.type in (JointType.HINGE, JointType.SLIDER) and float(torch.as_tensor(j.axis).norm()) < 1e-9:
-            raise InputError(f"the {JointType(j.type).value} joint {j.parent}-{j.child} has no axis (zero vector)")
-    check_poses(tree.root_poses[:, None], frames, 1, "the tree's root poses")
+        parent, child = part(j.parent), part(j.child)
+        name = f"the tree's joint {j.parent}-{j.child}"
+        if child is None or child in placed or not 1 <= child <= parts:
+            raise InputError(f"{name} ends in part {j.child!r}, which is the root, not one of 1..{parts} or the child "
+                             "of another joint: each part but the root ends one joint")  # fmt: skip
+        if parent is None or parent not in placed:
+            raise InputError(f"{name} comes before a joint that places part {j.parent!r}: list parents before "
+                             "children, as kinematic_tree does")  # fmt: skip
+        placed.add(child)
+        try:
+            kind = JointType(j.type)
+        except ValueError:
+            valid = ", ".join(t.value for t in JointType)
+            raise InputError(f"{name} has an unknown type {j.type!r}; choose one of {valid}") from None
+        values, point, axis = (torch.as_tensor(v).double().cpu() for v in (j.values, j.point, j.axis))
+        if tuple(point.shape) != (3,) or tuple(axis.shape) != (3,):
+            raise InputError(f"{name}'s point and axis must be 3 numbers each, got shapes {tuple(point.shape)} and "
+                             f"{tuple(axis.shape)}")  # fmt: skip
+        want = (frames, 3) if kind is JointType.BALL else (frames,)
+        if tuple(values.shape) != want:
+            raise InputError(f"the {kind.value} joint {j.parent}-{j.child} must hold values {want} for the "
+                             f"volumes' {frames} frames, got {tuple(values.shape)}; give the tree of a fit of these "
+                             "volumes")  # fmt: skip
+        for what, v in (("values", values), ("point", point), ("axis", axis)):
+            if not bool(torch.isfinite(v).all()):
+                raise InputError(f"{name}'s {what} must be finite")
+        if kind in (JointType.HINGE, JointType.SLIDER) and float(axis.norm()) < 1e-9:
+            raise InputError(f"the {kind.value} joint {j.parent}-{j.child} has no axis (zero vector)")
+        joints.append(dataclasses.replace(j, parent=parent, child=child, type=kind, values=values, point=point,
+                                          axis=axis))  # fmt: skip
+    root_poses = torch.as_tensor(tree.root_poses)
+    if root_poses.ndim != 3 or root_poses.shape[0] != frames:
+        raise InputError(f"the tree holds root poses of shape {tuple(root_poses.shape)} but the volumes have {frames} "
+                         "frames; give the tree of a fit of these volumes")  # fmt: skip
+    poses = check_poses(root_poses[:, None], frames, 1, "the tree's root poses")[:, 0]
+    return KinematicTree(root, joints, poses)
 
 
 @torch.inference_mode(False)  # LBFGS differentiates: a caller's inference mode must not reach it
@@ -225,8 +256,8 @@ def fit_articulated(
     origin: Tensor,
     *,
     free_poses: Tensor | None = None,
-    smooth: float = 0.6,
-    band: float = 6.0,
+    smooth: float = DistanceOptions.final_smooth,
+    band: float = DistanceOptions.band,
     scale: float = 0.25,
     iterations: int = 100,
 ) -> ArticulatedFit:
@@ -269,25 +300,31 @@ def fit_articulated(
                          f"and the volumes' grid, got {tuple(posterior.shape)}")  # fmt: skip
     if not bool(torch.isfinite(posterior).all()):
         raise InputError("posterior holds NaN or infinite values")
-    counts = {int(tree.root_poses.shape[0]), *(int(j.values.shape[0]) for j in tree.joints)}
-    if counts != {frames}:
-        raise InputError(f"the tree holds poses and joint values of {sorted(counts)} frames but the volumes have "
-                         f"{frames}; give the tree of a fit of these volumes")  # fmt: skip
-    _check_tree(tree, frames)
+    if bool((posterior < 0).any()):
+        raise InputError("posterior holds negative values; give the fit's posterior, probabilities in [0, 1]")
+    tree = _check_tree(tree, frames)
     spacing64 = check_vector3(spacing, "spacing", positive=True)
     origin64 = check_vector3(origin, "origin")
     if free_poses is not None:
         free_poses = check_poses(free_poses, frames, parts, "free_poses")
     for name, value, low in (("smooth", smooth, 0.0), ("band", band, 0.0), ("scale", scale, 0.0)):
         check_number(value, name, low=low, strict=name != "smooth", unit="voxels")
-    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 1:
+    if isinstance(iterations, bool) or not isinstance(iterations, numbers.Integral) or iterations < 1:
         raise InputError(f"iterations must be a whole number >= 1, got {iterations!r}")
+    iterations = int(iterations)
     dev = volumes.device
     voxel = float(spacing64.min())
     fields = signed_distance(volumes, spacing64, band=band, smooth=smooth).float()
     sp, zero = spacing64.float().to(dev), torch.zeros(3, dtype=torch.float32, device=dev)
-    points, weight, index = _part_points(posterior.float().to(dev), spacing64, origin64)
+    points, weight, index = _part_points(posterior.float().to(dev), spacing64)
     points = points.float()  # relative to the origin, as the fields' grid below
+    labelled = posterior.to(dev).argmax(0) > 0
+    outside = float((labelled & (volumes[0] <= 0)).sum()) / max(int(labelled.sum()), 1)
+    if outside > 0.01:  # another scene, its frames in another order, or moved: the refit would fit it all the same
+        raise InputError(f"{outside:.0%} of the posterior's labelled voxels lie outside frame 0 of the volumes: these "
+                         "are not the volumes the fit was made on; give its input")  # fmt: skip
+    if float(weight.sum()) <= 0:
+        raise InputError("the posterior gives the parts' voxels no weight (all 0); give the fit's posterior")
     ref = fields[0].flatten()[index]  # (R, n)
     total = float(weight.sum()) * (frames - 1)
     c = scale * voxel

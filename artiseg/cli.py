@@ -126,6 +126,15 @@ def _load_input(path: str, args: argparse.Namespace, device: torch.device) -> An
     return seq
 
 
+def _same_grid(result: Any, seq: Any) -> bool:
+    """Whether a result's labels lie on the grid of a volume sequence (shape, spacing, origin)."""
+    return (
+        tuple(result.labels.shape) == tuple(seq.volumes.shape[1:])
+        and torch.allclose(result.spacing.double(), seq.spacing.double().cpu())
+        and torch.allclose(result.origin.double(), seq.origin.double().cpu())
+    )
+
+
 def _refine_input(path: str, result: Any) -> torch.Tensor:
     """The volumes ``(T, D, H, W)`` of ``export --refine``: the input ``result`` was fitted on, checked against it."""
     from .hull import carve, load_silhouettes
@@ -137,14 +146,7 @@ def _refine_input(path: str, result: Any) -> torch.Tensor:
     else:
         seq = load_volumes(path)
     grid = tuple(seq.volumes.shape[1:])
-    same = (
-        grid == tuple(result.labels.shape)
-        and torch.allclose(seq.spacing.double(), result.spacing.double(), rtol=1e-6, atol=0.0)
-        and torch.allclose(
-            seq.origin.double(), result.origin.double(), rtol=1e-6, atol=1e-9 * float(result.spacing.max())
-        )
-    )
-    if not same:
+    if not _same_grid(result, seq):
         raise InputError(f"--refine {path}: its grid ({grid}, spacing {seq.spacing.tolist()}, origin "
                          f"{seq.origin.tolist()}) is not the result's ({tuple(result.labels.shape)}, spacing "
                          f"{result.spacing.tolist()}, origin {result.origin.tolist()}); give the input the result was "
@@ -183,12 +185,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     init_labels = init_poses = None
     if start is not None:
         grid = tuple(seq.volumes.shape[1:])
-        same = (
-            tuple(start.labels.shape) == grid
-            and torch.allclose(start.spacing.double(), seq.spacing.double().cpu())
-            and torch.allclose(start.origin.double(), seq.origin.double().cpu())
-        )
-        if not same:
+        if not _same_grid(start, seq):
             raise InputError(
                 f"--start {args.start} is on another grid ({tuple(start.labels.shape)} voxels, spacing "
                 f"{start.spacing.tolist()}, origin {start.origin.tolist()}) than the input ({grid}, spacing "
@@ -652,8 +649,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refine", metavar="INPUT",
                    help="refit the joints (one axis and point each for all frames) and the root's motion to INPUT, the "
                    "volumes or silhouettes (carved with the default options) the result was fitted on, with the "
-                   "default distance options (final_smooth 0.6, band 6); the motion written is then the tree's "
-                   "forward kinematics (artiseg.articulate)")  # fmt: skip
+                   "default distance options (distance.final_smooth, distance.band); the motion written is then the "
+                   "tree's forward kinematics (artiseg.articulate)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true",
                    help="replace the content of a non-empty --out folder: every file in it is deleted")  # fmt: skip
     p.add_argument(

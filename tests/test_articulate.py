@@ -3,6 +3,7 @@
 import dataclasses
 import math
 
+import numpy as np
 import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
@@ -10,7 +11,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from artiseg.articulate import fit_articulated
 from artiseg.errors import InputError
 from artiseg.grid import voxel_centres
-from artiseg.kinematics import JointType, kinematic_tree, pose_parts
+from artiseg.kinematics import JointType, KinematicTree, kinematic_tree, pose_parts
 from artiseg.poses import to_matrix
 from artiseg.synthetic import make_arm
 from artiseg.warp import move_labels
@@ -132,7 +133,7 @@ def test_inputs_that_disagree_are_refused(arm):
     post = one_hot(arm.labels, 3)
     with pytest.raises(InputError, match=r"posterior must be \(R \+ 1, D, H, W\)"):
         fit_articulated(tree, arm.volumes, post[:3], arm.spacing, arm.origin)
-    with pytest.raises(InputError, match=r"of \[9\] frames but the volumes have 5"):
+    with pytest.raises(InputError, match=r"must hold values \(5,\) for the volumes' 5 frames, got \(9,\)"):
         fit_articulated(tree, arm.volumes[:5], post, arm.spacing, arm.origin)
     empty = post.clone()
     empty[0] += empty[2]
@@ -243,3 +244,67 @@ def test_on_cuda_as_on_the_cpu():
     gpu = fit_articulated(bad, volumes.cuda(), one_hot(labels, 2).cuda(), sp, org, iterations=30)
     assert gpu.poses.device.type == "cpu" and abs(gpu.loss - cpu.loss) < 1e-2 * cpu.loss
     assert angle(gpu.tree.joints[0].axis, cpu.tree.joints[0].axis) < 0.5
+
+
+def test_volumes_other_than_the_fits_are_refused(arm):
+    tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+    post = one_hot(arm.labels, 3)
+    with pytest.raises(InputError, match="lie outside frame 0 of the volumes"):  # the frames in reverse order
+        fit_articulated(tree, arm.volumes.flip(0), post, arm.spacing, arm.origin)
+    with pytest.raises(InputError, match="lie outside frame 0"):  # the object moved along the grid
+        fit_articulated(tree, arm.volumes.roll(5, dims=1), post, arm.spacing, arm.origin)
+    with pytest.raises(InputError, match="negative values"):
+        fit_articulated(tree, arm.volumes, post - 1, arm.spacing, arm.origin)
+
+
+def test_joint_fields_are_checked_and_plain_types_taken(arm):
+    tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
+    post = one_hot(arm.labels, 3)
+    j = tree.joints[1]
+    for bad, match in (
+        (dataclasses.replace(j, point=j.point[:2]), "point and axis must be 3 numbers"),
+        (dataclasses.replace(j, type="twist"), "unknown type 'twist'"),
+        (dataclasses.replace(j, child=2.0), "ends in part 2.0"),
+        (dataclasses.replace(j, values=j.values[0]), r"must hold values \(9,\)"),
+    ):
+        with pytest.raises(InputError, match=match):
+            fit_articulated(dataclasses.replace(tree, joints=[tree.joints[0], bad]), arm.volumes, post, arm.spacing,
+                            arm.origin)  # fmt: skip
+    plain = dataclasses.replace(tree, joints=[dataclasses.replace(k, type=k.type.value) for k in tree.joints])
+    fit = fit_articulated(plain, arm.volumes, post, arm.spacing, arm.origin, iterations=np.int64(3))
+    assert all(k.type is JointType.HINGE for k in fit.tree.joints)
+
+
+def test_a_root_motion_off_by_a_voxel_and_two_degrees_is_fitted_back():
+    labels, volumes, poses, axis, point, sp, org = hinged_blocks()
+    tree = kinematic_tree(poses, labels, sp, org)
+    centre = torch.tensor([11.0, 11.0, 8.0], dtype=torch.float64)
+    off = about(torch.tensor([0.0, math.radians(2.0), 0.0], dtype=torch.float64), centre)
+    off[:3, 3] += torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    moved = tree.root_poses.clone()
+    moved[1:] = off @ moved[1:]
+    fit = fit_articulated(dataclasses.replace(tree, root_poses=moved), volumes, one_hot(labels, 2), sp, org)
+
+    def gap(p):
+        return float(
+            ((p[1:, :3, :3] @ centre + p[1:, :3, 3]) - (poses[1:, 0, :3, :3] @ centre + poses[1:, 0, :3, 3]))
+            .norm(dim=-1)
+            .max()
+        )
+
+    assert gap(moved) > 0.99 and gap(fit.tree.root_poses) < 0.3, (gap(moved), gap(fit.tree.root_poses))
+
+
+def test_an_axis_that_turns_past_a_right_angle_keeps_the_given_direction():
+    from artiseg.articulate import _all_poses, _Model
+
+    labels, volumes, poses, axis, point, sp, org = hinged_blocks()
+    tree = kinematic_tree(poses, labels, sp, org)
+    model = _Model(tree, torch.zeros(3), 1.0, org, device=torch.device("cpu"))
+    with torch.no_grad():  # the optimiser's axis flipped, with its angles: the same motion
+        model.params[2]["axis"].neg_()
+        model.params[2]["value"].neg_()
+    flipped = KinematicTree(tree.root, model.joints(), model.root_poses())
+    assert float(flipped.joints[0].axis @ tree.joints[0].axis) > 0.99
+    assert float(flipped.joints[0].values[-1]) > 0.9  # the angles flipped back with it
+    assert torch.allclose(_all_poses(flipped), poses, atol=1e-5)

@@ -275,8 +275,10 @@ def test_cli_export_refines_the_joints_to_the_input(result_file, tmp_path, capsy
     assert f"joints refitted to {arm}" in capsys.readouterr().out
     summary = json.loads((out / "kinematics.json").read_text())
     d = summary["refit"]["data_term_voxel2"]
-    assert d["refitted"] <= d["tree_as_fitted"] and d["free_poses"] > 0
+    assert d["refitted"] < 0.97 * d["tree_as_fitted"] and d["free_poses"] > 0  # the refit moved
     poses = np.load(out / "motion.npz")["poses"]
+    table = np.loadtxt(out / "motion.csv", delimiter=",", skiprows=1)  # every motion file holds the refitted motion
+    assert np.allclose(np.load(out / "motion.npz")["translation"].reshape(-1, 3), table[:, 6:9], atol=1e-6)
     free = artiseg.FitResult.load(result_file).poses.numpy()
     assert np.allclose(poses[0], np.eye(4)) and not np.allclose(poses, free)
     for j in summary["joints"]:  # the motion written is the tree's: a hinge's child turns about its one axis
@@ -304,14 +306,14 @@ def test_cli_export_refines_the_joints_to_the_input(result_file, tmp_path, capsy
             assert np.allclose(arrays["root_poses"][t] @ pose @ np.linalg.inv(rest[k]), poses[t, k], atol=1e-6)
 
 
-def test_cli_export_refines_to_silhouettes_carved_as_the_fit_carved_them(tmp_path, capsys):
+def test_cli_export_refines_to_a_silhouette_file_carved_first(tmp_path, capsys):
     scene = tmp_path / "sil.npz"
     assert main(["synth", "arm", "--out", str(scene), "--frames", "9", "--grid", "24", "--cameras", "6"]) == 0
     assert main(["fit", str(scene), "-R", "3", "--out", str(tmp_path / "r.npz"), "--quiet"]) == 0  # carves first
     out = tmp_path / "m"
     assert main(["export", str(tmp_path / "r.npz"), "--out", str(out), "--refine", str(scene)]) == 0
     d = json.loads((out / "kinematics.json").read_text())["refit"]["data_term_voxel2"]
-    assert d["refitted"] <= d["tree_as_fitted"]
+    assert d["refitted"] < 0.97 * d["tree_as_fitted"]
 
 
 def test_cli_export_refuses_to_refine_to_another_input(result_file, tmp_path, capsys):
@@ -324,7 +326,16 @@ def test_cli_export_refuses_to_refine_to_another_input(result_file, tmp_path, ca
     assert main(["export", str(result_file), "--out", str(tmp_path / "b"), "--refine", str(short)]) == 2
     assert "holds 9 frames but the result 21" in capsys.readouterr().err
     assert main(["export", str(result_file), "--out", str(tmp_path / "c"), "--refine", str(tmp_path / "none.npz")]) == 2
-    assert not any((tmp_path / n).exists() for n in "abc")
+    arrays = dict(np.load(result_file.parent / "arm.npz"))
+    arrays["volumes"] = arrays["volumes"][::-1].copy()  # the same grid and frames, in reverse order
+    np.savez(tmp_path / "reversed.npz", **arrays)
+    capsys.readouterr()
+    assert (
+        main(["export", str(result_file), "--out", str(tmp_path / "d"), "--refine", str(tmp_path / "reversed.npz")])
+        == 2
+    )
+    assert "are not the volumes the fit was made on" in capsys.readouterr().err
+    assert not any((tmp_path / n).exists() for n in "abcd")
 
 
 def test_cli_export_replaces_a_folder_whole_or_not_at_all(result_file, tmp_path, capsys):

@@ -68,7 +68,7 @@ def test_bench_kinematics_writes_every_true_joint(tmp_path, cameras):
         assert [(j["parent"], j["child"], j["type"]) for j in f["joints"]] == [
             (j["parent"], j["child"], j["type"]) for j in case["joints"]
         ]
-        assert f["loss"] <= f["loss_start"] and f["loss_free"] > 0 and f["epe"] >= 0 and f["epe_free"] >= 0
+        assert f["loss"] < 0.97 * f["loss_start"] and f["loss_free"] > 0 and f["epe"] >= 0 and f["epe_free"] >= 0
     else:
         assert "refined" not in case
 
