@@ -314,8 +314,6 @@ def fit_articulated(
     iterations = int(iterations)
     dev = volumes.device
     voxel = float(spacing64.min())
-    fields = signed_distance(volumes, spacing64, band=band, smooth=smooth).float()
-    sp, zero = spacing64.float().to(dev), torch.zeros(3, dtype=torch.float32, device=dev)
     points, weight, index = _part_points(posterior.float().to(dev), spacing64)
     points = points.float()  # relative to the origin, as the fields' grid below
     labelled = posterior.to(dev).argmax(0) > 0
@@ -325,6 +323,8 @@ def fit_articulated(
                          "are not the volumes the fit was made on; give its input")  # fmt: skip
     if float(weight.sum()) <= 0:
         raise InputError("the posterior gives the parts' voxels no weight (all 0); give the fit's posterior")
+    fields = signed_distance(volumes, spacing64, band=band, smooth=smooth).float()  # after the cheap checks
+    sp, zero = spacing64.float().to(dev), torch.zeros(3, dtype=torch.float32, device=dev)
     ref = fields[0].flatten()[index]  # (R, n)
     total = float(weight.sum()) * (frames - 1)
     c = scale * voxel
@@ -369,7 +369,6 @@ def _all_poses(tree: KinematicTree) -> Tensor:
     parts = len(tree.joints) + 1
     out = torch.zeros(frames, parts, 4, 4, dtype=torch.float64)
     out[:, tree.root - 1] = tree.root_poses.double().cpu()
-    for j in tree.joints:
-        cpu = dataclasses.replace(j, point=j.point.double().cpu(), axis=j.axis.double().cpu())
-        out[:, j.child - 1] = out[:, j.parent - 1] @ cpu.transform(j.values.double().cpu())
+    for j in tree.joints:  # a tree from _check_tree: float64 on the CPU
+        out[:, j.child - 1] = out[:, j.parent - 1] @ j.transform(j.values)
     return out
