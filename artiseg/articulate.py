@@ -44,7 +44,7 @@ from .config import DistanceOptions
 from .distance import signed_distance
 from .errors import InputError
 from .grid import voxel_centres
-from .kinematics import Joint, JointType, KinematicTree
+from .kinematics import Joint, JointType, KinematicTree, pose_parts
 from .poses import apply_twist, nearest_rotations, to_matrix, transform_points
 from .warp import sample_points
 
@@ -364,11 +364,9 @@ def fit_articulated(
 
 
 def _all_poses(tree: KinematicTree) -> Tensor:
-    """``(T, R, 4, 4)`` every part's poses by forward kinematics on the tree, in float64 on the CPU."""
+    """``(T, R, 4, 4)`` every part's poses by forward kinematics on the tree (:func:`~artiseg.kinematics.pose_parts`
+    frame by frame), float64 on the CPU."""
     frames = tree.root_poses.shape[0]
-    parts = len(tree.joints) + 1
-    out = torch.zeros(frames, parts, 4, 4, dtype=torch.float64)
-    out[:, tree.root - 1] = tree.root_poses.double().cpu()
-    for j in tree.joints:  # a tree from _check_tree: float64 on the CPU
-        out[:, j.child - 1] = out[:, j.parent - 1] @ j.transform(j.values)
-    return out
+    return torch.stack(
+        [pose_parts(tree, {j.child: j.values[t] for j in tree.joints}, tree.root_poses[t]) for t in range(frames)]
+    )
