@@ -136,13 +136,14 @@ def _same_grid(result: Any, seq: Any) -> bool:
 
 
 def _refine_input(path: str, result: Any) -> torch.Tensor:
-    """The volumes ``(T, D, H, W)`` of ``export --refine``: the input ``result`` was fitted on, checked against it."""
-    from .hull import carve, load_silhouettes
+    """The volumes ``(T, D, H, W)`` of ``export --refine``: the input ``result`` was fitted on, checked against it.
+    Silhouettes are carved with the options the result records (the defaults for a result that records none)."""
+    from .hull import CarveOptions, carve, load_silhouettes
     from .volumes import load_volumes
 
     if _is_silhouettes(path):
         masks, cameras, bounds, resolution = load_silhouettes(path)
-        seq = carve(masks, cameras, bounds, resolution)
+        seq = carve(masks, cameras, bounds, resolution, options=CarveOptions(**(result.carve or {})))
     else:
         seq = load_volumes(path)
     grid = tuple(seq.volumes.shape[1:])
@@ -197,6 +198,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     result = fit(
         seq, args.parts, config=config, progress=not args.quiet, init_labels=init_labels, init_poses=init_poses
     )
+    if _is_silhouettes(args.input):  # recorded, so that export --refine carves the same volumes
+        result.carve = _carve_options(args).as_dict()
     out = result.save(args.out)
     t = result.timings
     print(f"wrote {out}: {result.parts} parts, {result.poses.shape[0]} frames, fit in {t['total']:.1f} s")
@@ -405,6 +408,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         write_motion_npz,
         write_urdf,
     )
+    from .hull import CarveOptions
     from .io import atomic_write
     from .kinematics import JointType, check_tree_options, default_root, kinematic_tree
     from .meshes import part_meshes, save_meshes
@@ -471,12 +475,19 @@ def _cmd_export(args: argparse.Namespace) -> int:
         if refine_on is not None:
             from .articulate import fit_articulated
 
+            # the distance fields as the fit's final step made them (the defaults for a result that records none)
+            distance = (result.config or FitConfig()).distance
             art = fit_articulated(tree, refine_on, result.posterior, result.spacing, result.origin,
-                                  free_poses=result.poses)  # fmt: skip
+                                  free_poses=result.poses, smooth=distance.final_smooth, band=distance.band)  # fmt: skip
             tree, poses = art.tree, art.poses
             refit = {"input": str(args.refine), "data_term_voxel2": {
                 "free_poses": art.loss_free, "tree_as_fitted": art.loss_start, "refitted": art.loss},
-                "residuals_voxel": "of the joint fits to the free poses, before the refit"}  # fmt: skip
+                "residuals_voxel": "of the joint fits to the free poses, before the refit",
+                "distance": {"smooth": distance.final_smooth, "band": distance.band,
+                             "from": "the result" if result.config is not None else "the defaults"},
+                "carve": None if not _is_silhouettes(args.refine) else {
+                    "options": CarveOptions(**(result.carve or {})).as_dict(),
+                    "from": "the result" if result.carve is not None else "the defaults"}}  # fmt: skip
         write_urdf(stage, tree, meshes)
         write_glb(stage / "motion.glb", meshes, poses, fps=args.fps)
         write_motion_csv(stage / "motion.csv", poses)
@@ -648,9 +659,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fps", type=float, default=25.0, help="frames per second of the animation")
     p.add_argument("--refine", metavar="INPUT",
                    help="refit the joints (one axis and point each for all frames) and the root's motion to INPUT, the "
-                   "volumes or silhouettes (carved with the default options) the result was fitted on, with the "
-                   "default distance options (distance.final_smooth, distance.band); the motion written is then the "
-                   "tree's forward kinematics (artiseg.articulate)")  # fmt: skip
+                   "volumes or silhouettes the result was fitted on (carved, and turned into distance fields, with the "
+                   "options the result records; the defaults for results written before artiseg recorded them); "
+                   "the motion written is then the tree's forward kinematics (artiseg.articulate)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true",
                    help="replace the content of a non-empty --out folder: every file in it is deleted")  # fmt: skip
     p.add_argument(

@@ -172,6 +172,7 @@ def fit(
         history=state.history,
         converged=state.converged,
         timings=timings,
+        config=config,
     )
 
 

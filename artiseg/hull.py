@@ -82,6 +82,11 @@ class CarveOptions:
         if self.subsamples < 1:
             raise InputError(f"subsamples must be >= 1, got {self.subsamples}")
 
+    def as_dict(self) -> dict[str, object]:
+        """The options as plain values (enums as their strings): ``CarveOptions(**o.as_dict()) == o``."""
+        return {f.name: getattr(self, f.name).value if isinstance(getattr(self, f.name), enum.Enum)
+                else getattr(self, f.name) for f in dataclasses.fields(self)}  # fmt: skip
+
 
 @dataclasses.dataclass(frozen=True)
 class Cameras:

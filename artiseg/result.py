@@ -4,7 +4,10 @@ File keys (``artiseg fit --out``): ``labels`` (D, H, W) int, 0 = none, 1..R; ``p
 float32; ``poses`` (T, R, 4, 4) float64 ``frame_from_ref`` in world units (``poses[0]`` is the identity);
 ``spacing`` (3,); ``origin`` (3,); and the diagnostics ``frame_loglik`` (T,), ``sigma`` (T, R),
 ``iterations`` (T,), ``converged`` (T,), ``alpha`` (R+1,), ``beta`` (), ``format_version`` () and
-``timings_json`` / ``history_json`` (JSON text).
+``timings_json`` / ``history_json`` (JSON text); where known, how the result was made: ``config_json`` (the fit's
+:class:`~artiseg.config.FitConfig`, as :func:`~artiseg.config.config_to_dict` writes it) and ``carve_json`` (the
+:class:`~artiseg.hull.CarveOptions` of volumes that ``artiseg fit`` carved from silhouettes). Files without them
+(older versions) still load.
 """
 
 from __future__ import annotations
@@ -19,7 +22,9 @@ import torch
 from torch import Tensor
 
 from .checks import check_vector3, not_rotations
-from .errors import InputError, InputTypeError, ResultFileError
+from .config import FitConfig, config_from_dict, config_to_dict
+from .errors import ConfigError, InputError, InputTypeError, ResultFileError
+from .hull import CarveOptions
 from .io import save_npz_atomic
 from .volumes import read_npz
 
@@ -63,6 +68,9 @@ class FitResult:
         history: one dict per EM iteration.
         converged: EM stopped because labels stopped changing.
         timings: seconds per stage.
+        config: the options of the fit (None where unknown: a file from before they were recorded).
+        carve: the carving options (``CarveOptions`` fields, enums as their values) where the fit's volumes were
+            carved from silhouettes by ``artiseg fit``; None otherwise or where unknown.
     """
 
     labels: Tensor
@@ -76,6 +84,8 @@ class FitResult:
     history: list[dict[str, float]]
     converged: bool
     timings: dict[str, float]
+    config: FitConfig | None = None
+    carve: dict[str, Any] | None = None
 
     @property
     def parts(self) -> int:
@@ -128,6 +138,8 @@ class FitResult:
             "format_version": np.asarray(FORMAT_VERSION),
             "timings_json": np.asarray(json.dumps(self.timings)),
             "history_json": np.asarray(json.dumps(self.history)),
+            **({} if self.config is None else {"config_json": np.asarray(json.dumps(config_to_dict(self.config)))}),
+            **({} if self.carve is None else {"carve_json": np.asarray(json.dumps(self.carve))}),
         }
 
     def save(self, path: str | Path) -> Path:
@@ -216,7 +228,34 @@ class FitResult:
             history=text("history_json", []),
             converged=bool(arrays.get("em_converged", True)),
             timings=text("timings_json", {}),
+            config=_config(text("config_json", None), path),
+            carve=_carve(text("carve_json", None), path),
         )
+
+
+def _config(data: Any, path: str | Path) -> FitConfig | None:
+    if data is None:
+        return None
+    if not isinstance(data, dict):
+        raise ResultFileError(f"{path}: config_json must be a table of config sections; the file is damaged")
+    try:
+        return config_from_dict(data)
+    except ConfigError as err:
+        raise ResultFileError(
+            f"{path}: config_json, the fit's recorded options, does not load ({err}); the file is damaged"
+        ) from None
+
+
+def _carve(data: Any, path: str | Path) -> dict[str, Any] | None:
+    if data is None:
+        return None
+    try:
+        if not isinstance(data, dict):
+            raise TypeError
+        CarveOptions(**data)
+    except (TypeError, InputError):
+        raise ResultFileError(f"{path}: carve_json is not a set of carving options; the file is damaged") from None
+    return data
 
 
 def _check_rigid(poses: Tensor, path: str | Path) -> None:

@@ -309,11 +309,29 @@ def test_cli_export_refines_the_joints_to_the_input(result_file, tmp_path, capsy
 def test_cli_export_refines_to_a_silhouette_file_carved_first(tmp_path, capsys):
     scene = tmp_path / "sil.npz"
     assert main(["synth", "arm", "--out", str(scene), "--frames", "9", "--grid", "24", "--cameras", "6"]) == 0
-    assert main(["fit", str(scene), "-R", "3", "--out", str(tmp_path / "r.npz"), "--quiet"]) == 0  # carves first
+    assert main(["fit", str(scene), "-R", "3", "--out", str(tmp_path / "r.npz"), "--quiet", "--subsamples", "2",
+                 "--set", "distance.final_smooth=0.4"]) == 0  # carves first  # fmt: skip
+    result = artiseg.FitResult.load(tmp_path / "r.npz")  # the options it was made with, recorded
+    assert result.carve == {"unseen": "carve", "outside_image": "ignore", "tolerance": 0, "subsamples": 2}
+    assert result.config.distance.final_smooth == 0.4 and result.config.model.hull_penalty > 0
     out = tmp_path / "m"
     assert main(["export", str(tmp_path / "r.npz"), "--out", str(out), "--refine", str(scene)]) == 0
-    d = json.loads((out / "kinematics.json").read_text())["refit"]["data_term_voxel2"]
+    refit = json.loads((out / "kinematics.json").read_text())["refit"]
+    d = refit["data_term_voxel2"]
     assert d["refitted"] < 0.97 * d["tree_as_fitted"]
+    assert refit["distance"] == {"smooth": 0.4, "band": 6.0, "from": "the result"}  # refitted as it was fitted
+    assert refit["carve"] == {"options": result.carve, "from": "the result"}
+    arrays = dict(np.load(tmp_path / "r.npz"))
+    del arrays["config_json"]  # a result from before artiseg recorded its options: the defaults
+    np.savez(tmp_path / "old.npz", **arrays)
+    assert main(["export", str(tmp_path / "old.npz"), "--out", str(tmp_path / "o"), "--refine", str(scene)]) == 0
+    refit = json.loads((tmp_path / "o" / "kinematics.json").read_text())["refit"]
+    assert refit["distance"] == {"smooth": 0.6, "band": 6.0, "from": "the defaults"}
+    del arrays["carve_json"]  # carved with the default options, the hulls are thinner than those it was fitted on
+    np.savez(tmp_path / "old.npz", **arrays)
+    capsys.readouterr()
+    assert main(["export", str(tmp_path / "old.npz"), "--out", str(tmp_path / "p"), "--refine", str(scene)]) == 2
+    assert "lie outside frame 0 of the volumes" in capsys.readouterr().err and not (tmp_path / "p").exists()
 
 
 def test_cli_export_refuses_to_refine_to_another_input(result_file, tmp_path, capsys):

@@ -117,11 +117,11 @@ def test_results_hold_exact_rotations_and_old_files_load(small_fit, tmp_path):
 
     assert not bool(not_rotations(small_fit.poses[..., :3, :3], tol=1e-12).any())  # projected onto SO(3)
     arrays = small_fit.arrays()
-    del arrays["format_version"]  # as written by the first releases, with float32 poses
+    del arrays["format_version"], arrays["config_json"]  # as written by the first releases, with float32 poses
     arrays["poses"] = arrays["poses"].astype(np.float32)
     np.savez(tmp_path / "old.npz", **arrays)
     back = artiseg.FitResult.load(tmp_path / "old.npz")
-    assert torch.allclose(back.poses, small_fit.poses, atol=1e-5)
+    assert torch.allclose(back.poses, small_fit.poses, atol=1e-5) and back.config is None
 
 
 def test_save_and_load_round_trip(small_fit, tmp_path):
@@ -130,7 +130,18 @@ def test_save_and_load_round_trip(small_fit, tmp_path):
     assert torch.equal(back.labels, small_fit.labels)
     assert torch.allclose(back.poses, small_fit.poses)
     assert back.history == small_fit.history and back.timings == small_fit.timings
+    assert back.config == small_fit.config == artiseg.FitConfig() and back.carve is None  # how it was made
     assert [p.name for p in tmp_path.iterdir()] == ["r.npz"]  # no temporary left behind
+
+
+def test_a_result_file_with_damaged_records_of_its_options_is_refused(small_fit, tmp_path):
+    for key, text in (("config_json", '{"em": {"no_such_option": 1}}'), ("config_json", "[1, 2]"),
+                      ("carve_json", '{"tolerance": -1}'), ("carve_json", '"carve"')):  # fmt: skip
+        arrays = small_fit.arrays()
+        arrays[key] = np.asarray(text)
+        np.savez(tmp_path / "bad.npz", **arrays)
+        with pytest.raises(ResultFileError, match=f"{key[:6]}.*the file is damaged"):
+            artiseg.FitResult.load(tmp_path / "bad.npz")
 
 
 @pytest.mark.parametrize(
