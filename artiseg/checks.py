@@ -17,7 +17,7 @@ from torch import Tensor
 from .errors import InputError, InputTypeError
 
 __all__ = [
-    "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "check_poses", "is_occupancy",
+    "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "check_poses", "check_rigid", "is_occupancy",
     "not_rotations",
 ]  # fmt: skip
 
@@ -159,24 +159,33 @@ def _short(items: Sequence[int]) -> str:
     return ", ".join(map(str, items[:8])) + (", ..." if len(items) > 8 else "")
 
 
+def check_rigid(poses: Tensor, name: str, *, tol: float = 1e-4, row_tol: float = 0.0, error: type[Exception] = InputError,
+                hint: str = "") -> None:  # fmt: skip
+    """Refuse matrices ``(..., 4, 4)`` that are not finite rigid motions: a rotation block (orthonormal within
+    ``tol``, determinant +1) and the last row ``(0, 0, 0, 1)`` within ``row_tol``. The message names the first bad
+    index (``name[t, r]``) and ends in ``hint``; ``error`` is the exception raised."""
+    poses = poses.double()
+    if not bool(torch.isfinite(poses).all()):
+        raise error(f"{name} holds NaN or infinite values{hint}")
+    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64, device=poses.device)
+    for bad, what in ((not_rotations(poses[..., :3, :3], tol=tol), "its 3x3 block is not a rotation (orthonormal, "
+                       "determinant +1)"), ((poses[..., 3, :] - bottom).abs().amax(-1) > row_tol, "its last row is not "
+                       "(0, 0, 0, 1)")):  # fmt: skip
+        if bool(bad.any()):
+            index = ", ".join(str(int(i)) for i in torch.nonzero(bad)[0])
+            raise error(f"{name}[{index}] is not a rigid motion: {what}{hint}")
+
+
 def check_poses(poses: object, frames: int, parts: int, name: str) -> Tensor:
     """Check ``frame_from_ref`` poses ``(T, R, 4, 4)`` of ``frames`` frames and ``parts`` parts: finite rigid
     motions, the identity in frame 0; returns them as float64 on the CPU."""
     poses = torch.as_tensor(poses).double().cpu()
     if tuple(poses.shape) != (frames, parts, 4, 4):
         raise InputError(f"{name} must be (T, R, 4, 4) = {(frames, parts, 4, 4)}, got {tuple(poses.shape)}")
-    if not bool(torch.isfinite(poses).all()):
-        raise InputError(f"{name} holds NaN or infinite values")
-    bad = not_rotations(poses[..., :3, :3])
-    if bool(bad.any()):
-        t, r = (int(i) for i in torch.nonzero(bad)[0])
-        raise InputError(f"{name}[{t}, {r}] is not a rigid motion: its 3x3 block is not a rotation "
-                         "(orthonormal, determinant +1)")  # fmt: skip
+    check_rigid(poses, name)
     if not torch.allclose(poses[0], torch.eye(4, dtype=torch.float64).expand(parts, 4, 4), atol=1e-6):
         raise InputError(f"{name}[0] must be the identity for every part: poses map frame 0 to frame t, so frame 0 "
                          "does not move; divide by frame 0 (poses @ inverse(poses[0])) if yours start elsewhere")  # fmt: skip
-    if not bool((poses[..., 3, :] == torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)).all()):
-        raise InputError(f"{name} must be rigid 4x4 matrices with last row (0, 0, 0, 1)")
     return poses
 
 

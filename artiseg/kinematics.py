@@ -37,7 +37,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_
 from scipy import ndimage
 from torch import Tensor
 
-from .checks import check_number
+from .checks import check_number, check_rigid
 from .errors import InputError
 from .grid import voxel_centres
 from .mrf import grid_neighbour_counts
@@ -167,10 +167,9 @@ def _rms(a: Tensor, b: Tensor, spacing: Tensor) -> float:
     return float((a - b).pow(2).sum(-1).mean().sqrt()) / float(spacing.min())
 
 
-def _check_finite(poses: Tensor) -> None:
-    if not bool(torch.isfinite(poses).all()):
-        raise InputError("poses hold NaN or infinite values: there is no relative motion to fit a joint to; check "
-                         "the fit (result.diagnostics) or the file they came from")  # fmt: skip
+def _check_motions(poses: Tensor) -> None:
+    check_rigid(poses, "poses", tol=1e-3, row_tol=1e-6, hint=": there is no relative motion to fit a joint to; check "
+                "the fit (result.diagnostics) or the file they came from")  # fmt: skip
 
 
 def _check_tolerance(tolerance: float) -> None:
@@ -200,7 +199,7 @@ def fit_joint(
         InputError: a part without voxels, or labels out of range.
     """
     _check_tolerance(tolerance)
-    _check_finite(poses)
+    _check_motions(poses)
     spacing, origin = spacing.double().cpu(), origin.double().cpu()
     pts, _ = voxel_centres(labels.cpu() == child, spacing, origin)
     if len(pts) == 0:
@@ -380,7 +379,7 @@ def kinematic_tree(
     of the models (a part that mixes links, most often).
     """
     poses, labels, spacing, origin = poses.cpu(), labels.cpu(), spacing.cpu(), origin.cpu()
-    _check_finite(poses)
+    _check_motions(poses)
     _check_tolerance(tolerance)
     check_number(misfit, "misfit", low=0.0, unit="voxels")
     parts = int(poses.shape[1])

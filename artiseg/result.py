@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import check_vector3, not_rotations
+from .checks import check_rigid, check_vector3
 from .config import FitConfig, config_from_dict, config_to_dict
 from .errors import ConfigError, InputError, InputTypeError, ResultFileError
 from .hull import CarveOptions
@@ -176,7 +176,10 @@ class FitResult:
         posterior = torch.from_numpy(arrays["posterior"]).float()
         if poses.ndim != 4 or poses.shape[-2:] != (4, 4):
             raise ResultFileError(f"{path}: poses must be (T, R, 4, 4), got {tuple(poses.shape)}")
-        _check_rigid(poses, path)
+        # a damaged file, not rounding: fits write exact rotations (1e-3 leaves room for other writers' float32)
+        check_rigid(
+            poses, f"{path}: poses", tol=1e-3, row_tol=1e-6, error=ResultFileError, hint="; the file is damaged"
+        )
         if not bool(torch.isfinite(posterior).all()) or bool((posterior < 0).any() | (posterior > 1).any()):
             raise ResultFileError(f"{path}: posterior must hold probabilities in [0, 1]; the file is damaged")
         if labels.ndim != 3 or posterior.ndim != 4 or posterior.shape[1:] != labels.shape:
@@ -256,18 +259,3 @@ def _carve(data: Any, path: str | Path) -> dict[str, Any] | None:
     except (TypeError, InputError):
         raise ResultFileError(f"{path}: carve_json is not a set of carving options; the file is damaged") from None
     return data
-
-
-def _check_rigid(poses: Tensor, path: str | Path) -> None:
-    """Refuse poses ``(T, R, 4, 4)`` that are not finite rigid motions (rotation, translation, last row 0 0 0 1)."""
-    if not bool(torch.isfinite(poses).all()):
-        raise ResultFileError(f"{path}: poses hold NaN or infinite values; the file is damaged")
-    bottom = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=poses.dtype)
-    # a damaged file, not rounding: fits write exact rotations (1e-3 leaves room for other writers' float32)
-    rigid = ~not_rotations(poses[..., :3, :3], tol=1e-3) & ((poses[..., 3, :] - bottom).abs().amax(-1) < 1e-6)
-    if not bool(rigid.all()):
-        t, r = (int(i) for i in torch.nonzero(~rigid)[0])
-        raise ResultFileError(
-            f"{path}: poses[{t}, {r}] is not a rigid motion (rotation, translation, last row 0 0 0 1); "
-            "the file is damaged"
-        )

@@ -275,12 +275,20 @@ def test_a_finger_hangs_from_the_hand_not_from_the_finger_it_touches_more():
     ]  # fmt: skip
 
 
-def test_poses_with_nan_are_refused():
-    poses = poses_with_child(lambda t: torch.eye(4, dtype=torch.float64))
+def test_poses_with_nan_or_not_rigid_are_refused():
+    good = poses_with_child(lambda t: torch.eye(4, dtype=torch.float64))
+    poses = good.clone()
     poses[3, 1, 0, 0] = float("nan")
     with pytest.raises(InputError, match="NaN or infinite"):
         kinematic_tree(poses, two_blocks(), SPACING, ORIGIN)
     with pytest.raises(InputError, match="NaN or infinite"):
+        fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN)
+    poses[3, 1, 0, 0] = 1.1  # a scaled child: no joint model holds for it
+    with pytest.raises(InputError, match=r"poses\[3, 1\] is not a rigid motion: its 3x3 block is not a rotation"):
+        kinematic_tree(poses, two_blocks(), SPACING, ORIGIN)
+    poses = good.clone()
+    poses[3, 1, 3, 0] = 0.5
+    with pytest.raises(InputError, match=r"poses\[3, 1\] is not a rigid motion: its last row is not"):
         fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN)
 
 
