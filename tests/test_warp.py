@@ -142,3 +142,31 @@ def test_move_labels_moves_by_frame_from_ref():
     centre = world_from_voxel(torch.tensor([6.0, 6.0, 5.0], dtype=torch.float64), spacing, origin)
     moved = move_labels(labels, to_matrix(turn, centre - turn @ centre)[None], spacing, origin)
     assert sorted(map(tuple, torch.nonzero(moved).tolist())) == [(5, 6, 5), (6, 6, 5), (6, 7, 5)]
+
+
+def test_move_labels_samples_only_each_parts_reach_and_equals_the_whole_grid_warp():
+    # move_labels samples a box per part; the whole-grid warp of each part's mask gives the same labels
+    from artiseg.poses import to_matrix
+    from artiseg.warp import move_labels, warp_volume
+
+    torch.manual_seed(1)
+    spacing = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
+    origin = torch.tensor([10.0, -5.0, 3.0], dtype=torch.float64)
+    labels = torch.zeros(20, 18, 16, dtype=torch.long)
+    labels[3:9, 4:10, 5:8] = 1
+    labels[9:15, 6:9, 4:11] = 2
+    labels[12:17, 10:15, 9:12] = 3
+    centre = origin + spacing * torch.tensor([10.0, 9.0, 8.0], dtype=torch.float64)
+    for k in range(4):
+        rot = axis_angle_to_rotation_matrix(0.8 * torch.randn(3, 3, dtype=torch.float64))
+        trans = centre - (rot @ centre[:, None])[..., 0] + torch.randn(3, 3, dtype=torch.float64)
+        if k == 3:
+            trans[2, 0] += 4.0  # part 3 moved 8 voxels along axis 0: partly off the grid
+        poses = to_matrix(rot, trans)  # (3, 4, 4)
+        want = torch.zeros_like(labels)
+        inv = torch.linalg.inv(poses)
+        for i in range(3):
+            mask = (labels == i + 1).double()[None]
+            want[warp_volume(mask, inv[i : i + 1, :3, :3], inv[i : i + 1, :3, 3], spacing, origin)[0] > 0.5] = i + 1
+        got = move_labels(labels, poses, spacing, origin)
+        assert torch.equal(got, want) and int((got > 0).sum()) > 0
