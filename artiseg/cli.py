@@ -409,7 +409,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
         write_urdf,
     )
     from .hull import CarveOptions
-    from .io import atomic_write
+    from .io import atomic_write, check_output_file
     from .kinematics import JointType, check_tree_options, default_root, kinematic_tree
     from .meshes import part_meshes, save_meshes
     from .render import joint_plot, motion_gif, save_png, segmentation_figure
@@ -451,6 +451,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     out = Path(args.out).resolve()
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {args.out} is a file; the export writes a folder: give a folder name")
+    check_output_file(out / "kinematics.json")  # a file in the way above it, or a folder this process cannot write
     if out.is_dir() and any(out.iterdir()):
         if not args.overwrite:
             raise InputError(f"--out {args.out} is a folder that is not empty; choose a new folder or pass --overwrite")
@@ -565,6 +566,12 @@ def _npz_path(text: str) -> str:
     return text
 
 
+def _folder_path(text: str) -> str:
+    if not text.strip():  # "" resolves to the working directory, which --overwrite would empty
+        raise argparse.ArgumentTypeError("the output folder is empty text; name a folder (an unset shell variable?)")
+    return text
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="artiseg", description="Rigid parts and their motions from a time series of 3D volumes.")
     parser.add_argument("--version", action="version", version=f"artiseg {__version__}")
@@ -644,7 +651,7 @@ def build_parser() -> argparse.ArgumentParser:
         "export", parents=[common], help="part meshes, kinematic structure (URDF), animated glTF, CSV and pictures"
     )
     p.add_argument("result", help="result .npz from 'artiseg fit'")
-    p.add_argument("--out", "-o", required=True, help="output folder")
+    p.add_argument("--out", "-o", required=True, type=_folder_path, help="output folder")
     p.add_argument("--mesh-format", default="ply", help="comma-separated: ply, obj, glb, stl (default ply)")
     p.add_argument("--smooth", type=int, default=0, help="Taubin smoothing iterations of the meshes (default 0)")
     p.add_argument(
@@ -676,7 +683,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "demo", parents=[common], help="generate the arm, fit it, print the scores, write result, picture and meshes"
     )
-    p.add_argument("--out", "-o", default="demo_out", help="output folder (default demo_out)")
+    p.add_argument("--out", "-o", default="demo_out", type=_folder_path, help="output folder (default demo_out)")
     p.add_argument("--frames", type=int, default=201, help="frames T (default 201)")
     p.add_argument("--grid", type=int, default=64, help="voxels along each axis of the cubic grid (default 64)")
     p.add_argument("--noise", type=float, default=0.0, help="surface noise of each frame, voxels (default 0)")

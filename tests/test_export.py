@@ -266,6 +266,19 @@ def test_cli_export_bad_input(result_file, tmp_path, capsys):
     assert main(["export", str(result_file), "--out", str(tmp_path / "d"), "--decimate", "1.5"]) == 2
     assert "--decimate must be the fraction of faces to keep" in capsys.readouterr().err
     assert not any((tmp_path / n).exists() for n in "abcde")
+    (tmp_path / "afile").write_text("kept")
+    assert main(["export", str(result_file), "--out", str(tmp_path / "afile" / "sub")]) == 2
+    assert "afile is a file, not a folder" in capsys.readouterr().err
+
+
+def test_cli_export_and_demo_refuse_an_empty_out(result_file, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # "" is the working directory, which --overwrite would have emptied
+    (tmp_path / "notes.txt").write_text("precious")
+    for argv in (["export", str(result_file), "--out", "", "--overwrite"], ["demo", "--out", " "]):
+        with pytest.raises(SystemExit) as exit_:
+            main(argv)
+        assert exit_.value.code == 2 and "the output folder is empty text" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 
 
 def test_cli_export_refines_the_joints_to_the_input(result_file, tmp_path, capsys):
