@@ -5,7 +5,8 @@ Rotations are unit quaternions ``(w, x, y, z)`` in the CSV and ``(x, y, z, w)`` 
 
 URDF: every link frame is world-aligned at rest (frame 0) and sits at its joint's point; a hinge becomes a
 ``revolute`` joint, a slider a ``prismatic`` one, a rigid joint ``fixed``, and a ball joint three revolute joints
-about x, y, z through two massless links (angles: intrinsic x-y-z Euler). Limits are the observed range. The
+about x, y, z through two placeholder links of mass 1e-3 (angles: intrinsic x-y-z Euler, continuous over the frames).
+Limits are the observed range (widened by 1e-6 of it, for the digits written). The
 root part's own motion is not a joint: it is in ``root_poses.csv``.
 """
 
@@ -36,13 +37,22 @@ __all__ = [
     "joint_units",
     "write_urdf",
     "ball_euler",
+    "ball_euler_path",
 ]
 
 
 def _quaternions(rotation: Tensor) -> Tensor:
-    """``(..., 4)`` ``(w, x, y, z)`` of rotations ``(..., 3, 3)``."""
+    """``(T, ..., 4)`` ``(w, x, y, z)`` of rotations ``(T, ..., 3, 3)``, continuous over the frames (dim 0): frame 0
+    has ``w >= 0`` and each next frame the sign nearer the one before (``q`` and ``-q`` are one rotation; a sign
+    flip between frames makes a viewer that interpolates components, or a curve editor, spin a whole turn)."""
     flat = rotation.double().reshape(-1, 3, 3).contiguous()
-    return rotation_matrix_to_quaternion(flat).reshape(*rotation.shape[:-2], 4)
+    q = rotation_matrix_to_quaternion(flat).reshape(*rotation.shape[:-2], 4)
+    if q.ndim < 2:
+        return q
+    sign = torch.where(q[:1, ..., 0] < 0, -1.0, 1.0).double()
+    steps = torch.where((q[1:] * q[:-1]).sum(-1) < 0, -1.0, 1.0).double()
+    signs = torch.cat([sign, sign * torch.cumprod(steps, dim=0)])
+    return q * signs[..., None] + 0.0  # + 0.0: no "-0" in the files
 
 
 def motion_table(poses: Tensor) -> np.ndarray:
@@ -62,7 +72,7 @@ def _write_rows(path: str | Path, header: str, rows: list[str]) -> Path:
 
 def write_motion_csv(path: str | Path, poses: Tensor) -> Path:
     """One row per (frame, part): ``frame,part,qw,qx,qy,qz,tx,ty,tz``."""
-    rows = [f"{int(r[0])},{int(r[1])}," + ",".join(f"{v:.9g}" for v in r[2:]) for r in motion_table(poses)]
+    rows = [f"{int(r[0])},{int(r[1])}," + ",".join(_g(v) for v in r[2:]) for r in motion_table(poses)]
     return _write_rows(path, "frame,part,qw,qx,qy,qz,tx,ty,tz", rows)
 
 
@@ -158,12 +168,30 @@ def write_glb(path: str | Path, meshes: list[trimesh.Trimesh | None], poses: Ten
 
 
 def ball_euler(rotvec: Tensor) -> Tensor:
-    """Intrinsic x-y-z Euler angles ``(..., 3)`` of rotation vectors ``(..., 3)``: ``R = Rx(a) Ry(b) Rz(c)``."""
+    """Intrinsic x-y-z Euler angles ``(..., 3)`` of rotation vectors ``(..., 3)``: ``R = Rx(a) Ry(b) Rz(c)``, with
+    ``b`` in ``[-pi/2, pi/2]``."""
     m = axis_angle_to_rotation_matrix(rotvec.double().reshape(-1, 3)).reshape(*rotvec.shape[:-1], 3, 3)
     b = torch.asin(m[..., 0, 2].clamp(-1, 1))
     a = torch.atan2(-m[..., 1, 2], m[..., 2, 2])
     c = torch.atan2(-m[..., 0, 1], m[..., 0, 0])
     return torch.stack([a, b, c], -1)
+
+
+def ball_euler_path(rotvec: Tensor) -> Tensor:
+    """Intrinsic x-y-z Euler angles ``(T, 3)`` of the rotation vectors ``(T, 3)`` of a sequence, continuous over
+    the frames. Every rotation has two sets, ``(a, b, c)`` and ``(a + pi, pi - b, c + pi)``; :func:`ball_euler`
+    keeps ``b`` within ``[-pi/2, pi/2]``, so its angles jump by about pi where ``b`` passes ``pi/2``. Here frame 0
+    takes :func:`ball_euler`'s set and each next frame the set nearer the frame before; then the angles are
+    unwrapped (:func:`~artiseg.poses.unwrap_angles`)."""
+    first = ball_euler(rotvec)
+    other = first + first.new_tensor([torch.pi, 0.0, torch.pi])
+    other[..., 1] = torch.pi - first[..., 1]
+    chosen = [first[0]]
+    for t in range(1, first.shape[0]):
+        options = torch.stack([first[t], other[t]])
+        gap = torch.remainder(options - chosen[-1] + torch.pi, 2 * torch.pi) - torch.pi
+        chosen.append(options[int(gap.abs().sum(-1).argmin())])
+    return unwrap_angles(torch.stack(chosen)) if chosen else first
 
 
 def _joint_names(joint) -> list[str]:  # type: ignore[no-untyped-def]
@@ -176,7 +204,7 @@ def _joint_series(joint: Joint) -> dict[str, Tensor]:
     over the frames; none for a fixed joint)."""
     names = _joint_names(joint)
     if joint.type is JointType.BALL:
-        euler = unwrap_angles(ball_euler(joint.values))
+        euler = ball_euler_path(joint.values)
         return {name: euler[:, k] for k, name in enumerate(names)}
     if joint.type is JointType.RIGID:
         return {}
@@ -205,8 +233,25 @@ def joint_units(tree: KinematicTree) -> dict[str, str]:
     }
 
 
+def _g(x: float) -> str:
+    return f"{float(x) + 0.0:.9g}"  # + 0.0: no "-0" in the files
+
+
 def _xyz(v: Tensor | np.ndarray) -> str:
-    return " ".join(f"{float(x):.9g}" for x in np.asarray(v).reshape(3))
+    return " ".join(_g(x) for x in np.asarray(v).reshape(3))
+
+
+def _limit(v: Tensor) -> str:
+    """A URDF ``<limit>`` holding the observed range, widened by 1e-6 of its size (at least 1e-6 rad or world
+    units) so that the observed extremes are not clipped by the 9 digits written."""
+    lo, hi = float(v.min()), float(v.max())
+    pad = 1e-6 * max(1.0, abs(lo), abs(hi))
+    return f'<limit lower="{_g(lo - pad)}" upper="{_g(hi + pad)}" effort="1" velocity="1"/>'
+
+
+_TINY = (
+    '    <inertial><mass value="1e-3"/><inertia ixx="1e-6" iyy="1e-6" izz="1e-6" ixy="0" ixz="0" iyz="0"/></inertial>\n'
+)
 
 
 def write_urdf(
@@ -247,13 +292,13 @@ def write_urdf(
                 f"part_{joint.child}",
             ]
             for k, axis in enumerate(("1 0 0", "0 1 0", "0 0 1")):
-                if k < 2:
-                    parts.append(f'  <link name="{chain[k + 1]}"/>\n')
+                if k < 2:  # placeholders: 1e-3 of the parts' mass (a link without <inertial> gets mass 1 in pybullet)
+                    parts.append(f'  <link name="{chain[k + 1]}">\n{_TINY}  </link>\n')
                 v = values[names[k]]
                 joints.append(
                     f'  <joint name="{names[k]}" type="revolute">\n    <parent link="{chain[k]}"/><child link="{chain[k + 1]}"/>\n'
                     f'    <origin xyz="{offset if k == 0 else "0 0 0"}" rpy="0 0 0"/><axis xyz="{axis}"/>\n'
-                    f'    <limit lower="{float(v.min()) - 1e-3:.9g}" upper="{float(v.max()) + 1e-3:.9g}" effort="1" velocity="1"/>\n  </joint>\n'
+                    f"    {_limit(v)}\n  </joint>\n"
                 )
         else:
             kind = {JointType.HINGE: "revolute", JointType.SLIDER: "prismatic", JointType.RIGID: "fixed"}[joint.type]
@@ -262,7 +307,7 @@ def write_urdf(
             if kind != "fixed":
                 v = values[names[0]]
                 text += (f'    <axis xyz="{_xyz(joint.axis)}"/>\n'
-                         f'    <limit lower="{float(v.min()) - 1e-3:.9g}" upper="{float(v.max()) + 1e-3:.9g}" effort="1" velocity="1"/>\n')  # fmt: skip
+                         f"    {_limit(v)}\n")  # fmt: skip
             joints.append(text + "  </joint>\n")
         parts.append(link(joint.child))
     xml = f'<?xml version="1.0"?>\n<robot name="{name}">\n' + "".join(parts) + "".join(joints) + "</robot>\n"
@@ -273,8 +318,8 @@ def write_urdf(
     frames = int(tree.root_poses.shape[0])
     stack = torch.stack([values[n] for n in names], 1) if names else torch.zeros(frames, 0)
     _write_rows(folder / "joint_values.csv", ",".join(["frame", *names]),
-                [",".join([str(t), *(f"{float(v):.9g}" for v in row)]) for t, row in enumerate(stack)])  # fmt: skip
+                [",".join([str(t), *(_g(v) for v in row)]) for t, row in enumerate(stack)])  # fmt: skip
     rows = motion_table(tree.root_poses[:, None])
     _write_rows(folder / "root_poses.csv", "frame,qw,qx,qy,qz,tx,ty,tz",
-                [f"{int(r[0])}," + ",".join(f"{v:.9g}" for v in r[2:]) for r in rows])  # fmt: skip
+                [f"{int(r[0])}," + ",".join(_g(v) for v in r[2:]) for r in rows])  # fmt: skip
     return path

@@ -15,7 +15,15 @@ from PIL import Image
 import artiseg
 from artiseg.cli import main
 from artiseg.errors import InputError
-from artiseg.export import ball_euler, joint_values, motion_table, write_glb, write_motion_csv, write_urdf
+from artiseg.export import (
+    ball_euler,
+    ball_euler_path,
+    joint_values,
+    motion_table,
+    write_glb,
+    write_motion_csv,
+    write_urdf,
+)
 from artiseg.kinematics import kinematic_tree
 from artiseg.meshes import part_meshes
 
@@ -584,6 +592,8 @@ def test_urdf_of_slider_ball_and_fixed_joints_reproduces_the_poses(tmp_path):
     robot = yourdfpy.URDF.load(str(path), mesh_dir=str(tmp_path))
     values = joint_values(tree)
     assert sorted(robot.actuated_joint_names) == sorted(values)  # the fixed joint has no value
+    assert all(link.inertial is not None for link in robot.robot.links)  # the ball's two links too (pybullet: mass 1)
+    assert "-0 " not in path.read_text() and '"-0"' not in path.read_text()
 
     def link_poses(t):
         robot.update_cfg({k: float(v[t]) for k, v in values.items()})
@@ -617,6 +627,45 @@ def test_glb_rotation_track_is_xyzw_of_frame_from_ref(arm_model, tmp_path):
         assert np.allclose(quat[0], [0, 0, 0, 1], atol=1e-6)  # identity at frame 0
         bent = Rotation.from_quat(quat[-1].astype(np.float64)).as_matrix()  # scipy's from_quat is x, y, z, w
         assert np.allclose(bent, arm.poses[-1, node, :3, :3].numpy(), atol=1e-5), node
+
+
+def _rot(axis, angle):
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    v = torch.zeros(len(angle), 3, dtype=torch.float64)
+    v[:, axis] = angle
+    return axis_angle_to_rotation_matrix(v)
+
+
+def test_ball_euler_path_follows_a_rotation_past_the_fold():
+    # b passes pi/2 at s = 0.79: ball_euler jumps there by about pi, the path follows the angles that made it
+    from kornia.geometry.conversions import rotation_matrix_to_axis_angle
+
+    s = torch.linspace(0, 1, 21, dtype=torch.float64)
+    angles = torch.stack([0.2 * s, 2.0 * s, 0.1 * s], 1)
+    rot = _rot(0, angles[:, 0]) @ _rot(1, angles[:, 1]) @ _rot(2, angles[:, 2])
+    vec = rotation_matrix_to_axis_angle(rot)
+    assert (ball_euler(vec).diff(dim=0).abs() > 2).any()  # the fold
+    path = ball_euler_path(vec)
+    torch.testing.assert_close(path, angles, atol=1e-6, rtol=0)
+    back = _rot(0, path[:, 0]) @ _rot(1, path[:, 1]) @ _rot(2, path[:, 2])
+    torch.testing.assert_close(back, rot, atol=1e-9, rtol=0)
+
+
+def test_quaternions_keep_their_sign_from_frame_to_frame(tmp_path):
+    # a part turning 3 pi about z: q and -q are one rotation, the files keep the one nearer the frame before
+    from scipy.spatial.transform import Rotation
+
+    from artiseg.poses import to_matrix
+
+    turn = torch.linspace(0, 3 * torch.pi, 61, dtype=torch.float64)
+    poses = to_matrix(_rot(2, turn), torch.zeros(61, 3, dtype=torch.float64))[:, None]  # (T, 1, 4, 4)
+    table = np.loadtxt(write_motion_csv(tmp_path / "m.csv", poses), delimiter=",", skiprows=1)
+    quat = table[:, 2:6]
+    assert quat[0, 0] > 0 and np.all((quat[1:] * quat[:-1]).sum(1) > 0)
+    rebuilt = Rotation.from_quat(quat[:, [1, 2, 3, 0]]).as_matrix()
+    assert np.allclose(rebuilt, poses[:, 0, :3, :3].numpy(), atol=1e-7)
+    assert "-0," not in (tmp_path / "m.csv").read_text()
 
 
 def test_motion_csv_quaternions_rebuild_the_rotations(arm_model, tmp_path):
