@@ -2,7 +2,7 @@
 
 Meshes are in world units (``origin + spacing * index``). The posterior is padded with zeros so that every
 mesh is closed. Optional Taubin smoothing (keeps the volume, unlike plain Laplacian smoothing) and quadric
-decimation (trimesh's wrapper of ``fast-simplification``).
+decimation (trimesh's wrapper of ``fast-simplification``), which keeps the meshes closed (:func:`decimate`).
 """
 
 from __future__ import annotations
@@ -55,14 +55,42 @@ def part_meshes(
         if smooth:
             trimesh.smoothing.filter_taubin(mesh, iterations=smooth)
         if keep < 1:
-            mesh = decimate(mesh, keep)
+            simple = decimate(mesh, keep)
+            if not simple.is_watertight:
+                log.warning(
+                    "part %d: no decimation to %g of its faces stays closed; its mesh is not decimated", i, keep
+                )
+            elif len(simple.faces) > 1.5 * keep * len(mesh.faces):
+                log.warning("part %d: decimated to %d faces, not the %d asked for: fewer would open the mesh", i,
+                            len(simple.faces), round(keep * len(mesh.faces)))  # fmt: skip
+            if simple.is_watertight:
+                mesh = simple
         out.append(mesh)
     return out
 
 
 def decimate(mesh: trimesh.Trimesh, keep: float) -> trimesh.Trimesh:
-    """Quadric edge-collapse decimation to about ``keep`` of the faces (trimesh's wrapper of fast-simplification)."""
-    return mesh.simplify_quadric_decimation(percent=1.0 - keep)
+    """Quadric edge-collapse decimation to about ``keep`` of the faces (trimesh's wrapper of fast-simplification)
+    that keeps a closed mesh closed.
+
+    An edge collapse can pinch two sheets of the surface together (edges shared by four faces): at fast-
+    simplification's defaults, 2 of xarm6's 7 part meshes came out so at half their faces, and whether a target
+    does depends on it in no monotone way. So targets near ``keep`` (from 0.6 to 2 times it, nearest first) and
+    three aggressiveness levels (7, fast-simplification's default, then 3 and 0) are tried until the result is
+    watertight. Returns the first watertight result, or the try at ``keep`` itself if none is (or if ``mesh`` is
+    not closed to begin with)."""
+    first = mesh.simplify_quadric_decimation(percent=1.0 - keep)
+    if first.is_watertight or not mesh.is_watertight:
+        return first
+    for factor in (1.0, 0.9, 1.1, 0.8, 1.25, 0.7, 1.5, 0.6, 2.0):
+        target = keep * factor
+        if target >= 1.0:
+            continue
+        for aggression in (7, 3, 0):
+            simple = mesh.simplify_quadric_decimation(percent=1.0 - target, aggression=aggression)
+            if simple.is_watertight:
+                return simple
+    return first
 
 
 def save_meshes(

@@ -60,6 +60,26 @@ def test_smoothing_and_decimation(arm_model):
         part_meshes(posterior, arm.spacing, arm.origin, keep=0.0)
 
 
+def test_decimation_keeps_a_closed_mesh_closed():
+    # four overlapping boxes: fast-simplification's default leaves edges shared by four faces at half the faces
+    from artiseg.meshes import decimate
+
+    g = torch.Generator().manual_seed(0)
+    labels = torch.zeros(18, 18, 18, dtype=torch.long)
+    for _ in range(4):
+        lo, size = torch.randint(2, 10, (3,), generator=g), torch.randint(2, 6, (3,), generator=g)
+        labels[lo[0] : lo[0] + size[0], lo[1] : lo[1] + size[1], lo[2] : lo[2] + size[2]] = 1
+    posterior = torch.nn.functional.one_hot(labels, 2).permute(3, 0, 1, 2).float()
+    unit, zero = torch.ones(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    (full,) = part_meshes(posterior, unit, zero)
+    assert full.is_watertight and not full.simplify_quadric_decimation(percent=0.5).is_watertight
+    simple = decimate(full, 0.5)
+    assert simple.is_watertight and 0.4 * len(full.faces) <= len(simple.faces) <= 0.6 * len(full.faces)
+    assert abs(simple.volume - full.volume) / full.volume < 0.05
+    (half,) = part_meshes(posterior, unit, zero, keep=0.5)
+    assert half.is_watertight and len(half.faces) == len(simple.faces)
+
+
 def test_motion_csv(arm_model, tmp_path):
     arm, _, _ = arm_model
     rows = motion_table(arm.poses)
