@@ -1,6 +1,7 @@
 """Pictures of a segmentation: frame 0 and a later frame, coloured by part, in three orthogonal views.
 
-Each view looks along one array axis and shows the nearest labelled voxel, shaded by depth. The later
+Each view looks along one array axis and shows the nearest labelled voxel, shaded by depth, to the world's
+proportions (a grid of unequal spacing is not drawn squashed). The later
 frame is drawn by moving every labelled frame-0 voxel with its part's pose (nearest voxel), so the picture
 shows the recovered motion, not the input.
 """
@@ -46,59 +47,84 @@ def part_colours(parts: int) -> np.ndarray:
     return out
 
 
+_SHADE = 0.3  # the farthest voxel of a view is drawn this much darker: more makes shaded colours pass for others
+
+
 def projection(labels: np.ndarray, axis: int) -> np.ndarray:
-    """RGB ``(h, w, 3)`` uint8 view along ``axis``: the nearest labelled voxel, darker with depth. Rows and columns
-    are the other two array axes, in order."""
+    """RGB ``(h, w, 3)`` uint8 view along ``axis``: the nearest labelled voxel, darker with depth (at most by
+    30 %). Rows and columns are the other two array axes, in order."""
     lab = np.moveaxis(labels, axis, 0)
     filled = lab > 0
     depth = np.where(filled.any(0), filled.argmax(0), 0)
     front = np.take_along_axis(lab, depth[None], 0)[0]
-    shade = 1.0 - 0.6 * depth / max(lab.shape[0] - 1, 1)
+    shade = 1.0 - _SHADE * depth / max(lab.shape[0] - 1, 1)
     rgb = part_colours(int(front.max(initial=0)))[front] * shade[..., None]
     rgb[front == 0] = 255
     return rgb.astype(np.uint8)
 
 
+def _tile(labels: np.ndarray, axis: int, spacing: np.ndarray, scale: int) -> Image.Image:
+    """The view along ``axis`` (:func:`projection`) drawn to the world's proportions: a voxel is ``scale`` pixels
+    along the grid's finest spacing and proportionally more along coarser ones."""
+    tile = projection(labels, axis)
+    down, across = (a for a in range(3) if a != axis)
+    fine = float(spacing.min())
+    size = (max(1, round(tile.shape[1] * scale * spacing[across] / fine)),
+            max(1, round(tile.shape[0] * scale * spacing[down] / fine)))  # fmt: skip
+    return Image.fromarray(tile).resize(size, Image.NEAREST)
+
+
+def _key_lines(parts: int, width: int) -> tuple[int, int]:
+    """Entries per line and lines of a colour key of ``parts`` entries in ``width`` pixels."""
+    per_line = max(1, width // _KEY_WIDTH)
+    return per_line, -(-parts // per_line)
+
+
+def _draw_key(draw: ImageDraw.ImageDraw, x0: int, y0: int, parts: int, width: int) -> None:
+    """The colour key, which colour is which part, from ``(x0, y0)`` (14 pixels a line)."""
+    colours = part_colours(parts)
+    per_line, _ = _key_lines(parts, width)
+    for k in range(1, parts + 1):
+        x = x0 + ((k - 1) % per_line) * _KEY_WIDTH
+        y = y0 + 14 * ((k - 1) // per_line)
+        draw.rectangle([x, y + 1, x + 9, y + 10], fill=tuple(int(v) for v in colours[k]))
+        draw.text((x + 13, y), f"part {k}", fill=(0, 0, 0))
+
+
 def segmentation_figure(
     labels: Tensor, poses: Tensor, spacing: Tensor, origin: Tensor, *, frame: int = -1, scale: int = 4
 ) -> Image.Image:
-    """A figure of two rows (frame 0 and ``frame``) and three columns (views along axes 0, 1, 2)."""
+    """A figure of two rows (frame 0 and ``frame``) and three columns (views along axes 0, 1, 2, drawn to the
+    world's proportions on a grid of unequal spacing), with a colour key."""
     frames = poses.shape[0]
     frame = frame % frames
     rows = [
         ("frame 0", labels.cpu()),
         (f"frame {frame}", move_labels(labels.cpu(), poses[frame].cpu(), spacing, origin)),
     ]
-    tiles = [[projection(lab.numpy(), a) for a in range(3)] for _, lab in rows]
-    th = max(t.shape[0] for row in tiles for t in row) * scale
-    tw = max(t.shape[1] for row in tiles for t in row) * scale
+    sp = spacing.detach().cpu().double().numpy()
+    tiles = [[_tile(lab.numpy(), a, sp, scale) for a in range(3)] for _, lab in rows]
+    th = max(t.height for row in tiles for t in row)
+    tw = max(t.width for row in tiles for t in row)
     title = "{}, view along axis {}"
     longest = title.format(f"frame {frames - 1}", 2)
     tw = max(tw, int(ImageDraw.Draw(Image.new("RGB", (1, 1))).textlength(longest)) + 4)  # titles never overlap
     pad, top = 8, 30
     parts = int(poses.shape[1])
-    colours = part_colours(parts)
-    per_line = max(1, (3 * tw + 2 * pad) // _KEY_WIDTH)
-    key_lines = -(-parts // per_line)
+    _, key_lines = _key_lines(parts, 3 * tw + 2 * pad)
     height = 2 * (th + top) + 3 * pad + 14 * key_lines
     image = Image.new("RGB", (3 * tw + 4 * pad, height), "white")
     draw = ImageDraw.Draw(image)
     for r, ((name, _), row) in enumerate(zip(rows, tiles, strict=True)):
         y = pad + r * (th + top + pad)
-        for c, tile in enumerate(row):
+        for c, img in enumerate(row):
             x = pad + c * (tw + pad)
-            img = Image.fromarray(tile).resize((tile.shape[1] * scale, tile.shape[0] * scale), Image.NEAREST)
             image.paste(img, (x, y + top))
             draw.rectangle([x, y + top, x + img.width - 1, y + top + img.height - 1], outline=(200, 200, 200))
             draw.text((x, y + 2), title.format(name, c), fill=(0, 0, 0))
             down, across = (a for a in range(3) if a != c)
             draw.text((x, y + 14), f"down: axis {down}, across: axis {across}", fill=(90, 90, 90))
-    y0 = 2 * (th + top) + 2 * pad + 2
-    for k in range(1, parts + 1):  # the key: which colour is which part
-        x = pad + ((k - 1) % per_line) * _KEY_WIDTH
-        y = y0 + 14 * ((k - 1) // per_line)
-        draw.rectangle([x, y + 1, x + 9, y + 10], fill=tuple(int(v) for v in colours[k]))
-        draw.text((x + 13, y), f"part {k}", fill=(0, 0, 0))
+    _draw_key(draw, pad, 2 * (th + top) + 2 * pad + 2, parts, 3 * tw + 2 * pad)
     return image
 
 
@@ -189,10 +215,10 @@ def motion_gif(
     labels: Tensor, poses: Tensor, spacing: Tensor, origin: Tensor, path: str | Path, *, axis: int = 0,
     frames: int = 50, scale: int = 4, fps: float = 25.0,
 ) -> Path:  # fmt: skip
-    """An animated GIF of the coloured parts moving (view along ``axis``): at most ``frames`` frames evenly spread
-    over the whole sequence (the first and the last always), each shown until the next one's time, so that the
-    sequence plays at ``fps`` of its frames per second (GIF delays are whole centiseconds, at least 2: above
-    50 fps it plays slower)."""
+    """An animated GIF of the coloured parts moving (view along ``axis``, to the world's proportions, with the
+    view's axes and a colour key under it): at most ``frames`` frames evenly spread over the whole sequence (the
+    first and the last always), each shown until the next one's time, so that the sequence plays at ``fps`` of
+    its frames per second (GIF delays are whole centiseconds, at least 2: above 50 fps it plays slower)."""
     check_number(fps, "fps", low=0.0, strict=True, unit="frames per second")
     t = poses.shape[0]
     n = max(1, min(frames, t))
@@ -201,11 +227,21 @@ def motion_gif(
     # centiseconds, not each delay, keeps the whole at the sequence's length
     ticks = [round(100 * f / fps) for f in [*picks, picks[-1] + 1]]
     durations = [max(20, 10 * (b - a)) for a, b in zip(ticks[:-1], ticks[1:], strict=True)]
+    sp = spacing.detach().cpu().double().numpy()
+    parts = int(poses.shape[1])
+    down, across = (a for a in range(3) if a != axis)
+    caption = f"view along axis {axis}; down: axis {down}, across: axis {across}"
     images = []
     for f in picks:
-        tile = projection(move_labels(labels.cpu(), poses[f].cpu(), spacing, origin).numpy(), axis)
-        img = Image.fromarray(tile).resize((tile.shape[1] * scale, tile.shape[0] * scale), Image.NEAREST)
-        ImageDraw.Draw(img).text((4, 4), f"frame {f}", fill=(0, 0, 0))
+        tile = _tile(move_labels(labels.cpu(), poses[f].cpu(), spacing, origin).numpy(), axis, sp, scale)
+        width = max(tile.width, int(ImageDraw.Draw(tile).textlength(caption)) + 8, _KEY_WIDTH + 8)
+        _, lines = _key_lines(parts, width - 8)
+        img = Image.new("RGB", (width, tile.height + 20 + 14 * lines + 4), "white")
+        img.paste(tile, (0, 0))
+        draw = ImageDraw.Draw(img)
+        draw.text((4, 4), f"frame {f}", fill=(0, 0, 0))
+        draw.text((4, tile.height + 4), caption, fill=(90, 90, 90))
+        _draw_key(draw, 4, tile.height + 20, parts, width - 8)
         images.append(img.convert("P", palette=Image.ADAPTIVE))
     with atomic_write(path) as fh:
         images[0].save(fh, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0)

@@ -734,3 +734,25 @@ def test_urdf_visual_origin_puts_each_stl_on_its_frame0_world_mesh(arm_model, ur
             assert np.allclose(np.sort(placed, axis=0), np.sort(np.asarray(world.vertices), axis=0), atol=1e-4), part
         if part != tree.root:
             assert np.abs(rest[:3, 3]).max() > 1.0  # a real offset: the link frame is away from the world origin
+
+
+def test_pictures_keep_the_worlds_proportions_and_the_gif_has_a_key(tmp_path):
+    # a cube of 4 voxels a side on a grid twice as coarse along axis 2: twice as wide as tall, seen along axis 0
+    from artiseg.render import PALETTE, motion_gif, segmentation_figure
+
+    labels = torch.zeros(10, 10, 10, dtype=torch.long)
+    labels[3:7, 3:7, 3:7] = 1
+    spacing = torch.tensor([1.0, 1.0, 2.0], dtype=torch.float64)
+    poses = torch.eye(4, dtype=torch.float64).expand(3, 1, 4, 4)
+    colour = PALETTE[1]
+    figure = segmentation_figure(labels, poses, spacing, torch.zeros(3))
+    gif = Image.open(motion_gif(labels, poses, spacing, torch.zeros(3), tmp_path / "m.gif")).convert("RGB")
+    for image, rows in ((figure, 8 + 30 + 40), (gif, 40)):  # the first view (tiles 40 pixels tall), above the key
+        drawn = np.abs(np.asarray(image).astype(int) - colour).max(-1) < 80
+        ys, xs = np.nonzero(drawn[:rows])
+        first = xs < image.width // 3  # the first view: along axis 0, down axis 1, across axis 2
+        assert first.any()
+        height, width = np.ptp(ys[first]) + 1, np.ptp(xs[first]) + 1
+        assert width == pytest.approx(2 * height, rel=0.1), (height, width)
+    key = np.asarray(gif)[-20:]  # the GIF's colour key under its view
+    assert (np.abs(key.astype(int) - colour).max(-1) < 2).any()
