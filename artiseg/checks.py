@@ -27,11 +27,12 @@ def is_occupancy(volumes: Tensor) -> bool:
     return volumes.dtype == torch.bool or not (volumes.is_floating_point() or volumes.is_complex())
 
 
-def check_volumes(volumes: object) -> Tensor:
+def check_volumes(volumes: object, *, frames: int = 2) -> Tensor:
     """Check a volume sequence ``(T, D, H, W)``: occupancy (bool/uint8) or non-negative float distances.
 
-    Returns the input as a tensor. Raises :class:`InputError` for a wrong number of dimensions, fewer than two
-    frames, NaN/inf, negative distances, or a frame that is empty or completely full.
+    Returns the input as a tensor. Raises :class:`InputError` for a wrong number of dimensions, fewer than
+    ``frames`` frames (a fit needs two to see motion; a sequence of hulls may hold one), NaN/inf, negative
+    distances, or a frame that is empty or completely full.
     """
     if isinstance(volumes, (list, tuple)):
         shapes = {tuple(getattr(v, "shape", ())) for v in volumes}
@@ -54,7 +55,9 @@ def check_volumes(volumes: object) -> Tensor:
     if volumes.ndim != 4:
         hint = " (a single volume: stack at least two frames)" if volumes.ndim == 3 else ""
         raise InputError(f"volumes must have 4 dimensions (T, D, H, W), got shape {tuple(volumes.shape)}{hint}")
-    if volumes.shape[0] < 2:
+    if volumes.shape[0] == 0:
+        raise InputError("volumes hold no frames (T = 0)")
+    if volumes.shape[0] < frames:
         raise InputError(f"need at least 2 frames to see any motion, got T={volumes.shape[0]}")
     if min(volumes.shape[1:]) < 3:
         raise InputError(f"each frame must be at least 3 voxels along every axis, got {tuple(volumes.shape[1:])}")

@@ -85,7 +85,7 @@ def signed_distance(
         >>> float(sdf[0, 4, 4, 4]), float(sdf[0, 1, 4, 4])
         (2.5, -0.5)
     """
-    volumes = check_volumes(volumes)
+    volumes = check_volumes(volumes, frames=1)
     spacing_np = check_vector3(spacing, "spacing", positive=True).numpy()
     occupancy = is_occupancy(volumes)
     frames = volumes.detach().cpu().numpy()

@@ -18,15 +18,16 @@ import enum
 import logging
 import math
 import operator
+import os
 import re
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import not_rotations
-from .errors import InputError
+from .errors import InputError, InputTypeError
 from .grid import voxel_centres, world_from_voxel
 from .volumes import VolumeSequence
 
@@ -50,6 +51,22 @@ class OutsideImage(str, enum.Enum):
 
     IGNORE = "ignore"  #: it does not vote
     CARVE = "carve"  #: it votes to remove the voxel
+
+
+_MAX_SUBSAMPLES = 16  # 4096 points a voxel: finer than any silhouette at a sensible grid
+
+
+def _whole(value: object) -> int | None:
+    """``value`` as an int if it is a whole number (not a bool, not 1.5), else None."""
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    try:
+        return operator.index(value)  # type: ignore[call-overload]
+    except TypeError:
+        pass
+    if isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+        return int(value)
+    return None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -77,10 +94,13 @@ class CarveOptions:
             except ValueError:
                 valid = ", ".join(repr(m.value) for m in kind)
                 raise InputError(f"{name}={value!r} is not valid; choose one of {valid}") from None
-        if self.tolerance < 0:
-            raise InputError(f"tolerance must be >= 0 cameras, got {self.tolerance}")
-        if self.subsamples < 1:
-            raise InputError(f"subsamples must be >= 1, got {self.subsamples}")
+        for name, low, high, unit in (("tolerance", 0, None, "cameras"), ("subsamples", 1, _MAX_SUBSAMPLES,
+                                                                          "points per voxel edge")):  # fmt: skip
+            value = _whole(getattr(self, name))
+            if value is None or value < low or (high is not None and value > high):
+                most = f" and at most {high} ({high}^3 points a voxel)" if high is not None else ""
+                raise InputError(f"{name} must be a whole number of {unit} >= {low}{most}, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, value)
 
     def as_dict(self) -> dict[str, object]:
         """The options as plain values (enums as their strings): ``CarveOptions(**o.as_dict()) == o``."""
@@ -88,22 +108,38 @@ class CarveOptions:
                 else getattr(self, f.name) for f in dataclasses.fields(self)}  # fmt: skip
 
 
+def _numbers(value: object, name: str) -> Tensor:
+    """``value`` as a float64 CPU tensor, refusing what is not real numbers (text, objects, complex, bool)."""
+    try:
+        x = value if isinstance(value, Tensor) else torch.as_tensor(np.asarray(value))
+    except (TypeError, ValueError, RuntimeError):
+        raise InputError(f"{name} must be an array of numbers, got {type(value).__name__} {value!r:.60}") from None
+    if x.device.type == "meta":
+        raise InputError(f"{name} is on the 'meta' device, which holds no values; pass CPU or CUDA tensors")
+    if x.is_complex() or x.dtype == torch.bool:
+        raise InputError(f"{name} must hold real numbers, got dtype {x.dtype}")
+    return x.detach().cpu().double()
+
+
 @dataclasses.dataclass(frozen=True)
 class Cameras:
     """A calibrated camera set.
 
     Attributes:
-        K: ``(C, 3, 3)`` intrinsics. Rt: ``(C, 3, 4)`` world-to-camera ``[R | t]``.
+        K: ``(C, 3, 3)`` intrinsics: focal lengths ``fx, fy > 0``, last row ``(0, 0, 1)``.
+        Rt: ``(C, 3, 4)`` world-to-camera ``[R | t]``. An ``R`` within 2e-3 of a rotation (a calibration typed to
+            3 decimals) is replaced by the nearest rotation; one farther off is refused.
         image_size: ``(H, W)`` pixels of every image.
+        names: optional name of every camera, used in messages (a folder input's camera names).
     """
 
     K: Tensor
     Rt: Tensor
     image_size: tuple[int, int]
+    names: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
-        k = torch.as_tensor(self.K, dtype=torch.float64)
-        rt = torch.as_tensor(self.Rt, dtype=torch.float64)
+        k, rt = _numbers(self.K, "K"), _numbers(self.Rt, "Rt")
         if k.ndim != 3 or k.shape[1:] != (3, 3):
             raise InputError(f"K must be (C, 3, 3) camera intrinsics, got shape {tuple(k.shape)}")
         if rt.ndim != 3 or rt.shape[1:] != (3, 4):
@@ -112,18 +148,49 @@ class Cameras:
             raise InputError(
                 f"{k.shape[0]} intrinsics (K) but {rt.shape[0]} extrinsics (Rt): give one of each per camera"
             )
-        if not bool(torch.isfinite(k).all() and torch.isfinite(rt).all()):
-            raise InputError("camera matrices must be finite")
-        det = torch.linalg.det(k)
-        bad = torch.nonzero(det.abs() < 1e-9).flatten().tolist()
+        if k.shape[0] == 0:
+            raise InputError("no cameras: K and Rt hold 0 cameras; carving needs at least one")
+        names = None if self.names is None else tuple(str(n) for n in self.names)
+        if names is not None and len(names) != k.shape[0]:
+            raise InputError(f"{len(names)} camera names for {k.shape[0]} cameras")
+        object.__setattr__(self, "names", names)
+        for key, value in (("K", k), ("Rt", rt)):
+            bad = torch.nonzero(~torch.isfinite(value).flatten(1).all(1)).flatten().tolist()
+            if bad:
+                raise InputError(f"{key} of {self.which(bad)} holds NaN or infinite values")
+        bad = torch.nonzero((k[:, 2] - k.new_tensor([0.0, 0.0, 1.0])).abs().amax(-1) > 1e-9).flatten().tolist()
         if bad:
-            raise InputError(f"K of camera(s) {bad} is not invertible (determinant 0); check the focal lengths")
-        bad = torch.nonzero(not_rotations(rt[:, :, :3])).flatten().tolist()
+            raise InputError(f"K of {self.which(bad)} must end in the row (0, 0, 1), got {k[bad[0], 2].tolist()}; "
+                             "divide K by K[2, 2] if it is scaled")  # fmt: skip
+        bad = torch.nonzero((k[:, 0, 0] <= 0) | (k[:, 1, 1] <= 0)).flatten().tolist()
         if bad:
-            raise InputError(f"R of camera(s) {bad} is not a rotation (orthonormal, determinant +1)")
-        h, w = (int(s) for s in self.image_size)
-        if h < 1 or w < 1:
-            raise InputError(f"image_size must be positive (H, W), got {self.image_size}")
+            fx, fy = float(k[bad[0], 0, 0]), float(k[bad[0], 1, 1])
+            raise InputError(f"K of {self.which(bad)} has a focal length <= 0 (fx {fx:g}, fy {fy:g}), which mirrors or "
+                             "flattens the image; OpenCV's K has fx, fy > 0 (x right, y down, z forward)")  # fmt: skip
+        bad = torch.nonzero(torch.linalg.det(k).abs() < 1e-9).flatten().tolist()
+        if bad:
+            raise InputError(f"K of {self.which(bad)} is not invertible (determinant 0); check the focal lengths")
+        rot = rt[:, :, :3]
+        eye = torch.eye(3, dtype=torch.float64)
+        off = (rot.transpose(-1, -2) @ rot - eye).abs().amax(dim=(-1, -2))
+        bad = torch.nonzero((off > 2e-3) | (torch.linalg.det(rot) <= 0)).flatten().tolist()
+        if bad:
+            det = float(torch.linalg.det(rot[bad[0]]))
+            raise InputError(
+                f"R of {self.which(bad)} is not a rotation (|R^T R - I| up to {float(off[bad[0]]):.2g}, determinant "
+                f"{det:.3g}; it must be orthonormal with determinant +1); check the calibration, or replace R by the "
+                "nearest rotation, U V^T of its SVD, if it is only rounded"
+            )
+        u, _, vh = torch.linalg.svd(rot)
+        rounded = (off > 1e-10)[:, None, None]  # the nearest rotation where R was rounded; exact ones kept as given
+        rt = torch.cat([torch.where(rounded, u @ vh, rot), rt[:, :, 3:]], dim=2)
+        size = self.image_size
+        try:
+            h, w = (_whole(v) for v in size)  # type: ignore[union-attr]
+        except (TypeError, ValueError):
+            h = w = None
+        if h is None or w is None or h < 1 or w < 1:
+            raise InputError(f"image_size must be two whole numbers of pixels (H, W), got {size!r}")
         object.__setattr__(self, "K", k)
         object.__setattr__(self, "Rt", rt)
         object.__setattr__(self, "image_size", (h, w))
@@ -132,6 +199,12 @@ class Cameras:
     def count(self) -> int:
         """C."""
         return int(self.K.shape[0])
+
+    def which(self, index: list[int]) -> str:
+        """The cameras ``index`` (0-based) in words, by name where they have names."""
+        shown = ", ".join(repr(self.names[i]) if self.names else str(i) for i in index[:8])
+        more = ", ..." if len(index) > 8 else ""
+        return f"camera(s) {shown}{more}" + ("" if self.names else " (0-based, in the calibration's order)")
 
 
 def grid_box(shape: tuple[int, int, int], spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor]:
@@ -291,15 +364,23 @@ def carve(
         InputError: masks and cameras that disagree, an empty or inverted box, silhouettes all empty or all full,
             an object that no camera sees.
     """
-    options = options or CarveOptions()
-    masks = torch.as_tensor(masks)
-    if masks.ndim != 4:
-        raise InputError(f"masks must be (T, C, H, W), got shape {tuple(masks.shape)}")
-    if masks.dtype != torch.bool:
-        if masks.is_floating_point() or bool(((masks != 0) & (masks != 1)).any()):
-            raise InputError("masks must be binary (bool or 0/1); threshold grey images first (e.g. image > 127)")
-        masks = masks.bool()
+    if options is None:
+        options = CarveOptions()
+    elif isinstance(options, Mapping):
+        options = CarveOptions(**options)
+    elif not isinstance(options, CarveOptions):
+        raise InputTypeError(f"options must be a CarveOptions (or a dict of its fields), got {type(options).__name__}")
+    if not isinstance(cameras, Cameras):
+        raise InputTypeError(
+            f"cameras must be an artiseg.hull.Cameras(K, Rt, image_size), got {type(cameras).__name__}"
+        )
+    size = _whole(chunk)
+    if size is None or size < 1:
+        raise InputError(f"chunk must be a whole number of voxels >= 1, got {chunk!r}")
+    masks = _as_masks(masks)
     t, c, h, w = masks.shape
+    if t == 0:
+        raise InputError("masks hold no frames (T = 0)")
     if c != cameras.count:
         raise InputError(f"masks hold {c} cameras but {cameras.count} cameras are calibrated")
     if options.tolerance >= c:
@@ -318,21 +399,28 @@ def carve(
         raise InputError(
             f"every silhouette of frame {f} is full: nothing constrains the object; check the masks' polarity"
         )
-    bounds = torch.as_tensor(bounds, dtype=torch.float64).cpu()
-    resolution = torch.as_tensor(resolution).cpu()
+    border = torch.cat([masks[..., 0, :], masks[..., -1, :], masks[..., :, 0], masks[..., :, -1]], dim=-1)
+    framed = torch.nonzero(border.all(-1).all(0)).flatten().tolist()  # (C,): object on every border, every frame
+    if framed:
+        log.warning(
+            "the silhouettes of %s cover the whole border of every image (a full mask carves nothing); if the "
+            "object is dark on a white background, invert the masks", cameras.which(framed),
+        )  # fmt: skip
+    bounds = _numbers(bounds, "bounds")
+    resolution = _numbers(resolution, "resolution")
     if bounds.shape != (2, 3) or not bool(torch.isfinite(bounds).all()):
         raise InputError(f"bounds must be a finite (2, 3) box [low, high], got {bounds.tolist()}")
     if not bool((bounds[1] > bounds[0]).all()):
         raise InputError(f"bounds {bounds.tolist()} is empty or inverted: every high corner must exceed the low one")
-    if (
-        resolution.shape != (3,)
-        or resolution.is_floating_point()
-        and not bool((resolution == resolution.round()).all())
+    if resolution.shape != (3,) or not bool(
+        torch.isfinite(resolution).all() & (resolution == resolution.round()).all()
     ):
         raise InputError(f"resolution must be 3 whole numbers of voxels, got {resolution.tolist()}")
-    resolution = resolution.long()
     if bool((resolution < 3).any()):
         raise InputError(f"resolution must be at least 3 voxels along every axis, got {resolution.tolist()}")
+    total_voxels = math.prod(int(r) for r in resolution.tolist())
+    _check_size(total_voxels, t, resolution, masks.device)
+    resolution = resolution.long()
     spacing = (bounds[1] - bounds[0]) / resolution.double()
     origin = bounds[0] + 0.5 * spacing
     shape = tuple(int(r) for r in resolution)
@@ -346,8 +434,9 @@ def carve(
     occupancy = torch.zeros(t, total, dtype=torch.bool, device=dev)
     seen_any = torch.zeros(total, dtype=torch.bool, device=dev)
     camera_sees = torch.zeros(c, dtype=torch.bool, device=dev)
-    for start in range(0, total, chunk):
-        flat = torch.arange(start, min(start + chunk, total), device=dev)
+    step = max(1, size // options.subsamples**3)  # voxels a batch: T x C x chunk booleans, whatever the sub-points
+    for start in range(0, total, step):
+        flat = torch.arange(start, min(start + step, total), device=dev)
         index = torch.stack(torch.unravel_index(flat, shape), -1)  # (n, 3) voxel indices, C order
         centres = world_from_voxel(index.double(), sp_d, org_d)
         sub = _subpoints(centres, sp_d, options.subsamples)  # (n, s, 3)
@@ -371,17 +460,73 @@ def carve(
     if blind:  # most often a camera-to-world pose given where world-to-camera is expected
         effect = "carve every voxel" if options.outside_image is OutsideImage.CARVE else "carve nothing"
         log.warning(
-            "camera(s) %s (0-based, in the calibration's order) see no voxel of the bounds box (it lies behind them "
-            "or outside their images), so they %s; check that their R, t map world to camera (OpenCV: x right, "
-            "y down, z forward) and the bounds", ", ".join(map(str, blind)), effect,
+            "%s see no voxel of the bounds box (it lies behind them or outside their images), so they %s; check "
+            "that their R, t map world to camera (OpenCV: x right, y down, z forward) and the bounds",
+            cameras.which(blind), effect,
         )  # fmt: skip
     volumes = occupancy.reshape(t, *shape).to(home)
-    empty = torch.nonzero(volumes.flatten(1).sum(1) == 0).flatten().tolist()
+    counts = volumes.flatten(1).sum(1)
+    empty = torch.nonzero(counts == 0).flatten().tolist()
     if empty:
-        raise InputError(
-            f"the carved hull of frame(s) {empty[:8]} is empty: no voxel of the box lies in every silhouette; check the calibration"
-        )
+        f = empty[0]
+        dark = torch.nonzero(per[f] == 0).flatten().tolist()
+        why = (f"the silhouette of {cameras.which(dark)} in frame {f} is empty, which carves everything it sees; "
+               "check that camera's masks" if dark else "check the calibration")  # fmt: skip
+        raise InputError(f"the carved hull of frame(s) {empty[:8]} is empty: no voxel of the box lies in every "
+                         f"silhouette; {why}")  # fmt: skip
+    full = torch.nonzero(counts == total).flatten().tolist()
+    if full:
+        raise InputError(f"the carved hull of frame(s) {full[:8]} fills the whole bounds box: the box lies inside the "
+                         "object, or the cameras do not constrain it; enlarge the bounds")  # fmt: skip
     return VolumeSequence(volumes, spacing, origin)
+
+
+def _as_masks(masks: object) -> Tensor:
+    """Silhouettes ``(T, C, H, W)`` as bool: bool, or numbers holding 0 and one other value (1, 255 or 65535)."""
+    try:
+        masks = masks if isinstance(masks, Tensor) else torch.as_tensor(np.asarray(masks))
+    except (TypeError, ValueError, RuntimeError):
+        raise InputError(f"masks must be an array (T, C, H, W) of booleans, got {type(masks).__name__}") from None
+    if masks.device.type == "meta":
+        raise InputError("masks are on the 'meta' device, which holds no values; pass CPU or CUDA tensors")
+    if masks.ndim != 4:
+        raise InputError(f"masks must be (T, C, H, W), got shape {tuple(masks.shape)}")
+    if masks.dtype == torch.bool:
+        return masks
+    if masks.is_complex():
+        raise InputError(f"masks must be binary, got dtype {masks.dtype}")
+    values = torch.unique(masks)
+    on = values[values != 0]
+    if len(on) > 1 or (len(on) == 1 and float(on[0]) not in (1.0, 255.0, 65535.0)):
+        raise InputError(f"masks must be binary (bool, or 0 and one of 1, 255, 65535), got values "
+                         f"{values[:6].tolist()}{'...' if len(values) > 6 else ''}; threshold grey images first "
+                         "(e.g. image > 127)")  # fmt: skip
+    return masks != 0
+
+
+def _memory() -> int | None:
+    """Bytes of this machine's memory (None where the system does not say)."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def _check_size(voxels: int, frames: int, resolution: Tensor, device: torch.device) -> None:
+    """Refuse a grid whose hulls (one byte a voxel and frame) cannot fit in memory, before carving starts."""
+    need = voxels * (frames + 1)
+    if device.type == "cuda":
+        have: int | None = int(torch.cuda.mem_get_info(device)[1])
+    else:
+        have = _memory()
+    if voxels >= 2**62 or (have is not None and need > have):
+        where = f"this machine's {have / 2**30:.0f} GiB" if have is not None else "any machine's memory"
+        count = f"{voxels:,}" if voxels < 10**12 else f"{voxels:.3g}"
+        raise InputError(f"resolution {[int(r) for r in resolution.tolist()]} is {count} voxels a frame: the hulls of "
+                         f"{frames} frames alone take {need / 2**30:.3g} GiB, more than {where}; use a coarser "
+                         "resolution")  # fmt: skip
+    if voxels > 2**24:
+        log.info("carving %s voxels a frame (%d frames): this takes a while", f"{voxels:,}", frames)
 
 
 def load_silhouettes(path: str | Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
@@ -404,6 +549,8 @@ def load_silhouettes(path: str | Path) -> tuple[Tensor, Cameras, Tensor, Tensor]
     """
     from .volumes import read_npz
 
+    if not isinstance(path, (str, os.PathLike)):
+        raise InputTypeError(f"path must be a file or folder name, got {type(path).__name__}")
     path = Path(path)
     if path.is_dir():
         return _load_folder(path)
@@ -413,6 +560,9 @@ def load_silhouettes(path: str | Path) -> tuple[Tensor, Cameras, Tensor, Tensor]
         raise InputError(
             f"{path} lacks key(s) {', '.join(missing)} of a silhouette file (found {', '.join(sorted(arrays))})"
         )
+    for key in ("masks", "K", "Rt", "bounds", "resolution"):
+        if arrays[key].dtype.kind not in ("biuf" if key == "masks" else "iuf"):
+            raise InputError(f"{path}: {key} must hold numbers, got dtype {arrays[key].dtype}")
     masks = torch.from_numpy(arrays["masks"])
     if masks.ndim != 4:
         raise InputError(f"{path}: masks must be (T, C, H, W), got shape {tuple(masks.shape)}")
@@ -438,7 +588,7 @@ def _mask_channels(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         with Image.open(path) as im:
             if im.mode in ("P", "PA"):
                 im = im.convert("RGBA")
-            elif im.mode not in ("1", "L", "LA", "RGB", "RGBA", "I", "I;16", "I;16B", "I;16L"):
+            elif im.mode not in ("1", "L", "LA", "RGB", "RGBA", "I", "I;16", "I;16B", "I;16L", "F"):  # F: float
                 im = im.convert("RGB")
             a = np.asarray(im)
             alpha = im.mode in ("LA", "RGBA")
@@ -497,6 +647,9 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
             parts[key] = value.reshape(shape)
         if "name" not in cam:
             raise InputError(f"{meta_path}: camera {name} has no 'name' (the folder of its masks)")
+        if not isinstance(cam["name"], str) or name in ("", ".", "..") or "/" in name or "\\" in name:
+            raise InputError(f"{meta_path}: camera name {cam['name']!r} is not the name of a folder beside "
+                             "cameras.json (one name, no path)")  # fmt: skip
         if name in names:
             raise InputError(
                 f"{meta_path}: two cameras are named {name!r}; each camera needs its own name (and folder)"
@@ -505,10 +658,15 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
         rt_list.append(np.concatenate([parts["R"], parts["t"][:, None]], axis=1))
         names.append(name)
     k, rt = torch.from_numpy(np.stack(k_list)), torch.from_numpy(np.stack(rt_list))
-    try:
-        bounds, resolution = torch.tensor(meta["bounds"], dtype=torch.float64), torch.tensor(meta["resolution"])
-    except (ValueError, KeyError, TypeError) as err:
-        raise invalid(err) from None
+    box = {}
+    for key, form in (("bounds", "[[x0, y0, z0], [x1, y1, z1]]"), ("resolution", "[D, H, W]")):
+        try:
+            box[key] = torch.from_numpy(np.asarray(meta[key], dtype=np.float64))
+        except KeyError:
+            raise InputError(f"{meta_path} has no {key!r} ({form}); see the README") from None
+        except (ValueError, TypeError, OverflowError):
+            raise InputError(f"{meta_path}: {key!r} must be numbers, {form}, got {meta[key]!r:.80}") from None
+    bounds, resolution = box["bounds"], box["resolution"]
     frames: list[list[Path]] = []
     for name in names:
         sub = folder / name
@@ -516,7 +674,8 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
             raise InputError(f"camera {name!r} of cameras.json has no folder {sub}")
         frames.append(
             sorted(
-                (p for p in sub.iterdir() if p.suffix.lower() in _MASK_SUFFIXES), key=lambda p: (_natural(p), p.name)
+                (p for p in sub.iterdir() if p.suffix.lower() in _MASK_SUFFIXES and not p.name.startswith(".")),
+                key=lambda p: (_natural(p), p.name),  # hidden files (macOS's ._ sidecars) are not masks
             )
         )
     stems = [[p.name for p in f] for f in frames]
@@ -558,8 +717,11 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
                                  f"{row[0].shape[1]}x{row[0].shape[0]}; every mask of a camera needs one size")  # fmt: skip
             row.append(a > 0)
         images.append(np.stack(row))
-    shapes = {im.shape[1:] for im in images}
-    if len(shapes) > 1:
-        raise InputError(f"mask images differ in size between cameras: {sorted(shapes)}")
+    shapes = [im.shape[1:] for im in images]
+    if len(set(shapes)) > 1:
+        other = next(i for i, shape in enumerate(shapes) if shape != shapes[0])
+        raise InputError(f"mask images differ in size between cameras: {names[0]!r} has {shapes[0][1]}x{shapes[0][0]} "
+                         f"pixels but {names[other]!r} {shapes[other][1]}x{shapes[other][0]}; every camera's images "
+                         "need one size (the calibration's)")  # fmt: skip
     masks = torch.from_numpy(np.stack(images, axis=1))
-    return masks, Cameras(k, rt, tuple(masks.shape[-2:])), bounds, resolution
+    return masks, Cameras(k, rt, tuple(masks.shape[-2:]), names=tuple(names)), bounds, resolution

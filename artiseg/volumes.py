@@ -45,7 +45,7 @@ class VolumeSequence:
     extras: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.volumes = check_volumes(self.volumes)
+        self.volumes = check_volumes(self.volumes, frames=1)  # a fit asks for two
         self.spacing = check_vector3(self.spacing, "spacing", positive=True)
         self.origin = check_vector3(self.origin, "origin")
 

@@ -206,7 +206,12 @@ def test_a_grid_too_large_for_memory_is_one_line(tmp_path, capsys):
     for cmd in (["carve", str(sil), "--out", str(out)], ["fit", str(sil), "-R", "3", "--out", str(out), "--quiet"]):
         assert main(cmd) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and err[0].startswith("artiseg: error: out of memory"), err
+        assert len(err) == 1 and "voxels a frame: the hulls of 3 frames alone take" in err[0], err
+        assert "use a coarser resolution" in err[0]
+    arrays["resolution"] = np.array([2**40] * 3)  # more voxels than an int64 counts
+    np.savez(sil, **arrays)
+    assert main(["carve", str(sil), "--out", str(out)]) == 2
+    assert "use a coarser resolution" in capsys.readouterr().err
     assert not out.exists()
 
 
@@ -369,3 +374,22 @@ def test_logged_warnings_are_one_line_and_a_scalar_spacing_is_the_same_grid(tmp_
     assert err and all(line.startswith("artiseg: warning: ") for line in err), err
     assert main(["eval", str(result), str(tmp_path / "v.npz")]) == 0  # spacing 2 stored as one number
     assert "voxel accuracy  1.0000" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("error", [MemoryError(), RuntimeError("DefaultCPUAllocator: can't allocate memory")])
+def test_running_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch, error):
+    # a grid that passes the size check but not the fit: the allocation failure becomes one line, exit 2
+    import sys
+
+    arm = tmp_path / "arm.npz"
+    assert main(["synth", "arm", "--out", str(arm), "--frames", "3", "--grid", "16"]) == 0
+
+    def fail(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(sys.modules["artiseg.fit"], "fit", fail)  # the module: artiseg.fit is the function
+    capsys.readouterr()
+    assert main(["fit", str(arm), "-R", "3", "--out", str(tmp_path / "r.npz"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("artiseg: error: out of memory"), err
+    assert not (tmp_path / "r.npz").exists()

@@ -110,7 +110,7 @@ def test_bad_carve_input(change, match):
 def test_bad_cameras():
     k, rt = torch.eye(3)[None], torch.eye(3, 4)[None]
     with pytest.raises(InputError, match="not invertible"):
-        Cameras(torch.zeros(1, 3, 3), rt, (8, 8))
+        Cameras(torch.tensor([[[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]]]), rt, (8, 8))
     with pytest.raises(InputError, match="not a rotation"):
         Cameras(k, 2 * torch.eye(3, 4)[None], (8, 8))
     with pytest.raises(InputError, match=r"\(C, 3, 4\)"):
@@ -262,3 +262,143 @@ def test_voxels_outside_an_image_or_seen_by_no_camera():
     keep = carve(masks[:, 1:], one, bounds, resolution, options=CarveOptions(unseen=Unseen.KEEP)).volumes[0]
     drop = carve(masks[:, 1:], one, bounds, resolution, options=CarveOptions(unseen=Unseen.CARVE)).volumes[0]
     assert bool(keep[out1].all()) and not bool(drop[out1].any())
+
+
+def _scene(count=4, frames=2):
+    occ = sphere_sequence(frames)
+    cams = cameras(count)
+    masks = render_silhouettes(occ, SPACING, ORIGIN, cams)
+    bounds, resolution = grid_box((N, N, N), SPACING, ORIGIN)
+    return occ, cams, masks, bounds, resolution
+
+
+def test_cameras_refuse_what_is_not_a_calibration():
+    k = torch.tensor([[[300.0, 0, 48], [0, 300.0, 48], [0, 0, 1]]], dtype=torch.float64)
+    rt = torch.eye(3, 4, dtype=torch.float64)[None]
+    cases = [
+        (dict(K=k * torch.tensor([-1.0, 1, 1])[:, None]), "focal length <= 0.*mirrors"),  # negative fx
+        (dict(K=k * torch.tensor([1.0, 1, 2])[:, None]), r"must end in the row \(0, 0, 1\).*divide K by K\[2, 2\]"),
+        (dict(K=np.array([[["a", "b", "c"]] * 3])), "K must be an array of numbers"),
+        (dict(K=None), "K must be an array of numbers"),
+        (dict(K=k.to(torch.complex128)), "K must hold real numbers"),
+        (dict(K=k.to("meta")), "'meta' device"),
+        (dict(K=k[:0], Rt=rt[:0]), "no cameras"),
+        (dict(Rt=torch.cat([2 * torch.eye(3), torch.zeros(3, 1)], 1)[None].double()), r"\|R\^T R - I\| up to 3.*SVD"),
+        (dict(image_size=(96,)), "image_size must be two whole numbers"),
+        (dict(image_size="ab"), "image_size must be two whole numbers"),
+        (dict(image_size=(float("nan"), 96)), "image_size must be two whole numbers"),
+        (dict(K=torch.full((1, 3, 3), float("nan"))), "K of camera.s. 0 .0-based.*NaN"),
+        (dict(names=("a", "b")), "2 camera names for 1 cameras"),
+    ]
+    for change, match in cases:
+        args = {"K": k, "Rt": rt, "image_size": (96, 96), **change}
+        with pytest.raises(InputError, match=match):
+            Cameras(**args)
+    rounded = torch.from_numpy(np.round(cameras(4).Rt.numpy(), 3))  # a calibration typed to 3 decimals
+    cams = Cameras(cameras(4).K, rounded, (96, 96))
+    r = cams.Rt[:, :, :3]
+    assert torch.allclose(r.transpose(1, 2) @ r, torch.eye(3, dtype=torch.float64).expand(4, 3, 3), atol=1e-12)
+    assert torch.allclose(cams.Rt, rounded, atol=2e-3)  # the nearest rotation, not another pose
+    exact = cameras(4)
+    assert torch.equal(Cameras(exact.K, exact.Rt, (96, 96)).Rt, exact.Rt)  # exact rotations are kept as given
+
+
+def test_carve_refuses_bad_arguments_with_input_errors():
+    from artiseg.errors import ArtisegError
+
+    _, cams, masks, bounds, resolution = _scene()
+    cases = [
+        (lambda: carve(None, cams, bounds, resolution), "masks must be"),
+        (lambda: carve(np.array([["x"]]), cams, bounds, resolution), "masks must be"),
+        (lambda: carve(masks, None, bounds, resolution), "cameras must be an artiseg.hull.Cameras"),
+        (lambda: carve(masks, (cams.K, cams.Rt), bounds, resolution), "cameras must be an artiseg.hull.Cameras"),
+        (lambda: carve(masks, cams, None, resolution), "bounds must be an array of numbers"),
+        (lambda: carve(masks, cams, "box", resolution), "bounds must be an array of numbers"),
+        (lambda: carve(masks, cams, bounds, [24, 24]), "resolution must be 3 whole numbers"),
+        (lambda: carve(masks, cams, bounds, torch.tensor([float("inf"), 24, 24])), "resolution must be 3 whole"),
+        (lambda: carve(masks, cams, bounds, resolution, chunk=0), "chunk must be a whole number"),
+        (lambda: carve(masks, cams, bounds, resolution, chunk=1.5), "chunk must be a whole number"),
+        (lambda: carve(masks, cams, bounds, resolution, options=3), "options must be a CarveOptions"),
+        (lambda: carve(masks[:0], cams, bounds, resolution), "no frames"),
+        (lambda: CarveOptions(tolerance="1"), "tolerance must be a whole number"),
+        (lambda: CarveOptions(tolerance=1.5), "tolerance must be a whole number"),
+        (lambda: CarveOptions(tolerance=float("nan")), "tolerance must be a whole number"),
+        (lambda: CarveOptions(subsamples=None), "subsamples must be a whole number"),
+        (lambda: CarveOptions(subsamples=17), "at most 16"),
+        (lambda: load_silhouettes(None), "path must be a file or folder name"),
+    ]
+    for make, match in cases:
+        with pytest.raises(ArtisegError, match=match):
+            make()
+    one = carve(masks[:1], cams, bounds, resolution, options={"subsamples": 2.0})  # a mapping; one frame is a hull
+    assert one.volumes.shape == (1, N, N, N) and CarveOptions(subsamples=2.0).subsamples == 2
+    grey = (masks * 255).to(torch.uint8)  # 0/255 as in image files
+    assert torch.equal(carve(grey, cams, bounds, resolution).volumes, carve(masks, cams, bounds, resolution).volumes)
+
+
+def test_carve_names_what_went_wrong_with_the_silhouettes(caplog):
+    occ, cams, masks, bounds, resolution = _scene()
+    dark = masks.clone()
+    dark[1, 2] = False  # camera 2 lost the object in frame 1
+    with pytest.raises(InputError, match=r"silhouette of camera\(s\) 2 .0-based.* in frame 1 is empty"):
+        carve(dark, cams, bounds, resolution)
+    named = Cameras(cams.K, cams.Rt, cams.image_size, names=("left", "front", "right", "back"))
+    with pytest.raises(InputError, match=r"silhouette of camera\(s\) 'right' in frame 1"):
+        carve(dark, named, bounds, resolution)
+    inverted = masks.clone()
+    inverted[:, 1] = ~masks[:, 1]  # camera 1's masks saved the other way round: white background
+    with caplog.at_level("WARNING", logger="artiseg"):
+        try:
+            carve(inverted, named, bounds, resolution)
+        except InputError:
+            pass
+    assert "'front' cover the whole border of every image" in caplog.text and "invert the masks" in caplog.text
+    centre = ORIGIN + SPACING * torch.tensor([12.0, 11.0, 10.0], dtype=torch.float64)
+    inner = torch.stack([centre - 0.5, centre + 0.5])  # a box deep inside the object
+    with pytest.raises(InputError, match="fills the whole bounds box.*enlarge the bounds"):
+        carve(masks, cams, inner, torch.tensor([3, 3, 3]))
+
+
+def test_silhouette_files_with_bad_keys_or_images(tmp_path):
+    from artiseg.errors import ArtisegError
+
+    _, cams, masks, bounds, resolution = _scene()
+    arrays = {"masks": masks.numpy(), "K": cams.K.numpy(), "Rt": cams.Rt.numpy(), "bounds": bounds.numpy(),
+              "resolution": resolution.numpy()}  # fmt: skip
+    for key in ("masks", "K", "resolution"):
+        np.savez(tmp_path / "s.npz", **{**arrays, key: arrays[key].astype(str)})
+        with pytest.raises(ArtisegError, match=f"{key} must hold numbers, got dtype <U"):
+            load_silhouettes(tmp_path / "s.npz")
+    folder = tmp_path / "f"
+    folder.mkdir()
+    write_folder(folder, masks, cams, bounds, resolution)
+    Image.fromarray(np.zeros((4, 4), np.uint8)).save(folder / "cam1" / "._0000.png")  # a macOS sidecar: skipped
+    m, c, *_ = load_silhouettes(folder)
+    assert torch.equal(m, masks) and c.names == ("cam0", "cam1", "cam2", "cam3")
+    soft = masks[0, 1].numpy().astype(np.float32) * 0.6  # a float image of 0 and 0.6: not a mask
+    Image.fromarray(soft, "F").save(folder / "cam1" / "0000.tif")
+    (folder / "cam1" / "0000.png").unlink()
+    (folder / "cam1" / "0001.png").rename(folder / "cam1" / "0001.tif")
+    for cam in (0, 2, 3):
+        for f in range(2):
+            (folder / f"cam{cam}" / f"{f:04d}.png").rename(folder / f"cam{cam}" / f"{f:04d}.tif")
+    with pytest.raises(InputError, match="0000.tif is not binary"):
+        load_silhouettes(folder)
+    Image.fromarray(masks[0, 1].numpy().astype(np.float32), "F").save(folder / "cam1" / "0000.tif")  # 0 and 1
+    m, *_ = load_silhouettes(folder)
+    assert torch.equal(m, masks)
+    meta = json.loads((folder / "cameras.json").read_text())
+    for change, match in (
+        ({"bounds": "0 0 0 24 24 24"}, "'bounds' must be numbers"),
+        ({"resolution": ["24", "x", "24"]}, "'resolution' must be numbers"),
+        ({"cameras": [{**meta["cameras"][0], "name": ".."}, *meta["cameras"][1:]]}, "camera name '..' is not"),
+        ({"cameras": [{**meta["cameras"][0], "K": [[None] * 3] * 3}, *meta["cameras"][1:]]}, "K of camera.s. 'cam0'"),
+    ):
+        (folder / "cameras.json").write_text(json.dumps({**meta, **change}))
+        with pytest.raises(InputError, match=match):
+            load_silhouettes(folder)
+    (folder / "cameras.json").write_text(json.dumps(meta))
+    for f in range(2):  # camera 3's images at another size
+        Image.fromarray(np.zeros((48, 48), np.uint8)).save(folder / "cam3" / f"{f:04d}.tif")
+    with pytest.raises(InputError, match="'cam0' has 96x96 pixels but 'cam3' 48x48"):
+        load_silhouettes(folder)
