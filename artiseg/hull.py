@@ -594,9 +594,19 @@ def _mask_channels(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
             alpha = im.mode in ("LA", "RGBA")
     except OSError as err:
         raise InputError(f"{path} is not a readable image ({err})") from None
+    if not a.any() and _deep_colour_png(path):  # Pillow keeps the high byte of each 16-bit colour sample
+        raise InputError(f"{path} is a 16-bit colour PNG that reads as all 0: its reader keeps only the high byte of "
+                         "each sample, so 0/1 and 0/255 masks vanish; save the masks as 8-bit or 16-bit grey images")  # fmt: skip
     if alpha:
         return a[..., :-1].max(-1), a[..., -1]
     return (a.max(-1) if a.ndim == 3 else a), None
+
+
+def _deep_colour_png(path: Path) -> bool:
+    """Whether ``path`` is a PNG of 16-bit colour samples (its header's bit depth 16, colour type RGB or RGBA)."""
+    with path.open("rb") as fh:
+        head = fh.read(26)
+    return head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) == 26 and head[24] == 16 and head[25] in (2, 6)
 
 
 def _camera_masks(paths: list[Path]) -> list[np.ndarray]:

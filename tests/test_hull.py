@@ -402,3 +402,32 @@ def test_silhouette_files_with_bad_keys_or_images(tmp_path):
         Image.fromarray(np.zeros((48, 48), np.uint8)).save(folder / "cam3" / f"{f:04d}.tif")
     with pytest.raises(InputError, match="'cam0' has 96x96 pixels but 'cam3' 48x48"):
         load_silhouettes(folder)
+
+
+def test_a_16_bit_colour_png_that_reads_as_zeros_is_refused(tmp_path):
+    # Pillow keeps the high byte of 16-bit colour samples: a 0/1 mask would read as empty, silently
+    import struct
+    import zlib
+
+    from artiseg.hull import _mask_channels
+
+    def png16(path, rgb):
+        h, w, _ = rgb.shape
+        raw = b"".join(b"\x00" + rgb[r].astype(">u2").tobytes() for r in range(h))
+
+        def chunk(kind, data):
+            return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+        header = struct.pack(">IIBBBBB", w, h, 16, 2, 0, 0, 0)  # 16 bits, colour type 2 (RGB)
+        path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw))
+                         + chunk(b"IEND", b""))  # fmt: skip
+
+    mask = np.zeros((8, 8, 3), np.uint16)
+    mask[2:5, 2:5] = 1
+    png16(tmp_path / "a.png", mask)
+    with pytest.raises(InputError, match="16-bit colour PNG that reads as all 0"):
+        _mask_channels(tmp_path / "a.png")
+    mask[2:5, 2:5] = 65535  # its high byte survives: read as it is
+    png16(tmp_path / "b.png", mask)
+    colour, alpha = _mask_channels(tmp_path / "b.png")
+    assert alpha is None and int((colour > 0).sum()) == 9
