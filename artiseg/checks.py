@@ -17,7 +17,7 @@ from torch import Tensor
 from .errors import InputError, InputTypeError
 
 __all__ = [
-    "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "check_poses", "check_rigid", "is_occupancy",
+    "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "check_poses", "check_rigid", "check_seed", "is_occupancy",
     "not_rotations",
 ]  # fmt: skip
 
@@ -63,6 +63,8 @@ def check_volumes(volumes: object, *, frames: int = 2) -> Tensor:
         raise InputError(f"each frame must be at least 3 voxels along every axis, got {tuple(volumes.shape[1:])}")
     if volumes.is_complex():
         raise InputError("volumes must be real (occupancy or distances), got a complex tensor")
+    if volumes.dtype in (torch.uint16, torch.uint32, torch.uint64):  # few torch ops take them; occupancy is 0/1
+        volumes = volumes.to(torch.int64)  # a uint64 above 2^63 turns negative: refused below, as it should be
     if volumes.is_floating_point():
         finite = torch.isfinite(volumes)
         if not bool(finite.all()):
@@ -100,9 +102,10 @@ def _contiguous(value: object) -> object:
 
 
 def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor:
-    """Check a ``(3,)`` vector of finite numbers (a scalar is repeated); float64 on the CPU."""
+    """Check a ``(3,)`` vector of finite numbers (a scalar is repeated); a float64 CPU copy, detached (a caller's
+    later in-place change, or its autograd graph, does not reach what holds it)."""
     try:
-        out = torch.as_tensor(value, dtype=torch.float64).cpu()
+        out = torch.as_tensor(value.detach() if isinstance(value, Tensor) else value, dtype=torch.float64).cpu().clone()
     except (TypeError, ValueError, RuntimeError):
         raise InputTypeError(f"{name} must be 3 numbers, got {value!r}") from None
     if out.ndim == 0:
@@ -114,6 +117,18 @@ def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor
     if positive and not bool((out > 0).all()):
         raise InputError(f"{name} must be positive along every axis, got {out.tolist()}")
     return out
+
+
+def check_seed(value: object, name: str = "seed") -> int:
+    """A random seed: a whole number in ``[0, 2^63)``, which both torch's and numpy's generators take."""
+    ok = not isinstance(value, (bool, np.bool_, float, np.floating, str, bytes))
+    try:
+        seed = int(value) if ok else -1  # type: ignore[call-overload]
+    except (TypeError, ValueError):
+        seed = -1
+    if not 0 <= seed < 2**63:
+        raise InputError(f"{name} must be a whole number in [0, 2^63), got {value!r}")
+    return seed
 
 
 def check_number(value: float, name: str, *, low: float | None = None, strict: bool = False, unit: str = "") -> float:

@@ -276,6 +276,8 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
     if gt_labels.numel() and int(gt_labels.min()) < 0:
         raise InputError(f"{truth_path}: gt_labels holds negative labels (down to {int(gt_labels.min())}); "
                          "0 is no part, 1..R the parts")  # fmt: skip
+    if "gt_poses" in truth and truth["gt_poses"].dtype.kind not in "iuf":
+        raise InputError(f"{truth_path}: gt_poses must hold numbers, got dtype {truth['gt_poses'].dtype}")
     gt_poses = torch.from_numpy(truth["gt_poses"]).double() if "gt_poses" in truth else None
     if gt_labels.shape != result.labels.shape:
         raise InputError(
@@ -296,6 +298,10 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
                   else f"the ground truth's gt_poses has shape {g}, not (frames, parts, 4, 4)")  # fmt: skip
         note = f"the result has {r} parts and {t} frames, {theirs}"
         gt_poses = None
+    else:  # NaN or non-rigid truth would give an EPE of nothing
+        from .checks import check_poses
+
+        gt_poses = check_poses(gt_poses, gt_poses.shape[0], gt_poses.shape[1], f"{truth_path}: gt_poses")
     margin, why = None, note or f"{truth_path} has no volumes"
     if gt_poses is not None and "volumes" in truth:  # a scene file (artiseg synth): what its volumes can decide
         try:
@@ -317,7 +323,9 @@ def _print_scores(scores: dict[str, Any]) -> None:
     print(f"mean IoU        {scores['mean_iou']:.4f}")
     print(f"Rand index      {scores['rand_index']:.4f}")
     print(f"object voxels   {scores['object_accuracy']:.4f} with the right part (of the true object's voxels)")
-    if "decidable_not_computed" not in scores and math.isfinite(scores["decidable_accuracy"]):
+    if "decidable_not_computed" in scores:
+        print(f"decided voxels  not computed: {scores['decidable_not_computed']}")
+    elif math.isfinite(scores["decidable_accuracy"]):
         print(f"decided voxels  {scores['decidable_accuracy']:.4f} with the right part, of the "
               f"{scores['decidable_fraction']:.0%} of the object that the volumes decide (their true motion fits them "
               "better than any other part's; artiseg.metrics.evidence_margin)")  # fmt: skip

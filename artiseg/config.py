@@ -115,6 +115,10 @@ def _check(section: str, options: object, **rules: tuple[Callable[[Any], bool], 
             raise ConfigError(f"{section}.{name} must be {what}, got {value!r}")
 
 
+def _seed(v: Any) -> bool:
+    return 0 <= v < 2**63  # torch's and numpy's generators both take these
+
+
 def _positive(v: Any) -> bool:
     return v > 0
 
@@ -320,7 +324,7 @@ class InitOptions:
             track_stride=(_at_least_one, ">= 1"), track_iterations=(_at_least_one, ">= 1"),
             robust_scale=(_positive, "> 0"), inlier_threshold=(_positive, "> 0"), seed_radius=(_positive, "> 0"),
             split_fraction=(_open_fraction, "in (0, 1)"), min_part_voxels=(_open_fraction, "in (0, 1)"),
-            clusters_per_part=(_at_least_one, ">= 1"),
+            clusters_per_part=(_at_least_one, ">= 1"), seed=(_seed, "a whole number in [0, 2^63)"),
         )  # fmt: skip
 
 

@@ -51,14 +51,16 @@ class SegmentationScores:
 
     Attributes:
         accuracy: fraction of object voxels with the right (matched) label.
-        mean_iou: mean over true parts of the intersection over union with the matched predicted part.
+        mean_iou: mean over the true parts present of the intersection over union with the matched predicted part.
         rand_index: Rand index of the two labellings over the object voxels (label 0 is a cluster too).
         object_accuracy: fraction of the true object's voxels (true label > 0) with the right (matched) label;
             equal to ``accuracy`` when the prediction puts no part outside the true object.
         epe: mean end-point error in voxels over all true-part voxels and frames 1..T-1 (NaN without poses).
         epe_per_part: ``(R,)`` the same per true part.
         epe_max: largest end-point error of any voxel in any frame.
-        matching: ``matching[j]`` is the predicted label matched to true part ``j + 1``.
+        matching: ``matching[j]`` is the predicted label matched to true part ``j + 1``, one entry per true part
+            (the true labels' largest, or the true poses' part count). Where the fit has fewer parts with voxels,
+            a true part it missed is matched to one of its labels without voxels.
         decidable_fraction: fraction of the true object's voxels that the data decide (evidence margin at least
             ``threshold``, :data:`DECIDABLE_MARGIN` by default; NaN unless :func:`evaluate` was given ``margin``,
             or if it decides none).
@@ -136,11 +138,12 @@ def segmentation_scores(pred: Tensor, true: Tensor, parts: int) -> tuple[float, 
     p, t = p[fg], t[fg]
     accuracy = float((p == t).mean()) if len(t) else 1.0
     ious = []
-    for j in range(1, max(int(t.max()) if len(t) else 0, 1) + 1):  # the true parts (more predicted parts: no IoU)
+    for j in np.unique(t[t > 0]).tolist():  # the true parts present (more predicted parts, unused ids: no IoU)
         inter = np.sum((p == j) & (t == j))
         union = np.sum((p == j) | (t == j))
-        ious.append(inter / union if union else 1.0)
-    return accuracy, float(np.mean(ious)), _rand_index(_contingency(p, t, parts)), object_accuracy, matching
+        ious.append(inter / union)
+    mean_iou = float(np.mean(ious)) if ious else 1.0
+    return accuracy, mean_iou, _rand_index(_contingency(p, t, parts)), object_accuracy, matching
 
 
 def end_point_error(
@@ -280,11 +283,10 @@ def evaluate(
         raise InputError("the EPE is in voxels and the poses in world units: pass spacing= and origin= too (a fit's "
                          "result.spacing and result.origin)")  # fmt: skip
     if poses is not None:
-        poses, true_poses = torch.as_tensor(poses), torch.as_tensor(true_poses)
+        poses, true_poses = _poses(poses, "poses"), _poses(true_poses, "true_poses")
         spacing, origin = check_vector3(spacing, "spacing", positive=True), check_vector3(origin, "origin")
-    parts = int(max(int(true_labels.max()), int(labels.max()), 1))
-    if true_poses is not None:
-        parts = max(parts, int(true_poses.shape[1]))
+    true_parts = int(max(int(true_labels.max()), 1 if true_poses is None else int(true_poses.shape[1]), 1))
+    parts = max(true_parts, int(labels.max()))
     acc, miou, ri, obj, matching = segmentation_scores(labels, true_labels, parts)
     decidable_fraction = decidable_accuracy = float("nan")
     if margin is not None:
@@ -299,12 +301,20 @@ def evaluate(
         decided = (t > 0) & (margin >= threshold)
         relabel = torch.from_numpy(_relabel(matching, parts))
         if bool(decided.any()):
-            decidable_fraction = float(decided.sum() / (t > 0).sum())
+            decidable_fraction = float(decided.sum().double() / (t > 0).sum())
             decidable_accuracy = float((relabel[labels.cpu()][decided] == t[decided]).double().mean())
     epe, per_part, worst = float("nan"), [], float("nan")
     if poses is not None and true_poses is not None and spacing is not None and origin is not None:
         if poses.shape[1] < parts:
             raise InputError(f"the fit has {poses.shape[1]} parts but the ground truth has {parts}")
-        epe, per_part, worst = end_point_error(poses, true_poses, true_labels, matching, spacing, origin)
-    return SegmentationScores(acc, miou, ri, obj, epe, per_part, worst, matching, decidable_fraction,
+        epe, per_part, worst = end_point_error(poses, true_poses, true_labels, matching[:true_parts], spacing, origin)
+    return SegmentationScores(acc, miou, ri, obj, epe, per_part, worst, matching[:true_parts], decidable_fraction,
                               decidable_accuracy)  # fmt: skip
+
+
+def _poses(poses: object, name: str) -> Tensor:
+    """Poses ``(T, R, 4, 4)`` checked: finite rigid motions, the identity in frame 0 (float64, CPU)."""
+    poses = torch.as_tensor(poses)
+    if poses.ndim != 4:
+        raise InputError(f"{name} must be (T, R, 4, 4), got shape {tuple(poses.shape)}")
+    return check_poses(poses, poses.shape[0], poses.shape[1], name)

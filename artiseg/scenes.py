@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checks import check_number
+from .checks import check_number, check_seed
 from .errors import InputError
 from .synthetic import SyntheticSequence, TrueJoint, check_scene_size
 
@@ -174,6 +174,7 @@ def make_robot(
     check_scene_size(frames, grid)
     check_number(amplitude, "amplitude", low=0.0)
     check_number(max_angle, "max_angle", low=0.0, unit="radians")
+    seed = check_seed(seed)
     robot = load_robot(name)
     groups, part_of = rigid_groups(robot)
     rng = np.random.default_rng(seed)

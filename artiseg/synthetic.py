@@ -20,7 +20,7 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
-from .checks import check_number
+from .checks import check_number, check_seed
 from .errors import InputError
 from .poses import to_matrix
 
@@ -148,6 +148,7 @@ def make_arm(
     check_number(spacing, "spacing", low=0.0, strict=True)
     check_number(noise, "noise", low=0.0, unit="voxels")
     check_number(amplitude, "amplitude")
+    seed = check_seed(seed)
     scale = grid / 64.0
     dt = torch.float64
     joints = [torch.tensor(j, dtype=dt) * scale for j in _JOINTS]

@@ -247,7 +247,20 @@ def test_eval_scores_the_labels_of_a_fit_with_another_part_count(arm_file, tmp_p
     assert "2 parts" in scores["epe_not_computed"] and "3 parts" in scores["epe_not_computed"]
     assert scores["decidable_accuracy"] is None and "2 parts" in scores["decidable_not_computed"]
     assert main(["eval", str(out), str(arm_file)]) == 0
-    assert "mean EPE        not computed" in capsys.readouterr().out
+    text = capsys.readouterr().out
+    assert "mean EPE        not computed" in text and "decided voxels  not computed: the result has 2 parts" in text
+
+
+def test_eval_refuses_ground_truth_poses_that_are_not_rigid(arm_file, tmp_path, capsys):
+    out = tmp_path / "r.npz"
+    assert main(["fit", str(arm_file), "--parts", "3", "--out", str(out), "--quiet"]) == 0
+    arrays = dict(np.load(arm_file))
+    arrays["gt_poses"] = arrays["gt_poses"].copy()
+    arrays["gt_poses"][3, 1, :3, :3] *= 2.0  # scaled: the EPE against it would be a number of nothing
+    np.savez(tmp_path / "gt.npz", **arrays)
+    capsys.readouterr()
+    assert main(["eval", str(out), str(tmp_path / "gt.npz")]) == 2
+    assert "gt.npz: gt_poses[3, 1] is not a rigid motion" in capsys.readouterr().err
 
 
 def test_files_that_are_not_npz_archives_are_named_as_such(arm_file, tmp_path):

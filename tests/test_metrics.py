@@ -43,6 +43,33 @@ def test_mean_iou_is_over_the_true_parts():
     assert miou == pytest.approx((0.5 + 1 + 1) / 3)
 
 
+def test_unused_true_ids_and_extra_parts_are_not_true_parts():
+    # true parts 1, 3, 5 (ids 2 and 4 unused): their IoU is not counted as a perfect 1, nor matched
+    true = torch.tensor([1, 1, 1, 1, 3, 3, 5, 5]).reshape(1, 1, 8)
+    pred = torch.tensor([1, 1, 2, 2, 3, 3, 4, 4]).reshape(1, 1, 8)
+    scores = evaluate(pred, true)
+    assert scores.mean_iou == pytest.approx((0.5 + 1 + 1) / 3)
+    assert scores.matching[0] in (1, 2) and scores.matching[2] == 3 and scores.matching[4] == 4
+    assert len(scores.matching) == 5  # one entry per true id up to the largest
+    four = evaluate(torch.tensor([1, 1, 4, 4, 2, 2, 3, 3]).reshape(1, 1, 8), torch.tensor([1, 1, 1, 1, 2, 2, 3, 3])
+                    .reshape(1, 1, 8))  # fmt: skip
+    assert len(four.matching) == 3  # 4 predicted parts, 3 true: no entry for a true part 4
+
+
+def test_poses_that_are_not_rigid_motions_are_refused():
+    labels = torch.zeros(3, 3, 3, dtype=torch.long)
+    labels[1, 1, 1] = 1
+    good = torch.eye(4, dtype=torch.float64).expand(3, 1, 4, 4).clone()
+    for damage, match in ((lambda p: p[2, 0, 0].mul_(2.0), r"true_poses\[2, 0\] is not a rigid motion"),
+                          (lambda p: p[1, 0, 0].fill_(float("nan")), "true_poses holds NaN")):  # fmt: skip
+        bad = good.clone()
+        damage(bad)
+        with pytest.raises(InputError, match=match):
+            evaluate(labels, labels, poses=good, true_poses=bad, spacing=torch.ones(3), origin=torch.zeros(3))
+    with pytest.raises(InputError, match=r"poses must be \(T, R, 4, 4\)"):
+        evaluate(labels, labels, poses=good[0], true_poses=good, spacing=torch.ones(3), origin=torch.zeros(3))
+
+
 def test_epe_of_a_known_translation():
     labels = torch.zeros(3, 3, 3, dtype=torch.long)
     labels[1, 1, 1] = 1
