@@ -211,6 +211,12 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     from .synthetic import make_arm
 
     _check_out(args.out)
+    if args.image_size is not None and not args.cameras:
+        raise InputError("--image-size: the size of the cameras' images, but no --cameras were asked for; add "
+                         "--cameras N or drop it")  # fmt: skip
+    image_size = 256 if args.image_size is None else args.image_size
+    if not 8 <= image_size <= 8192:  # before the scene is made: 8192 pixels square is 64 MiB a mask already
+        raise InputError(f"--image-size must be 8 to 8192 pixels, got {image_size}")
     if args.kind == "robot":
         from .scenes import ROBOTS, make_robot
 
@@ -237,7 +243,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     if args.cameras:
         from .hull import arm_cameras, grid_box, render_silhouettes
 
-        cams = arm_cameras(arm, args.cameras, args.image_size)
+        cams = arm_cameras(arm, args.cameras, image_size)
         bounds, resolution = grid_box(tuple(arm.labels.shape), arm.spacing, arm.origin)
         masks = render_silhouettes(arm.volumes, arm.spacing, arm.origin, cams)
         arrays.update(masks=masks.numpy(), K=cams.K.numpy(), Rt=cams.Rt.numpy(), bounds=bounds.numpy(),
@@ -638,7 +644,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--cameras", type=int, default=0, help="also render silhouettes from a ring of this many cameras")
     p.add_argument(
-        "--image-size", type=int, default=256, help="camera images are this many pixels square (default 256)"
+        "--image-size", type=int, help="with --cameras: images of this many pixels square, 8 to 8192 (default 256)"
     )
     p.set_defaults(run=_cmd_synth)
 

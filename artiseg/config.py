@@ -260,7 +260,8 @@ class PoseOptions:
         lr: learning rate of Adam (rotation in radians, translation in units of the object's radius).
         damping: initial Levenberg-Marquardt damping of Gauss-Newton.
         tol: a (frame, part) has converged when its step moves no point by more than this many voxels.
-        min_weight: points whose posterior for a part is below this are left out of that part's M-step.
+        min_weight: points whose posterior for a part is below this fraction of the part's largest posterior are
+            left out of that part's M-step.
     """
 
     optimizer: PoseOptimizer = PoseOptimizer.GAUSS_NEWTON
@@ -427,7 +428,7 @@ def apply_overrides(config: FitConfig, items: list[str] | None) -> FitConfig:
         key, sep, value = item.partition("=")
         if not sep or "." not in key:
             raise ConfigError(f"--set expects section.option=value, got {item!r}")
-        values[key] = parse_value(value)  # a later item for the same option wins
+        values[key.strip()] = parse_value(value.strip())  # spaces around = are the shell's; a later item wins
     return _with_options(config, values)
 
 

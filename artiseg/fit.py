@@ -12,9 +12,11 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import time
 import warnings
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -84,7 +86,7 @@ def fit(
             "float volumes are read as distances to the hull surface, and these hold only 0 and 1: if they are "
             "occupancy, pass volumes.bool(), or store them as bool or integers in a file (a mask read as distances "
             "fits worse)",
-            stacklevel=3,  # the caller's line, past the inference-mode decorator
+            stacklevel=_outside_stacklevel(),  # the caller's line: past the decorator, the module's forward, torch
         )
     spacing64 = check_vector3(1.0 if spacing is None else spacing, "spacing", positive=True)
     origin64 = check_vector3(0.0 if origin is None else origin, "origin")
@@ -222,14 +224,24 @@ class ArticulatedSegmenter(nn.Module):
         return {"parts": self.parts, "config": config_to_dict(self.config)}
 
     def set_extra_state(self, state: dict[str, Any]) -> None:
-        self.parts = check_parts(state["parts"])
-        self.config = config_from_dict(state["config"])
+        parts, config = check_parts(state["parts"]), config_from_dict(state["config"])  # both checked, then set
+        self.parts, self.config = parts, config
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:  # type: ignore[override]
         super()._load_from_state_dict(state_dict, prefix, *args)
         missing = args[2]  # args: local_metadata, strict, missing_keys, unexpected_keys, error_msgs
         if prefix + "_extra_state" in missing:  # a checkpoint from before the state travelled: keep this module's
             missing.remove(prefix + "_extra_state")
+
+
+def _outside_stacklevel() -> int:
+    """The ``stacklevel`` of :func:`warnings.warn`, called right here, that names the first frame outside artiseg
+    and torch: the user's line, whether they called :func:`fit` or an :class:`ArticulatedSegmenter`."""
+    inside = (str(Path(__file__).parent), str(Path(torch.__file__).parent))
+    frame, level = sys._getframe(1), 1  # the frame that calls warnings.warn
+    while frame is not None and frame.f_code.co_filename.startswith(inside):
+        frame, level = frame.f_back, level + 1
+    return level
 
 
 def _check_config(config: object) -> FitConfig:

@@ -143,9 +143,20 @@ class FitResult:
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write the result to ``.npz`` atomically (never a half file); the name must end in ``.npz``."""
+        """Write the result to ``.npz`` atomically (never a half file); the name must end in ``.npz``. Refuses a
+        ``config`` or ``carve`` that :meth:`load` would refuse."""
         if Path(path).suffix.lower() != ".npz":
             raise InputError(f"{path}: a result is an .npz archive, so its name must end in .npz")
+        if self.config is not None and not isinstance(self.config, FitConfig):
+            raise InputTypeError(f"FitResult.config must be a FitConfig or None, got {type(self.config).__name__}")
+        if self.carve is not None:
+            try:
+                if not isinstance(self.carve, dict):
+                    raise TypeError
+                CarveOptions(**self.carve)
+            except (TypeError, InputError):
+                raise InputError(f"FitResult.carve must be CarveOptions fields (CarveOptions(...).as_dict()) or None, "
+                                 f"got {self.carve!r:.80}") from None  # fmt: skip
         return save_npz_atomic(path, self.arrays())
 
     @classmethod

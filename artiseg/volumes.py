@@ -28,7 +28,7 @@ from .io import save_npz_atomic
 __all__ = ["VolumeSequence", "load_volumes", "save_volumes", "read_npz"]
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(repr=False)
 class VolumeSequence:
     """A time series of volumes on one grid.
 
@@ -48,6 +48,12 @@ class VolumeSequence:
         self.volumes = check_volumes(self.volumes, frames=1)  # a fit asks for two
         self.spacing = check_vector3(self.spacing, "spacing", positive=True)
         self.origin = check_vector3(self.origin, "origin")
+
+    def __repr__(self) -> str:  # a summary: the volumes themselves would print hundreds of lines
+        extras = f", extras={sorted(self.extras)}" if self.extras else ""
+        return (f"VolumeSequence(frames={self.frames}, grid={'x'.join(map(str, self.shape))}, "
+                f"dtype={self.volumes.dtype}, device={self.volumes.device}, spacing={self.spacing.tolist()}, "
+                f"origin={self.origin.tolist()}{extras})")  # fmt: skip
 
     @property
     def shape(self) -> tuple[int, int, int]:

@@ -179,12 +179,15 @@ def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
     assert seen == [1.0, 0.0, 1.0, 2.5]
 
 
-@pytest.mark.parametrize("extra, pattern", [(["--image-size", "0"], "image_size must be a whole number of pixels"),
+@pytest.mark.parametrize("extra, pattern", [(["--image-size", "0"], "--image-size must be 8 to 8192 pixels"),
+                                            (["--image-size", "20000"], "--image-size must be 8 to 8192 pixels"),
                                             (["--cameras", "-2"], "camera count must be a whole number")])  # fmt: skip
 def test_bad_synthetic_cameras(extra, pattern, tmp_path, capsys):
     out = tmp_path / "s.npz"
     assert main(["synth", "arm", "--out", str(out), "--frames", "3", "--grid", "16", "--cameras", "4", *extra]) == 2
     assert pattern in capsys.readouterr().err and not out.exists()
+    assert main(["synth", "arm", "--out", str(out), "--frames", "3", "--grid", "16", "--image-size", "64"]) == 2
+    assert "no --cameras were asked for" in capsys.readouterr().err and not out.exists()
 
 
 def test_staggered_is_for_robots(tmp_path, capsys):

@@ -87,6 +87,19 @@ def test_module_state_travels_in_the_state_dict(tmp_path):
         artiseg.ArticulatedSegmenter(0)
     with pytest.raises(InputTypeError, match="config must be a FitConfig"):
         artiseg.ArticulatedSegmenter(3, config={"model": {}})
+    with pytest.raises(artiseg.ConfigError, match="unknown option em.bogus"):  # checked whole, then set
+        before.load_state_dict({"_extra_state": {"parts": 5, "config": {"em": {"bogus": 1}}}})
+    assert before.parts == 4 and before.config == artiseg.FitConfig()
+
+
+def test_save_refuses_records_that_load_would_refuse(small_fit, tmp_path):
+    import dataclasses
+
+    for change, match in ((dict(carve={"unseen": "bogus"}), "FitResult.carve must be CarveOptions fields"),
+                          (dict(config={"em": {}}), "FitResult.config must be a FitConfig")):  # fmt: skip
+        with pytest.raises((InputError, InputTypeError), match=match):
+            dataclasses.replace(small_fit, **change).save(tmp_path / "r.npz")
+    assert not (tmp_path / "r.npz").exists()
 
 
 def test_fit_works_inside_inference_mode(small_arm, small_fit):
@@ -101,9 +114,13 @@ def test_array_forms_of_the_input(small_arm, small_fit):
     vol = small_arm.volumes
     flipped = artiseg.fit(np.flip(vol.numpy(), 3), 3)  # a numpy view with negative strides
     assert evaluate(flipped.labels, small_arm.labels.flip(2)).accuracy >= 0.85  # the floor of the unflipped arm
-    with pytest.warns(UserWarning, match="pass volumes.bool"):  # a float 0/1 mask is read as distances
+    with pytest.warns(UserWarning, match="pass volumes.bool") as caught:  # a float 0/1 mask is read as distances
         r = artiseg.fit(vol[:5].to(torch.bfloat16), np.int64(3))  # numpy cannot hold bfloat16; R a numpy integer
     assert r.parts == 3 and isinstance(r.parts, int)
+    with pytest.warns(UserWarning, match="pass volumes.bool") as through_module:
+        artiseg.ArticulatedSegmenter(3)(vol[:5].float())
+    for record in (*caught, *through_module):  # the warning names the caller's line, not artiseg's or torch's
+        assert record.filename == __file__, record.filename
 
 
 def test_one_part():
