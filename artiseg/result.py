@@ -108,6 +108,11 @@ class FitResult:
             raise InputTypeError(f"FitResult.to takes a device such as 'cpu' or 'cuda', got {device!r}") from None
         if device.type == "meta":
             raise InputError("FitResult.to('meta') would drop the result's data; use cpu or cuda")
+        if device.type == "cuda" and (
+            not torch.cuda.is_available() or (device.index or 0) >= torch.cuda.device_count()
+        ):
+            raise InputError(f"FitResult.to({str(device)!r}): this machine has {torch.cuda.device_count()} CUDA "
+                             "device(s) for torch; use cpu or an existing cuda device")  # fmt: skip
 
         def move(x: Tensor) -> Tensor:
             return x.to(device)

@@ -330,6 +330,8 @@ def test_result_to_takes_a_device_and_save_an_npz_name(tmp_path, small_fit):
         small_fit.to(torch.float32)
     with pytest.raises(InputError, match="meta"):
         small_fit.to("meta")
+    with pytest.raises(InputError, match="CUDA device.s. for torch"):  # one more than there are, on any machine
+        small_fit.to(f"cuda:{torch.cuda.device_count()}")
     with pytest.raises(InputError, match="must end in .npz"):
         small_fit.save(tmp_path / "result")
     assert not (tmp_path / "result").exists()
