@@ -77,3 +77,11 @@ def test_smoothing_of_the_signed_distance_is_isotropic_in_world_units():
     assert np.abs(ours - ref).max() < 1e-5
     iso = ndimage.gaussian_filter(raw, 0.8, mode="nearest")
     assert np.abs(iso - ref).max() > 1e-2  # the test tells the two apart
+
+
+def test_float_distances_are_taken_as_given_not_recomputed_from_the_mask():
+    # a field twice the box's own distances: read as the paper's V (inside: V - half a voxel), not as its mask
+    occ = box_sequence()
+    v = 2.0 * (signed_distance(occ).clamp(min=0) + 0.5 * occ)
+    sdf = signed_distance(v)
+    assert torch.allclose(sdf[occ], (v - 0.5)[occ], atol=1e-5)

@@ -60,6 +60,17 @@ def test_smoothing_and_decimation(arm_model):
         part_meshes(posterior, arm.spacing, arm.origin, keep=0.0)
 
 
+def test_taubin_smoothing_moves_the_staircase():
+    labels = torch.zeros(12, 12, 12, dtype=torch.long)
+    labels[3:9, 3:9, 3:9] = 1
+    posterior = torch.nn.functional.one_hot(labels, 2).permute(3, 0, 1, 2).float()
+    unit, zero = torch.ones(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    (plain,) = part_meshes(posterior, unit, zero)
+    (soft,) = part_meshes(posterior, unit, zero, smooth=10)
+    assert soft.is_watertight and len(soft.vertices) == len(plain.vertices)
+    assert np.abs(soft.vertices - plain.vertices).max() > 0.05 and soft.area < plain.area  # the corners round off
+
+
 def test_decimation_keeps_a_closed_mesh_closed():
     # four overlapping boxes: fast-simplification's default leaves edges shared by four faces at half the faces
     from artiseg.meshes import decimate
@@ -625,6 +636,19 @@ def test_urdf_of_slider_ball_and_fixed_joints_reproduces_the_poses(tmp_path):
         for k, pose in enumerate(link_poses(t)):
             predicted = tree.root_poses[t] @ pose @ torch.linalg.inv(rest[k])
             assert torch.allclose(predicted, poses[t, k], atol=1e-6), (t, k)
+    from artiseg.kinematics import pose_parts
+
+    for t in (1, T // 2, T - 1):  # artiseg's own forward kinematics of the slider and the ball, not only the URDF's
+        posed = pose_parts(tree, {j.child: j.values[t] for j in tree.joints}, tree.root_poses[t])
+        assert torch.allclose(posed, poses[t], atol=1e-6), t
+    import re
+
+    text = path.read_text()
+    for name, v in values.items():  # every limit holds the observed range, and barely more
+        lower, upper = (float(x) for x in re.search(rf'name="{name}".*?<limit lower="([^"]+)" upper="([^"]+)"', text,
+                                                      re.S).groups())  # fmt: skip
+        assert lower <= float(v.min()) and upper >= float(v.max()), name
+        assert float(v.min()) - lower < 1e-5 and upper - float(v.max()) < 1e-5, name
 
 
 def _track(doc, blob, node, path_name, width):
@@ -756,3 +780,32 @@ def test_pictures_keep_the_worlds_proportions_and_the_gif_has_a_key(tmp_path):
         assert width == pytest.approx(2 * height, rel=0.1), (height, width)
     key = np.asarray(gif)[-20:]  # the GIF's colour key under its view
     assert (np.abs(key.astype(int) - colour).max(-1) < 2).any()
+
+
+def test_pictures_move_the_parts_by_their_poses(tmp_path):
+    # part 1 stays, part 2 moves 5 voxels along axis 2: in the view along axis 0 (across: axis 2) of the later
+    # frame, and in the GIF's last frame, part 2's colour sits 5 x scale pixels further right than in frame 0
+    from artiseg.render import PALETTE, motion_gif, segmentation_figure
+
+    labels = torch.zeros(12, 12, 20, dtype=torch.long)
+    labels[4:8, 4:8, 2:5] = 1
+    labels[4:8, 4:8, 6:9] = 2
+    poses = torch.eye(4, dtype=torch.float64).repeat(3, 2, 1, 1)
+    poses[1:, 1, 2, 3] = 5.0
+    unit, zero = torch.ones(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+
+    def columns(image, part, rows):
+        drawn = np.abs(np.asarray(image.convert("RGB")).astype(int)[rows] - PALETTE[part]).max(-1) < 80
+        xs = np.nonzero(drawn)[1]
+        return xs[xs < 20 * 4 + 8]  # the first view only
+
+    fig = segmentation_figure(labels, poses, unit, zero)  # tiles 48 pixels tall, rows at 8 + 30 and 86 + 30
+    before, after = slice(38, 38 + 48), slice(124, 124 + 48)
+    assert columns(fig, 2, after).min() - columns(fig, 2, before).min() == 5 * 4
+    assert columns(fig, 1, after).min() == columns(fig, 1, before).min()
+    with Image.open(motion_gif(labels, poses, unit, zero, tmp_path / "m.gif")) as gif:
+        first = gif.convert("RGB")
+        gif.seek(gif.n_frames - 1)
+        last = gif.convert("RGB")
+    view = slice(0, 48)
+    assert columns(last, 2, view).min() - columns(first, 2, view).min() == 5 * 4

@@ -431,3 +431,16 @@ def test_a_16_bit_colour_png_that_reads_as_zeros_is_refused(tmp_path):
     png16(tmp_path / "b.png", mask)
     colour, alpha = _mask_channels(tmp_path / "b.png")
     assert alpha is None and int((colour > 0).sum()) == 9
+
+
+def test_sub_points_fill_each_voxel_evenly_about_its_centre():
+    from artiseg.hull import _subpoints
+
+    centres = torch.tensor([[1.0, 2.0, 3.0], [-4.0, 0.0, 5.5]], dtype=torch.float64)
+    spacing = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
+    for s in (1, 2, 4):
+        sub = _subpoints(centres, spacing, s)
+        assert sub.shape == (2, s**3, 3)
+        assert torch.allclose(sub.mean(1), centres, atol=1e-12)  # centred on the voxel centre
+        half = (s - 1) / (2 * s) * spacing  # the outermost sub-points, 1/(2s) of a voxel inside its faces
+        assert torch.allclose(sub.amax(1) - centres, half.expand(2, 3)) and torch.allclose(centres - sub.amin(1), half)

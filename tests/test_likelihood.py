@@ -71,3 +71,11 @@ def test_integrate_frames_sums_label_zero_over_the_weighted_frames():
     ev = integrate_frames(ll.new_full((4, 2, 5), -1.5), out, torch.full((4,), 0.5, dtype=torch.float64))
     torch.testing.assert_close(ev[0], torch.full((5,), 2 * out, dtype=torch.float64))
     torch.testing.assert_close(ev[1:], torch.full((2, 5), -3.0, dtype=torch.float64))
+
+
+def test_frame_weights_rescale_to_the_evidence_frames():
+    from artiseg.likelihood import frame_weights
+
+    like = torch.zeros(1, dtype=torch.float64)
+    assert torch.equal(frame_weights(10, 5.0, like=like), torch.full((10,), 0.5, dtype=torch.float64))
+    assert torch.equal(frame_weights(4, 0.0, like=like), torch.ones(4, dtype=torch.float64))  # 0: one each

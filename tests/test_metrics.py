@@ -211,3 +211,18 @@ def test_decidable_scores_follow_the_matching():
     assert scores.decidable_fraction == pytest.approx(5 / 8)
     assert scores.decidable_accuracy == pytest.approx(4 / 5)  # the decided voxel labelled 3 is wrong
     assert math.isnan(evaluate(pred, true, margin=margin, threshold=10.0).decidable_accuracy)  # none decided
+
+
+def test_epe_follows_the_matching_of_renumbered_parts():
+    # the fit calls the truth's part 1 "2" and part 2 "1", poses renumbered alike: a perfect fit, EPE 0
+    labels = torch.zeros(4, 4, 4, dtype=torch.long)
+    labels[:2] = 1
+    labels[2:] = 2
+    true_poses = torch.eye(4, dtype=torch.float64).repeat(3, 2, 1, 1)
+    true_poses[1:, 1, 0, 3] = 3.0  # part 2 moves, part 1 stays
+    pred_labels = torch.tensor([0, 2, 1])[labels]
+    pred_poses = true_poses.flip(1)
+    s = evaluate(pred_labels, labels, poses=pred_poses, true_poses=true_poses, spacing=torch.ones(3),
+                 origin=torch.zeros(3))  # fmt: skip
+    assert s.matching == [2, 1] and s.accuracy == 1.0
+    assert s.epe == 0.0 and s.epe_max == 0.0

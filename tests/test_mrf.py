@@ -63,3 +63,21 @@ def test_mrf_smooths_an_isolated_voxel():
     evidence[:, 13] = torch.tensor([0.0, 1.0])  # ... but the centre weakly prefers label 1
     lam, _ = e_step(evidence, torch.zeros(2), torch.tensor(1.0), counts, torch.softmax(evidence, 0), sweeps=3)
     assert lam[0, 13] > 0.5
+
+
+def test_each_sweep_counts_the_newest_posterior():
+    # two sweeps are the first sweep's posterior swept again; the counts returned are those the last sweep used
+    torch.manual_seed(1)
+    shape = (4, 4, 4)
+    flat = torch.arange(64)
+    counts = NeighbourCounts(flat, shape)
+    evidence = 2.0 * torch.randn(3, 64)
+    alpha, beta = torch.tensor([0.0, 0.3, -0.2]), torch.tensor(0.7)
+    start = torch.softmax(torch.randn(3, 64), 0)
+    first = posterior(evidence, mrf_log_prior(alpha, beta, counts(start)))
+    second = posterior(evidence, mrf_log_prior(alpha, beta, counts(first)))
+    lam, kappa = e_step(evidence, alpha, beta, counts, start, sweeps=2)
+    assert torch.allclose(lam, second, atol=1e-6) and torch.allclose(kappa, counts(first), atol=1e-6)
+    assert not torch.allclose(second, first, atol=1e-3)  # the second sweep does change the posterior
+    one, kappa1 = e_step(evidence, alpha, beta, counts, start, sweeps=1)
+    assert torch.allclose(one, first, atol=1e-6) and torch.allclose(kappa1, counts(start), atol=1e-6)

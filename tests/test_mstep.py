@@ -133,3 +133,19 @@ def test_update_mrf_increases_objective_and_respects_bounds():
     alpha, beta = update_mrf(lam, counts, alpha0, beta0, beta_max=2.0)
     assert q(alpha, beta) > q(alpha0, beta0)
     assert 0 < float(beta) <= 2.0 and alpha[0] == 0
+
+
+def test_per_frame_weights_select_each_parts_points():
+    # every point weighs 1 for both parts, and the per-frame weights alone say which part a point is: if they
+    # were ignored, both parts would fit the whole object and part B's motion would be lost
+    _, _, _, rot_true, trans_true = phantom()
+    problem, weights = phantom_problem()
+    pts = problem.points
+    rot, trans = identity_poses(1, 2, like=pts)
+    ones = torch.ones_like(weights)
+    r, t, _ = optimize_poses(problem, rot, trans, ones, iterations=15, frame_weights=weights[None])
+    b_pts = pts[weights[1] > 0].double()
+    epe_b = transform_points(r[0, 1].double(), t[0, 1].double(), b_pts) - transform_points(rot_true, trans_true, b_pts)
+    a_pts = pts[weights[0] > 0]
+    epe_a = transform_points(r[0, 0], t[0, 0], a_pts) - a_pts
+    assert float(epe_b.norm(dim=-1).mean()) < 0.25 and float(epe_a.norm(dim=-1).mean()) < 0.1

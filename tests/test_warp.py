@@ -170,3 +170,13 @@ def test_move_labels_samples_only_each_parts_reach_and_equals_the_whole_grid_war
             want[warp_volume(mask, inv[i : i + 1, :3, :3], inv[i : i + 1, :3, 3], spacing, origin)[0] > 0.5] = i + 1
         got = move_labels(labels, poses, spacing, origin)
         assert torch.equal(got, want) and int((got > 0).sum()) > 0
+
+
+def test_sample_points_past_the_grid_read_the_border_voxel():
+    # points beyond the last voxel read its value (outside the object, -band), not 0 (which is the surface)
+    field = torch.arange(4 * 5 * 6, dtype=torch.float64).reshape(1, 4, 5, 6) - 200.0
+    spacing, origin = torch.ones(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    points = torch.tensor([[[5.0, 2.0, 3.0], [3.0, -2.0, 3.0], [1.0, 2.0, 7.5]]], dtype=torch.float64)
+    got = sample_points(field, points, spacing, origin)[0]
+    want = torch.stack([field[0, 3, 2, 3], field[0, 3, 0, 3], field[0, 1, 2, 5]])
+    assert torch.allclose(got, want)
