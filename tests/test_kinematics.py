@@ -40,6 +40,22 @@ def poses_with_child(child_motion):
     return poses
 
 
+def test_a_hinge_that_wobbles_stays_a_hinge_and_its_fit_is_refined():
+    # a hinge plus a small wobble about other axes: the ball fits a little better, by less than the tolerance, so
+    # the simpler hinge is chosen
+    axis = torch.tensor([0.3, 1.0, 0.2], dtype=torch.float64)
+    axis = axis / axis.norm()
+    point = torch.tensor([6.0, 6.0, 10.0], dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    wobble = [0.004 * torch.randn(1, 3, generator=g, dtype=torch.float64) for _ in range(T)]
+    poses = poses_with_child(
+        lambda t: about(axis_angle_to_rotation_matrix(axis[None] * 0.08 * t + wobble[t])[0], point)
+    )
+    j = fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN)
+    assert j.residuals["ball"] < j.residuals["hinge"] < j.residuals["ball"] + 0.5
+    assert j.type is JointType.HINGE and math.degrees(math.acos(min(1.0, abs(float(j.axis @ axis))))) < 1.0
+
+
 def test_contacts():
     c = contacts(two_blocks())
     assert list(c) == [(1, 2)] and c[(1, 2)] > 0
