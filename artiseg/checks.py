@@ -17,8 +17,8 @@ from torch import Tensor
 from .errors import InputError, InputTypeError
 
 __all__ = [
-    "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "check_poses", "check_rigid", "check_seed", "is_occupancy",
-    "not_rotations",
+    "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "check_poses", "check_rigid",
+    "check_seed", "is_occupancy", "not_rotations", "whole_number",
 ]  # fmt: skip
 
 
@@ -119,14 +119,24 @@ def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor
     return out
 
 
+def whole_number(value: object) -> int | None:
+    """``value`` as an int if it is a whole number (any integer, or a float such as 3.0; not a bool, not 1.5 or
+    NaN), else None."""
+    if isinstance(value, (bool, np.bool_)):
+        return None
+    try:
+        return operator.index(value)  # type: ignore[call-overload]
+    except TypeError:
+        pass
+    if isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+        return int(value)
+    return None
+
+
 def check_seed(value: object, name: str = "seed") -> int:
     """A random seed: a whole number in ``[0, 2^63)``, which both torch's and numpy's generators take."""
-    ok = not isinstance(value, (bool, np.bool_, float, np.floating, str, bytes))
-    try:
-        seed = int(value) if ok else -1  # type: ignore[call-overload]
-    except (TypeError, ValueError):
-        seed = -1
-    if not 0 <= seed < 2**63:
+    seed = whole_number(value)
+    if seed is None or not 0 <= seed < 2**63:
         raise InputError(f"{name} must be a whole number in [0, 2^63), got {value!r}")
     return seed
 

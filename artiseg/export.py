@@ -184,6 +184,8 @@ def ball_euler_path(rotvec: Tensor) -> Tensor:
     takes :func:`ball_euler`'s set and each next frame the set nearer the frame before; then the angles are
     unwrapped (:func:`~artiseg.poses.unwrap_angles`)."""
     first = ball_euler(rotvec)
+    if first.shape[0] < 2:
+        return first
     other = first + first.new_tensor([torch.pi, 0.0, torch.pi])
     other[..., 1] = torch.pi - first[..., 1]
     chosen = [first[0]]
@@ -191,7 +193,7 @@ def ball_euler_path(rotvec: Tensor) -> Tensor:
         options = torch.stack([first[t], other[t]])
         gap = torch.remainder(options - chosen[-1] + torch.pi, 2 * torch.pi) - torch.pi
         chosen.append(options[int(gap.abs().sum(-1).argmin())])
-    return unwrap_angles(torch.stack(chosen)) if chosen else first
+    return unwrap_angles(torch.stack(chosen))
 
 
 def _joint_names(joint) -> list[str]:  # type: ignore[no-untyped-def]

@@ -17,7 +17,6 @@ import dataclasses
 import enum
 import logging
 import math
-import operator
 import os
 import re
 from collections.abc import Mapping
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .checks import whole_number
 from .errors import InputError, InputTypeError
 from .grid import voxel_centres, world_from_voxel
 from .volumes import VolumeSequence
@@ -56,19 +56,6 @@ class OutsideImage(str, enum.Enum):
 _MAX_SUBSAMPLES = 16  # 4096 points a voxel: finer than any silhouette at a sensible grid
 
 
-def _whole(value: object) -> int | None:
-    """``value`` as an int if it is a whole number (not a bool, not 1.5), else None."""
-    if isinstance(value, (bool, np.bool_)):
-        return None
-    try:
-        return operator.index(value)  # type: ignore[call-overload]
-    except TypeError:
-        pass
-    if isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
-        return int(value)
-    return None
-
-
 @dataclasses.dataclass(frozen=True)
 class CarveOptions:
     """Options of :func:`carve`.
@@ -96,7 +83,7 @@ class CarveOptions:
                 raise InputError(f"{name}={value!r} is not valid; choose one of {valid}") from None
         for name, low, high, unit in (("tolerance", 0, None, "cameras"), ("subsamples", 1, _MAX_SUBSAMPLES,
                                                                           "points per voxel edge")):  # fmt: skip
-            value = _whole(getattr(self, name))
+            value = whole_number(getattr(self, name))
             if value is None or value < low or (high is not None and value > high):
                 most = f" and at most {high} ({high}^3 points a voxel)" if high is not None else ""
                 raise InputError(f"{name} must be a whole number of {unit} >= {low}{most}, got {getattr(self, name)!r}")
@@ -186,7 +173,7 @@ class Cameras:
         rt = torch.cat([torch.where(rounded, u @ vh, rot), rt[:, :, 3:]], dim=2)
         size = self.image_size
         try:
-            h, w = (_whole(v) for v in size)  # type: ignore[union-attr]
+            h, w = (whole_number(v) for v in size)  # type: ignore[union-attr]
         except (TypeError, ValueError):
             h = w = None
         if h is None or w is None or h < 1 or w < 1:
@@ -258,15 +245,14 @@ def camera_ring(
 def arm_cameras(sequence: object, count: int, image_size: int = 256) -> Cameras:
     """A ring of ``count`` cameras around a synthetic sequence's grid (square images of ``image_size`` pixels)
     that frames the whole grid, ring about array axis 2 (world z: the robots' up, the arm's length)."""
+    checked = []
     for what, value, low in (("image_size", image_size, 8), ("the camera count", count, 1)):
-        try:
-            ok = not isinstance(value, (bool, np.bool_)) and operator.index(value) >= low  # type: ignore[call-overload]
-        except TypeError:
-            ok = False
-        if not ok:
+        number = whole_number(value)
+        if number is None or number < low:
             unit = " of pixels" if what == "image_size" else ""
             raise InputError(f"{what} must be a whole number{unit} >= {low}, got {value!r}")
-    image_size, count = operator.index(image_size), operator.index(count)
+        checked.append(number)
+    image_size, count = checked
     shape = torch.tensor(sequence.labels.shape, dtype=torch.float64)  # type: ignore[attr-defined]
     spacing = sequence.spacing.double()  # type: ignore[attr-defined]
     centre = sequence.origin.double() + spacing * (shape - 1) / 2  # type: ignore[attr-defined]
@@ -374,7 +360,7 @@ def carve(
         raise InputTypeError(
             f"cameras must be an artiseg.hull.Cameras(K, Rt, image_size), got {type(cameras).__name__}"
         )
-    size = _whole(chunk)
+    size = whole_number(chunk)
     if size is None or size < 1:
         raise InputError(f"chunk must be a whole number of voxels >= 1, got {chunk!r}")
     masks = _as_masks(masks)
@@ -495,13 +481,14 @@ def _as_masks(masks: object) -> Tensor:
         return masks
     if masks.is_complex():
         raise InputError(f"masks must be binary, got dtype {masks.dtype}")
-    values = torch.unique(masks)
-    on = values[values != 0]
-    if len(on) > 1 or (len(on) == 1 and float(on[0]) not in (1.0, 255.0, 65535.0)):
+    top = masks.max() if masks.numel() else masks.new_zeros(())
+    on = masks != 0
+    if float(top) not in (0.0, 1.0, 255.0, 65535.0) or bool((on & (masks != top)).any()):  # two passes, no sort
+        values = torch.unique(masks)  # only to say what was found
         raise InputError(f"masks must be binary (bool, or 0 and one of 1, 255, 65535), got values "
                          f"{values[:6].tolist()}{'...' if len(values) > 6 else ''}; threshold grey images first "
                          "(e.g. image > 127)")  # fmt: skip
-    return masks != 0
+    return on
 
 
 def _memory() -> int | None:
