@@ -138,12 +138,12 @@ def _same_grid(result: Any, seq: Any) -> bool:
 def _refine_input(path: str, result: Any) -> torch.Tensor:
     """The volumes ``(T, D, H, W)`` of ``export --refine``: the input ``result`` was fitted on, checked against it.
     Silhouettes are carved with the options the result records (the defaults for a result that records none)."""
-    from .hull import CarveOptions, carve, load_silhouettes
+    from .hull import carve, load_silhouettes
     from .volumes import load_volumes
 
     if _is_silhouettes(path):
         masks, cameras, bounds, resolution = load_silhouettes(path)
-        seq = carve(masks, cameras, bounds, resolution, options=CarveOptions(**(result.carve or {})))
+        seq = carve(masks, cameras, bounds, resolution, options=result.carve_options())
     else:
         seq = load_volumes(path)
     grid = tuple(seq.volumes.shape[1:])
@@ -422,7 +422,6 @@ def _cmd_export(args: argparse.Namespace) -> int:
         write_motion_npz,
         write_urdf,
     )
-    from .hull import CarveOptions
     from .io import atomic_write, check_output_file
     from .kinematics import JointType, check_tree_options, default_root, kinematic_tree
     from .meshes import part_meshes, save_meshes
@@ -501,7 +500,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
                 "distance": {"smooth": distance.final_smooth, "band": distance.band,
                              "from": "the result" if result.config is not None else "the defaults"},
                 "carve": None if not _is_silhouettes(args.refine) else {
-                    "options": CarveOptions(**(result.carve or {})).as_dict(),
+                    "options": result.carve_options().as_dict(),
                     "from": "the result" if result.carve is not None else "the defaults"}}  # fmt: skip
         write_urdf(stage, tree, meshes)
         write_glb(stage / "motion.glb", meshes, poses, fps=args.fps)

@@ -92,6 +92,10 @@ class FitResult:
         """R."""
         return int(self.poses.shape[1])
 
+    def carve_options(self) -> CarveOptions:
+        """The carving options this result's volumes were carved with (the defaults where it records none)."""
+        return CarveOptions(**(self.carve or {}))
+
     def __repr__(self) -> str:
         shape = "x".join(map(str, self.labels.shape))
         return (f"FitResult(parts={self.parts}, frames={self.poses.shape[0]}, grid={shape}, "
@@ -154,14 +158,9 @@ class FitResult:
             raise InputError(f"{path}: a result is an .npz archive, so its name must end in .npz")
         if self.config is not None and not isinstance(self.config, FitConfig):
             raise InputTypeError(f"FitResult.config must be a FitConfig or None, got {type(self.config).__name__}")
-        if self.carve is not None:
-            try:
-                if not isinstance(self.carve, dict):
-                    raise TypeError
-                CarveOptions(**self.carve)
-            except (TypeError, InputError):
-                raise InputError(f"FitResult.carve must be CarveOptions fields (CarveOptions(...).as_dict()) or None, "
-                                 f"got {self.carve!r:.80}") from None  # fmt: skip
+        if self.carve is not None and not _is_carve_record(self.carve):
+            raise InputError(f"FitResult.carve must be CarveOptions fields (CarveOptions(...).as_dict()) or None, "
+                             f"got {self.carve!r:.80}")  # fmt: skip
         return save_npz_atomic(path, self.arrays())
 
     @classmethod
@@ -265,13 +264,16 @@ def _config(data: Any, path: str | Path) -> FitConfig | None:
         ) from None
 
 
-def _carve(data: Any, path: str | Path) -> dict[str, Any] | None:
-    if data is None:
-        return None
+def _is_carve_record(data: object) -> bool:
+    """Whether ``data`` is a dict of :class:`~artiseg.hull.CarveOptions` fields that make valid options."""
     try:
-        if not isinstance(data, dict):
-            raise TypeError
-        CarveOptions(**data)
+        CarveOptions(**data)  # type: ignore[arg-type]
     except (TypeError, InputError):
-        raise ResultFileError(f"{path}: carve_json is not a set of carving options; the file is damaged") from None
+        return False
+    return isinstance(data, dict)
+
+
+def _carve(data: Any, path: str | Path) -> dict[str, Any] | None:
+    if data is not None and not _is_carve_record(data):
+        raise ResultFileError(f"{path}: carve_json is not a set of carving options; the file is damaged")
     return data
