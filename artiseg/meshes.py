@@ -60,10 +60,10 @@ def part_meshes(
                 log.warning(
                     "part %d: no decimation to %g of its faces stays closed; its mesh is not decimated", i, keep
                 )
-            elif len(simple.faces) > 1.5 * keep * len(mesh.faces):
-                log.warning("part %d: decimated to %d faces, not the %d asked for: fewer would open the mesh", i,
-                            len(simple.faces), round(keep * len(mesh.faces)))  # fmt: skip
-            if simple.is_watertight:
+            else:
+                if len(simple.faces) > 1.5 * keep * len(mesh.faces):
+                    log.warning("part %d: decimated to %d faces, not the %d asked for: fewer would open the mesh", i,
+                                len(simple.faces), round(keep * len(mesh.faces)))  # fmt: skip
                 mesh = simple
         out.append(mesh)
     return out
@@ -79,14 +79,12 @@ def decimate(mesh: trimesh.Trimesh, keep: float) -> trimesh.Trimesh:
     three aggressiveness levels (7, fast-simplification's default, then 3 and 0) are tried until the result is
     watertight. Returns the first watertight result, or the try at ``keep`` itself if none is (or if ``mesh`` is
     not closed to begin with)."""
-    first = mesh.simplify_quadric_decimation(percent=1.0 - keep)
+    first = mesh.simplify_quadric_decimation(percent=1.0 - keep, aggression=7)
     if first.is_watertight or not mesh.is_watertight:
         return first
-    for factor in (1.0, 0.9, 1.1, 0.8, 1.25, 0.7, 1.5, 0.6, 2.0):
-        target = keep * factor
-        if target >= 1.0:
-            continue
-        for aggression in (7, 3, 0):
+    tries = [(keep * f, a) for f in (1.0, 0.9, 1.1, 0.8, 1.25, 0.7, 1.5, 0.6, 2.0) for a in (7, 3, 0)]
+    for target, aggression in tries[1:]:  # the first is the try above
+        if target < 1.0:
             simple = mesh.simplify_quadric_decimation(percent=1.0 - target, aggression=aggression)
             if simple.is_watertight:
                 return simple
