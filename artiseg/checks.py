@@ -58,7 +58,7 @@ def check_volumes(volumes: object, *, frames: int = 2) -> Tensor:
     if volumes.shape[0] == 0:
         raise InputError("volumes hold no frames (T = 0)")
     if volumes.shape[0] < frames:
-        raise InputError(f"need at least 2 frames to see any motion, got T={volumes.shape[0]}")
+        raise InputError(f"need at least {frames} frames to see any motion, got T={volumes.shape[0]}")
     if min(volumes.shape[1:]) < 3:
         raise InputError(f"each frame must be at least 3 voxels along every axis, got {tuple(volumes.shape[1:])}")
     if volumes.is_complex():
@@ -204,13 +204,16 @@ def check_rigid(poses: Tensor, name: str, *, tol: float = 1e-4, row_tol: float =
             raise error(f"{name}[{index}] is not a rigid motion: {what}{hint}")
 
 
-def check_poses(poses: object, frames: int, parts: int, name: str) -> Tensor:
+def check_poses(
+    poses: object, frames: int, parts: int, name: str, *, tol: float = 1e-4, row_tol: float = 0.0
+) -> Tensor:
     """Check ``frame_from_ref`` poses ``(T, R, 4, 4)`` of ``frames`` frames and ``parts`` parts: finite rigid
-    motions, the identity in frame 0; returns them as float64 on the CPU."""
+    motions (:func:`check_rigid`'s ``tol`` and ``row_tol``), the identity in frame 0; returns them as float64 on
+    the CPU."""
     poses = torch.as_tensor(poses).double().cpu()
     if tuple(poses.shape) != (frames, parts, 4, 4):
         raise InputError(f"{name} must be (T, R, 4, 4) = {(frames, parts, 4, 4)}, got {tuple(poses.shape)}")
-    check_rigid(poses, name)
+    check_rigid(poses, name, tol=tol, row_tol=row_tol)
     if not torch.allclose(poses[0], torch.eye(4, dtype=torch.float64).expand(parts, 4, 4), atol=1e-6):
         raise InputError(f"{name}[0] must be the identity for every part: poses map frame 0 to frame t, so frame 0 "
                          "does not move; divide by frame 0 (poses @ inverse(poses[0])) if yours start elsewhere")  # fmt: skip

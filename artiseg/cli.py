@@ -307,7 +307,9 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
     else:  # NaN or non-rigid truth would give an EPE of nothing
         from .checks import check_poses
 
-        gt_poses = check_poses(gt_poses, gt_poses.shape[0], gt_poses.shape[1], f"{truth_path}: gt_poses")
+        gt_poses = check_poses(
+            gt_poses, gt_poses.shape[0], gt_poses.shape[1], f"{truth_path}: gt_poses", tol=1e-3, row_tol=1e-6
+        )
     margin, why = None, note or f"{truth_path} has no volumes"
     if gt_poses is not None and "volumes" in truth:  # a scene file (artiseg synth): what its volumes can decide
         try:

@@ -481,6 +481,8 @@ def _as_masks(masks: object) -> Tensor:
         return masks
     if masks.is_complex():
         raise InputError(f"masks must be binary, got dtype {masks.dtype}")
+    if masks.dtype in (torch.uint16, torch.uint32, torch.uint64):  # torch has no max of these on the CPU
+        masks = masks.to(torch.int64)
     top = masks.max() if masks.numel() else masks.new_zeros(())
     on = masks != 0
     if float(top) not in (0.0, 1.0, 255.0, 65535.0) or bool((on & (masks != top)).any()):  # two passes, no sort

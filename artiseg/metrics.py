@@ -313,8 +313,9 @@ def evaluate(
 
 
 def _poses(poses: object, name: str) -> Tensor:
-    """Poses ``(T, R, 4, 4)`` checked: finite rigid motions, the identity in frame 0 (float64, CPU)."""
+    """Poses ``(T, R, 4, 4)`` checked: finite rigid motions, the identity in frame 0 (float64, CPU). The rotations
+    may be 1e-3 off, as :meth:`~artiseg.result.FitResult.load` takes them (another writer's float32)."""
     poses = torch.as_tensor(poses)
     if poses.ndim != 4:
         raise InputError(f"{name} must be (T, R, 4, 4), got shape {tuple(poses.shape)}")
-    return check_poses(poses, poses.shape[0], poses.shape[1], name)
+    return check_poses(poses, poses.shape[0], poses.shape[1], name, tol=1e-3, row_tol=1e-6)

@@ -444,3 +444,12 @@ def test_sub_points_fill_each_voxel_evenly_about_its_centre():
         assert torch.allclose(sub.mean(1), centres, atol=1e-12)  # centred on the voxel centre
         half = (s - 1) / (2 * s) * spacing  # the outermost sub-points, 1/(2s) of a voxel inside its faces
         assert torch.allclose(sub.amax(1) - centres, half.expand(2, 3)) and torch.allclose(centres - sub.amin(1), half)
+
+
+def test_unsigned_16_to_64_bit_masks_are_read():
+    # torch has no max of uint16-64 on the CPU: read as 0/1 and 0/65535 like the other integer masks
+    _, cams, masks, bounds, resolution = _scene()
+    want = carve(masks, cams, bounds, resolution).volumes
+    for dtype, on in ((np.uint16, 65535), (np.uint32, 1), (np.uint64, 255)):
+        m = masks.numpy().astype(dtype) * dtype(on)
+        assert torch.equal(carve(m, cams, bounds, resolution).volumes, want), dtype

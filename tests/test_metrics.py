@@ -68,6 +68,10 @@ def test_poses_that_are_not_rigid_motions_are_refused():
             evaluate(labels, labels, poses=good, true_poses=bad, spacing=torch.ones(3), origin=torch.zeros(3))
     with pytest.raises(InputError, match=r"poses must be \(T, R, 4, 4\)"):
         evaluate(labels, labels, poses=good[0], true_poses=good, spacing=torch.ones(3), origin=torch.zeros(3))
+    rounded = good.clone()
+    rounded[1:, :, :3, :3] *= 1 + 4e-4  # another writer's float32: result files load it, and so it is scored
+    s = evaluate(labels, labels, poses=rounded, true_poses=good, spacing=torch.ones(3), origin=torch.zeros(3))
+    assert 0 < s.epe < 1e-3
 
 
 def test_epe_of_a_known_translation():
