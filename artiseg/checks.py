@@ -133,10 +133,13 @@ def whole_number(value: object) -> int | None:
     return None
 
 
+SEED_LIMIT = 2**63  # seeds lie in [0, SEED_LIMIT): both torch's and numpy's generators take these
+
+
 def check_seed(value: object, name: str = "seed") -> int:
-    """A random seed: a whole number in ``[0, 2^63)``, which both torch's and numpy's generators take."""
+    """A random seed: a whole number in ``[0, 2^63)`` (:data:`SEED_LIMIT`)."""
     seed = whole_number(value)
-    if seed is None or not 0 <= seed < 2**63:
+    if seed is None or not 0 <= seed < SEED_LIMIT:
         raise InputError(f"{name} must be a whole number in [0, 2^63), got {value!r}")
     return seed
 

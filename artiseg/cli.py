@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from . import __version__
-from .checks import check_number, check_vector3
+from .checks import check_number, check_poses, check_vector3
 from .config import FitConfig, apply_overrides, load_config
 from .errors import ArtisegError, InputError
 
@@ -305,8 +305,6 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
         note = f"the result has {r} parts and {t} frames, {theirs}"
         gt_poses = None
     else:  # NaN or non-rigid truth would give an EPE of nothing
-        from .checks import check_poses
-
         gt_poses = check_poses(
             gt_poses, gt_poses.shape[0], gt_poses.shape[1], f"{truth_path}: gt_poses", tol=1e-3, row_tol=1e-6
         )

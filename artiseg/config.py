@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from .checks import SEED_LIMIT
 from .errors import ConfigError
 
 if sys.version_info >= (3, 11):  # pragma: no cover - depends on the interpreter
@@ -116,7 +117,7 @@ def _check(section: str, options: object, **rules: tuple[Callable[[Any], bool], 
 
 
 def _seed(v: Any) -> bool:
-    return 0 <= v < 2**63  # torch's and numpy's generators both take these
+    return 0 <= v < SEED_LIMIT
 
 
 def _positive(v: Any) -> bool:

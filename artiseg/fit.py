@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import sys
 import time
 import warnings
@@ -237,7 +238,7 @@ class ArticulatedSegmenter(nn.Module):
 def _outside_stacklevel() -> int:
     """The ``stacklevel`` of :func:`warnings.warn`, called right here, that names the first frame outside artiseg
     and torch: the user's line, whether they called :func:`fit` or an :class:`ArticulatedSegmenter`."""
-    inside = (str(Path(__file__).parent), str(Path(torch.__file__).parent))
+    inside = (str(Path(__file__).parent) + os.sep, str(Path(torch.__file__).parent) + os.sep)  # not torchvision's
     frame, level = sys._getframe(1), 1  # the frame that calls warnings.warn
     while frame is not None and frame.f_code.co_filename.startswith(inside):
         frame, level = frame.f_back, level + 1
