@@ -547,6 +547,24 @@ def test_thirteen_parts_get_thirteen_distinct_colours_and_a_key():
         assert (np.abs(key - colours[k]).max(-1) < 2).any(), k
 
 
+def test_a_view_shows_the_nearest_voxel_darker_with_its_depth():
+    from artiseg.render import part_colours, projection
+
+    labels = np.zeros((5, 2, 3), dtype=np.int64)
+    labels[0, 0, 0] = 1  # the nearest voxel, in full colour
+    labels[4, 0, 0] = 2  # behind it: hidden
+    labels[4, 1, 1] = 2  # the farthest: 30 % darker
+    labels[2, 1, 2] = 1  # half way: 15 % darker
+    rgb = projection(labels, 0).astype(int)
+    colours = part_colours(2)
+    assert rgb.shape == (2, 3, 3)
+    assert np.abs(rgb[0, 0] - colours[1]).max() <= 1
+    assert np.abs(rgb[1, 1] - 0.7 * colours[2]).max() <= 1
+    assert np.abs(rgb[1, 2] - 0.85 * colours[1]).max() <= 1
+    assert (rgb[0, 1] == 255).all() and (rgb[0, 2] == 255).all()  # nothing there: white
+    assert projection(labels, 2).shape == (5, 2, 3)
+
+
 def test_joint_plot_gives_angles_and_displacements_their_own_axes():
     from artiseg.render import PALETTE, joint_plot
 

@@ -56,6 +56,30 @@ def test_a_hinge_that_wobbles_stays_a_hinge_and_its_fit_is_refined():
     assert j.type is JointType.HINGE and math.degrees(math.acos(min(1.0, abs(float(j.axis @ axis))))) < 1.0
 
 
+def test_the_hinge_is_refined_by_least_squares_on_the_childs_points(monkeypatch):
+    # the child's translations jitter by 0.08 voxel: the closed form (the axis from the rotations, the point from
+    # the translations) is not the hinge that fits the child's points best, and the refinement lowers the residual
+    import artiseg.kinematics as kin
+
+    axis = torch.tensor([0.3, 1.0, 0.2], dtype=torch.float64)
+    axis = axis / axis.norm()
+    point = torch.tensor([6.0, 6.0, 10.0], dtype=torch.float64)
+    g = torch.Generator().manual_seed(0)
+    jitter = [0.08 * torch.randn(3, generator=g, dtype=torch.float64) for _ in range(T)]
+
+    def child(t):
+        m = about(axis_angle_to_rotation_matrix((axis * 0.08 * t)[None])[0], point).clone()
+        m[:3, 3] += jitter[t]
+        return m
+
+    poses = poses_with_child(child)
+    refined = fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN, prefer="hinge")
+    monkeypatch.setattr(kin, "_refine_hinge", lambda moved, pts, axis, point, theta, centre: (axis, point, theta))
+    closed = fit_joint(poses, two_blocks(), 1, 2, SPACING, ORIGIN, prefer="hinge")
+    assert refined.residuals["hinge"] < 0.97 * closed.residuals["hinge"]  # 0.94 here, 0.82-0.94 over 8 jitters
+    assert math.degrees(math.acos(min(1.0, abs(float(refined.axis @ axis))))) < 2.0
+
+
 def test_contacts():
     c = contacts(two_blocks())
     assert list(c) == [(1, 2)] and c[(1, 2)] > 0
@@ -104,6 +128,24 @@ def test_slider_rigid_and_ball():
     )
     j = fit_joint(ball, two_blocks(), 1, 2, SPACING, ORIGIN)
     assert j.type is JointType.BALL and float((j.point - centre).norm()) < 1e-4
+
+
+def test_a_ball_forced_on_a_hinge_takes_the_axis_point_nearest_the_contact():
+    # a hinge fixes a line, not a point: the ball's least squares leave the point free along the axis, and the
+    # fit takes the one nearest the parts' contact (about (5.5, 5.5, 9.5) voxels from the grid's origin), not
+    # the one nearest the world's origin, here 60 voxels away
+    origin = torch.tensor([50.0, -40.0, 30.0], dtype=torch.float64)
+    axis = torch.tensor([0.3, 1.0, 0.2], dtype=torch.float64)
+    axis = axis / axis.norm()
+    point = origin + torch.tensor([6.0, 6.0, 10.0], dtype=torch.float64)
+    poses = poses_with_child(lambda t: about(axis_angle_to_rotation_matrix((axis * 0.08 * t)[None])[0], point))
+    j = fit_joint(poses, two_blocks(), 1, 2, SPACING, origin, prefer="ball")
+    assert j.type is JointType.BALL and j.residuals["ball"] < 1e-6
+    off = j.point - point
+    assert float((off - (off @ axis) * axis).norm()) < 1e-4  # on the axis
+    contact = origin + torch.tensor([5.5, 5.5, 9.5], dtype=torch.float64)
+    nearest = point + ((contact - point) @ axis) * axis
+    assert float((j.point - nearest).norm()) < 0.5
 
 
 def test_a_slide_with_a_wobble_is_a_slider():

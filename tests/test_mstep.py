@@ -10,7 +10,7 @@ from artiseg.config import PoseOptimizer
 from artiseg.distance import signed_distance
 from artiseg.grid import voxel_centres
 from artiseg.mrf import mrf_log_prior
-from artiseg.mstep import PoseProblem, optimize_poses, update_mrf, update_sigma
+from artiseg.mstep import PoseProblem, optimize_poses, pack_points, update_mrf, update_sigma
 from artiseg.poses import identity_poses, transform_points
 
 N = 32
@@ -112,6 +112,44 @@ def test_gauss_newton_solves_frames_in_chunks_with_the_same_result(monkeypatch, 
     assert torch.allclose(whole[2].cost, chunked[2].cost, rtol=1e-4, atol=1e-6)
     assert whole[2].iterations.shape == chunked[2].iterations.shape == whole[2].converged.shape == (3, 2)
     assert float((whole[1] - trans).abs().max()) > 0.1  # the solver moved: the comparison is not of two starts
+
+
+def test_pack_points_leaves_out_the_points_below_the_relative_weight():
+    w = torch.tensor([[1.0, 0.5, 1e-4, 0.0, 2e-3], [0.0, 4.0, 0.0, 0.0, 0.0]])
+    index, packed = pack_points(w, 1e-3)
+    # part 1 keeps points 0, 1 and 4 (at least 1e-3 of its largest weight); part 2 keeps point 1, padded with
+    # point 0 at weight 0
+    assert index.tolist() == [[0, 1, 4], [1, 0, 0]]
+    assert torch.allclose(packed, torch.tensor([[1.0, 0.5, 2e-3], [4.0, 0.0, 0.0]]))
+    index, packed = pack_points(w, 0.0)  # no threshold: every point of positive weight
+    assert index.tolist() == [[0, 1, 2, 4], [1, 0, 0, 0]]
+
+
+def test_a_gauss_newton_step_never_raises_the_cost_nor_moves_a_point_past_its_trust_region():
+    # starts some 60 degrees and 7 voxels off, one undamped step each: a full Gauss-Newton step overshoots
+    # on some of them, and the solver must keep the start there; none may move a point by more than 4 voxels
+    problem, weights = phantom_problem()
+    n = 24
+    g = torch.Generator().manual_seed(1)
+    rot = axis_angle_to_rotation_matrix(0.6 * torch.randn(n * 2, 3, generator=g)).reshape(n, 2, 3, 3)
+    trans = 4.0 * torch.randn(n, 2, 3, generator=g)
+    problem = PoseProblem(problem.fields.expand(n, -1, -1, -1), problem.points, problem.ref_values,
+                          problem.spacing, problem.origin)  # fmt: skip
+
+    def cost(r, t):
+        return (weights * 0.5 * problem.residuals(r, t) ** 2).sum(-1)
+
+    before = cost(rot, trans)
+    r, t, info = optimize_poses(problem, rot, trans, weights, iterations=1, damping=1e-8)
+    after = cost(r, t)
+    assert torch.allclose(info.cost, after, rtol=1e-4)
+    assert bool((after <= before * (1 + 1e-5)).all())
+    moved = (transform_points(r, t, problem.points) - transform_points(rot, trans, problem.points)).norm(dim=-1)
+    moved = torch.where(weights > 0, moved, torch.zeros(())).amax(-1)  # (T, K): over each part's own points
+    assert float(moved.max()) <= 4.0 + 1e-3
+    assert int((moved > 3.5).sum()) > 0  # steps were taken to the bound: it is not met by standing still
+    kept = int((moved < 1e-3).sum())
+    assert 0 < kept < n  # some starts kept (the step would have raised their cost), most moved
 
 
 def test_update_sigma_is_weighted_rms():
