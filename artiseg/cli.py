@@ -113,7 +113,8 @@ def _carve(path: str, args: argparse.Namespace, device: torch.device) -> Any:
     from .hull import carve, load_silhouettes
 
     masks, cameras, bounds, resolution = load_silhouettes(path)
-    return carve(masks.to(device), cameras, bounds, resolution, options=_carve_options(args))
+    return carve(masks.to(device), cameras, bounds, resolution, options=_carve_options(args),
+                 progress=not args.quiet)  # fmt: skip
 
 
 def _load_input(path: str, args: argparse.Namespace, device: torch.device) -> Any:
@@ -652,6 +653,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", "-o", required=True, type=_npz_path, help="volumes .npz")
     add_carve_options(p)
     p.add_argument("--device", default="cpu", help="cpu (default) or cuda: where the carving runs")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_cmd_carve)
 
     p = sub.add_parser("eval", parents=[common], help="score a result against ground truth")

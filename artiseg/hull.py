@@ -333,6 +333,7 @@ def carve(
     *,
     options: CarveOptions | None = None,
     chunk: int = 65536,
+    progress: bool = False,
 ) -> VolumeSequence:
     """Carve the visual hull of every frame.
 
@@ -342,6 +343,7 @@ def carve(
         bounds: ``(2, 3)`` world box (low corner, high corner); resolution: ``(3,)`` voxels ``(D, H, W)``.
         options: :class:`CarveOptions`.
         chunk: voxels per batch (memory: T x C x chunk booleans).
+        progress: show a progress bar on stderr (one step a batch).
 
     Returns:
         A :class:`~artiseg.volumes.VolumeSequence` of bool occupancy ``(T, D, H, W)`` on the masks' device.
@@ -421,7 +423,12 @@ def carve(
     seen_any = torch.zeros(total, dtype=torch.bool, device=dev)
     camera_sees = torch.zeros(c, dtype=torch.bool, device=dev)
     step = max(1, size // options.subsamples**3)  # voxels a batch: T x C x chunk booleans, whatever the sub-points
-    for start in range(0, total, step):
+    batches = range(0, total, step)
+    if progress:
+        from tqdm.auto import tqdm
+
+        batches = tqdm(batches, desc="artiseg carve", unit="batch", leave=False)
+    for start in batches:
         flat = torch.arange(start, min(start + step, total), device=dev)
         index = torch.stack(torch.unravel_index(flat, shape), -1)  # (n, 3) voxel indices, C order
         centres = world_from_voxel(index.double(), sp_d, org_d)

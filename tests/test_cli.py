@@ -156,7 +156,7 @@ def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
         == 0
     )
     vol = tmp_path / "hull.npz"
-    assert main(["carve", str(sil), "--out", str(vol)]) == 0
+    assert main(["carve", str(sil), "--out", str(vol), "--quiet"]) == 0
     with np.load(vol) as v, np.load(sil) as s:
         assert v["volumes"].shape == (9, 24, 24, 24)
         assert bool((v["volumes"] >= s["volumes"]).all())  # the hull contains the object

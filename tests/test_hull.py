@@ -71,6 +71,20 @@ def test_carved_hull_contains_the_object_and_little_else():
     assert bool((carve(masks, cams, bounds, resolution, options=CarveOptions(subsamples=2)).volumes >= hull).all())
 
 
+def test_carve_shows_its_progress_on_request_and_carves_the_same(capsys):
+    occ = sphere_sequence()
+    cams = cameras(8)
+    masks = render_silhouettes(occ, SPACING, ORIGIN, cams)
+    bounds, resolution = grid_box((N, N, N), SPACING, ORIGIN)
+    quiet = carve(masks, cams, bounds, resolution, chunk=4096).volumes
+    assert capsys.readouterr().err == ""
+    shown = carve(masks, cams, bounds, resolution, chunk=4096, progress=True).volumes
+    err = capsys.readouterr().err
+    batches = -(-(N**3) // 4096)
+    assert "artiseg carve" in err and f"/{batches} " in err  # a bar of one step a batch
+    assert torch.equal(quiet, shown)
+
+
 def test_tolerance_survives_a_broken_camera():
     occ = sphere_sequence()
     cams = cameras(8)
