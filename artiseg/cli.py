@@ -222,7 +222,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         from .scenes import ROBOTS, make_robot
 
         if not args.name:
-            raise InputError(f"synth robot needs a robot name: one of {', '.join(ROBOTS)}")
+            raise InputError(f"synth robot needs a robot: one of {', '.join(ROBOTS)}, or a .urdf file")
         unused = [flag for flag, value in (("--noise", args.noise), ("--spacing", args.spacing)) if value is not None]
         if unused:
             raise InputError(f"{' and '.join(unused)}: synth arm only; a robot keeps its URDF's units (metres) "
@@ -235,7 +235,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         if args.name:
             from .scenes import ROBOTS
 
-            hint = f"for a robot: synth robot {args.name}" if args.name in ROBOTS else f"robots: {', '.join(ROBOTS)}"
+            robot = args.name in ROBOTS or args.name.lower().endswith(".urdf")
+            hint = f"for a robot: synth robot {args.name}" if robot else f"robots: {', '.join(ROBOTS)}"
             raise InputError(f"synth arm takes no name (got {args.name!r}); {hint}")
         arm = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise or 0.0,
                        spacing=1.0 if args.spacing is None else args.spacing, seed=args.seed)  # fmt: skip
@@ -629,8 +630,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=_cmd_fit)
 
     p = sub.add_parser("synth", parents=[common], help="generate a synthetic sequence with ground truth")
-    p.add_argument("kind", choices=["arm", "robot"], help="the paper's arm, or a bundled robot (needs artiseg[scenes])")
-    p.add_argument("name", nargs="?", help="robot: panda, xarm6, a1 or mini_cheetah")
+    p.add_argument(
+        "kind", choices=["arm", "robot"], help="the paper's arm, or a robot from a URDF (needs artiseg[scenes])"
+    )
+    p.add_argument("name", nargs="?", help="robot: panda, xarm6, a1, mini_cheetah, or a .urdf file (its path, or one in "
+                   "pybullet_data)")  # fmt: skip
     p.add_argument("--out", "-o", required=True, type=_npz_path, help="sequence .npz")
     p.add_argument("--frames", type=int, default=201, help="frames T (default 201)")
     p.add_argument("--grid", type=int, default=64, help="voxels along each axis of the cubic grid (default 64)")

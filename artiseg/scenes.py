@@ -1,7 +1,7 @@
 """Articulated robots with real meshes as test scenes (optional extra: ``pip install artiseg[scenes]``).
 
-Models come from the ``pybullet`` package's bundled data (``pybullet_data``), parsed with ``yourdfpy`` and
-``trimesh``; nothing is fetched at run time. Links joined by fixed joints form one rigid part; a part without
+Models come from the ``pybullet`` package's bundled data (``pybullet_data``), or from any URDF file the user
+names, parsed with ``yourdfpy`` and ``trimesh``; nothing is fetched at run time. Links joined by fixed joints form one rigid part; a part without
 geometry is merged into its parent. Every link's meshes are voxelised once in the link's frame (surface
 voxelisation, then filled: most link meshes are not watertight) at half the grid's pitch; each frame then moves
 those points by the link's pose and marks the voxels they fall in, so every frame is voxelised consistently.
@@ -47,32 +47,77 @@ def _data_dir() -> str:
     return str(pybullet_data.getDataPath())
 
 
-def load_robot(name: str) -> Any:
-    """The ``yourdfpy.URDF`` of a bundled robot, meshes loaded (``package://`` paths resolved locally)."""
-    if name not in ROBOTS:
-        raise InputError(f"unknown robot {name!r}; choose one of {', '.join(ROBOTS)}")
+def _urdf_path(name: str | os.PathLike[str]) -> tuple[str, str | None]:
+    """The URDF file of ``name`` and the ``pybullet_data`` folder (None where a user's file needs no pybullet)."""
+    text = os.fspath(name)
+    if text in ROBOTS:
+        data = _data_dir()
+        return os.path.join(data, ROBOTS[text]), data
+    if not text.lower().endswith(".urdf"):
+        raise InputError(f"unknown robot {text!r}; choose one of {', '.join(ROBOTS)}, or give a path to a .urdf file")
+    try:
+        data: str | None = _data_dir()
+    except InputError:  # a user's own URDF needs no pybullet
+        data = None
+    if os.path.isfile(text):
+        return text, data
+    if data is not None and os.path.isfile(os.path.join(data, text)):
+        return os.path.join(data, text), data
+    where = "a path nor a file of pybullet_data" if data is not None else "a path (and pybullet_data is not installed)"
+    raise InputError(f"no URDF file {text!r}: neither {where}")
+
+
+def load_robot(name: str | os.PathLike[str]) -> Any:
+    """The ``yourdfpy.URDF`` of a robot, meshes loaded (``package://`` paths resolved locally).
+
+    Args:
+        name: a bundled robot (one of :data:`ROBOTS`), the path of a ``.urdf`` file, or a ``.urdf`` path inside
+            ``pybullet_data`` (such as ``"kuka_iiwa/model.urdf"``). Mesh paths resolve against the URDF's folder,
+            then against ``pybullet_data``.
+    """
+    path, data = _urdf_path(name)
     try:
         import yourdfpy
     except ImportError:
         raise InputError(
             "robot scenes need the 'scenes' extra: pip install 'artiseg[scenes]' (pybullet, yourdfpy)"
         ) from None
-    data = _data_dir()
-    path = os.path.join(data, ROBOTS[name])
-    robot_dir = os.path.dirname(path)
+    robot_dir = os.path.dirname(os.path.abspath(path))
+    roots = [robot_dir] if data is None else [robot_dir, data]
 
     def resolve(fname: str) -> str:
         rest = fname[len("package://") :] if fname.startswith("package://") else fname
-        for cand in (
-            os.path.join(robot_dir, rest),
-            os.path.join(data, rest),
-            os.path.join(robot_dir, rest.split("/", 1)[-1]),
-        ):
+        for cand in (*(os.path.join(r, rest) for r in roots), os.path.join(robot_dir, rest.split("/", 1)[-1])):
             if os.path.exists(cand):
                 return cand
         return os.path.join(robot_dir, rest)
 
-    return yourdfpy.URDF.load(path, filename_handler=resolve, load_meshes=True, build_scene_graph=True)
+    try:
+        robot = yourdfpy.URDF.load(path, filename_handler=resolve, load_meshes=True, build_scene_graph=True)
+    except Exception as err:  # yourdfpy raises lxml's, ValueError, KeyError... on a file it cannot read
+        raise InputError(f"{path} is not a URDF that yourdfpy can read: {err}") from None
+    if not robot.robot.links:
+        raise InputError(f"{path} has no links")
+    return robot
+
+
+def _primitive(geom: Any) -> Any:
+    """A URDF box, cylinder (about z, centred) or sphere as a trimesh, or None."""
+    import trimesh
+
+    if geom.box is not None and geom.box.size is not None:
+        return trimesh.creation.box(extents=np.asarray(geom.box.size, dtype=float))
+    if geom.cylinder is not None:
+        return trimesh.creation.cylinder(radius=float(geom.cylinder.radius), height=float(geom.cylinder.length),
+                                         sections=48)  # fmt: skip
+    if geom.sphere is not None:
+        return trimesh.creation.icosphere(subdivisions=3, radius=float(geom.sphere.radius))
+    return None
+
+
+def _has_geometry(link: Any) -> bool:
+    return any(v.geometry is not None and (v.geometry.mesh is not None or _primitive(v.geometry) is not None)
+               for v in link.visuals)  # fmt: skip
 
 
 def _link_mesh(robot: Any, link: Any) -> Any:
@@ -81,15 +126,20 @@ def _link_mesh(robot: Any, link: Any) -> Any:
     parts = []
     for visual in link.visuals:
         geom = visual.geometry
+        if geom is None:
+            continue
         if geom.mesh is None:
-            continue
-        key = robot._filename_handler(geom.mesh.filename)  # noqa: SLF001 - yourdfpy's own resolver
-        try:
-            mesh = trimesh.load(key, force="mesh")
-        except (ValueError, OSError):
-            continue
-        if geom.mesh.scale is not None:
-            mesh.apply_scale(np.asarray(geom.mesh.scale, dtype=float))
+            mesh = _primitive(geom)
+            if mesh is None:
+                continue
+        else:
+            key = robot._filename_handler(geom.mesh.filename)  # noqa: SLF001 - yourdfpy's own resolver
+            try:
+                mesh = trimesh.load(key, force="mesh")
+            except (ValueError, OSError):
+                continue
+            if geom.mesh.scale is not None:
+                mesh.apply_scale(np.asarray(geom.mesh.scale, dtype=float))
         if visual.origin is not None:
             mesh.apply_transform(visual.origin)
         if len(mesh.faces):
@@ -110,7 +160,7 @@ def rigid_groups(robot: Any) -> tuple[list[list[str]], dict[str, int]]:
     while i < len(order):
         order.extend(children.get(order[i], []))
         i += 1
-    has_geo = {link.name: any(v.geometry.mesh is not None for v in link.visuals) for link in robot.robot.links}
+    has_geo = {link.name: _has_geometry(link) for link in robot.robot.links}
     group: dict[str, int] = {}
     groups: list[list[str]] = []
     geo: list[bool] = []
@@ -138,13 +188,28 @@ def rigid_groups(robot: Any) -> tuple[list[list[str]], dict[str, int]]:
                 group[link] = parent
             groups[parent].extend(groups[g])
             groups[g] = []
+    # a base without geometry (a "world" link) is no part: its one moving child group takes it in, and moves the
+    # merged part (its first link with geometry leads, see make_robot); with several, the scene has no root part
+    while not geo[0]:
+        below = [g for g in range(1, len(groups)) if groups[g] and group[parent_of[groups[g][0]][0]] == 0]
+        if len(below) != 1:
+            raise InputError(
+                f"the base link {base!r} has no geometry and {len(below)} moving child links: the scene would have "
+                "a part that no voxel shows; give the base a visual, or make its child joints fixed"
+            )
+        g = below[0]
+        for link in groups[g]:
+            group[link] = 0
+        groups[0].extend(groups[g])
+        groups[g] = []
+        geo[0] = True
     keep = [g for g in range(len(groups)) if groups[g]]
     remap = {g: k for k, g in enumerate(keep)}
     return [groups[g] for g in keep], {link: remap[g] for link, g in group.items()}
 
 
 def make_robot(
-    name: str,
+    name: str | os.PathLike[str],
     *,
     frames: int = 101,
     grid: int = 64,
@@ -157,7 +222,7 @@ def make_robot(
     """A bundled robot moving along smooth joint trajectories, voxelised with ground truth.
 
     Args:
-        name: one of :data:`ROBOTS`.
+        name: one of :data:`ROBOTS`, or a ``.urdf`` file (see :func:`load_robot`).
         frames: T. grid: N (cubic grid that holds the robot in every frame).
         amplitude: each joint moves by this fraction of its half range, at most ``max_angle`` rad (0.05 m for a
             slider), clipped to its limits. At 64^3 a link is a few voxels thick: with sweeps of at most 0.72 rad
@@ -202,8 +267,14 @@ def make_robot(
     else:
         joint_ease = np.repeat(ease[:, None], len(joints), 1)
     meshes = {link.name: _link_mesh(robot, link) for link in robot.robot.links}
+    lost = [link.name for link in robot.robot.links if meshes[link.name] is None and _has_geometry(link)]
+    if all(m is None for m in meshes.values()):
+        raise InputError(f"no link of {name} has geometry to voxelise (a mesh file that loads, a box, a cylinder or a "
+                         "sphere); check the mesh paths")  # fmt: skip
+    if lost:
+        log.warning("the meshes of these links of %s did not load, so they are left out: %s", name, ", ".join(lost))
     # link poses in every frame (base frame), then the moving base
-    link_poses = {n: np.empty((frames, 4, 4)) for n, m in meshes.items() if m is not None}
+    link_poses = {n: np.empty((frames, 4, 4)) for n in meshes}
     base = np.repeat(np.eye(4)[None], frames, 0)
     for t in range(frames):
         q = np.asarray(start) + joint_ease[t] * (np.asarray(end) - np.asarray(start))
@@ -265,7 +336,7 @@ def make_robot(
     # ground truth: each part moves with its first link
     poses = torch.empty(frames, len(groups), 4, 4, dtype=torch.float64)
     for g, links in enumerate(groups):
-        anchor = next(link for link in links if link in link_poses)
+        anchor = next((link for link in links if meshes[link] is not None), links[0])  # not a bare base link
         p = torch.from_numpy(link_poses[anchor])
         poses[:, g] = p @ torch.linalg.inv(p[0])
     return SyntheticSequence(

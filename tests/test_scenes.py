@@ -1,4 +1,6 @@
-"""Robot scenes from pybullet's bundled URDFs (skipped without the 'scenes' extra)."""
+"""Robot scenes from pybullet's bundled URDFs and a user's own (skipped without the 'scenes' extra)."""
+
+import math
 
 import pytest
 import torch
@@ -36,8 +38,69 @@ def test_xarm_scene_ground_truth_is_consistent():
 
 
 def test_unknown_robot():
-    with pytest.raises(InputError, match="choose one of panda, xarm6, a1, mini_cheetah"):
+    with pytest.raises(InputError, match="choose one of panda, xarm6, a1, mini_cheetah, or give a path to a .urdf"):
         make_robot("r2d2")
+    with pytest.raises(InputError, match="no URDF file 'nowhere/robot.urdf'"):
+        make_robot("nowhere/robot.urdf")
+
+
+URDF = """<?xml version="1.0"?>
+<robot name="toy">
+  <link name="world"/>
+  <joint name="mount" type="{mount}"><parent link="world"/><child link="base"/><axis xyz="0 0 1"/>
+    <limit lower="-0.5" upper="0.5" effort="1" velocity="1"/></joint>
+  <link name="base"><visual><geometry><box size="0.4 0.4 0.2"/></geometry></visual></link>
+  <joint name="elbow" type="revolute"><parent link="base"/><child link="arm"/>
+    <origin xyz="0 0 0.1"/><axis xyz="1 0 0"/><limit lower="-1" upper="1" effort="1" velocity="1"/></joint>
+  <link name="arm"><visual><origin xyz="0 0 0.3"/><geometry><cylinder radius="0.06" length="0.6"/></geometry>
+    </visual></link>
+  <joint name="tip_mount" type="fixed"><parent link="arm"/><child link="tip"/><origin xyz="0 0 0.6"/></joint>
+  <link name="tip"><visual><geometry><sphere radius="0.1"/></geometry></visual></link>
+  {extra}
+</robot>
+"""
+
+
+@pytest.mark.parametrize("mount", ["fixed", "revolute"])
+def test_a_users_urdf_of_boxes_cylinders_and_spheres_makes_a_scene(tmp_path, mount):
+    # a base link without geometry ("world") is no part, fixed to its child or moving it: the child's group takes
+    # it in; the fixed sphere is one part with the cylinder it sits on
+    path = tmp_path / "toy.urdf"
+    path.write_text(URDF.format(mount=mount, extra=""))
+    s = make_robot(path, frames=5, grid=48)
+    assert s.part_names == ("world", "arm")
+    assert sorted(torch.unique(s.labels).tolist()) == [0, 1, 2]
+    sizes = torch.bincount(s.labels.flatten())[1:].double() * float(s.spacing[0]) ** 3
+    # the box, and the cylinder with the sphere, voxelised (surface voxels count whole: a little more)
+    assert 0.8 < float(sizes[0]) / (0.4 * 0.4 * 0.2) < 1.4
+    assert 0.8 < float(sizes[1]) / (math.pi * 0.06**2 * 0.6 + 4 / 3 * math.pi * 0.1**3) < 1.4
+    (j,) = s.joints
+    assert (j.parent, j.child, j.type) == (1, 2, "hinge")
+    rel = torch.linalg.inv(s.poses[-1, 0]) @ s.poses[-1, 1]
+    assert torch.allclose(rel[:3, :3] @ j.axis, j.axis, atol=1e-6)  # the hinge turns about its true axis
+    assert torch.allclose(rel[:3, :3] @ j.point + rel[:3, 3], j.point, atol=1e-6)
+    assert not torch.allclose(rel[:3, :3], torch.eye(3, dtype=rel.dtype), atol=1e-3)  # and it turns
+
+
+def test_a_urdf_that_cannot_make_a_scene_is_refused(tmp_path):
+    bad = tmp_path / "broken.urdf"
+    bad.write_text("a robot")
+    with pytest.raises(InputError, match="is not a URDF that yourdfpy can read"):
+        make_robot(bad, frames=2, grid=16)
+    lost = tmp_path / "lost.urdf"
+    lost.write_text('<robot name="x"><link name="a"><visual><geometry><mesh filename="package://x/gone.stl"/>'
+                    "</geometry></visual></link></robot>")  # fmt: skip
+    with pytest.raises(InputError, match="no link of .*lost.urdf has geometry to voxelise"):
+        make_robot(lost, frames=2, grid=16)
+    two = tmp_path / "two.urdf"
+    extra = (
+        '<joint name="other" type="revolute"><parent link="world"/><child link="side"/><axis xyz="0 1 0"/>'
+        '<limit lower="-1" upper="1" effort="1" velocity="1"/></joint>'
+        '<link name="side"><visual><geometry><box size="0.1 0.1 0.1"/></geometry></visual></link>'
+    )
+    two.write_text(URDF.format(mount="revolute", extra=extra))
+    with pytest.raises(InputError, match="base link 'world' has no geometry and 2 moving child links"):
+        make_robot(two, frames=2, grid=16)
 
 
 def test_true_joints_are_fixed_by_the_relative_motions():
