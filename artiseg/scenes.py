@@ -1,8 +1,8 @@
 """Articulated robots with real meshes as test scenes (optional extra: ``pip install artiseg[scenes]``).
 
 Models come from the ``pybullet`` package's bundled data (``pybullet_data``), or from any URDF file the user
-names, parsed with ``yourdfpy`` and ``trimesh``; nothing is fetched at run time. Links joined by fixed joints form one rigid part; a part without
-geometry is merged into its parent. Every link's meshes are voxelised once in the link's frame (surface
+names, parsed with ``yourdfpy`` and ``trimesh``; nothing is fetched at run time. Links joined by fixed joints
+form one rigid part; a part without geometry is merged into its parent. Every link's meshes are voxelised once in the link's frame (surface
 voxelisation, then filled: most link meshes are not watertight) at half the grid's pitch; each frame then moves
 those points by the link's pose and marks the voxels they fall in, so every frame is voxelised consistently.
 The joints follow smooth ease-in/ease-out trajectories inside their limits, and the base moves too.
@@ -244,6 +244,10 @@ def make_robot(
     groups, part_of = rigid_groups(robot)
     rng = np.random.default_rng(seed)
     joints = [robot.joint_map[n] for n in robot.actuated_joint_names]
+    multi = [f"{j.name} ({j.type})" for j in joints if j.type not in ("revolute", "continuous", "prismatic")]
+    if multi:
+        raise InputError(f"{name} has joints of several degrees of freedom: {', '.join(multi)}; scenes move "
+                         "revolute, continuous and prismatic joints only")  # fmt: skip
     start, end = [], []
     for j in joints:
         lo, hi = (

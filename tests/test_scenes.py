@@ -92,6 +92,10 @@ def test_a_urdf_that_cannot_make_a_scene_is_refused(tmp_path):
                     "</geometry></visual></link></robot>")  # fmt: skip
     with pytest.raises(InputError, match="no link of .*lost.urdf has geometry to voxelise"):
         make_robot(lost, frames=2, grid=16)
+    free = tmp_path / "free.urdf"
+    free.write_text(URDF.format(mount="floating", extra=""))
+    with pytest.raises(InputError, match=r"joints of several degrees of freedom: mount \(floating\)"):
+        make_robot(free, frames=2, grid=16)
     two = tmp_path / "two.urdf"
     extra = (
         '<joint name="other" type="revolute"><parent link="world"/><child link="side"/><axis xyz="0 1 0"/>'
