@@ -25,8 +25,8 @@ from .config import FitConfig, HullFinal, InitMethod
 from .estep import e_step
 from .likelihood import frame_weights, hull_loglik, integrate_frames, outlier_loglik, robust_loglik
 from .mrf import NeighbourCounts
-from .mstep import PoseProblem, PoseStepInfo, optimize_poses, update_mrf, update_sigma
-from .poses import interpolate_poses
+from .mstep import PoseProblem, PoseStepInfo, cheapest_starts, optimize_poses, update_mrf, update_sigma
+from .poses import interpolate_poses, neighbour_poses
 from .start import Starts
 from .state import EMState, select_frames
 
@@ -141,16 +141,34 @@ class _Engine:
         hull = hull_loglik(res + problem.ref_values, margin * self.voxel, penalty, self.frames - 1, tolerance)
         return torch.cat([evidence[:1], evidence[1:] + hull])
 
+    def _warm_starts(self, state: EMState, sub: PoseProblem) -> tuple[Tensor, Tensor]:
+        """Every frame's start for the final refinement from the EM frames' poses: for a frame between two EM
+        frames, the cheapest (:func:`~artiseg.mstep.cheapest_starts`, capped at 2 voxels) of the geodesic
+        interpolations about the world origin and about each part's centroid, and the two EM frames' own poses. A
+        small part that turns far between EM frames can be started off its path by interpolation alone, and the
+        refinement then loses it (its voxels outside the later hulls, its posterior gone)."""
+        known = torch.cat([self.em_frames.new_zeros(1), self.em_frames])
+        kr, kt = state.rotation[known], state.translation[known]
+        w = state.posterior[1:]
+        centre = (w @ self.problem.points) / w.sum(1, keepdim=True).clamp(min=1e-12)  # (K, 3)
+        candidates = [interpolate_poses(known, kr, kt, self.frames),
+                      interpolate_poses(known, kr, kt, self.frames, centre=centre)]  # fmt: skip
+        near_r, near_t = neighbour_poses(known, kr, kt, self.frames)
+        rots = torch.stack([candidates[0][0], candidates[1][0], near_r[0], near_r[1]])
+        trans = torch.stack([candidates[0][1], candidates[1][1], near_t[0], near_t[1]])
+        r, t = cheapest_starts(sub, rots[:, 1:], trans[:, 1:], w, cap=2.0 * self.voxel,
+                               min_weight=self.config.pose.min_weight)  # fmt: skip
+        return torch.cat([kr[:1], r]), torch.cat([kt[:1], t])
+
     def finish(self, state: EMState) -> EMState:
         """Refine every frame's poses with the final posterior and integrate the evidence of all frames."""
         cfg = self.config
         p = self.problem
         rot, trans = state.rotation, state.translation
-        if len(self.em_frames) != self.frames - 1:
-            known = torch.cat([self.em_frames.new_zeros(1), self.em_frames])
-            rot, trans = interpolate_poses(known, rot[known], trans[known], self.frames)
         every = select_frames(self.frames, 1, device=p.points.device)
         sub = self._subproblem(every, self.final_problem)
+        if len(self.em_frames) != self.frames - 1:
+            rot, trans = self._warm_starts(state, sub)
         eps = cfg.model.frame_outlier
         with torch.no_grad():
             res = sub.residuals(rot[1:], trans[1:])

@@ -149,6 +149,13 @@ def fit(
     grid[:, flat] = lam
     posterior = grid.reshape(parts + 1, *volumes.shape[1:])
     labels = posterior.argmax(0)
+    sizes = torch.bincount(labels.flatten(), minlength=parts + 1)[1:].tolist()
+    empty = [i + 1 for i, n in enumerate(sizes) if n == 0]
+    if empty:
+        log.warning(
+            "part(s) %s ended with no voxels: the fit found %d parts that the data tell apart, not %d; fit fewer "
+            "parts, or start from labels you have (init_labels, artiseg fit --start)", empty, parts - len(empty), parts,
+        )  # fmt: skip
     # Back to plain world coordinates: x = y + origin, so t_world = t + o - R o.
     rot, trans = nearest_rotations(state.rotation.double()), state.translation.double()  # exact to float64
     o = origin64.to(device)

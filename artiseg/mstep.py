@@ -38,6 +38,7 @@ __all__ = [
     "PoseProblem",
     "PoseStepInfo",
     "pack_points",
+    "cheapest_starts",
     "optimize_poses",
     "update_sigma",
     "update_mrf",
@@ -317,6 +318,43 @@ def optimize_poses(
         problem, rotation, translation, index, w,
         optimizer=optimizer, iterations=iterations, lr=lr, tol=tol, robust_scale=robust_scale,
     )  # fmt: skip
+
+
+def cheapest_starts(
+    problem: PoseProblem,
+    rotations: Tensor,
+    translations: Tensor,
+    weights: Tensor,
+    *,
+    cap: float,
+    min_weight: float = 1e-3,
+) -> tuple[Tensor, Tensor]:
+    """Of several candidate poses for every (frame, part), the one whose residuals fit the part's points best.
+
+    The cost is the weighted squared residual capped at ``cap`` (world units): a candidate far off costs the same
+    however far. Ties go to the first candidate.
+
+    Args:
+        problem: the fields of the T frames and the points.
+        rotations: ``(C, T, K, 3, 3)`` and translations ``(C, T, K, 3)``: C candidates.
+        weights: ``(K, P)`` per-point weight of each part.
+
+    Returns:
+        ``(T, K, 3, 3)`` and ``(T, K, 3)``.
+    """
+    index, w = pack_points(weights, min_weight)
+    with torch.no_grad():
+        costs = torch.stack(
+            [
+                (w * problem.residuals(r, t, index).square().clamp(max=cap * cap)).sum(-1)
+                for r, t in zip(rotations, translations, strict=True)
+            ]
+        )  # (C, T, K); fmt: skip
+    best = costs.argmin(0)  # (T, K): the first of equal costs
+    pick = best[None, ..., None]
+    rot = torch.gather(rotations, 0, pick[..., None].expand(1, *rotations.shape[1:]))[0]
+    trans = torch.gather(translations, 0, pick.expand(1, *translations.shape[1:]))[0]
+    return rot, trans
 
 
 def update_sigma(residual: Tensor, weights: Tensor, sigma_min: float) -> Tensor:

@@ -23,6 +23,7 @@ __all__ = [
     "to_matrix",
     "from_matrix",
     "interpolate_poses",
+    "neighbour_poses",
     "unwrap_angles",
     "PoseField",
 ]
@@ -101,17 +102,22 @@ def from_matrix(matrix: Tensor) -> tuple[Tensor, Tensor]:
     return matrix[..., :3, :3].clone(), matrix[..., :3, 3].clone()
 
 
-def interpolate_poses(known: Tensor, rotation: Tensor, translation: Tensor, frames: int) -> tuple[Tensor, Tensor]:
+def interpolate_poses(
+    known: Tensor, rotation: Tensor, translation: Tensor, frames: int, *, centre: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """Fill in poses between known frames (used to warm-start frames that were not tracked).
 
     Args:
         known: ``(K,)`` increasing frame indices, the first 0 and the last ``frames - 1``.
         rotation: ``(K, R, 3, 3)`` and translation ``(K, R, 3)`` at those frames.
         frames: T.
+        centre: optional ``(R, 3)`` frame-0 point of each part (its centroid) that moves on a straight line
+            between known frames; default the world origin (the translations interpolated linearly). A part far
+            from the origin that turns by a large angle between known frames strays from its path about the origin.
 
     Returns:
         ``(T, R, 3, 3)`` and ``(T, R, 3)``: rotations interpolated along the geodesic (axis-angle of the
-        relative rotation), translations linearly.
+        relative rotation), ``R c + t`` linearly.
     """
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
@@ -124,8 +130,20 @@ def interpolate_poses(known: Tensor, rotation: Tensor, translation: Tensor, fram
     aa = rotation_matrix_to_axis_angle(rel.reshape(-1, 3, 3)).reshape(rel.shape[:-2] + (3,))
     step = axis_angle_to_rotation_matrix((aa * w[:, None, None]).reshape(-1, 3)).reshape(rel.shape)
     rot = step @ r0
-    trans = translation[lo] + (translation[hi] - translation[lo]) * w[:, None, None]
-    return rot, trans
+    c = rotation.new_zeros(rotation.shape[1], 3) if centre is None else centre.to(rotation)
+    x0 = (r0 @ c.unsqueeze(-1)).squeeze(-1) + translation[lo]  # (T, R, 3): where the centre is at each end
+    x1 = (r1 @ c.unsqueeze(-1)).squeeze(-1) + translation[hi]
+    x = x0 + (x1 - x0) * w[:, None, None]
+    return rot, x - (rot @ c.unsqueeze(-1)).squeeze(-1)
+
+
+def neighbour_poses(known: Tensor, rotation: Tensor, translation: Tensor, frames: int) -> tuple[Tensor, Tensor]:
+    """The poses of the known frames on either side of every frame: ``(2, T, R, 3, 3)`` and ``(2, T, R, 3)``,
+    the one before (at or before) first, then the one after (at or after). Arguments as :func:`interpolate_poses`."""
+    t = torch.arange(frames, device=known.device)
+    after = torch.searchsorted(known, t, right=False).clamp(0, len(known) - 1)
+    before = torch.searchsorted(known, t, right=True).clamp(1, len(known)) - 1
+    return torch.stack([rotation[before], rotation[after]]), torch.stack([translation[before], translation[after]])
 
 
 def unwrap_angles(angles: Tensor) -> Tensor:

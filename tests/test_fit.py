@@ -129,6 +129,31 @@ def test_one_part():
     assert r.poses.shape == (9, 1, 4, 4) and int(r.labels.max()) == 1
 
 
+def test_a_part_that_ends_without_voxels_is_named(monkeypatch, caplog):
+    # EM can lose a part (on the carved mini cheetah one did, before the final starts were chosen by their cost):
+    # the result keeps the part count the user asked for, and a warning names the part instead of the export
+    # refusing it later
+    import dataclasses
+    import sys
+
+    fit_module = sys.modules["artiseg.fit"]  # the module: artiseg.fit is the function
+    real = fit_module.run_em
+
+    def lose_part_2(*args, **kwargs):
+        state = real(*args, **kwargs)
+        lam = state.posterior.clone()
+        lam[1] += lam[2]
+        lam[2] = 0
+        return dataclasses.replace(state, posterior=lam)
+
+    monkeypatch.setattr(fit_module, "run_em", lose_part_2)
+    arm = artiseg.make_arm(frames=9, grid=24)
+    with caplog.at_level("WARNING", logger="artiseg"):
+        r = artiseg.fit(arm.volumes, 3)
+    assert r.parts == 3 and int((r.labels == 2).sum()) == 0
+    assert "part(s) [2] ended with no voxels: the fit found 2 parts that the data tell apart, not 3" in caplog.text
+
+
 def test_results_hold_exact_rotations_and_old_files_load(small_fit, tmp_path):
     from artiseg.checks import not_rotations
 

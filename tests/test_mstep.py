@@ -10,7 +10,7 @@ from artiseg.config import PoseOptimizer
 from artiseg.distance import signed_distance
 from artiseg.grid import voxel_centres
 from artiseg.mrf import mrf_log_prior
-from artiseg.mstep import PoseProblem, optimize_poses, pack_points, update_mrf, update_sigma
+from artiseg.mstep import PoseProblem, cheapest_starts, optimize_poses, pack_points, update_mrf, update_sigma
 from artiseg.poses import identity_poses, transform_points
 
 N = 32
@@ -150,6 +150,25 @@ def test_a_gauss_newton_step_never_raises_the_cost_nor_moves_a_point_past_its_tr
     assert int((moved > 3.5).sum()) > 0  # steps were taken to the bound: it is not met by standing still
     kept = int((moved < 1e-3).sum())
     assert 0 < kept < n  # some starts kept (the step would have raised their cost), most moved
+
+
+def test_cheapest_starts_picks_each_frame_and_parts_best_candidate():
+    # candidates: the identity (right for the fixed part), the true motion (right for the moving part) and one
+    # 5 voxels off; every (frame, part) gets its own best, and the far one never wins
+    _, _, _, rot_true, trans_true = phantom()
+    problem, weights = phantom_problem(lambda sdf: torch.cat([sdf[1:], sdf[1:]]))  # 2 frames alike
+    eye, zero = torch.eye(3).expand(2, 2, 3, 3), torch.zeros(2, 2, 3)
+    true_r, true_t = rot_true.float().expand(2, 2, 3, 3), trans_true.float().expand(2, 2, 3)
+    far_t = true_t + torch.tensor([5.0, 0.0, 0.0])
+    # frame 1 lists the candidates in another order: the choice follows the cost, not the position
+    rots = torch.stack([torch.stack([eye[0], true_r[0]]), torch.stack([true_r[1], eye[1]]), true_r])
+    trans = torch.stack([torch.stack([zero[0], true_t[0]]), torch.stack([true_t[1], zero[1]]), far_t])
+    r, t = cheapest_starts(problem, rots, trans, weights, cap=2.0)
+    assert r.shape == (2, 2, 3, 3) and t.shape == (2, 2, 3)
+    for f in range(2):
+        torch.testing.assert_close(t[f, 0], torch.zeros(3))  # the fixed part: the identity
+        torch.testing.assert_close(t[f, 1], trans_true.float())  # the moving part: its true motion
+        torch.testing.assert_close(r[f, 1], rot_true.float())
 
 
 def test_update_sigma_is_weighted_rms():

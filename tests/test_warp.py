@@ -6,6 +6,7 @@ from artiseg.poses import (
     apply_twist,
     identity_poses,
     interpolate_poses,
+    neighbour_poses,
     reorthonormalize,
     transform_points,
 )
@@ -120,6 +121,33 @@ def test_interpolate_poses_from_a_non_identity_start():
     torch.testing.assert_close(r[0, 0], r0, atol=1e-12, rtol=0)
     torch.testing.assert_close(r[2, 0], r1, atol=1e-9, rtol=0)
     torch.testing.assert_close(r[1, 0], _rot([0.0, 0.45, 0.0]) @ r0, atol=1e-9, rtol=0)
+
+
+def test_interpolate_poses_about_a_centre_keeps_it_on_its_line():
+    # a part 10 units from the origin turns by 120 degrees about its own centroid while the centroid moves by
+    # (0, 0, 2): about the centroid the interpolation keeps it on that line; about the origin the centroid strays
+    c = torch.tensor([[10.0, 0.0, 0.0]], dtype=torch.float64)
+    r1 = _rot([0.0, 0.0, 2 * torch.pi / 3])
+    rot = torch.stack([torch.eye(3, dtype=torch.float64)[None], r1[None]])
+    trans = torch.stack([torch.zeros(1, 3, dtype=torch.float64), (c[0] - r1 @ c[0] + torch.tensor([0.0, 0, 2]))[None]])
+    r, t = interpolate_poses(torch.tensor([0, 4]), rot, trans, 5, centre=c)
+    moved = transform_points(r[:, 0], t[:, 0], c)  # (5, 1, 3)
+    line = c + torch.linspace(0, 2, 5, dtype=torch.float64)[:, None, None] * torch.tensor([0.0, 0, 1])
+    torch.testing.assert_close(moved, line, atol=1e-9, rtol=0)
+    r0, t0 = interpolate_poses(torch.tensor([0, 4]), rot, trans, 5)
+    torch.testing.assert_close(r0, r, atol=1e-12, rtol=0)  # the same rotations
+    assert float((transform_points(r0[2, 0], t0[2, 0], c) - line[2]).norm()) > 4.0  # half-way, far off its line
+    torch.testing.assert_close(t[4], trans[1], atol=1e-9, rtol=0)  # the known frames are kept
+
+
+def test_neighbour_poses_are_the_known_frames_on_either_side():
+    known = torch.tensor([0, 3, 5])
+    rot = torch.eye(3, dtype=torch.float64).expand(3, 1, 3, 3).clone()
+    trans = torch.tensor([[[0.0, 0, 0]], [[3.0, 0, 0]], [[5.0, 0, 0]]], dtype=torch.float64)
+    r, t = neighbour_poses(known, rot, trans, 6)
+    assert r.shape == (2, 6, 1, 3, 3) and t.shape == (2, 6, 1, 3)
+    assert t[0, :, 0, 0].tolist() == [0, 0, 0, 3, 3, 5]  # at or before
+    assert t[1, :, 0, 0].tolist() == [0, 3, 3, 3, 5, 5]  # at or after
 
 
 def test_move_labels_moves_by_frame_from_ref():
