@@ -83,11 +83,26 @@ def load_robot(name: str | os.PathLike[str]) -> Any:
             "robot scenes need the 'scenes' extra: pip install 'artiseg[scenes]' (pybullet, yourdfpy)"
         ) from None
     robot_dir = os.path.dirname(os.path.abspath(path))
-    roots = [robot_dir] if data is None else [robot_dir, data]
+    above = [robot_dir]  # the URDF's folder and up to four above it: a ROS package holds urdf/ beside meshes/
+    while len(above) < 5 and os.path.dirname(above[-1]) != above[-1]:
+        above.append(os.path.dirname(above[-1]))
 
     def resolve(fname: str) -> str:
-        rest = fname[len("package://") :] if fname.startswith("package://") else fname
-        for cand in (*(os.path.join(r, rest) for r in roots), os.path.join(robot_dir, rest.split("/", 1)[-1])):
+        for scheme in ("package://", "file://"):
+            if fname.startswith(scheme):
+                rest = fname[len(scheme) :]
+                break
+        else:
+            rest = fname
+        if fname.startswith("file://") and os.path.isabs(rest):
+            return rest
+        package, _, inside = rest.partition("/")
+        cands = [os.path.join(d, rest) for d in above]
+        cands += [os.path.join(d, inside) for d in above if inside and os.path.basename(d) == package]
+        if data is not None:
+            cands.append(os.path.join(data, rest))
+        cands.append(os.path.join(robot_dir, inside or rest))
+        for cand in cands:
             if os.path.exists(cand):
                 return cand
         return os.path.join(robot_dir, rest)
@@ -116,7 +131,9 @@ def _primitive(geom: Any) -> Any:
 
 
 def _has_geometry(link: Any) -> bool:
-    return any(v.geometry is not None and (v.geometry.mesh is not None or _primitive(v.geometry) is not None)
+    """Whether the URDF gives ``link`` a visual (mesh, box, cylinder or sphere), loaded or not."""
+    return any(v.geometry is not None and any(getattr(v.geometry, k) is not None for k in ("mesh", "box", "cylinder",
+                                                                                          "sphere"))
                for v in link.visuals)  # fmt: skip
 
 
@@ -147,9 +164,15 @@ def _link_mesh(robot: Any, link: Any) -> Any:
     return trimesh.util.concatenate(parts) if parts else None
 
 
-def rigid_groups(robot: Any) -> tuple[list[list[str]], dict[str, int]]:
+def rigid_groups(robot: Any, shown: set[str] | None = None) -> tuple[list[list[str]], dict[str, int]]:
     """Links joined by fixed joints, as parts: the groups (base first, parents before children) and the part
-    index of every link. Groups without geometry are merged into their parent's."""
+    index of every link. Groups without geometry are merged into their parent's.
+
+    Args:
+        robot: a ``yourdfpy.URDF``.
+        shown: the links whose geometry loaded (default: every link the URDF gives a visual). A link whose
+            meshes failed to load has none, and is merged like a link without geometry.
+    """
     parent_of = {j.child: (j.parent, j.type) for j in robot.robot.joints}
     base = robot.base_link
     order = [base]
@@ -160,7 +183,7 @@ def rigid_groups(robot: Any) -> tuple[list[list[str]], dict[str, int]]:
     while i < len(order):
         order.extend(children.get(order[i], []))
         i += 1
-    has_geo = {link.name: _has_geometry(link) for link in robot.robot.links}
+    has_geo = {link.name: _has_geometry(link) if shown is None else link.name in shown for link in robot.robot.links}
     group: dict[str, int] = {}
     groups: list[list[str]] = []
     geo: list[bool] = []
@@ -241,7 +264,6 @@ def make_robot(
     check_number(max_angle, "max_angle", low=0.0, unit="radians")
     seed = check_seed(seed)
     robot = load_robot(name)
-    groups, part_of = rigid_groups(robot)
     rng = np.random.default_rng(seed)
     joints = [robot.joint_map[n] for n in robot.actuated_joint_names]
     multi = [f"{j.name} ({j.type})" for j in joints if j.type not in ("revolute", "continuous", "prismatic")]
@@ -276,7 +298,11 @@ def make_robot(
         raise InputError(f"no link of {name} has geometry to voxelise (a mesh file that loads, a box, a cylinder or a "
                          "sphere); check the mesh paths")  # fmt: skip
     if lost:
-        log.warning("the meshes of these links of %s did not load, so they are left out: %s", name, ", ".join(lost))
+        log.warning("the meshes of these links of %s did not load, so they are left out (each moves with the part "
+                    "it hangs from): %s", name, ", ".join(lost))  # fmt: skip
+    groups, part_of = rigid_groups(robot, {n for n, m in meshes.items() if m is not None})
+    # each part moves with, and is named after, its first link with geometry (not a bare base link it took in)
+    leads = [next((link for link in links if meshes[link] is not None), links[0]) for links in groups]
     # link poses in every frame (base frame), then the moving base
     link_poses = {n: np.empty((frames, 4, 4)) for n in meshes}
     base = np.repeat(np.eye(4)[None], frames, 0)
@@ -333,18 +359,17 @@ def make_robot(
             if t == 0:
                 labels[idx[:, 0], idx[:, 1], idx[:, 2]] = part_of[n] + 1
     sizes = torch.bincount(labels.flatten(), minlength=len(groups) + 1)[1:]
-    small = [f"{groups[i][0]} ({int(n)})" for i, n in enumerate(sizes.tolist()) if n < 8]
+    small = [f"{leads[i]} ({int(n)})" for i, n in enumerate(sizes.tolist()) if n < 8]
     if small:
         log.warning("at %d^3 these parts of %s cover fewer than 8 voxels of frame 0, too few to segment: %s; use a "
                     "finer grid", grid, name, ", ".join(small))  # fmt: skip
-    # ground truth: each part moves with its first link
+    # ground truth: each part moves with its lead link
     poses = torch.empty(frames, len(groups), 4, 4, dtype=torch.float64)
-    for g, links in enumerate(groups):
-        anchor = next((link for link in links if meshes[link] is not None), links[0])  # not a bare base link
+    for g, anchor in enumerate(leads):
         p = torch.from_numpy(link_poses[anchor])
         poses[:, g] = p @ torch.linalg.inv(p[0])
     return SyntheticSequence(
         volumes=volumes, spacing=torch.full((3,), pitch, dtype=torch.float64),
         origin=torch.from_numpy(origin).double(), labels=labels, poses=poses,
-        part_names=tuple(g[0] for g in groups), joints=tuple(true_joints),
+        part_names=tuple(leads), joints=tuple(true_joints),
     )  # fmt: skip

@@ -129,6 +129,30 @@ def test_one_part():
     assert r.poses.shape == (9, 1, 4, 4) and int(r.labels.max()) == 1
 
 
+def test_frames_between_em_frames_start_from_the_cheapest_guess(monkeypatch):
+    # the final refinement's starts: four guesses for every frame (two interpolations, the EM frames on either
+    # side), chosen by cheapest_starts, whose choice is what the refinement starts from
+    import sys
+
+    em = sys.modules["artiseg.em"]
+    real, seen = em.cheapest_starts, []
+
+    def spy(problem, rotations, translations, weights, **kwargs):
+        seen.append((rotations.shape, kwargs))
+        return real(problem, rotations, translations, weights, **kwargs)
+
+    monkeypatch.setattr(em, "cheapest_starts", spy)
+    arm = artiseg.make_arm(frames=17, grid=24)
+    artiseg.fit(arm.volumes, 3)  # EM on every 4th frame
+    ((shape, kwargs),) = seen
+    assert shape == (4, 16, 3, 3, 3) and kwargs["cap"] == 2.0
+    seen.clear()
+    from artiseg.config import FitConfig, replace_option
+
+    artiseg.fit(arm.volumes, 3, config=replace_option(FitConfig(), "em.frame_stride", 1))
+    assert seen == []  # EM on every frame: nothing to guess
+
+
 def test_a_part_that_ends_without_voxels_is_named(monkeypatch, caplog):
     # EM can lose a part (on the carved mini cheetah one did, before the final starts were chosen by their cost):
     # the result keeps the part count the user asked for, and a warning names the part instead of the export

@@ -171,6 +171,23 @@ def test_cheapest_starts_picks_each_frame_and_parts_best_candidate():
         torch.testing.assert_close(r[f, 1], rot_true.float())
 
 
+def test_cheapest_starts_caps_each_points_residual():
+    # a ramp field S(x) = x_0 and ten points, one of them an outlier whose reference is 100 off: the identity fits
+    # nine exactly, a shift of 1 fits none well but the outlier a little better. Capped at 2 the identity costs 4
+    # and the shift 13; uncapped, the outlier's 10^4 would make the shift (9.8 10^3) the cheaper.
+    ramp = torch.arange(20.0)[:, None, None].expand(20, 20, 20)[None]
+    pts = torch.stack([torch.full((10,), 9.0), torch.arange(5.0, 15.0), torch.full((10,), 10.0)], -1)
+    ref = pts[:, 0].clone()
+    ref[3] += 100.0
+    problem = PoseProblem(ramp, pts, ref, torch.ones(3), torch.zeros(3))
+    eye = torch.eye(3).expand(2, 1, 1, 3, 3)
+    trans = torch.stack([torch.zeros(1, 1, 3), torch.tensor([[[1.0, 0.0, 0.0]]])])
+    _, t = cheapest_starts(problem, eye, trans, torch.ones(1, 10), cap=2.0)
+    assert float(t.abs().max()) == 0.0
+    _, t = cheapest_starts(problem, eye, trans, torch.ones(1, 10), cap=1000.0)
+    assert float(t[0, 0, 0]) == 1.0
+
+
 def test_update_sigma_is_weighted_rms():
     res = torch.tensor([[[1.0, 3.0, 100.0]]])
     w = torch.tensor([[1.0, 1.0, 0.0]])

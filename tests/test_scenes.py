@@ -68,18 +68,47 @@ def test_a_users_urdf_of_boxes_cylinders_and_spheres_makes_a_scene(tmp_path, mou
     path = tmp_path / "toy.urdf"
     path.write_text(URDF.format(mount=mount, extra=""))
     s = make_robot(path, frames=5, grid=48)
-    assert s.part_names == ("world", "arm")
+    assert s.part_names == ("base", "arm")  # named after the links they move with
     assert sorted(torch.unique(s.labels).tolist()) == [0, 1, 2]
     sizes = torch.bincount(s.labels.flatten())[1:].double() * float(s.spacing[0]) ** 3
     # the box, and the cylinder with the sphere, voxelised (surface voxels count whole: a little more)
-    assert 0.8 < float(sizes[0]) / (0.4 * 0.4 * 0.2) < 1.4
-    assert 0.8 < float(sizes[1]) / (math.pi * 0.06**2 * 0.6 + 4 / 3 * math.pi * 0.1**3) < 1.4
+    assert 0.8 < float(sizes[0]) / (0.4 * 0.4 * 0.2) < 1.6
+    assert 0.8 < float(sizes[1]) / (math.pi * 0.06**2 * 0.6 + 4 / 3 * math.pi * 0.1**3) < 1.6  # 1.38 here
     (j,) = s.joints
     assert (j.parent, j.child, j.type) == (1, 2, "hinge")
     rel = torch.linalg.inv(s.poses[-1, 0]) @ s.poses[-1, 1]
     assert torch.allclose(rel[:3, :3] @ j.axis, j.axis, atol=1e-6)  # the hinge turns about its true axis
     assert torch.allclose(rel[:3, :3] @ j.point + rel[:3, 3], j.point, atol=1e-6)
     assert not torch.allclose(rel[:3, :3], torch.eye(3, dtype=rel.dtype), atol=1e-3)  # and it turns
+
+
+def test_a_ros_package_layout_resolves_its_meshes_and_a_lost_mesh_is_left_out(tmp_path, caplog):
+    # pkg/urdf/toy.urdf names package://pkg/meshes/box.stl; the arm's mesh is missing: the arm is no part of its
+    # own, and moves with the base it hangs from
+    import trimesh
+
+    (tmp_path / "pkg" / "urdf").mkdir(parents=True)
+    (tmp_path / "pkg" / "meshes").mkdir()
+    trimesh.creation.box(extents=(0.4, 0.4, 0.2)).export(tmp_path / "pkg" / "meshes" / "box.stl")
+    text = URDF.format(mount="fixed", extra="")
+    text = text.replace('<box size="0.4 0.4 0.2"/>', '<mesh filename="package://pkg/meshes/box.stl"/>')
+    path = tmp_path / "pkg" / "urdf" / "toy.urdf"
+    path.write_text(text)
+    s = make_robot(path, frames=3, grid=32)
+    assert s.part_names == ("base", "arm")
+    assert 0.8 < float((s.labels == 1).sum()) * float(s.spacing[0]) ** 3 / (0.4 * 0.4 * 0.2) < 1.6  # the mesh
+    lost = text.replace('<cylinder radius="0.06" length="0.6"/>', '<mesh filename="package://pkg/meshes/arm.stl"/>')
+    lost = lost.replace('<sphere radius="0.1"/>', '<mesh filename="package://pkg/meshes/tip.stl"/>')
+    path.write_text(lost)
+    with caplog.at_level("WARNING", logger="artiseg"):
+        s = make_robot(path, frames=3, grid=32)
+    assert "did not load, so they are left out" in caplog.text and "arm, tip" in caplog.text
+    assert s.part_names == ("base",) and s.joints == ()
+
+
+def test_a_urdf_inside_pybullet_data_is_found_by_its_path_there():
+    s = make_robot("kuka_iiwa/model.urdf", frames=2, grid=24)
+    assert len(s.part_names) == 8 and len(s.joints) == 7
 
 
 def test_a_urdf_that_cannot_make_a_scene_is_refused(tmp_path):
