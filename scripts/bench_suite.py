@@ -25,6 +25,7 @@ import json
 import math
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -38,16 +39,20 @@ CASES = {  # name: (bench.py arguments, frames)
 
 
 def run(args: list[str], from_truth: bool = True) -> dict:
-    out = HERE / ".suite-case.json"
-    proc = subprocess.run(
-        [sys.executable, str(HERE / "bench.py"), *args, *(["--from-truth"] if from_truth else []), "--json", str(out)],
-        capture_output=True,
-        text=True,
-    )
-    if proc.returncode != 0:
-        return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed"}
-    data = json.loads(out.read_text())
-    out.unlink()
+    """One case in a process of its own; ``{"error": ...}`` (the exit status and the last line it printed) when it
+    fails. Each run writes its JSON to a file of its own, so that two suites may run at once."""
+    with tempfile.TemporaryDirectory(prefix="artiseg-suite-") as tmp:
+        out = Path(tmp) / "case.json"
+        proc = subprocess.run(
+            [sys.executable, str(HERE / "bench.py"), *args, *(["--from-truth"] if from_truth else []),
+             "--json", str(out)],
+            capture_output=True,
+            text=True,
+        )  # fmt: skip
+        if proc.returncode != 0 or not out.exists():
+            said = (proc.stderr.strip() or proc.stdout.strip()).splitlines()
+            return {"error": f"exit {proc.returncode}: {said[-1] if said else 'no output'}"}
+        data = json.loads(out.read_text())
     return {"machine": data["machine"], **data["runs"]["default"]}
 
 
@@ -143,19 +148,23 @@ def _spread(rows: list[dict], args: argparse.Namespace) -> list[dict]:
             continue
         extra, frames = CASES[name]
         carved = "carved" in row["case"]
-        runs = [row]
+        runs, errors = [row], []
         for seed in range(1, args.seeds):
             r = run([*extra, "--frames", str(row["frames"]), "--grid", str(args.grid), "--seed", str(seed),
                      *(["--cameras", str(args.cameras)] if carved else [])], from_truth=False)  # fmt: skip
-            if "error" not in r:
+            if "error" in r:
+                errors.append(f"seed {seed}: {r['error']}")
+            else:
                 runs.append(r)
-        summary = {"case": row["case"], "seeds": len(runs)}
+        summary = {"case": row["case"], "seeds": len(runs), "errors": errors}
         for key in ("accuracy", "object_accuracy", "epe", "decidable_fraction", "decidable_accuracy"):
             values = [float(r[key]) for r in runs]
             finite = [v for v in values if not math.isnan(v)] or [float("nan")]  # NaN: a score the case lacks
             summary[key] = {"mean": sum(finite) / len(finite), "min": min(finite), "max": max(finite), "all": values}
         out.append(summary)
         print(_spread_line(summary), flush=True)
+        for e in errors:  # a seed left out is said, not only counted
+            print(f"  {row['case']}: {e}", flush=True)
     return out
 
 

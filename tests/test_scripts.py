@@ -53,6 +53,17 @@ def test_bench_suite_spread_over_motion_seeds(tmp_path):
         assert acc["min"] <= acc["mean"] <= acc["max"] and 0 < acc["min"]
     assert "| motion seeds |" in md.read_text()
     assert all(0 < s["decidable_fraction"]["mean"] <= 1 for s in data["seeds"])
+    assert all(s["errors"] == [] for s in data["seeds"])
+
+
+def test_bench_suite_says_why_a_case_failed():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_suite", SCRIPTS / "bench_suite.py")
+    suite = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(suite)
+    r = suite.run(["--robot", "no_such_robot"], from_truth=False)
+    assert r["error"].startswith("exit 1: ") and "unknown robot 'no_such_robot'" in r["error"]
 
 
 @pytest.mark.parametrize("cameras", [[], ["--cameras", "6"]])
