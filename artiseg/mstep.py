@@ -349,7 +349,7 @@ def cheapest_starts(
                 (w * problem.residuals(r, t, index).square().clamp(max=cap * cap)).sum(-1)
                 for r, t in zip(rotations, translations, strict=True)
             ]
-        )  # (C, T, K); fmt: skip
+        )  # (C, T, K)
     best = costs.argmin(0)  # (T, K): the first of equal costs
     pick = best[None, ..., None]
     rot = torch.gather(rotations, 0, pick[..., None].expand(1, *rotations.shape[1:]))[0]
