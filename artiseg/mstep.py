@@ -343,13 +343,15 @@ def cheapest_starts(
         ``(T, K, 3, 3)`` and ``(T, K, 3)``.
     """
     index, w = pack_points(weights, min_weight)
+
+    def cost(frames: slice) -> Tensor:  # (C, F, K) of the frames' slice
+        sub = PoseProblem(problem.fields[frames], problem.points, problem.ref_values, problem.spacing, problem.origin)
+        return torch.stack([(w * sub.residuals(r[frames], t[frames], index).square().clamp(max=cap * cap)).sum(-1)
+                            for r, t in zip(rotations, translations, strict=True)])  # fmt: skip
+
+    chunk = max(1, _GAUSS_NEWTON_POINTS // max(int(index.numel()), 1))  # frames a batch: bounded memory
     with torch.no_grad():
-        costs = torch.stack(
-            [
-                (w * problem.residuals(r, t, index).square().clamp(max=cap * cap)).sum(-1)
-                for r, t in zip(rotations, translations, strict=True)
-            ]
-        )  # (C, T, K)
+        costs = torch.cat([cost(slice(s, s + chunk)) for s in range(0, rotations.shape[1], chunk)], 1)  # (C, T, K)
     best = costs.argmin(0)  # (T, K): the first of equal costs
     pick = best[None, ..., None]
     rot = torch.gather(rotations, 0, pick[..., None].expand(1, *rotations.shape[1:]))[0]

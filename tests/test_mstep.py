@@ -152,7 +152,7 @@ def test_a_gauss_newton_step_never_raises_the_cost_nor_moves_a_point_past_its_tr
     assert 0 < kept < n  # some starts kept (the step would have raised their cost), most moved
 
 
-def test_cheapest_starts_picks_each_frame_and_parts_best_candidate():
+def test_cheapest_starts_picks_each_frame_and_parts_best_candidate(monkeypatch):
     # candidates: the identity (right for the fixed part), the true motion (right for the moving part) and one
     # 5 voxels off; every (frame, part) gets its own best, and the far one never wins
     _, _, _, rot_true, trans_true = phantom()
@@ -165,6 +165,11 @@ def test_cheapest_starts_picks_each_frame_and_parts_best_candidate():
     trans = torch.stack([torch.stack([zero[0], true_t[0]]), torch.stack([true_t[1], zero[1]]), far_t])
     r, t = cheapest_starts(problem, rots, trans, weights, cap=2.0)
     assert r.shape == (2, 2, 3, 3) and t.shape == (2, 2, 3)
+    import artiseg.mstep as mstep
+
+    monkeypatch.setattr(mstep, "_GAUSS_NEWTON_POINTS", 1)  # a frame a batch: the same choice
+    r1, t1 = cheapest_starts(problem, rots, trans, weights, cap=2.0)
+    assert torch.equal(r1, r) and torch.equal(t1, t)
     for f in range(2):
         torch.testing.assert_close(t[f, 0], torch.zeros(3))  # the fixed part: the identity
         torch.testing.assert_close(t[f, 1], trans_true.float())  # the moving part: its true motion
