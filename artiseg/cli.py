@@ -297,28 +297,28 @@ def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
             if not torch.allclose(theirs, mine.double().cpu(), rtol=1e-6, atol=1e-9):
                 raise InputError(f"{truth_path} has {key} {theirs.tolist()} but the result {mine.tolist()}: "
                                  "they are not on the same grid (was the result fitted from this file?)")  # fmt: skip
-    note = None
+    note = None  # why there is no EPE
+    (t, r), g = result.poses.shape[:2], tuple(gt_poses.shape) if gt_poses is not None else ()
     if gt_poses is None:
         note = f"{truth_path} has no gt_poses"
-    elif gt_poses.shape != result.poses.shape:  # other part or frame counts: the labels can still be scored
-        (t, r), g = result.poses.shape[:2], tuple(gt_poses.shape)
-        theirs = (f"the ground truth {g[1]} parts and {g[0]} frames" if len(g) == 4 and g[2:] == (4, 4)
-                  else f"the ground truth's gt_poses has shape {g}, not (frames, parts, 4, 4)")  # fmt: skip
-        note = f"the result has {r} parts and {t} frames, {theirs}"
+    elif len(g) != 4 or g[2:] != (4, 4):
+        note = f"the ground truth's gt_poses has shape {g}, not (frames, parts, 4, 4)"
         gt_poses = None
-    else:  # NaN or non-rigid truth would give an EPE of nothing
-        gt_poses = check_poses(
-            gt_poses, gt_poses.shape[0], gt_poses.shape[1], f"{truth_path}: gt_poses", tol=1e-3, row_tol=1e-6
-        )
-    margin, why = None, note or f"{truth_path} has no volumes"
+    else:  # NaN or non-rigid truth would give an EPE (and a margin) of nothing
+        gt_poses = check_poses(gt_poses, g[0], g[1], f"{truth_path}: gt_poses", tol=1e-3, row_tol=1e-6)
+        if g[:2] != (t, r):  # other part or frame counts: the labels can still be scored, and the margin is the truth's
+            note = f"the result has {r} parts and {t} frames, the ground truth {g[1]} parts and {g[0]} frames"
+    margin, why = None, note if gt_poses is None else f"{truth_path} has no volumes"
     if gt_poses is not None and "volumes" in truth:  # a scene file (artiseg synth): what its volumes can decide
         try:
             margin = evidence_margin(torch.from_numpy(truth["volumes"]), gt_labels, gt_poses, spacing=result.spacing,
                                      origin=result.origin)  # fmt: skip
         except InputError as err:
             why = f"{truth_path}: {err}"
-    scores = evaluate(result.labels, gt_labels, poses=result.poses if gt_poses is not None else None,
-                      true_poses=gt_poses, spacing=result.spacing, origin=result.origin, margin=margin).as_dict()  # fmt: skip
+    epe = note is None
+    scores = evaluate(result.labels, gt_labels, poses=result.poses if epe else None,
+                      true_poses=gt_poses if epe else None, spacing=result.spacing, origin=result.origin,
+                      margin=margin).as_dict()  # fmt: skip
     if note:
         scores["epe_not_computed"] = note
     if margin is None:

@@ -13,9 +13,11 @@ World units are the URDF's (metres); ``spacing`` is the grid pitch. Ground truth
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -35,6 +37,25 @@ ROBOTS = {
     "a1": "a1/a1.urdf",
     "mini_cheetah": "mini_cheetah/mini_cheetah.urdf",
 }
+
+
+@contextlib.contextmanager
+def _quiet_readers() -> Iterator[None]:
+    """Silence yourdfpy's and trimesh's logs while they read (unless artiseg logs at debug level): they print a file
+    they cannot parse or a mesh they cannot find through Python's last-resort handler, outside artiseg's one-line
+    messages, and artiseg says the same itself (a refused URDF, the links left out)."""
+    if log.isEnabledFor(logging.DEBUG):
+        yield
+        return
+    loggers = [logging.getLogger(name) for name in ("yourdfpy", "trimesh")]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
 
 
 def _data_dir() -> str:
@@ -108,7 +129,8 @@ def load_robot(name: str | os.PathLike[str]) -> Any:
         return os.path.join(robot_dir, rest)
 
     try:
-        robot = yourdfpy.URDF.load(path, filename_handler=resolve, load_meshes=True, build_scene_graph=True)
+        with _quiet_readers():
+            robot = yourdfpy.URDF.load(path, filename_handler=resolve, load_meshes=True, build_scene_graph=True)
     except Exception as err:  # yourdfpy raises lxml's, ValueError, KeyError... on a file it cannot read
         raise InputError(f"{path} is not a URDF that yourdfpy can read: {err}") from None
     if not robot.robot.links:
@@ -292,7 +314,8 @@ def make_robot(
         joint_ease = 0.5 - 0.5 * np.cos(np.pi * u)  # (T, J)
     else:
         joint_ease = np.repeat(ease[:, None], len(joints), 1)
-    meshes = {link.name: _link_mesh(robot, link) for link in robot.robot.links}
+    with _quiet_readers():
+        meshes = {link.name: _link_mesh(robot, link) for link in robot.robot.links}
     lost = [link.name for link in robot.robot.links if meshes[link.name] is None and _has_geometry(link)]
     if all(m is None for m in meshes.values()):
         raise InputError(f"no link of {name} has geometry to voxelise (a mesh file that loads, a box, a cylinder or a "

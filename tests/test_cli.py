@@ -248,10 +248,11 @@ def test_eval_scores_the_labels_of_a_fit_with_another_part_count(arm_file, tmp_p
     scores = json.loads(capsys.readouterr().out)
     assert 0.3 < scores["accuracy"] < 1.0 and scores["epe"] is None
     assert "2 parts" in scores["epe_not_computed"] and "3 parts" in scores["epe_not_computed"]
-    assert scores["decidable_accuracy"] is None and "2 parts" in scores["decidable_not_computed"]
+    # what the scene's volumes decide is the truth's alone: scored whatever the result's part count
+    assert 0.3 < scores["decidable_accuracy"] <= 1.0 and "decidable_not_computed" not in scores
     assert main(["eval", str(out), str(arm_file)]) == 0
     text = capsys.readouterr().out
-    assert "mean EPE        not computed" in text and "decided voxels  not computed: the result has 2 parts" in text
+    assert "mean EPE        not computed" in text and "decided voxels  0." in text
 
 
 def test_eval_refuses_ground_truth_poses_that_are_not_rigid(arm_file, tmp_path, capsys):

@@ -106,6 +106,31 @@ def test_a_ros_package_layout_resolves_its_meshes_and_a_lost_mesh_is_left_out(tm
     assert s.part_names == ("base",) and s.joints == ()
 
 
+def test_synth_robot_from_a_urdf_says_what_went_wrong_in_one_line(tmp_path):
+    # yourdfpy's and trimesh's own logs (a mesh not found, a parse it retried) stay out of the command's output
+    import subprocess
+    import sys
+
+    def synth(path):
+        out = tmp_path / "x.npz"
+        return subprocess.run([sys.executable, "-m", "artiseg.cli", "synth", "robot", str(path), "--out", str(out),
+                               "--frames", "3", "--grid", "24"], capture_output=True, text=True, timeout=300)  # fmt: skip
+
+    lost = tmp_path / "lost.urdf"
+    lost.write_text(URDF.format(mount="fixed", extra="").replace('<sphere radius="0.1"/>', '<mesh filename="x.stl"/>'))
+    p = synth(lost)
+    assert p.returncode == 0, p.stderr
+    assert p.stderr.strip().splitlines() == [
+        f"artiseg: warning: the meshes of these links of {lost} did not load, so they are left out (each moves with "
+        "the part it hangs from): tip"
+    ]
+    broken = tmp_path / "broken.urdf"
+    broken.write_text('<robot name="x"><link name="a">\n')
+    p = synth(broken)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert p.stderr.startswith("artiseg: error: ")
+
+
 def test_a_urdf_inside_pybullet_data_is_found_by_its_path_there():
     s = make_robot("kuka_iiwa/model.urdf", frames=2, grid=24)
     assert len(s.part_names) == 8 and len(s.joints) == 7
