@@ -71,7 +71,11 @@ class PoseProblem:
 
     def frame(self, t: int) -> PoseProblem:
         """The same points on frame ``t`` alone (a view of its field, ``(1, D, H, W)``)."""
-        return PoseProblem(self.fields[t : t + 1], self.points, self.ref_values, self.spacing, self.origin)
+        return self.frames(slice(t, t + 1))
+
+    def frames(self, span: slice) -> PoseProblem:
+        """The same points on the frames ``span`` (a view of their fields)."""
+        return PoseProblem(self.fields[span], self.points, self.ref_values, self.spacing, self.origin)
 
     def _points(self, index: Tensor | None, parts: int) -> tuple[Tensor, Tensor]:
         if index is None:
@@ -89,7 +93,14 @@ class PoseStepInfo:
     cost: Tensor
 
 
-_GAUSS_NEWTON_POINTS = 1 << 21  # (frame, part, point) triples Gauss-Newton solves at once
+_GAUSS_NEWTON_POINTS = 1 << 21  # (frame, part, point) triples Gauss-Newton solves (or costs are taken) at once
+
+
+def _frame_spans(frames: int, index: Tensor) -> list[slice]:
+    """The frames a batch at a time, each batch at most :data:`_GAUSS_NEWTON_POINTS` of the ``(K, P')`` points
+    ``index`` over its frames (at least one frame): bounded working memory, the same results."""
+    chunk = max(1, _GAUSS_NEWTON_POINTS // max(int(index.numel()), 1))
+    return [slice(s, s + chunk) for s in range(0, frames, chunk)]
 
 
 def pack_points(weights: Tensor, min_weight: float) -> tuple[Tensor, Tensor]:
@@ -297,15 +308,12 @@ def optimize_poses(
         # Each (frame, part) is its own problem: solving the frames a chunk at a time gives the same poses (to
         # float32 rounding: batched reductions round with the batch size) and bounds the solver's working memory
         # (some 40 floats per frame, part and point: 0.9 GB at once for the 128^3 arm's 201 frames).
-        chunk = max(1, _GAUSS_NEWTON_POINTS // max(int(index.numel()), 1))
         solved = [
             _gauss_newton(
-                PoseProblem(problem.fields[s : s + chunk], problem.points, problem.ref_values, problem.spacing,
-                            problem.origin),
-                rotation[s : s + chunk], translation[s : s + chunk], index, w[s : s + chunk] if w.ndim == 3 else w,
+                problem.frames(s), rotation[s], translation[s], index, w[s] if w.ndim == 3 else w,
                 iterations=iterations, damping=damping, tol=tol, robust_scale=robust_scale,
             )
-            for s in range(0, rotation.shape[0], chunk)
+            for s in _frame_spans(rotation.shape[0], index)
         ]  # fmt: skip
         if len(solved) == 1:
             return solved[0]
@@ -344,14 +352,13 @@ def cheapest_starts(
     """
     index, w = pack_points(weights, min_weight)
 
-    def cost(frames: slice) -> Tensor:  # (C, F, K) of the frames' slice
-        sub = PoseProblem(problem.fields[frames], problem.points, problem.ref_values, problem.spacing, problem.origin)
-        return torch.stack([(w * sub.residuals(r[frames], t[frames], index).square().clamp(max=cap * cap)).sum(-1)
+    def cost(span: slice) -> Tensor:  # (C, F, K) of the frames' span
+        sub = problem.frames(span)
+        return torch.stack([(w * sub.residuals(r[span], t[span], index).square().clamp(max=cap * cap)).sum(-1)
                             for r, t in zip(rotations, translations, strict=True)])  # fmt: skip
 
-    chunk = max(1, _GAUSS_NEWTON_POINTS // max(int(index.numel()), 1))  # frames a batch: bounded memory
     with torch.no_grad():
-        costs = torch.cat([cost(slice(s, s + chunk)) for s in range(0, rotations.shape[1], chunk)], 1)  # (C, T, K)
+        costs = torch.cat([cost(s) for s in _frame_spans(rotations.shape[1], index)], 1)  # (C, T, K)
     best = costs.argmin(0)  # (T, K): the first of equal costs
     pick = best[None, ..., None]
     rot = torch.gather(rotations, 0, pick[..., None].expand(1, *rotations.shape[1:]))[0]
