@@ -58,13 +58,14 @@ def _quiet_readers() -> Iterator[None]:
             logger.setLevel(level)
 
 
+_NEEDS_EXTRA = "robot scenes need the 'scenes' extra: pip install 'artiseg[scenes]' (pybullet, yourdfpy)"
+
+
 def _data_dir() -> str:
     try:
         import pybullet_data
     except ImportError:
-        raise InputError(
-            "robot scenes need the 'scenes' extra: pip install 'artiseg[scenes]' (pybullet, yourdfpy)"
-        ) from None
+        raise InputError(_NEEDS_EXTRA) from None
     return str(pybullet_data.getDataPath())
 
 
@@ -93,16 +94,15 @@ def load_robot(name: str | os.PathLike[str]) -> Any:
 
     Args:
         name: a bundled robot (one of :data:`ROBOTS`), the path of a ``.urdf`` file, or a ``.urdf`` path inside
-            ``pybullet_data`` (such as ``"kuka_iiwa/model.urdf"``). Mesh paths resolve against the URDF's folder,
-            then against ``pybullet_data``.
+            ``pybullet_data`` (such as ``"kuka_iiwa/model.urdf"``). Mesh paths (``package://``, ``file://`` or
+            plain) resolve against the URDF's folder and the four above it (a ROS package's ``urdf/`` beside its
+            ``meshes/``), then against ``pybullet_data``.
     """
     path, data = _urdf_path(name)
     try:
         import yourdfpy
     except ImportError:
-        raise InputError(
-            "robot scenes need the 'scenes' extra: pip install 'artiseg[scenes]' (pybullet, yourdfpy)"
-        ) from None
+        raise InputError(_NEEDS_EXTRA) from None
     robot_dir = os.path.dirname(os.path.abspath(path))
     above = [robot_dir]  # the URDF's folder and up to four above it: a ROS package holds urdf/ beside meshes/
     while len(above) < 5 and os.path.dirname(above[-1]) != above[-1]:
