@@ -2,12 +2,18 @@
 
 An implementation of Iiyama & Minoh, "Automatic Shape and Motion Acquisition for Articulated Objects": EM on
 a Markov random field of part labels, with per-part rigid motions estimated from how the distance to the hull
-surface moves. The modules follow the data flow:
+surface moves. The subpackages follow the data flow. They are layers, lowest first;
+each imports only those below it (``tests/test_layers.py`` holds them to it):
 
-``hull`` (silhouettes to volumes) -> ``grid`` (conventions) -> ``volumes`` / ``distance`` -> ``poses`` /
-``warp`` -> ``likelihood`` + ``mrf`` -> ``estep`` -> ``mstep`` -> ``state`` / ``start`` (the starts) -> ``em``
-(integration over frames) -> ``fit`` -> ``result``, ``metrics``, ``render``, ``meshes``, ``kinematics`` ->
-``articulate``, ``export``.
+- ``errors``, ``checks``: exceptions, and the checks of public inputs, run once at the door;
+- ``config``, ``io``: the options of every stage (frozen dataclasses, TOML files); atomic writes and file readers;
+- ``core``: the method, knowing nothing of files, scenes or exports: grid conventions -> distance fields -> warps ->
+  likelihood + MRF prior -> E-step -> M-step -> the EM engine, its starts and the integration over frames -> ``fit``
+  -> ``FitResult``;
+- ``hull``, ``metrics``, ``kinematics``: volumes carved from silhouettes; scores against ground truth; joints and
+  kinematic trees;
+- ``scenes``, ``export``: test scenes with ground truth; part meshes, pictures, CSV, glTF and URDF;
+- ``cli``: the command line, which parses, calls one library function per command and prints.
 
 Example:
     >>> import artiseg
@@ -21,13 +27,14 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+from . import _legacy  # noqa: F401  (the finder of the old module names)
 from .config import FitConfig, config_from_dict, load_config
+from .core.fit import ArticulatedSegmenter, fit
+from .core.result import FitResult, FrameDiagnostics
 from .errors import ArtisegError, ConfigError, InputError, ResultFileError
-from .fit import ArticulatedSegmenter, fit
+from .io.volumes import VolumeSequence, load_volumes, save_volumes
 from .metrics import SegmentationScores, evaluate
-from .result import FitResult, FrameDiagnostics
-from .synthetic import SyntheticSequence, make_arm
-from .volumes import VolumeSequence, load_volumes, save_volumes
+from .scenes.arm import SyntheticSequence, make_arm
 
 __all__ = [
     "__version__",

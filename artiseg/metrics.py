@@ -26,11 +26,11 @@ from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
 from .checks import check_number, check_poses, check_vector3, check_volumes
-from .distance import signed_distance
+from .core.distance import signed_distance
+from .core.grid import voxel_centres
+from .core.poses import transform_points
+from .core.warp import sample_points
 from .errors import InputError, InputTypeError
-from .grid import voxel_centres
-from .poses import transform_points
-from .warp import sample_points
 
 __all__ = [
     "DECIDABLE_MARGIN",
@@ -193,7 +193,7 @@ def evidence_margin(
     r"""How clearly the volumes tell each frame-0 voxel's true part, in voxel\ :sup:`2`.
 
     Under the true motions, the residual of a part at a voxel is :math:`r_{tj}(y) = S_t(F_{tj} y) - S_0(y)` (the
-    data term of :mod:`artiseg.likelihood`, in voxels). The margin of a voxel of true part :math:`i` is
+    data term of :mod:`artiseg.core.likelihood`, in voxels). The margin of a voxel of true part :math:`i` is
     :math:`\min_{j \ne i} \sum_t r_{tj}(y)^2 - \sum_t r_{ti}(y)^2` over frames ``1..T-1``: how much worse the
     best other part's motion explains it. Near 0 (or below) the data cannot say which of the two it follows.
 
@@ -314,7 +314,7 @@ def evaluate(
 
 def _poses(poses: object, name: str) -> Tensor:
     """Poses ``(T, R, 4, 4)`` checked: finite rigid motions, the identity in frame 0 (float64, CPU). The rotations
-    may be 1e-3 off, as :meth:`~artiseg.result.FitResult.load` takes them (another writer's float32)."""
+    may be 1e-3 off, as :meth:`~artiseg.core.result.FitResult.load` takes them (another writer's float32)."""
     poses = torch.as_tensor(poses)
     if poses.ndim != 4:
         raise InputError(f"{name} must be (T, R, 4, 4), got shape {tuple(poses.shape)}")

@@ -53,11 +53,11 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
     import torch
 
     import artiseg
-    from artiseg.config import apply_overrides
-    from artiseg.distance import signed_distance
-    from artiseg.grid import voxel_centres
+    from artiseg.config.fit import apply_overrides
+    from artiseg.core.distance import signed_distance
+    from artiseg.core.grid import voxel_centres
+    from artiseg.core.warp import sample_points, warp_volume
     from artiseg.metrics import evidence_margin
-    from artiseg.warp import sample_points, warp_volume
 
     data = dict(np.load(path))
     vol = torch.from_numpy(data["volumes"]).to(device)
@@ -166,16 +166,16 @@ def main() -> int:
 
     import numpy as np
 
-    from artiseg.synthetic import make_arm
+    from artiseg.scenes.arm import make_arm
 
     if args.robot:
-        from artiseg.scenes import make_robot
+        from artiseg.scenes.robots import make_robot
 
         arm = make_robot(args.robot, frames=args.frames, grid=args.grid, seed=args.seed, staggered=args.staggered)
     else:
         arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed, amplitude=args.amplitude)
     if args.cameras:
-        from artiseg.hull import carve_synthetic
+        from artiseg.hull.carving import carve_synthetic
 
         hull = carve_synthetic(arm, args.cameras)
         phantom = int((hull[0] & ~arm.volumes[0]).sum())
@@ -190,7 +190,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "arm.npz"
         np.savez(path, **arm.arrays())
-        from artiseg.cli import _overrides
+        from artiseg.cli.app import _overrides
 
         if args.cameras and not _overrides(args.set, "model.hull_penalty"):
             args.set.append("model.hull_penalty=1.0")  # carved hulls: what `artiseg fit` does for silhouettes

@@ -31,7 +31,7 @@ CASES = {"arm": 201, "xarm6": 41, "panda": 41, "a1": 41, "mini_cheetah": 41}
 
 def joint_rows(tree, seq, true_of: dict[int, int]) -> list[dict]:  # type: ignore[no-untyped-def]
     """Per true joint of ``seq``: the recovered joint's type, position and axis errors and residuals."""
-    from artiseg.kinematics import JointType
+    from artiseg.kinematics.tree import JointType
 
     fitted = {tuple(sorted((true_of[j.parent], true_of[j.child]))): j for j in tree.joints}
     voxel = float(seq.spacing.min())
@@ -59,18 +59,18 @@ def run_case(name: str, grid: int, frames: int, cameras: int, from_truth: bool =
     import torch
 
     import artiseg
-    from artiseg.kinematics import kinematic_tree
+    from artiseg.kinematics.tree import kinematic_tree
     from artiseg.metrics import match_parts
 
     if name == "arm":
         seq = artiseg.make_arm(frames=frames, grid=grid)
     else:
-        from artiseg.scenes import make_robot
+        from artiseg.scenes.robots import make_robot
 
         seq = make_robot(name, frames=frames, grid=grid)
     volumes, config = seq.volumes, artiseg.FitConfig()
     if cameras:
-        from artiseg.hull import carve_synthetic
+        from artiseg.hull.carving import carve_synthetic
 
         volumes, config = carve_synthetic(seq, cameras), config.for_hulls()
     parts = int(seq.poses.shape[1])
@@ -97,7 +97,7 @@ def run_case(name: str, grid: int, frames: int, cameras: int, from_truth: bool =
     out = {"case": name, "cameras": cameras, "parts": parts, "frames": frames, "grid": grid, "from_truth": from_truth,
            "tree_edit_distance": missing, "types_right": right, "joints": rows, "tree_s": elapsed}  # fmt: skip
     if refine:  # the same tree, its joints and root motion refitted to the volumes
-        from artiseg.articulate import fit_articulated
+        from artiseg.kinematics.articulate import fit_articulated
 
         tic = time.perf_counter()
         try:

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from artiseg.synthetic import make_arm
+from artiseg.scenes.arm import make_arm
 
 torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
 

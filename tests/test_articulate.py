@@ -8,13 +8,13 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from artiseg.articulate import fit_articulated
+from artiseg.core.grid import voxel_centres
+from artiseg.core.poses import to_matrix
+from artiseg.core.warp import move_labels
 from artiseg.errors import InputError
-from artiseg.grid import voxel_centres
-from artiseg.kinematics import JointType, KinematicTree, kinematic_tree, pose_parts
-from artiseg.poses import to_matrix
-from artiseg.synthetic import make_arm
-from artiseg.warp import move_labels
+from artiseg.kinematics.articulate import fit_articulated
+from artiseg.kinematics.tree import JointType, KinematicTree, kinematic_tree, pose_parts
+from artiseg.scenes.arm import make_arm
 
 
 @pytest.fixture(scope="module")
@@ -296,7 +296,7 @@ def test_a_root_motion_off_by_a_voxel_and_two_degrees_is_fitted_back():
 
 
 def test_an_axis_that_turns_past_a_right_angle_keeps_the_given_direction():
-    from artiseg.articulate import _all_poses, _Model
+    from artiseg.kinematics.articulate import _all_poses, _Model
 
     labels, volumes, poses, axis, point, sp, org = hinged_blocks()
     tree = kinematic_tree(poses, labels, sp, org)

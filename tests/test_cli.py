@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from artiseg.cli import main
+from artiseg.cli.app import main
 
 
 def run(*args):
@@ -166,7 +166,7 @@ def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
         assert r["poses"].shape == (9, 3, 4, 4)
     # which inputs get the hull-consistency term: silhouettes and --hulls, unless --set says otherwise
     seen = []
-    fit_module = sys.modules["artiseg.fit"]
+    fit_module = sys.modules["artiseg.core.fit"]
     real = fit_module.fit
 
     def spy(*args, **kwargs):
@@ -219,7 +219,7 @@ def test_a_grid_too_large_for_memory_is_one_line(tmp_path, capsys):
 
 
 def test_other_runtime_errors_are_not_taken_for_memory(monkeypatch):
-    import artiseg.cli as cli
+    import artiseg.cli.app as cli
 
     def boom(args):
         raise RuntimeError("a bug")
@@ -290,7 +290,7 @@ def test_outputs_are_checked_before_the_work_and_never_replace_an_input(arm_file
     def boom(*args, **kwargs):
         raise AssertionError("the fit ran before the output was checked")
 
-    monkeypatch.setattr(sys.modules["artiseg.fit"], "fit", boom)
+    monkeypatch.setattr(sys.modules["artiseg.core.fit"], "fit", boom)
     before = arm_file.read_bytes()
     (tmp_path / "afile").write_text("x")
     (tmp_path / "demo").mkdir()
@@ -316,7 +316,7 @@ def test_outputs_are_checked_before_the_work_and_never_replace_an_input(arm_file
 
 
 def test_a_demo_that_fails_on_the_way_leaves_its_folder_as_it_was(tmp_path, capsys, monkeypatch):
-    import artiseg.render
+    import artiseg.export.figures
 
     out = tmp_path / "demo"
     out.mkdir()
@@ -325,7 +325,7 @@ def test_a_demo_that_fails_on_the_way_leaves_its_folder_as_it_was(tmp_path, caps
     def broken(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(artiseg.render, "save_png", broken)  # after result.npz and input.npz are written
+    monkeypatch.setattr(artiseg.export.figures, "save_png", broken)  # after result.npz and input.npz are written
     assert main(["demo", "--out", str(out), "--frames", "5", "--grid", "16", "--quiet"]) == 2
     assert "No space left" in capsys.readouterr().err
     assert [p.name for p in out.iterdir()] == ["notes.txt"]  # no result.npz, no hidden stage left behind
@@ -370,7 +370,7 @@ def test_library_warnings_are_one_line_on_the_command_line(arm_file, tmp_path):
 
 
 def test_verbose_goes_before_or_after_the_command():
-    from artiseg.cli import build_parser
+    from artiseg.cli.app import build_parser
 
     parse = build_parser().parse_args
     assert parse(["fit", "x.npz", "--parts", "2", "--out", "y.npz", "-v"]).verbose == 1
@@ -404,7 +404,7 @@ def test_running_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch, error)
     def fail(*args, **kwargs):
         raise error
 
-    monkeypatch.setattr(sys.modules["artiseg.fit"], "fit", fail)  # the module: artiseg.fit is the function
+    monkeypatch.setattr(sys.modules["artiseg.core.fit"], "fit", fail)  # the module: artiseg.fit is the function
     capsys.readouterr()
     assert main(["fit", str(arm), "-R", "3", "--out", str(tmp_path / "r.npz"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

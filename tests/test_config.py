@@ -2,7 +2,7 @@ from pathlib import Path
 
 import pytest
 
-from artiseg.config import FitConfig, PoseOptimizer, config_from_dict, config_to_dict, load_config, replace_option
+from artiseg.config.fit import FitConfig, PoseOptimizer, config_from_dict, config_to_dict, load_config, replace_option
 from artiseg.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,7 +45,7 @@ def test_invalid_toml(tmp_path):
 
 
 def test_for_hulls_turns_the_hull_term_on_once():
-    from artiseg.config import FitConfig, ModelOptions
+    from artiseg.config.fit import FitConfig, ModelOptions
 
     assert FitConfig().model.hull_penalty == 0.0
     assert FitConfig().for_hulls().model.hull_penalty == 1.0

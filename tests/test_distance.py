@@ -2,7 +2,7 @@ import pytest
 import torch
 from conftest import box_sequence
 
-from artiseg.distance import signed_distance
+from artiseg.core.distance import signed_distance
 from artiseg.errors import InputError
 
 
@@ -40,7 +40,7 @@ def test_gaussian_smooth_matches_scipy():
     import numpy as np
     from scipy import ndimage
 
-    from artiseg.distance import gaussian_smooth
+    from artiseg.core.distance import gaussian_smooth
 
     x = torch.rand(3, 9, 10, 11, dtype=torch.float64)
     ours = gaussian_smooth(x, 0.8)  # radius ceil(3 sigma) = 3 voxels, replicated borders

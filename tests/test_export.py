@@ -13,9 +13,9 @@ from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from PIL import Image
 
 import artiseg
-from artiseg.cli import main
+from artiseg.cli.app import main
 from artiseg.errors import InputError
-from artiseg.export import (
+from artiseg.export.formats import (
     ball_euler,
     ball_euler_path,
     joint_values,
@@ -24,8 +24,8 @@ from artiseg.export import (
     write_motion_csv,
     write_urdf,
 )
-from artiseg.kinematics import kinematic_tree
-from artiseg.meshes import part_meshes
+from artiseg.export.meshes import part_meshes
+from artiseg.kinematics.tree import kinematic_tree
 
 T = 11
 
@@ -73,7 +73,7 @@ def test_taubin_smoothing_moves_the_staircase():
 
 def test_decimation_keeps_a_closed_mesh_closed():
     # four overlapping boxes: fast-simplification's default leaves edges shared by four faces at half the faces
-    from artiseg.meshes import decimate
+    from artiseg.export.meshes import decimate
 
     g = torch.Generator().manual_seed(0)
     labels = torch.zeros(18, 18, 18, dtype=torch.long)
@@ -229,12 +229,12 @@ def test_cli_export_forced_joint_type(result_file, tmp_path, capsys, caplog):
 
 
 def test_cli_export_checks_the_tree_options_before_building_meshes(result_file, tmp_path, monkeypatch, capsys):
-    import artiseg.meshes
+    import artiseg.export.meshes
 
     def no_meshes(*args, **kwargs):
         raise AssertionError("meshes built before the options were checked")
 
-    monkeypatch.setattr(artiseg.meshes, "part_meshes", no_meshes)
+    monkeypatch.setattr(artiseg.export.meshes, "part_meshes", no_meshes)
     assert main(["export", str(result_file), "--out", str(tmp_path / "x"), "--root", "7"]) == 2
     assert "root part 7 does not exist: the parts are 1..3 (--root, --joint)" in capsys.readouterr().err
 
@@ -243,14 +243,14 @@ def test_cli_export_killed_midway_leaves_nothing(result_file, tmp_path, monkeypa
     import os
     import signal
 
-    import artiseg.export
+    import artiseg.export.formats
 
     def killed(*args, **kwargs):  # `kill PID` while the export is under way
         os.kill(os.getpid(), signal.SIGTERM)
 
     if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
         pytest.skip("SIGTERM has a handler in this test process: artiseg leaves it alone")
-    monkeypatch.setattr(artiseg.export, "write_glb", killed)
+    monkeypatch.setattr(artiseg.export.formats, "write_glb", killed)
     assert main(["export", str(result_file), "--out", str(tmp_path / "x")]) == 143
     assert "terminated; no file is left half written" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []  # neither the folder nor its hidden staging folder
@@ -260,18 +260,18 @@ def test_cli_export_killed_midway_leaves_nothing(result_file, tmp_path, monkeypa
 def test_cli_leaves_a_host_programs_sigterm_handler_alone(result_file, tmp_path, monkeypatch):
     import signal
 
-    import artiseg.export
+    import artiseg.export.formats
 
     def host(signum, frame):  # pragma: no cover - never called
         pass
 
-    seen, real = [], artiseg.export.write_glb
+    seen, real = [], artiseg.export.formats.write_glb
 
     def write_glb(*args, **kwargs):
         seen.append(signal.getsignal(signal.SIGTERM))
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(artiseg.export, "write_glb", write_glb)
+    monkeypatch.setattr(artiseg.export.formats, "write_glb", write_glb)
     before = signal.signal(signal.SIGTERM, host)
     try:
         assert main(["export", str(result_file), "--out", str(tmp_path / "x")]) == 0
@@ -466,7 +466,7 @@ def test_cli_export_into_the_working_directory(result_file, tmp_path, monkeypatc
 def test_motion_gif_spans_the_whole_sequence_at_the_given_rate(tmp_path, frames):
     from PIL import Image
 
-    from artiseg.render import motion_gif
+    from artiseg.export.figures import motion_gif
 
     labels = torch.zeros(24, 24, 24, dtype=torch.long)  # wide enough for the frame number drawn on each frame
     labels[8:16, 8:16, 8:16] = 1
@@ -506,7 +506,7 @@ def test_a_part_too_uncertain_for_a_mesh_is_named(arm_model, caplog):
 def test_pictures_show_every_part_and_every_joint(arm_model):
     from PIL import ImageDraw
 
-    from artiseg.render import PALETTE, joint_plot, segmentation_figure
+    from artiseg.export.figures import PALETTE, joint_plot, segmentation_figure
 
     arm, _, tree = arm_model
     small = artiseg.make_arm(frames=5, grid=24)  # small tiles: the titles must still fit
@@ -528,7 +528,7 @@ def test_pictures_show_every_part_and_every_joint(arm_model):
 
 
 def test_thirteen_parts_get_thirteen_distinct_colours_and_a_key():
-    from artiseg.render import part_colours, segmentation_figure
+    from artiseg.export.figures import part_colours, segmentation_figure
 
     colours = part_colours(13)
     assert colours.shape == (14, 3) and (colours[0] == 0).all()
@@ -548,7 +548,7 @@ def test_thirteen_parts_get_thirteen_distinct_colours_and_a_key():
 
 
 def test_a_view_shows_the_nearest_voxel_darker_with_its_depth():
-    from artiseg.render import part_colours, projection
+    from artiseg.export.figures import part_colours, projection
 
     labels = np.zeros((5, 2, 3), dtype=np.int64)
     labels[0, 0, 0] = 1  # the nearest voxel, in full colour
@@ -566,7 +566,7 @@ def test_a_view_shows_the_nearest_voxel_darker_with_its_depth():
 
 
 def test_joint_plot_gives_angles_and_displacements_their_own_axes():
-    from artiseg.render import PALETTE, joint_plot
+    from artiseg.export.figures import PALETTE, joint_plot
 
     values = {"hinge": torch.linspace(0.0, 1.0, 9), "slider": torch.linspace(0.0, 0.01, 9)}
     one = joint_plot({"hinge": values["hinge"]})
@@ -579,7 +579,7 @@ def test_joint_plot_gives_angles_and_displacements_their_own_axes():
 
 
 def test_joint_plot_legend_of_many_joints_fits_in_its_panel():
-    from artiseg.render import joint_plot
+    from artiseg.export.figures import joint_plot
 
     values = {f"joint_{k}_x": torch.linspace(0.0, 0.1 * k, 9) for k in range(36)}  # twelve ball joints
     plot = joint_plot(values)
@@ -587,8 +587,8 @@ def test_joint_plot_legend_of_many_joints_fits_in_its_panel():
 
 
 def test_joint_ranges_and_units_follow_the_urdf_joints():
-    from artiseg.export import joint_range, joint_units
-    from artiseg.kinematics import Joint, JointType, KinematicTree
+    from artiseg.export.formats import joint_range, joint_units
+    from artiseg.kinematics.tree import Joint, JointType, KinematicTree
 
     def joint(kind, values, child):
         return Joint(parent=1, child=child, type=kind, residuals={}, point=torch.zeros(3, dtype=torch.float64),
@@ -616,7 +616,7 @@ def test_urdf_of_slider_ball_and_fixed_joints_reproduces_the_poses(tmp_path):
     yourdfpy = pytest.importorskip("yourdfpy")
     from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-    from artiseg.poses import to_matrix
+    from artiseg.core.poses import to_matrix
 
     labels = torch.zeros(10, 10, 34, dtype=torch.long)
     for k in range(4):
@@ -654,7 +654,7 @@ def test_urdf_of_slider_ball_and_fixed_joints_reproduces_the_poses(tmp_path):
         for k, pose in enumerate(link_poses(t)):
             predicted = tree.root_poses[t] @ pose @ torch.linalg.inv(rest[k])
             assert torch.allclose(predicted, poses[t, k], atol=1e-6), (t, k)
-    from artiseg.kinematics import pose_parts
+    from artiseg.kinematics.tree import pose_parts
 
     for t in (1, T // 2, T - 1):  # artiseg's own forward kinematics of the slider and the ball, not only the URDF's
         posed = pose_parts(tree, {j.child: j.values[t] for j in tree.joints}, tree.root_poses[t])
@@ -718,7 +718,7 @@ def test_quaternions_keep_their_sign_from_frame_to_frame(tmp_path):
     # a part turning 3 pi about z: q and -q are one rotation, the files keep the one nearer the frame before
     from scipy.spatial.transform import Rotation
 
-    from artiseg.poses import to_matrix
+    from artiseg.core.poses import to_matrix
 
     turn = torch.linspace(0, 3 * torch.pi, 61, dtype=torch.float64)
     poses = to_matrix(_rot(2, turn), torch.zeros(61, 3, dtype=torch.float64))[:, None]  # (T, 1, 4, 4)
@@ -780,7 +780,7 @@ def test_urdf_visual_origin_puts_each_stl_on_its_frame0_world_mesh(arm_model, ur
 
 def test_pictures_keep_the_worlds_proportions_and_the_gif_has_a_key(tmp_path):
     # a cube of 4 voxels a side on a grid twice as coarse along axis 2: twice as wide as tall, seen along axis 0
-    from artiseg.render import PALETTE, motion_gif, segmentation_figure
+    from artiseg.export.figures import PALETTE, motion_gif, segmentation_figure
 
     labels = torch.zeros(10, 10, 10, dtype=torch.long)
     labels[3:7, 3:7, 3:7] = 1
@@ -803,7 +803,7 @@ def test_pictures_keep_the_worlds_proportions_and_the_gif_has_a_key(tmp_path):
 def test_pictures_move_the_parts_by_their_poses(tmp_path):
     # part 1 stays, part 2 moves 5 voxels along axis 2: in the view along axis 0 (across: axis 2) of the later
     # frame, and in the GIF's last frame, part 2's colour sits 5 x scale pixels further right than in frame 0
-    from artiseg.render import PALETTE, motion_gif, segmentation_figure
+    from artiseg.export.figures import PALETTE, motion_gif, segmentation_figure
 
     labels = torch.zeros(12, 12, 20, dtype=torch.long)
     labels[4:8, 4:8, 2:5] = 1

@@ -134,7 +134,7 @@ def test_frames_between_em_frames_start_from_the_cheapest_guess(monkeypatch):
     # side), chosen by cheapest_starts, whose choice is what the refinement starts from
     import sys
 
-    em = sys.modules["artiseg.em"]
+    em = sys.modules["artiseg.core.em"]
     real, seen = em.cheapest_starts, []
 
     def spy(problem, rotations, translations, weights, **kwargs):
@@ -147,7 +147,7 @@ def test_frames_between_em_frames_start_from_the_cheapest_guess(monkeypatch):
     ((shape, kwargs),) = seen
     assert shape == (4, 16, 3, 3, 3) and kwargs["cap"] == 2.0
     seen.clear()
-    from artiseg.config import FitConfig, replace_option
+    from artiseg.config.fit import FitConfig, replace_option
 
     artiseg.fit(arm.volumes, 3, config=replace_option(FitConfig(), "em.frame_stride", 1))
     assert seen == []  # EM on every frame: nothing to guess
@@ -160,7 +160,7 @@ def test_a_part_that_ends_without_voxels_is_named(monkeypatch, caplog):
     import dataclasses
     import sys
 
-    fit_module = sys.modules["artiseg.fit"]  # the module: artiseg.fit is the function
+    fit_module = sys.modules["artiseg.core.fit"]  # the module: artiseg.fit is the function
     real = fit_module.run_em
 
     def lose_part_2(*args, **kwargs):
@@ -354,7 +354,7 @@ def test_bad_start(small_arm, labels, poses, match):
 def test_a_strict_final_hull_term_gives_label_0_more_phantom(small_arm, small_fit, caplog):
     import dataclasses
 
-    from artiseg.hull import carve_synthetic
+    from artiseg.hull.carving import carve_synthetic
 
     arm = artiseg.make_arm(frames=41, grid=32)
     hulls = carve_synthetic(arm, 8)

@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from artiseg.grid import grid_from_world, voxel_centres, voxel_from_world, world_from_voxel
-from artiseg.warp import sample_points, warp_volume
+from artiseg.core.grid import grid_from_world, voxel_centres, voxel_from_world, world_from_voxel
+from artiseg.core.warp import sample_points, warp_volume
 
 SPACING = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
 ORIGIN = torch.tensor([10.0, -3.0, 4.0], dtype=torch.float64)

@@ -8,8 +8,8 @@ import torch
 from conftest import box_sequence
 
 from artiseg.errors import InputError
-from artiseg.io import atomic_write, save_npz_atomic
-from artiseg.volumes import VolumeSequence, load_volumes, save_volumes
+from artiseg.io.atomic import atomic_write, save_npz_atomic
+from artiseg.io.volumes import VolumeSequence, load_volumes, save_volumes
 
 
 def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
@@ -61,7 +61,7 @@ def test_output_errors_name_the_output_not_a_temporary_file(tmp_path):
 
 
 def test_output_checks_make_nothing_and_npy_data_that_looks_like_a_zip_reads(tmp_path):
-    from artiseg.io import check_output_file
+    from artiseg.io.atomic import check_output_file
 
     check_output_file(tmp_path / "a" / "b" / "r.npz")
     assert list(tmp_path.iterdir()) == []  # no folder, no probe left: folders are made when the file is written

@@ -7,10 +7,10 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
+from artiseg.core.poses import to_matrix
 from artiseg.errors import InputError
-from artiseg.kinematics import JointType, contacts, fit_joint, kinematic_tree, pose_parts, repose
-from artiseg.poses import to_matrix
-from artiseg.synthetic import _AXES, _JOINTS, make_arm
+from artiseg.kinematics.tree import JointType, contacts, fit_joint, kinematic_tree, pose_parts, repose
+from artiseg.scenes.arm import _AXES, _JOINTS, make_arm
 
 T = 12
 SPACING = torch.ones(3, dtype=torch.float64)
@@ -59,7 +59,7 @@ def test_a_hinge_that_wobbles_stays_a_hinge_and_its_fit_is_refined():
 def test_the_hinge_is_refined_by_least_squares_on_the_childs_points(monkeypatch):
     # the child's translations jitter by 0.08 voxel: the closed form (the axis from the rotations, the point from
     # the translations) is not the hinge that fits the child's points best, and the refinement lowers the residual
-    import artiseg.kinematics as kin
+    import artiseg.kinematics.tree as kin
 
     axis = torch.tensor([0.3, 1.0, 0.2], dtype=torch.float64)
     axis = axis / axis.norm()
@@ -229,8 +229,8 @@ def test_arm_tree_joints_and_forward_kinematics():
 
 
 def test_repose_moves_the_volume_and_the_meshes_like_the_observed_poses():
-    from artiseg.meshes import part_meshes
-    from artiseg.warp import move_labels
+    from artiseg.core.warp import move_labels
+    from artiseg.export.meshes import part_meshes
 
     arm = make_arm(frames=T, grid=32)
     tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from artiseg.likelihood import gaussian_loglik, hull_loglik, integrate_frames, robust_loglik
+from artiseg.core.likelihood import gaussian_loglik, hull_loglik, integrate_frames, robust_loglik
 
 
 def test_hull_loglik_counts_frames_outside_beyond_the_tolerance():
@@ -74,7 +74,7 @@ def test_integrate_frames_sums_label_zero_over_the_weighted_frames():
 
 
 def test_frame_weights_rescale_to_the_evidence_frames():
-    from artiseg.likelihood import frame_weights
+    from artiseg.core.likelihood import frame_weights
 
     like = torch.zeros(1, dtype=torch.float64)
     assert torch.equal(frame_weights(10, 5.0, like=like), torch.full((10,), 0.5, dtype=torch.float64))

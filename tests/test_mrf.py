@@ -2,8 +2,8 @@ import itertools
 
 import torch
 
-from artiseg.estep import e_step, posterior
-from artiseg.mrf import NeighbourCounts, mrf_log_prior, neighbour_counts, neighbour_kernel
+from artiseg.core.estep import e_step, posterior
+from artiseg.core.mrf import NeighbourCounts, mrf_log_prior, neighbour_counts, neighbour_kernel
 
 
 def brute_force_counts(prob_grid, mask):

@@ -6,12 +6,12 @@ import pytest
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from artiseg.config import PoseOptimizer
-from artiseg.distance import signed_distance
-from artiseg.grid import voxel_centres
-from artiseg.mrf import mrf_log_prior
-from artiseg.mstep import PoseProblem, cheapest_starts, optimize_poses, pack_points, update_mrf, update_sigma
-from artiseg.poses import identity_poses, transform_points
+from artiseg.config.fit import PoseOptimizer
+from artiseg.core.distance import signed_distance
+from artiseg.core.grid import voxel_centres
+from artiseg.core.mrf import mrf_log_prior
+from artiseg.core.mstep import PoseProblem, cheapest_starts, optimize_poses, pack_points, update_mrf, update_sigma
+from artiseg.core.poses import identity_poses, transform_points
 
 N = 32
 
@@ -90,7 +90,7 @@ def test_optimize_poses_returns_rotations_from_a_drifted_start(optimizer):
 
 @pytest.mark.parametrize("per_frame_weights", [False, True])
 def test_gauss_newton_solves_frames_in_chunks_with_the_same_result(monkeypatch, per_frame_weights):
-    import artiseg.mstep as mstep
+    import artiseg.core.mstep as mstep
 
     problem, weights = phantom_problem(lambda sdf: torch.cat([sdf[1:], sdf[1:].flip(1), sdf[:1]]))  # 3 frames
     pts = problem.points
@@ -165,7 +165,7 @@ def test_cheapest_starts_picks_each_frame_and_parts_best_candidate(monkeypatch):
     trans = torch.stack([torch.stack([zero[0], true_t[0]]), torch.stack([true_t[1], zero[1]]), far_t])
     r, t = cheapest_starts(problem, rots, trans, weights, cap=2.0)
     assert r.shape == (2, 2, 3, 3) and t.shape == (2, 2, 3)
-    import artiseg.mstep as mstep
+    import artiseg.core.mstep as mstep
 
     monkeypatch.setattr(mstep, "_GAUSS_NEWTON_POINTS", 1)  # a frame a batch: the same choice
     r1, t1 = cheapest_starts(problem, rots, trans, weights, cap=2.0)

@@ -10,10 +10,10 @@ from artiseg.errors import InputError
 pytest.importorskip("pybullet_data")
 pytest.importorskip("yourdfpy")
 
-from artiseg.grid import voxel_centres  # noqa: E402
-from artiseg.poses import transform_points  # noqa: E402
-from artiseg.scenes import load_robot, make_robot, rigid_groups  # noqa: E402
-from artiseg.warp import sample_points  # noqa: E402
+from artiseg.core.grid import voxel_centres  # noqa: E402
+from artiseg.core.poses import transform_points  # noqa: E402
+from artiseg.core.warp import sample_points  # noqa: E402
+from artiseg.scenes.robots import load_robot, make_robot, rigid_groups  # noqa: E402
 
 
 def test_fixed_links_form_one_part():

@@ -5,14 +5,14 @@ import torch
 from conftest import arm_scores
 
 import artiseg
-from artiseg import em
-from artiseg.config import FitConfig, InitMethod, InitOptions
-from artiseg.distance import signed_distance
-from artiseg.em import _Engine
-from artiseg.grid import voxel_centres
-from artiseg.mstep import PoseProblem
-from artiseg.start import Starts, merge_clusters
-from artiseg.state import EMState
+from artiseg.config.fit import FitConfig, InitMethod, InitOptions
+from artiseg.core import em
+from artiseg.core.distance import signed_distance
+from artiseg.core.em import _Engine
+from artiseg.core.grid import voxel_centres
+from artiseg.core.mstep import PoseProblem
+from artiseg.core.starts import Starts, merge_clusters
+from artiseg.core.state import EMState
 
 
 def _starts(volumes, parts):

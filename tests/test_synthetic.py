@@ -1,9 +1,9 @@
 import torch
 
-from artiseg.grid import voxel_centres
-from artiseg.poses import transform_points
-from artiseg.synthetic import make_arm
-from artiseg.warp import sample_points
+from artiseg.core.grid import voxel_centres
+from artiseg.core.poses import transform_points
+from artiseg.core.warp import sample_points
+from artiseg.scenes.arm import make_arm
 
 
 def test_arm_shapes_and_ground_truth(small_arm):

@@ -1,7 +1,7 @@
 import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
-from artiseg.poses import (
+from artiseg.core.poses import (
     PoseField,
     apply_twist,
     identity_poses,
@@ -10,7 +10,7 @@ from artiseg.poses import (
     reorthonormalize,
     transform_points,
 )
-from artiseg.warp import sample_points
+from artiseg.core.warp import sample_points
 
 
 def test_gradcheck_sample_points_float64():
@@ -152,9 +152,9 @@ def test_neighbour_poses_are_the_known_frames_on_either_side():
 
 def test_move_labels_moves_by_frame_from_ref():
     # pins move_labels' poses as frame_from_ref: a label voxel at x_0 lands at R x_0 + t in the moved labelling
-    from artiseg.grid import world_from_voxel
-    from artiseg.poses import to_matrix
-    from artiseg.warp import move_labels
+    from artiseg.core.grid import world_from_voxel
+    from artiseg.core.poses import to_matrix
+    from artiseg.core.warp import move_labels
 
     spacing = torch.tensor([1.0, 1.0, 2.0], dtype=torch.float64)
     origin = torch.tensor([3.0, -2.0, 1.0], dtype=torch.float64)
@@ -174,8 +174,8 @@ def test_move_labels_moves_by_frame_from_ref():
 
 def test_move_labels_samples_only_each_parts_reach_and_equals_the_whole_grid_warp():
     # move_labels samples a box per part; the whole-grid warp of each part's mask gives the same labels
-    from artiseg.poses import to_matrix
-    from artiseg.warp import move_labels, warp_volume
+    from artiseg.core.poses import to_matrix
+    from artiseg.core.warp import move_labels, warp_volume
 
     torch.manual_seed(1)
     spacing = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)

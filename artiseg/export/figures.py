@@ -16,9 +16,9 @@ import numpy as np
 from PIL import Image, ImageDraw
 from torch import Tensor
 
-from .checks import check_number
-from .io import atomic_write
-from .warp import move_labels
+from ..checks import check_number
+from ..core.warp import move_labels
+from ..io.atomic import atomic_write
 
 __all__ = ["PALETTE", "part_colours", "projection", "segmentation_figure", "joint_plot", "motion_gif", "save_png"]
 

@@ -1,6 +1,6 @@
 """Exports of a fit for other tools: the motion as CSV, an animated glTF 2.0 scene and a URDF.
 
-Coordinates: world units, with world axes 0, 1, 2 (array-axis order, see :mod:`artiseg.grid`) written as x, y, z.
+Coordinates: world units, with world axes 0, 1, 2 (array-axis order, see :mod:`artiseg.core.grid`) written as x, y, z.
 Rotations are unit quaternions ``(w, x, y, z)`` in the CSV and ``(x, y, z, w)`` in glTF (that format's order).
 
 URDF: every link frame is world-aligned at rest (frame 0) and sits at its joint's point; a hinge becomes a
@@ -22,10 +22,10 @@ import trimesh
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_matrix_to_quaternion
 from torch import Tensor
 
-from .io import atomic_write, save_npz_atomic
-from .kinematics import Joint, JointType, KinematicTree
-from .poses import unwrap_angles
-from .render import part_colours
+from ..core.poses import unwrap_angles
+from ..io.atomic import atomic_write, save_npz_atomic
+from ..kinematics.tree import Joint, JointType, KinematicTree
+from .figures import part_colours
 
 __all__ = [
     "motion_table",
@@ -182,7 +182,7 @@ def ball_euler_path(rotvec: Tensor) -> Tensor:
     the frames. Every rotation has two sets, ``(a, b, c)`` and ``(a + pi, pi - b, c + pi)``; :func:`ball_euler`
     keeps ``b`` within ``[-pi/2, pi/2]``, so its angles jump by about pi where ``b`` passes ``pi/2``. Here frame 0
     takes :func:`ball_euler`'s set and each next frame the set nearer the frame before; then the angles are
-    unwrapped (:func:`~artiseg.poses.unwrap_angles`)."""
+    unwrapped (:func:`~artiseg.core.poses.unwrap_angles`)."""
     first = ball_euler(rotvec)
     if first.shape[0] < 2:
         return first

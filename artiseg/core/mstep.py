@@ -29,7 +29,7 @@ import dataclasses
 import torch
 from torch import Tensor
 
-from .config import PoseOptimizer
+from ..config.fit import PoseOptimizer
 from .mrf import mrf_log_prior
 from .poses import PoseField, apply_twist, reorthonormalize, transform_points
 from .warp import sample_points

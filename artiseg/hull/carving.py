@@ -1,7 +1,7 @@
 """Visual hulls: volumes carved from calibrated silhouettes (volume intersection, Martin & Aggarwal 1983).
 
 Cameras follow OpenCV: ``K`` ``(C, 3, 3)`` intrinsics and ``Rt`` ``(C, 3, 4)`` world-to-camera extrinsics, so a
-world point ``X`` (array-axis order, see :mod:`artiseg.grid`) lands in camera ``c`` at
+world point ``X`` (array-axis order, see :mod:`artiseg.core.grid`) lands in camera ``c`` at
 ``x = K_c (R_c X + t_c)``, pixel column ``u = x_0 / x_2`` and row ``v = x_1 / x_2`` (x right, y down, z forward);
 pixel ``(row, col)`` covers ``[row - 0.5, row + 0.5) x [col - 0.5, col + 0.5)`` of the image plane.
 
@@ -14,7 +14,6 @@ silhouette of every camera that sees it, allowing ``tolerance`` cameras to disag
 from __future__ import annotations
 
 import dataclasses
-import enum
 import logging
 import math
 import os
@@ -26,10 +25,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import whole_number
-from .errors import InputError, InputTypeError
-from .grid import voxel_centres, world_from_voxel
-from .volumes import VolumeSequence
+from ..checks import whole_number
+from ..config.carve import CarveOptions, OutsideImage, Unseen
+from ..core.grid import voxel_centres, world_from_voxel
+from ..errors import InputError, InputTypeError
+from ..io.volumes import VolumeSequence
 
 __all__ = [
     "Cameras", "Unseen", "OutsideImage", "CarveOptions", "camera_ring", "project", "render_silhouettes", "carve",
@@ -37,62 +37,6 @@ __all__ = [
 ]  # fmt: skip
 
 log = logging.getLogger("artiseg")
-
-
-class Unseen(str, enum.Enum):
-    """What becomes of a voxel that no camera sees."""
-
-    CARVE = "carve"  #: removed (nothing vouches for it)
-    KEEP = "keep"  #: kept (nothing rules it out)
-
-
-class OutsideImage(str, enum.Enum):
-    """How a camera votes on a voxel that projects outside its image (or behind it)."""
-
-    IGNORE = "ignore"  #: it does not vote
-    CARVE = "carve"  #: it votes to remove the voxel
-
-
-_MAX_SUBSAMPLES = 16  # 4096 points a voxel: finer than any silhouette at a sensible grid
-
-
-@dataclasses.dataclass(frozen=True)
-class CarveOptions:
-    """Options of :func:`carve`.
-
-    Attributes:
-        unseen: voxels that no camera sees are carved (default) or kept.
-        outside_image: a camera whose image a voxel falls outside of ignores it (default) or carves it.
-        tolerance: a voxel stays if at most this many of the cameras that see it put it outside their silhouette
-            (noisy silhouettes).
-        subsamples: s >= 1: each voxel is tested at s^3 sub-points and kept if any stays (thin parts).
-    """
-
-    unseen: Unseen = Unseen.CARVE
-    outside_image: OutsideImage = OutsideImage.IGNORE
-    tolerance: int = 0
-    subsamples: int = 1
-
-    def __post_init__(self) -> None:
-        for name, kind in (("unseen", Unseen), ("outside_image", OutsideImage)):
-            value = getattr(self, name)
-            try:
-                object.__setattr__(self, name, kind(value))
-            except ValueError:
-                valid = ", ".join(repr(m.value) for m in kind)
-                raise InputError(f"{name}={value!r} is not valid; choose one of {valid}") from None
-        for name, low, high, unit in (("tolerance", 0, None, "cameras"), ("subsamples", 1, _MAX_SUBSAMPLES,
-                                                                          "points per voxel edge")):  # fmt: skip
-            value = whole_number(getattr(self, name))
-            if value is None or value < low or (high is not None and value > high):
-                most = f" and at most {high} ({high}^3 points a voxel)" if high is not None else ""
-                raise InputError(f"{name} must be a whole number of {unit} >= {low}{most}, got {getattr(self, name)!r}")
-            object.__setattr__(self, name, value)
-
-    def as_dict(self) -> dict[str, object]:
-        """The options as plain values (enums as their strings): ``CarveOptions(**o.as_dict()) == o``."""
-        return {f.name: getattr(self, f.name).value if isinstance(getattr(self, f.name), enum.Enum)
-                else getattr(self, f.name) for f in dataclasses.fields(self)}  # fmt: skip
 
 
 def _numbers(value: object, name: str) -> Tensor:
@@ -346,7 +290,7 @@ def carve(
         progress: show a progress bar on stderr (one step a batch).
 
     Returns:
-        A :class:`~artiseg.volumes.VolumeSequence` of bool occupancy ``(T, D, H, W)`` on the masks' device.
+        A :class:`~artiseg.io.volumes.VolumeSequence` of bool occupancy ``(T, D, H, W)`` on the masks' device.
 
     Raises:
         InputError: masks and cameras that disagree, an empty or inverted box, silhouettes all empty or all full,
@@ -360,7 +304,7 @@ def carve(
         raise InputTypeError(f"options must be a CarveOptions (or a dict of its fields), got {type(options).__name__}")
     if not isinstance(cameras, Cameras):
         raise InputTypeError(
-            f"cameras must be an artiseg.hull.Cameras(K, Rt, image_size), got {type(cameras).__name__}"
+            f"cameras must be an artiseg.hull.carving.Cameras(K, Rt, image_size), got {type(cameras).__name__}"
         )
     size = whole_number(chunk)
     if size is None or size < 1:
@@ -543,7 +487,7 @@ def load_silhouettes(path: str | Path) -> tuple[Tensor, Cameras, Tensor, Tensor]
     Returns:
         ``masks`` ``(T, C, H, W)`` bool, the :class:`Cameras`, ``bounds`` and ``resolution``.
     """
-    from .volumes import read_npz
+    from ..io.volumes import read_npz
 
     if not isinstance(path, (str, os.PathLike)):
         raise InputTypeError(f"path must be a file or folder name, got {type(path).__name__}")

@@ -1,7 +1,7 @@
 """Volume sequences and their files.
 
 A :class:`VolumeSequence` is a ``(T, D, H, W)`` tensor with ``spacing`` and ``origin`` (see
-:mod:`artiseg.grid` for the conventions). Files:
+:mod:`artiseg.core.grid` for the conventions). Files:
 
 ``.npz``
     key ``volumes`` ``(T, D, H, W)`` (bool/uint8 occupancy or float distances), optional ``spacing`` (3,) and
@@ -21,9 +21,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import check_vector3, check_volumes
-from .errors import InputError, ResultFileError
-from .io import save_npz_atomic
+from ..checks import check_vector3, check_volumes
+from ..errors import InputError, ResultFileError
+from .atomic import save_npz_atomic
 
 __all__ = ["VolumeSequence", "load_volumes", "save_volumes", "read_npz"]
 

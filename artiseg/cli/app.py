@@ -27,10 +27,10 @@ from typing import Any, NoReturn
 import numpy as np
 import torch
 
-from . import __version__
-from .checks import check_number, check_poses, check_vector3
-from .config import FitConfig, apply_overrides, load_config
-from .errors import ArtisegError, InputError
+from .. import __version__
+from ..checks import check_number, check_poses, check_vector3
+from ..config.fit import FitConfig, apply_overrides, load_config
+from ..errors import ArtisegError, InputError
 
 log = logging.getLogger("artiseg")
 
@@ -87,7 +87,7 @@ def _is_silhouettes(path: str) -> bool:
 
 def _check_out(out: str, *inputs: str | None) -> None:
     """Before the work: the output file can be written, and it is none of the inputs (which it would replace)."""
-    from .io import check_output_file
+    from ..io.atomic import check_output_file
 
     target = Path(out).resolve()
     for given in inputs:
@@ -99,7 +99,7 @@ def _check_out(out: str, *inputs: str | None) -> None:
 
 
 def _carve_options(args: argparse.Namespace) -> Any:
-    from .hull import CarveOptions
+    from ..config.carve import CarveOptions
 
     if args.subsamples < 1:  # the flags' names, not CarveOptions' fields
         raise InputError(f"--subsamples must be >= 1 (points per voxel edge), got {args.subsamples}")
@@ -110,7 +110,7 @@ def _carve_options(args: argparse.Namespace) -> Any:
 
 
 def _carve(path: str, args: argparse.Namespace, device: torch.device) -> Any:
-    from .hull import carve, load_silhouettes
+    from ..hull.carving import carve, load_silhouettes
 
     masks, cameras, bounds, resolution = load_silhouettes(path)
     return carve(masks.to(device), cameras, bounds, resolution, options=_carve_options(args),
@@ -118,7 +118,7 @@ def _carve(path: str, args: argparse.Namespace, device: torch.device) -> Any:
 
 
 def _load_input(path: str, args: argparse.Namespace, device: torch.device) -> Any:
-    from .volumes import load_volumes
+    from ..io.volumes import load_volumes
 
     if _is_silhouettes(path):
         return _carve(path, args, device)
@@ -139,8 +139,8 @@ def _same_grid(result: Any, seq: Any) -> bool:
 def _refine_input(path: str, result: Any) -> torch.Tensor:
     """The volumes ``(T, D, H, W)`` of ``export --refine``: the input ``result`` was fitted on, checked against it.
     Silhouettes are carved with the options the result records (the defaults for a result that records none)."""
-    from .hull import carve, load_silhouettes
-    from .volumes import load_volumes
+    from ..hull.carving import carve, load_silhouettes
+    from ..io.volumes import load_volumes
 
     if _is_silhouettes(path):
         masks, cameras, bounds, resolution = load_silhouettes(path)
@@ -160,7 +160,7 @@ def _refine_input(path: str, result: Any) -> torch.Tensor:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    from .fit import fit
+    from ..core.fit import fit
 
     config = _config(args)
     device = _device(args.device)
@@ -170,7 +170,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         config = config.for_hulls()
     start = None
     if args.start:  # checked before the (possibly long) carving
-        from .result import FitResult
+        from ..core.result import FitResult
 
         start = FitResult.load(args.start)
         if start.parts != args.parts:
@@ -208,8 +208,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from .io import save_npz_atomic
-    from .synthetic import make_arm
+    from ..io.atomic import save_npz_atomic
+    from ..scenes.arm import make_arm
 
     _check_out(args.out)
     if args.image_size is not None and not args.cameras:
@@ -219,7 +219,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     if not 8 <= image_size <= 8192:  # before the scene is made: 8192 pixels square is 64 MiB a mask already
         raise InputError(f"--image-size must be 8 to 8192 pixels, got {image_size}")
     if args.kind == "robot":
-        from .scenes import ROBOTS, make_robot
+        from ..scenes.robots import ROBOTS, make_robot
 
         if not args.name:
             raise InputError(f"synth robot needs a robot: one of {', '.join(ROBOTS)}, or a .urdf file")
@@ -233,7 +233,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         if args.staggered:
             raise InputError("--staggered: synth robot only; the arm's joints follow the paper's motion")
         if args.name:
-            from .scenes import ROBOTS
+            from ..scenes.robots import ROBOTS
 
             robot = args.name in ROBOTS or args.name.lower().endswith(".urdf")
             hint = f"for a robot: synth robot {args.name}" if robot else f"robots: {', '.join(ROBOTS)}"
@@ -243,7 +243,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     arrays = arm.arrays()
     what = "volumes"
     if args.cameras:
-        from .hull import arm_cameras, grid_box, render_silhouettes
+        from ..hull.carving import arm_cameras, grid_box, render_silhouettes
 
         cams = arm_cameras(arm, args.cameras, image_size)
         bounds, resolution = grid_box(tuple(arm.labels.shape), arm.spacing, arm.origin)
@@ -258,7 +258,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_carve(args: argparse.Namespace) -> int:
-    from .volumes import save_volumes
+    from ..io.volumes import save_volumes
 
     device = _device(args.device)
     _check_out(args.out, args.silhouettes)
@@ -269,9 +269,9 @@ def _cmd_carve(args: argparse.Namespace) -> int:
 
 
 def _scores(result_path: str, truth_path: str) -> dict[str, Any]:
-    from .metrics import evaluate, evidence_margin
-    from .result import FitResult
-    from .volumes import read_npz
+    from ..core.result import FitResult
+    from ..io.volumes import read_npz
+    from ..metrics import evaluate, evidence_margin
 
     result = FitResult.load(result_path)
     truth = read_npz(truth_path)
@@ -364,11 +364,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .fit import fit
-    from .meshes import part_meshes, save_meshes
-    from .metrics import evaluate
-    from .render import save_png, segmentation_figure
-    from .synthetic import make_arm
+    from ..core.fit import fit
+    from ..export.figures import save_png, segmentation_figure
+    from ..export.meshes import part_meshes, save_meshes
+    from ..metrics import evaluate
+    from ..scenes.arm import make_arm
 
     device = _device(args.device)
     config = _config(args)
@@ -389,7 +389,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     t = result.timings
     print("timings         " + ", ".join(f"{k} {v:.2f} s" for k, v in t.items()))
     print(f"machine         {platform.machine()}, {torch.get_num_threads()} torch threads, torch {torch.__version__}")
-    from .io import save_npz_atomic
+    from ..io.atomic import save_npz_atomic
 
     # Every file is made in a hidden folder inside ``out`` first, then renamed into place: a failure while making
     # them leaves ``out`` as it was. The renames at the end replace the files of an earlier demo of the same names
@@ -415,7 +415,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .export import (
+    from ..core.result import FitResult
+    from ..export.figures import joint_plot, motion_gif, save_png, segmentation_figure
+    from ..export.formats import (
         joint_range,
         joint_units,
         joint_values,
@@ -424,11 +426,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
         write_motion_npz,
         write_urdf,
     )
-    from .io import atomic_write, check_output_file
-    from .kinematics import JointType, check_tree_options, default_root, kinematic_tree
-    from .meshes import part_meshes, save_meshes
-    from .render import joint_plot, motion_gif, save_png, segmentation_figure
-    from .result import FitResult
+    from ..export.meshes import part_meshes, save_meshes
+    from ..io.atomic import atomic_write, check_output_file
+    from ..kinematics.tree import JointType, check_tree_options, default_root, kinematic_tree
 
     result = FitResult.load(args.result)
     formats = [f.strip().lower() for f in args.mesh_format.split(",") if f.strip()]
@@ -489,7 +489,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
                               root=root, prefer=prefer)  # fmt: skip
         poses, refit = result.poses, None
         if refine_on is not None:
-            from .articulate import fit_articulated
+            from ..kinematics.articulate import fit_articulated
 
             # the distance fields as the fit's final step made them (the defaults for a result that records none)
             distance = (result.config or FitConfig()).distance
@@ -544,7 +544,7 @@ def _publish(stage: Path, out: Path) -> None:
     moved into a hidden folder, then the new ones moved in; if anything fails on the way, the new entries leave and
     the old ones come back. The old entries are deleted only once the new ones are all in place.
     """
-    from .io import current_umask
+    from ..io.atomic import current_umask
 
     if not out.exists():
         stage.chmod(0o777 & ~current_umask())  # mkdtemp makes it private
@@ -784,7 +784,3 @@ def _out_of_memory(err: BaseException) -> bool:
     return (
         isinstance(err, (MemoryError, cuda_oom)) or "can't allocate memory" in text or ("out of memory" in text.lower())
     )
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -37,12 +37,12 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_
 from scipy import ndimage
 from torch import Tensor
 
-from .checks import check_number, check_rigid
-from .errors import InputError
-from .grid import voxel_centres
-from .mrf import grid_neighbour_counts
-from .poses import to_matrix, transform_points, unwrap_angles
-from .warp import move_labels
+from ..checks import check_number, check_rigid
+from ..core.grid import voxel_centres
+from ..core.mrf import grid_neighbour_counts
+from ..core.poses import to_matrix, transform_points, unwrap_angles
+from ..core.warp import move_labels
+from ..errors import InputError
 
 log = logging.getLogger("artiseg")
 
@@ -501,13 +501,13 @@ def repose(
     Args:
         tree: from :func:`kinematic_tree`; values, root_pose: as for :func:`pose_parts`.
         labels: ``(D, H, W)`` frame-0 labels 0..R (a fit's ``labels``); spacing, origin: ``(3,)`` of their grid.
-        meshes: one mesh per part in frame-0 world coordinates (:func:`artiseg.meshes.part_meshes`), or None.
+        meshes: one mesh per part in frame-0 world coordinates (:func:`artiseg.export.meshes.part_meshes`), or None.
 
     Returns:
         A :class:`PosedModel`.
 
     Example:
-        >>> from artiseg.synthetic import make_arm
+        >>> from artiseg.scenes.arm import make_arm
         >>> arm = make_arm(frames=9, grid=24)
         >>> tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
         >>> bent = repose(tree, {j.child: j.values[-1] for j in tree.joints}, arm.labels, arm.spacing, arm.origin)

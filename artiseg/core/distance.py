@@ -21,7 +21,7 @@ import torch
 from scipy import ndimage
 from torch import Tensor
 
-from .checks import check_vector3, check_volumes, is_occupancy
+from ..checks import check_vector3, check_volumes, is_occupancy
 
 __all__ = ["signed_distance", "gaussian_smooth"]
 
@@ -103,7 +103,7 @@ def gaussian_smooth(fields: Tensor, sigma: float, spacing: Tensor | tuple[float,
     """Separable Gaussian smoothing of ``(T, D, H, W)`` fields along the three grid axes, on the fields' device,
     with replicated borders.
 
-    ``sigma`` is in voxels of the smallest spacing (as every length of :mod:`artiseg.config`): along an axis of
+    ``sigma`` is in voxels of the smallest spacing (as every length of :mod:`artiseg.config.fit`): along an axis of
     spacing ``s_k`` the standard deviation is ``sigma * min(spacing) / s_k`` samples, so the smoothing is isotropic
     in world units, as :func:`signed_distance`'s ``smooth``.
     """

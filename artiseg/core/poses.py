@@ -1,7 +1,7 @@
 """Rigid motions of the parts: SE(3) as rotation matrices and translations.
 
 A pose batch is a pair ``rotation (..., 3, 3)``, ``translation (..., 3)`` for ``frame_from_ref``
-(see :mod:`artiseg.grid`): ``x_t = rotation @ x_0 + translation``. Updates are small twists applied on the
+(see :mod:`artiseg.core.grid`): ``x_t = rotation @ x_0 + translation``. Updates are small twists applied on the
 left about a pivot ``c`` (the centre of the moving points), which keeps rotation and translation well
 conditioned: ``x' = exp(omega) (x - c) + c + v``. The exponential map is kornia's.
 

@@ -1,6 +1,6 @@
 r"""The kinematic model fitted to the volumes: one axis and point per joint, shared by every frame.
 
-:func:`~artiseg.kinematics.kinematic_tree` fits each joint to the relative motion of two part poses that EM
+:func:`~artiseg.kinematics.tree.kinematic_tree` fits each joint to the relative motion of two part poses that EM
 estimated freely, frame by frame. Where a link is nearly symmetric about some line (a cylinder turning about its
 own axis changes no voxel), its free pose is poorly determined about that line, and the joint fit inherits the
 error as a tilted axis. Here the tree's model is fitted to the volumes themselves. Its parameters are
@@ -27,7 +27,7 @@ given, and the refit.
 Measured (``scripts/bench_kinematics.py --refine``, README "Refitting the tree to the volumes"): where the
 segmentation finds the links, the median hinge axis error and the motion's error fall; where a part mixes links,
 one joint model cannot follow the mixture and the refit moves the axes further off. Hence it is not part of
-:func:`~artiseg.fit.fit`; ``artiseg export --refine`` runs it.
+:func:`~artiseg.core.fit.fit`; ``artiseg export --refine`` runs it.
 """
 
 from __future__ import annotations
@@ -39,14 +39,14 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
-from .checks import check_number, check_poses, check_vector3, check_volumes
-from .config import DistanceOptions
-from .distance import signed_distance
-from .errors import InputError
-from .grid import voxel_centres
-from .kinematics import Joint, JointType, KinematicTree, pose_parts
-from .poses import apply_twist, nearest_rotations, to_matrix, transform_points
-from .warp import sample_points
+from ..checks import check_number, check_poses, check_vector3, check_volumes
+from ..config.fit import DistanceOptions
+from ..core.distance import signed_distance
+from ..core.grid import voxel_centres
+from ..core.poses import apply_twist, nearest_rotations, to_matrix, transform_points
+from ..core.warp import sample_points
+from ..errors import InputError
+from .tree import Joint, JointType, KinematicTree, pose_parts
 
 __all__ = ["ArticulatedFit", "fit_articulated"]
 
@@ -264,7 +264,7 @@ def fit_articulated(
     """Refit a kinematic tree's joints and root motion to the volumes (see the module docstring).
 
     Args:
-        tree: from :func:`~artiseg.kinematics.kinematic_tree` on the same fit.
+        tree: from :func:`~artiseg.kinematics.tree.kinematic_tree` on the same fit.
         volumes: ``(T, D, H, W)`` the fit's input (occupancy or distances), on the device to run on.
         posterior: ``(R + 1, D, H, W)`` the fit's frame-0 posterior; each part's voxels are its labels (argmax),
             weighted by their posterior.
@@ -282,8 +282,8 @@ def fit_articulated(
             form a tree; NaN; a part without voxels.
 
     Example:
-        >>> from artiseg.kinematics import kinematic_tree
-        >>> from artiseg.synthetic import make_arm
+        >>> from artiseg.kinematics.tree import kinematic_tree
+        >>> from artiseg.scenes.arm import make_arm
         >>> arm = make_arm(frames=5, grid=20)
         >>> post = torch.nn.functional.one_hot(arm.labels, 4).permute(3, 0, 1, 2).float()
         >>> tree = kinematic_tree(arm.poses, arm.labels, arm.spacing, arm.origin)
@@ -364,7 +364,7 @@ def fit_articulated(
 
 
 def _all_poses(tree: KinematicTree) -> Tensor:
-    """``(T, R, 4, 4)`` every part's poses by forward kinematics on the tree (:func:`~artiseg.kinematics.pose_parts`
+    """``(T, R, 4, 4)`` every part's poses by forward kinematics on the tree (:func:`~artiseg.kinematics.tree.pose_parts`
     frame by frame), float64 on the CPU."""
     frames = tree.root_poses.shape[0]
     return torch.stack(

@@ -3,10 +3,10 @@ r"""The EM algorithm over a whole sequence: a start, joint EM, final refinement.
 The paper solves pairs (frame 0, frame n) and integrates their evidence into one segmentation of frame 0.
 artiseg does this integration inside every E-step: the labels live on frame 0's voxels, each frame ``t``
 contributes the evidence of its pair (frame 0, frame t), and the posterior combines all pairs with the MRF
-prior (:mod:`artiseg.likelihood`, :mod:`artiseg.estep`). Given the posterior the frames decouple, so the
-M-step solves every (frame, part) motion at once, batched (:mod:`artiseg.mstep`).
+prior (:mod:`artiseg.core.likelihood`, :mod:`artiseg.core.estep`). Given the posterior the frames decouple, so the
+M-step solves every (frame, part) motion at once, batched (:mod:`artiseg.core.mstep`).
 
-EM needs the parts started apart (:mod:`artiseg.start`); :func:`run_em` starts them (``init.method``; ``best``
+EM needs the parts started apart (:mod:`artiseg.core.starts`); :func:`run_em` starts them (``init.method``; ``best``
 runs a second start when the first had to guess parts, and keeps the one EM ends higher on), runs EM to
 convergence, and refines every frame's poses once more with the final posterior.
 """
@@ -21,13 +21,13 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from .config import FitConfig, HullFinal, InitMethod
+from ..config.fit import FitConfig, HullFinal, InitMethod
 from .estep import e_step
 from .likelihood import frame_weights, hull_loglik, integrate_frames, outlier_loglik, robust_loglik
 from .mrf import NeighbourCounts
 from .mstep import PoseProblem, PoseStepInfo, cheapest_starts, optimize_poses, update_mrf, update_sigma
 from .poses import interpolate_poses, neighbour_poses
-from .start import Starts
+from .starts import Starts
 from .state import EMState, select_frames
 
 __all__ = ["EMState", "run_em", "select_frames"]
@@ -143,7 +143,7 @@ class _Engine:
 
     def _warm_starts(self, state: EMState, sub: PoseProblem) -> tuple[Tensor, Tensor]:
         """Every frame's start for the final refinement from the EM frames' poses: for a frame between two EM
-        frames, the cheapest (:func:`~artiseg.mstep.cheapest_starts`, capped at 2 voxels) of the geodesic
+        frames, the cheapest (:func:`~artiseg.core.mstep.cheapest_starts`, capped at 2 voxels) of the geodesic
         interpolations about the world origin and about each part's centroid, and the two EM frames' own poses. A
         small part that turns far between EM frames can be started off its path by interpolation alone, and the
         refinement then loses it (its voxels outside the later hulls, its posterior gone)."""

@@ -1,7 +1,7 @@
 r"""How EM starts: the parts' first labels and motions.
 
 With every part at the identity EM cannot tell the parts apart, so the parts are started apart
-(:class:`~artiseg.config.InitMethod`):
+(:class:`~artiseg.config.fit.InitMethod`):
 
 * **staged** -- one part for the whole object is tracked frame to frame (each tracked frame warm-started from the
   last, with Cauchy weights so it locks onto the dominant motion); a few EM iterations follow, in which label 0
@@ -12,7 +12,7 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
 * **kmeans** -- R k-means clusters of the frame-0 voxels, each tracked.
 * **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R
   (:func:`merge_clusters`): on long trees of small links the staged start can spend a part on half of a rigid link.
-* **best** (the default, chosen in :func:`artiseg.em.run_em`) -- staged and, when it guessed two or more parts
+* **best** (the default, chosen in :func:`artiseg.core.em.run_em`) -- staged and, when it guessed two or more parts
   (:attr:`Starts.guessed`), clusters as well, each run to convergence; the one whose EM ends at the higher expected
   log-likelihood wins.
 * a given segmentation (and, optionally, poses): ``fit(init_labels=, init_poses=)``.
@@ -29,7 +29,7 @@ import torch
 from scipy import ndimage
 from torch import Tensor
 
-from .config import InitMethod
+from ..config.fit import InitMethod
 from .mstep import optimize_poses
 from .poses import identity_poses, interpolate_poses
 from .state import EMState, select_frames

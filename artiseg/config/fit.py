@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from .checks import SEED_LIMIT
-from .errors import ConfigError
+from ..checks import SEED_LIMIT
+from ..errors import ConfigError
 
 if sys.version_info >= (3, 11):  # pragma: no cover - depends on the interpreter
     import tomllib

@@ -2,8 +2,8 @@ r"""The E-step: posteriors of the labels (the paper's eq. 4), by mean-field swee
 
 .. math:: \lambda_i(y) = \frac{\exp(E_i(y))\,\pi_i(y)}{\sum_k \exp(E_k(y))\,\pi_k(y)}
 
-with :math:`E_i` the frame-integrated evidence (:mod:`artiseg.likelihood`) and :math:`\pi` the MRF prior
-(:mod:`artiseg.mrf`) computed from the previous posterior. Each sweep recomputes the neighbour counts from the
+with :math:`E_i` the frame-integrated evidence (:mod:`artiseg.core.likelihood`) and :math:`\pi` the MRF prior
+(:mod:`artiseg.core.mrf`) computed from the previous posterior. Each sweep recomputes the neighbour counts from the
 newest posterior. Computed with ``log_softmax``, so it is exact even where evidence is hundreds of nats.
 """
 

@@ -8,7 +8,7 @@ those points by the link's pose and marks the voxels they fall in, so every fram
 The joints follow smooth ease-in/ease-out trajectories inside their limits, and the base moves too.
 
 World units are the URDF's (metres); ``spacing`` is the grid pitch. Ground truth as for the arm
-(:class:`~artiseg.synthetic.SyntheticSequence`).
+(:class:`~artiseg.scenes.arm.SyntheticSequence`).
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from .checks import check_number, check_seed
-from .errors import InputError
-from .synthetic import SyntheticSequence, TrueJoint, check_scene_size
+from ..checks import check_number, check_seed
+from ..errors import InputError
+from .arm import SyntheticSequence, TrueJoint, check_scene_size
 
 log = logging.getLogger("artiseg")
 

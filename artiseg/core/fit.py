@@ -1,8 +1,8 @@
 """The top of the library: fit a volume sequence, as a function and as an ``nn.Module``.
 
-Data flow: volumes -> signed distance fields (:mod:`artiseg.distance`) -> frame-0 object voxels ->
-EM (:mod:`artiseg.em`: warp, likelihood + MRF prior, E-step, M-step, integration over frames) ->
-:class:`~artiseg.result.FitResult`.
+Data flow: volumes -> signed distance fields (:mod:`artiseg.core.distance`) -> frame-0 object voxels ->
+EM (:mod:`artiseg.core.em`: warp, likelihood + MRF prior, E-step, M-step, integration over frames) ->
+:class:`~artiseg.core.result.FitResult`.
 
 Internally points are world points relative to ``origin`` (float32 stays exact for large origins); the
 result is in plain world coordinates.
@@ -23,16 +23,16 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .checks import check_initial, check_parts, check_vector3, check_volumes, is_occupancy
-from .config import FitConfig, config_from_dict, config_to_dict
+from ..checks import check_initial, check_parts, check_vector3, check_volumes, is_occupancy
+from ..config.fit import FitConfig, config_from_dict, config_to_dict
+from ..errors import InputTypeError
+from ..io.volumes import VolumeSequence
 from .distance import gaussian_smooth, signed_distance
 from .em import run_em
-from .errors import InputTypeError
 from .grid import voxel_centres
 from .mstep import PoseProblem
 from .poses import nearest_rotations, to_matrix
 from .result import FitResult, FrameDiagnostics
-from .volumes import VolumeSequence
 
 __all__ = ["fit", "ArticulatedSegmenter"]
 
@@ -55,11 +55,11 @@ def fit(
 
     Args:
         volumes: ``(T, D, H, W)`` occupancy (bool / 0-1 integers) or the paper's distances (float, 0 outside),
-            or a :class:`~artiseg.volumes.VolumeSequence`. The fit runs on the tensor's device.
+            or a :class:`~artiseg.io.volumes.VolumeSequence`. The fit runs on the tensor's device.
         parts: R, the number of rigid parts.
         spacing: ``(3,)`` voxel size (default 1, or the sequence's).
         origin: ``(3,)`` world point of voxel ``(0, 0, 0)`` (default 0, or the sequence's).
-        config: options (default :class:`~artiseg.config.FitConfig`).
+        config: options (default :class:`~artiseg.config.fit.FitConfig`).
         progress: show a progress bar on stderr.
         init_labels: ``(D, H, W)`` labels 0..R of frame 0 to start EM from instead of the automatic start (a
             previous fit's ``labels``, a user's rough segmentation, the ground truth of a benchmark).
@@ -67,10 +67,10 @@ def fit(
             without them each part's motion is tracked from its start voxels.
 
     Returns:
-        A :class:`~artiseg.result.FitResult`.
+        A :class:`~artiseg.core.result.FitResult`.
 
     Example:
-        >>> from artiseg.synthetic import make_arm
+        >>> from artiseg.scenes.arm import make_arm
         >>> arm = make_arm(frames=9, grid=24)
         >>> result = fit(arm.volumes, 3)
         >>> result.labels.shape, result.poses.shape
@@ -199,7 +199,7 @@ class ArticulatedSegmenter(nn.Module):
 
     Shape:
         - Input: ``(T, D, H, W)`` volumes (occupancy or distances), on any device.
-        - Output: a :class:`~artiseg.result.FitResult` whose ``labels`` is ``(D, H, W)`` and ``poses``
+        - Output: a :class:`~artiseg.core.result.FitResult` whose ``labels`` is ``(D, H, W)`` and ``poses``
           ``(T, R, 4, 4)``.
     """
 

@@ -5,7 +5,7 @@ artiseg warps only the points it needs (the object's voxels of frame 0, moved by
 :func:`warp_volume` resamples a whole grid, for pictures and checks; :func:`move_labels` moves a labelling by
 per-part poses with it. Both use trilinear interpolation with
 ``align_corners=True`` and ``padding_mode="border"`` (a point beyond the grid reads the nearest border voxel,
-which is outside the object for any valid input). Conventions: :mod:`artiseg.grid`.
+which is outside the object for any valid input). Conventions: :mod:`artiseg.core.grid`.
 """
 
 from __future__ import annotations

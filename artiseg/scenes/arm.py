@@ -20,9 +20,9 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
-from .checks import check_number, check_seed
-from .errors import InputError
-from .poses import to_matrix
+from ..checks import check_number, check_seed
+from ..core.poses import to_matrix
+from ..errors import InputError
 
 __all__ = ["TrueJoint", "SyntheticSequence", "make_arm", "check_scene_size", "ARM_PARTS"]
 

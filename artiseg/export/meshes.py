@@ -15,8 +15,8 @@ import trimesh
 from skimage.measure import marching_cubes
 from torch import Tensor
 
-from .errors import InputError
-from .io import atomic_write
+from ..errors import InputError
+from ..io.atomic import atomic_write
 
 __all__ = ["decimate", "part_meshes", "save_meshes"]
 

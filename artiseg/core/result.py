@@ -5,8 +5,8 @@ float32; ``poses`` (T, R, 4, 4) float64 ``frame_from_ref`` in world units (``pos
 ``spacing`` (3,); ``origin`` (3,); and the diagnostics ``frame_loglik`` (T,), ``sigma`` (T, R),
 ``iterations`` (T,), ``converged`` (T,), ``alpha`` (R+1,), ``beta`` (), ``format_version`` () and
 ``timings_json`` / ``history_json`` (JSON text); where known, how the result was made: ``config_json`` (the fit's
-:class:`~artiseg.config.FitConfig`, as :func:`~artiseg.config.config_to_dict` writes it) and ``carve_json`` (the
-:class:`~artiseg.hull.CarveOptions` of volumes that ``artiseg fit`` carved from silhouettes). Files without them
+:class:`~artiseg.config.fit.FitConfig`, as :func:`~artiseg.config.fit.config_to_dict` writes it) and ``carve_json`` (the
+:class:`~artiseg.hull.carving.CarveOptions` of volumes that ``artiseg fit`` carved from silhouettes). Files without them
 (older versions) still load.
 """
 
@@ -21,12 +21,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from .checks import check_rigid, check_vector3
-from .config import FitConfig, config_from_dict, config_to_dict
-from .errors import ConfigError, InputError, InputTypeError, ResultFileError
-from .hull import CarveOptions
-from .io import save_npz_atomic
-from .volumes import read_npz
+from ..checks import check_rigid, check_vector3
+from ..config.carve import CarveOptions
+from ..config.fit import FitConfig, config_from_dict, config_to_dict
+from ..errors import ConfigError, InputError, InputTypeError, ResultFileError
+from ..io.atomic import save_npz_atomic
+from ..io.volumes import read_npz
 
 __all__ = ["FrameDiagnostics", "FitResult", "FORMAT_VERSION"]
 
@@ -265,7 +265,7 @@ def _config(data: Any, path: str | Path) -> FitConfig | None:
 
 
 def _is_carve_record(data: object) -> bool:
-    """Whether ``data`` is a dict of :class:`~artiseg.hull.CarveOptions` fields that make valid options."""
+    """Whether ``data`` is a dict of :class:`~artiseg.hull.carving.CarveOptions` fields that make valid options."""
     try:
         CarveOptions(**data)  # type: ignore[arg-type]
     except (TypeError, InputError):
