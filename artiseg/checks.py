@@ -17,6 +17,7 @@ from torch import Tensor
 from .errors import InputError, InputTypeError
 
 __all__ = [
+    "check_device",
     "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "check_poses", "check_rigid",
     "check_seed", "is_occupancy", "not_rotations", "whole_number",
 ]  # fmt: skip
@@ -144,6 +145,29 @@ def check_seed(value: object, name: str = "seed") -> int:
     return seed
 
 
+def check_device(device: object, what: str) -> torch.device:
+    """A device that this machine has and torch can use (``cpu``, an existing ``cuda:N``, ``mps`` where usable);
+    ``what`` names the option in messages. Refuses the ``meta`` device, which holds no data."""
+    try:
+        dev = torch.device(device)  # type: ignore[call-overload]
+    except (RuntimeError, TypeError):
+        raise InputTypeError(f"{what}: unknown device {device!r}; use cpu or cuda") from None
+    if dev.type == "meta":
+        raise InputError(f"{what}: the 'meta' device holds no data; use cpu or cuda")
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0 or (dev.index is not None and dev.index >= count):
+            others = f" or cuda:0..cuda:{count - 1}" if count else ""
+            raise InputError(f"{what}: {dev} was asked for, but this machine has {count} CUDA device(s) for torch; "
+                             f"use cpu{others}")  # fmt: skip
+    elif dev.type != "cpu":
+        try:
+            torch.empty(0, device=dev)
+        except (RuntimeError, AssertionError):
+            raise InputError(f"{what}: {dev} is not usable here; use cpu or cuda") from None
+    return dev
+
+
 def check_number(value: float, name: str, *, low: float | None = None, strict: bool = False, unit: str = "") -> float:
     """Check a finite number, at least ``low`` (above it with ``strict``); ``unit`` names it in the message."""
     bound = "" if low is None else f" {'>' if strict else '>='} {low:g}"
@@ -224,12 +248,11 @@ def check_poses(
 
 
 def check_initial(
-    labels: Tensor | None, poses: Tensor | None, occupied: Tensor, frames: int, parts: int, origin: Tensor
+    labels: Tensor | None, poses: Tensor | None, occupied: Tensor, frames: int, parts: int
 ) -> tuple[Tensor | None, Tensor | None]:
     """Check a fit's start: labels ``(D, H, W)`` of 0..R on the grid of frame 0's object voxels ``occupied``
     (bool, ``(D, H, W)``), every part with some of them, and optional ``frame_from_ref`` poses ``(T, R, 4, 4)`` of
-    the ``frames`` frames; returns the labels as long and the poses as float64 relative to ``origin``
-    (``t + R o - o``), or ``(None, None)``."""
+    the ``frames`` frames; returns the labels as long and the poses as float64, or ``(None, None)``."""
     shape = (frames, *occupied.shape)
     if labels is None:
         if poses is not None:
@@ -248,8 +271,4 @@ def check_initial(
         raise InputError(f"init_labels gives part(s) {empty} no voxel of frame 0's object; every part needs some")
     if poses is None:
         return labels.long(), None
-    poses = check_poses(poses, shape[0], parts, "init_poses")
-    rot = poses[..., :3, :3]
-    rel = poses.clone()
-    rel[..., :3, 3] = poses[..., :3, 3] + rot @ origin - origin  # relative to the origin: t + R o - o
-    return labels.long(), rel
+    return labels.long(), check_poses(poses, shape[0], parts, "init_poses")

@@ -175,7 +175,7 @@ def main() -> int:
     else:
         arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed, amplitude=args.amplitude)
     if args.cameras:
-        from artiseg.hull.carving import carve_synthetic
+        from artiseg.hull import carve_synthetic
 
         hull = carve_synthetic(arm, args.cameras)
         phantom = int((hull[0] & ~arm.volumes[0]).sum())
@@ -190,9 +190,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "arm.npz"
         np.savez(path, **arm.arrays())
-        from artiseg.cli.app import _overrides
+        from artiseg.config import overrides_option
 
-        if args.cameras and not _overrides(args.set, "model.hull_penalty"):
+        if args.cameras and not overrides_option(args.set, "model.hull_penalty"):
             args.set.append("model.hull_penalty=1.0")  # carved hulls: what `artiseg fit` does for silhouettes
         for name, overrides in variants.items():
             default = name == "default"

@@ -70,7 +70,7 @@ def run_case(name: str, grid: int, frames: int, cameras: int, from_truth: bool =
         seq = make_robot(name, frames=frames, grid=grid)
     volumes, config = seq.volumes, artiseg.FitConfig()
     if cameras:
-        from artiseg.hull.carving import carve_synthetic
+        from artiseg.hull import carve_synthetic
 
         volumes, config = carve_synthetic(seq, cameras), config.for_hulls()
     parts = int(seq.poses.shape[1])

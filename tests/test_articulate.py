@@ -74,6 +74,7 @@ def hinged_blocks(frames=6):
     return labels, volumes, poses, AXIS, POINT, sp, org
 
 
+@pytest.mark.slow
 def test_a_tilted_hinge_axis_and_a_shifted_point_are_fitted_back_to_the_volumes():
     labels, volumes, poses, axis, point, sp, org = hinged_blocks()
     tree = kinematic_tree(poses, labels, sp, org)
@@ -162,6 +163,7 @@ def test_a_slider_with_a_tilted_direction_and_short_values_is_fitted_back():
     assert abs(float(j.values[-1]) - 4.0) < 0.6, j.values
 
 
+@pytest.mark.slow
 def test_a_ball_joints_centre_moved_off_is_fitted_back():
     def turn(s):
         return about(torch.tensor([0.9 * s, 0.6 * math.sin(3 * s), 0.3 * s], dtype=torch.float64), POINT)
@@ -275,6 +277,7 @@ def test_joint_fields_are_checked_and_plain_types_taken(arm):
     assert all(k.type is JointType.HINGE for k in fit.tree.joints)
 
 
+@pytest.mark.slow
 def test_a_root_motion_off_by_a_voxel_and_two_degrees_is_fitted_back():
     labels, volumes, poses, axis, point, sp, org = hinged_blocks()
     tree = kinematic_tree(poses, labels, sp, org)

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from artiseg.cli.app import main
+from artiseg.cli import main
 
 
 def run(*args):
@@ -21,6 +21,7 @@ def arm_file(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_round_trip(arm_file, tmp_path, capsys):
     out = tmp_path / "result.npz"
     assert main(["fit", str(arm_file), "--parts", "3", "--out", str(out), "--quiet"]) == 0
@@ -39,6 +40,7 @@ def test_round_trip(arm_file, tmp_path, capsys):
     assert "decided voxels" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_fit_can_start_from_a_previous_result(arm_file, tmp_path, capsys):
     first = tmp_path / "first.npz"
     assert main(["fit", str(arm_file), "--parts", "3", "--out", str(first), "--quiet"]) == 0
@@ -60,6 +62,7 @@ def test_fit_can_start_from_a_previous_result(arm_file, tmp_path, capsys):
     assert not (tmp_path / "x.npz").exists()
 
 
+@pytest.mark.slow
 def test_progress_bar_goes_to_stderr(arm_file, tmp_path):
     p = run("fit", str(arm_file), "-R", "3", "--out", str(tmp_path / "r.npz"), "--set", "em.iterations=1")
     assert p.returncode == 0, p.stderr
@@ -89,6 +92,7 @@ def _bad_cases(tmp, arm):
 @pytest.mark.parametrize(
     "case", ["missing key", "wrong ndim", "NaN", "negative", "empty", "full", "spacing", "unreadable", "absent"]
 )
+@pytest.mark.slow
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, arm_file, tmp_path):
     path, pattern = _bad_cases(tmp_path, arm_file)[case]
     out = tmp_path / "out" / "result.npz"
@@ -114,6 +118,7 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, arm_file, tmp_
         (["--parts", "x"], "invalid int value"),
     ],
 )
+@pytest.mark.slow
 def test_bad_options_exit_2(extra, pattern, arm_file, tmp_path):
     out = tmp_path / "r.npz"
     p = run("fit", str(arm_file), "--out", str(out), "--quiet", *extra)
@@ -126,11 +131,13 @@ def test_bad_options_exit_2(extra, pattern, arm_file, tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_eval_rejects_a_file_without_ground_truth(arm_file, tmp_path):
     p = run("eval", str(arm_file), str(arm_file))
     assert p.returncode == 2 and "not an artiseg result" in p.stderr
 
 
+@pytest.mark.slow
 def test_demo_writes_result_picture_and_meshes(tmp_path):
     p = run("demo", "--out", str(tmp_path / "demo"), "--frames", "21", "--grid", "32", "--quiet")
     assert p.returncode == 0, p.stderr
@@ -147,6 +154,7 @@ def test_fit_reads_a_npy_stack(arm_file, tmp_path):
         assert r["poses"].shape == (6, 2, 4, 4)
 
 
+@pytest.mark.slow
 def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
     sil = tmp_path / "sil.npz"
     assert (
@@ -166,14 +174,15 @@ def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
         assert r["poses"].shape == (9, 3, 4, 4)
     # which inputs get the hull-consistency term: silhouettes and --hulls, unless --set says otherwise
     seen = []
-    fit_module = sys.modules["artiseg.core.fit"]
-    real = fit_module.fit
+    import artiseg.cli.fit as fit_command
+
+    real = fit_command.fit
 
     def spy(*args, **kwargs):
         seen.append(kwargs["config"].model.hull_penalty)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(fit_module, "fit", spy)
+    monkeypatch.setattr(fit_command, "fit", spy)  # the library function the command calls
     for extra, src in (([], sil), ([], vol), (["--hulls"], vol), (["--set", "model.hull_penalty=2.5"], sil)):
         assert main(["fit", str(src), "-R", "3", "--out", str(out), "--quiet", *extra]) == 0
     assert seen == [1.0, 0.0, 1.0, 2.5]
@@ -219,16 +228,17 @@ def test_a_grid_too_large_for_memory_is_one_line(tmp_path, capsys):
 
 
 def test_other_runtime_errors_are_not_taken_for_memory(monkeypatch):
-    import artiseg.cli.app as cli
+    import artiseg.cli.carve
 
     def boom(args):
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr(cli, "_cmd_carve", boom)  # the parser binds the command when main builds it
+    monkeypatch.setattr(artiseg.cli.carve, "run", boom)  # the parser binds the command when main builds it
     with pytest.raises(RuntimeError, match="a bug"):
-        cli.main(["carve", "x.npz", "--out", "y.npz"])
+        main(["carve", "x.npz", "--out", "y.npz"])
 
 
+@pytest.mark.slow
 def test_an_unwritable_output_is_one_line(tmp_path):
     (tmp_path / "dir.npz").mkdir()
     (tmp_path / "file").write_text("x")
@@ -240,6 +250,7 @@ def test_an_unwritable_output_is_one_line(tmp_path):
     assert list((tmp_path / "dir.npz").iterdir()) == []
 
 
+@pytest.mark.slow
 def test_eval_scores_the_labels_of_a_fit_with_another_part_count(arm_file, tmp_path, capsys):
     out = tmp_path / "r2.npz"
     assert main(["fit", str(arm_file), "--parts", "2", "--out", str(out), "--quiet"]) == 0
@@ -255,6 +266,7 @@ def test_eval_scores_the_labels_of_a_fit_with_another_part_count(arm_file, tmp_p
     assert "mean EPE        not computed" in text and "decided voxels  0." in text
 
 
+@pytest.mark.slow
 def test_eval_refuses_ground_truth_poses_that_are_not_rigid(arm_file, tmp_path, capsys):
     out = tmp_path / "r.npz"
     assert main(["fit", str(arm_file), "--parts", "3", "--out", str(out), "--quiet"]) == 0
@@ -267,6 +279,7 @@ def test_eval_refuses_ground_truth_poses_that_are_not_rigid(arm_file, tmp_path, 
     assert "gt.npz: gt_poses[3, 1] is not a rigid motion" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_files_that_are_not_npz_archives_are_named_as_such(arm_file, tmp_path):
     (tmp_path / "junk.npz").write_text("not an archive")
     np.save(tmp_path / "one.npy", np.zeros(3))
@@ -290,7 +303,11 @@ def test_outputs_are_checked_before_the_work_and_never_replace_an_input(arm_file
     def boom(*args, **kwargs):
         raise AssertionError("the fit ran before the output was checked")
 
-    monkeypatch.setattr(sys.modules["artiseg.core.fit"], "fit", boom)
+    import artiseg.cli.demo
+    import artiseg.cli.fit
+
+    monkeypatch.setattr(artiseg.cli.fit, "fit", boom)
+    monkeypatch.setattr(artiseg.cli.demo, "fit", boom)
     before = arm_file.read_bytes()
     (tmp_path / "afile").write_text("x")
     (tmp_path / "demo").mkdir()
@@ -316,7 +333,7 @@ def test_outputs_are_checked_before_the_work_and_never_replace_an_input(arm_file
 
 
 def test_a_demo_that_fails_on_the_way_leaves_its_folder_as_it_was(tmp_path, capsys, monkeypatch):
-    import artiseg.export.figures
+    import artiseg.cli.demo
 
     out = tmp_path / "demo"
     out.mkdir()
@@ -325,12 +342,13 @@ def test_a_demo_that_fails_on_the_way_leaves_its_folder_as_it_was(tmp_path, caps
     def broken(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(artiseg.export.figures, "save_png", broken)  # after result.npz and input.npz are written
+    monkeypatch.setattr(artiseg.cli.demo, "save_png", broken)  # after result.npz and input.npz are written
     assert main(["demo", "--out", str(out), "--frames", "5", "--grid", "16", "--quiet"]) == 2
     assert "No space left" in capsys.readouterr().err
     assert [p.name for p in out.iterdir()] == ["notes.txt"]  # no result.npz, no hidden stage left behind
 
 
+@pytest.mark.slow
 def test_misnamed_and_mismatched_files_are_one_line(arm_file, tmp_path, capsys):
     import shutil
 
@@ -359,6 +377,7 @@ def test_misnamed_and_mismatched_files_are_one_line(arm_file, tmp_path, capsys):
     assert not any((tmp_path / n).exists() for n in ("x.npz", "e1", "e2", "e3"))
 
 
+@pytest.mark.slow
 def test_library_warnings_are_one_line_on_the_command_line(arm_file, tmp_path):
     vol = np.load(arm_file)["volumes"][:5]
     np.savez(tmp_path / "f01.npz", volumes=(vol > 0).astype(np.float32))  # occupancy stored as float 0/1
@@ -370,7 +389,7 @@ def test_library_warnings_are_one_line_on_the_command_line(arm_file, tmp_path):
 
 
 def test_verbose_goes_before_or_after_the_command():
-    from artiseg.cli.app import build_parser
+    from artiseg.cli import build_parser
 
     parse = build_parser().parse_args
     assert parse(["fit", "x.npz", "--parts", "2", "--out", "y.npz", "-v"]).verbose == 1
@@ -396,7 +415,6 @@ def test_logged_warnings_are_one_line_and_a_scalar_spacing_is_the_same_grid(tmp_
 @pytest.mark.parametrize("error", [MemoryError(), RuntimeError("DefaultCPUAllocator: can't allocate memory")])
 def test_running_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch, error):
     # a grid that passes the size check but not the fit: the allocation failure becomes one line, exit 2
-    import sys
 
     arm = tmp_path / "arm.npz"
     assert main(["synth", "arm", "--out", str(arm), "--frames", "3", "--grid", "16"]) == 0
@@ -404,7 +422,9 @@ def test_running_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch, error)
     def fail(*args, **kwargs):
         raise error
 
-    monkeypatch.setattr(sys.modules["artiseg.core.fit"], "fit", fail)  # the module: artiseg.fit is the function
+    import artiseg.cli.fit
+
+    monkeypatch.setattr(artiseg.cli.fit, "fit", fail)  # the library function the command calls
     capsys.readouterr()
     assert main(["fit", str(arm), "-R", "3", "--out", str(tmp_path / "r.npz"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -13,9 +13,9 @@ from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from PIL import Image
 
 import artiseg
-from artiseg.cli.app import main
+from artiseg.cli import main
 from artiseg.errors import InputError
-from artiseg.export.formats import (
+from artiseg.export import (
     ball_euler,
     ball_euler_path,
     joint_values,
@@ -182,6 +182,7 @@ def result_file(tmp_path_factory):
     return d / "r.npz"
 
 
+@pytest.mark.slow
 def test_cli_export_writes_everything(result_file, tmp_path):
     out = tmp_path / "exp"
     assert main(["export", str(result_file), "--out", str(out), "--mesh-format", "ply,obj,glb", "--smooth", "3",
@@ -205,6 +206,7 @@ def test_cli_export_writes_everything(result_file, tmp_path):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folder left
 
 
+@pytest.mark.slow
 def test_cli_export_forced_joint_type(result_file, tmp_path, capsys, caplog):
     summary = json.loads((_export(result_file, tmp_path / "free", []) / "kinematics.json").read_text())
     child = summary["joints"][0]["child"]
@@ -229,28 +231,28 @@ def test_cli_export_forced_joint_type(result_file, tmp_path, capsys, caplog):
 
 
 def test_cli_export_checks_the_tree_options_before_building_meshes(result_file, tmp_path, monkeypatch, capsys):
-    import artiseg.export.meshes
+    import artiseg.export.model
 
     def no_meshes(*args, **kwargs):
         raise AssertionError("meshes built before the options were checked")
 
-    monkeypatch.setattr(artiseg.export.meshes, "part_meshes", no_meshes)
+    monkeypatch.setattr(artiseg.export.model, "part_meshes", no_meshes)
     assert main(["export", str(result_file), "--out", str(tmp_path / "x"), "--root", "7"]) == 2
-    assert "root part 7 does not exist: the parts are 1..3 (--root, --joint)" in capsys.readouterr().err
+    assert "root part 7 does not exist: the parts are 1..3 (the tree's root and joints)" in capsys.readouterr().err
 
 
 def test_cli_export_killed_midway_leaves_nothing(result_file, tmp_path, monkeypatch, capsys):
     import os
     import signal
 
-    import artiseg.export.formats
+    import artiseg.export.model
 
     def killed(*args, **kwargs):  # `kill PID` while the export is under way
         os.kill(os.getpid(), signal.SIGTERM)
 
     if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
         pytest.skip("SIGTERM has a handler in this test process: artiseg leaves it alone")
-    monkeypatch.setattr(artiseg.export.formats, "write_glb", killed)
+    monkeypatch.setattr(artiseg.export.model, "write_glb", killed)
     assert main(["export", str(result_file), "--out", str(tmp_path / "x")]) == 143
     assert "terminated; no file is left half written" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []  # neither the folder nor its hidden staging folder
@@ -260,18 +262,18 @@ def test_cli_export_killed_midway_leaves_nothing(result_file, tmp_path, monkeypa
 def test_cli_leaves_a_host_programs_sigterm_handler_alone(result_file, tmp_path, monkeypatch):
     import signal
 
-    import artiseg.export.formats
+    import artiseg.export.model
 
     def host(signum, frame):  # pragma: no cover - never called
         pass
 
-    seen, real = [], artiseg.export.formats.write_glb
+    seen, real = [], artiseg.export.model.write_glb
 
     def write_glb(*args, **kwargs):
         seen.append(signal.getsignal(signal.SIGTERM))
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(artiseg.export.formats, "write_glb", write_glb)
+    monkeypatch.setattr(artiseg.export.model, "write_glb", write_glb)
     before = signal.signal(signal.SIGTERM, host)
     try:
         assert main(["export", str(result_file), "--out", str(tmp_path / "x")]) == 0
@@ -320,6 +322,7 @@ def test_cli_export_and_demo_refuse_an_empty_out(result_file, tmp_path, capsys, 
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 
 
+@pytest.mark.slow
 def test_cli_export_refines_the_joints_to_the_input(result_file, tmp_path, capsys):
     out = tmp_path / "refined"
     arm = result_file.parent / "arm.npz"
@@ -358,6 +361,7 @@ def test_cli_export_refines_the_joints_to_the_input(result_file, tmp_path, capsy
             assert np.allclose(arrays["root_poses"][t] @ pose @ np.linalg.inv(rest[k]), poses[t, k], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_cli_export_refines_to_a_silhouette_file_carved_first(tmp_path, capsys):
     scene = tmp_path / "sil.npz"
     assert main(["synth", "arm", "--out", str(scene), "--frames", "9", "--grid", "24", "--cameras", "6"]) == 0
@@ -484,6 +488,7 @@ def test_motion_gif_spans_the_whole_sequence_at_the_given_rate(tmp_path, frames)
         motion_gif(labels, poses, torch.ones(3), torch.zeros(3), tmp_path / "n.gif", fps=0.0)
 
 
+@pytest.mark.slow
 def test_cli_export_of_a_one_part_result(result_file, tmp_path):
     arm = result_file.parent / "arm.npz"
     assert main(["fit", str(arm), "-R", "1", "--out", str(tmp_path / "one.npz"), "--quiet"]) == 0
@@ -587,7 +592,7 @@ def test_joint_plot_legend_of_many_joints_fits_in_its_panel():
 
 
 def test_joint_ranges_and_units_follow_the_urdf_joints():
-    from artiseg.export.formats import joint_range, joint_units
+    from artiseg.export.motion import joint_range, joint_units
     from artiseg.kinematics.tree import Joint, JointType, KinematicTree
 
     def joint(kind, values, child):

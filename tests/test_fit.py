@@ -15,6 +15,7 @@ def small_fit(small_arm):
     return artiseg.fit(small_arm.volumes, 3)
 
 
+@pytest.mark.slow
 def test_small_arm_reaches_stated_accuracy(small_arm, small_fit):
     # 32^3 is half the benchmark's grid: the hand is 61 voxels, 3-4 voxels thick. Stated floor: 0.85 accuracy,
     # 1 voxel EPE (the 64^3 benchmark reaches 0.998 and 0.1; see scripts/bench.py).
@@ -48,6 +49,7 @@ def test_origin_is_honoured_exactly(small_arm, small_fit):
         assert torch.allclose(mw - origin, mv, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_spacing_scales_the_world(small_arm, small_fit):
     # Every length option is in voxels, so spacing 2 is the same problem up to float rounding.
     r = artiseg.fit(small_arm.volumes, 3, spacing=2.0)
@@ -66,6 +68,7 @@ def test_spacing_scales_the_world(small_arm, small_fit):
     assert s.epe <= 1.0
 
 
+@pytest.mark.slow
 def test_module_form_and_device(small_arm, device):
     seg = artiseg.ArticulatedSegmenter(3)
     r = seg(small_arm.volumes[::4].to(device))
@@ -102,6 +105,7 @@ def test_save_refuses_records_that_load_would_refuse(small_fit, tmp_path):
     assert not (tmp_path / "r.npz").exists()
 
 
+@pytest.mark.slow
 def test_fit_works_inside_inference_mode(small_arm, small_fit):
     # The M-step differentiates through grid_sample; a caller's inference mode must not switch that off.
     vol = small_arm.volumes
@@ -110,6 +114,7 @@ def test_fit_works_inside_inference_mode(small_arm, small_fit):
     assert torch.equal(r.labels, small_fit.labels)
 
 
+@pytest.mark.slow
 def test_array_forms_of_the_input(small_arm, small_fit):
     vol = small_arm.volumes
     flipped = artiseg.fit(np.flip(vol.numpy(), 3), 3)  # a numpy view with negative strides
@@ -129,19 +134,19 @@ def test_one_part():
     assert r.poses.shape == (9, 1, 4, 4) and int(r.labels.max()) == 1
 
 
+@pytest.mark.slow
 def test_frames_between_em_frames_start_from_the_cheapest_guess(monkeypatch):
     # the final refinement's starts: four guesses for every frame (two interpolations, the EM frames on either
     # side), chosen by cheapest_starts, whose choice is what the refinement starts from
-    import sys
+    import artiseg.core.engine as engine
 
-    em = sys.modules["artiseg.core.em"]
-    real, seen = em.cheapest_starts, []
+    real, seen = engine.cheapest_starts, []
 
     def spy(problem, rotations, translations, weights, **kwargs):
         seen.append((rotations.shape, kwargs))
         return real(problem, rotations, translations, weights, **kwargs)
 
-    monkeypatch.setattr(em, "cheapest_starts", spy)
+    monkeypatch.setattr(engine, "cheapest_starts", spy)
     arm = artiseg.make_arm(frames=17, grid=24)
     artiseg.fit(arm.volumes, 3)  # EM on every 4th frame
     ((shape, kwargs),) = seen
@@ -158,9 +163,9 @@ def test_a_part_that_ends_without_voxels_is_named(monkeypatch, caplog):
     # the result keeps the part count the user asked for, and a warning names the part instead of the export
     # refusing it later
     import dataclasses
-    import sys
 
-    fit_module = sys.modules["artiseg.core.fit"]  # the module: artiseg.fit is the function
+    import artiseg.core.fit as fit_module
+
     real = fit_module.run_em
 
     def lose_part_2(*args, **kwargs):
@@ -292,6 +297,7 @@ def test_saved_files_get_normal_permissions(small_fit, tmp_path):
     assert (path.stat().st_mode & 0o777) == 0o644
 
 
+@pytest.mark.slow
 def test_float_distance_input_fits_like_occupancy(small_arm, small_fit):
     # The paper's input: distance to the hull surface inside, 0 outside.
     import numpy as np
@@ -303,6 +309,7 @@ def test_float_distance_input_fits_like_occupancy(small_arm, small_fit):
     assert s.accuracy >= 0.85 and s.epe <= 1.0
 
 
+@pytest.mark.slow
 def test_start_from_given_labels_and_poses(small_arm, small_fit):
     # Started from the truth in a shifted, scaled world, EM stays at the truth (the poses' origin is honoured).
     origin = torch.tensor([10.0, -4.0, 2.5], dtype=torch.float64)
@@ -351,10 +358,11 @@ def test_bad_start(small_arm, labels, poses, match):
         )
 
 
+@pytest.mark.slow
 def test_a_strict_final_hull_term_gives_label_0_more_phantom(small_arm, small_fit, caplog):
     import dataclasses
 
-    from artiseg.hull.carving import carve_synthetic
+    from artiseg.hull import carve_synthetic
 
     arm = artiseg.make_arm(frames=41, grid=32)
     hulls = carve_synthetic(arm, 8)

@@ -9,7 +9,7 @@ from PIL import Image
 
 from artiseg.core.grid import world_from_voxel
 from artiseg.errors import InputError
-from artiseg.hull.carving import (
+from artiseg.hull import (
     Cameras,
     CarveOptions,
     OutsideImage,
@@ -324,10 +324,10 @@ def test_carve_refuses_bad_arguments_with_input_errors():
     cases = [
         (lambda: carve(None, cams, bounds, resolution), "masks must be"),
         (lambda: carve(np.array([["x"]]), cams, bounds, resolution), "masks must be"),
-        (lambda: carve(masks, None, bounds, resolution), "cameras must be an artiseg.hull.carving.Cameras"),
+        (lambda: carve(masks, None, bounds, resolution), "cameras must be an artiseg.hull.Cameras"),
         (
             lambda: carve(masks, (cams.K, cams.Rt), bounds, resolution),
-            "cameras must be an artiseg.hull.carving.Cameras",
+            "cameras must be an artiseg.hull.Cameras",
         ),
         (lambda: carve(masks, cams, None, resolution), "bounds must be an array of numbers"),
         (lambda: carve(masks, cams, "box", resolution), "bounds must be an array of numbers"),
@@ -426,7 +426,7 @@ def test_a_16_bit_colour_png_that_reads_as_zeros_is_refused(tmp_path):
     import struct
     import zlib
 
-    from artiseg.hull.carving import _mask_channels
+    from artiseg.hull.silhouettes import _mask_channels
 
     def png16(path, rgb):
         h, w, _ = rgb.shape
@@ -451,7 +451,7 @@ def test_a_16_bit_colour_png_that_reads_as_zeros_is_refused(tmp_path):
 
 
 def test_sub_points_fill_each_voxel_evenly_about_its_centre():
-    from artiseg.hull.carving import _subpoints
+    from artiseg.hull.carving import subpoints as _subpoints
 
     centres = torch.tensor([[1.0, 2.0, 3.0], [-4.0, 0.0, 5.5]], dtype=torch.float64)
     spacing = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)

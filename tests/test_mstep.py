@@ -53,7 +53,9 @@ def phantom_problem(fields=None):
     return problem, torch.stack([a0.flatten()[flat], b0.flatten()[flat]]).float()
 
 
-@pytest.mark.parametrize("optimizer,iterations", [("gauss_newton", 15), ("lbfgs", 60), ("adam", 300)])
+@pytest.mark.parametrize(
+    "optimizer,iterations", [("gauss_newton", 15), ("lbfgs", 60), pytest.param("adam", 300, marks=pytest.mark.slow)]
+)
 def test_recovers_known_motion_of_two_part_phantom(optimizer, iterations):
     _, _, _, rot_true, trans_true = phantom()
     problem, weights = phantom_problem()

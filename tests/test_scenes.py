@@ -106,6 +106,7 @@ def test_a_ros_package_layout_resolves_its_meshes_and_a_lost_mesh_is_left_out(tm
     assert s.part_names == ("base",) and s.joints == ()
 
 
+@pytest.mark.slow
 def test_synth_robot_from_a_urdf_says_what_went_wrong_in_one_line(tmp_path):
     # yourdfpy's and trimesh's own logs (a mesh not found, a parse it retried) stay out of the command's output
     import subprocess
@@ -161,6 +162,7 @@ def test_a_urdf_that_cannot_make_a_scene_is_refused(tmp_path):
         make_robot(two, frames=2, grid=16)
 
 
+@pytest.mark.slow
 def test_true_joints_are_fixed_by_the_relative_motions():
     # A hinge's point and axis stay put under the child's motion relative to its parent; a slider's rotation is 0.
     s = make_robot("panda", frames=4, grid=40)
@@ -177,6 +179,7 @@ def test_true_joints_are_fixed_by_the_relative_motions():
             assert abs(float(step @ j.axis)) > 1 - 1e-6
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["a1", "mini_cheetah"])
 def test_legged_robots_load_with_one_part_per_moving_link_group(name, caplog):
     with caplog.at_level("WARNING", logger="artiseg"):
@@ -190,6 +193,7 @@ def test_legged_robots_load_with_one_part_per_moving_link_group(name, caplog):
     assert not torch.equal(s.poses[-1, 0], s.poses[0, 0])  # the base moves too
 
 
+@pytest.mark.slow
 def test_staggered_joints_keep_their_sweeps_but_not_their_timing():
     # In step, the mini cheetah's right front and hind abductors turn about one line by the same angle: their
     # links move identically. Staggered, each joint has its own stretch of the sequence; the end pose is the same.

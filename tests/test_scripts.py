@@ -10,6 +10,8 @@ import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
 
+pytestmark = pytest.mark.slow  # each runs a benchmark script in a child process
+
 
 def run(script, *args):
     p = subprocess.run([sys.executable, str(SCRIPTS / script), *args], capture_output=True, text=True, timeout=300)

@@ -1,5 +1,7 @@
 """The starts of EM: the cluster start, and how init.method=best chooses between starts."""
 
+import dataclasses
+
 import pytest
 import torch
 from conftest import arm_scores
@@ -8,18 +10,18 @@ import artiseg
 from artiseg.config.fit import FitConfig, InitMethod, InitOptions
 from artiseg.core import em
 from artiseg.core.distance import signed_distance
-from artiseg.core.em import _Engine
+from artiseg.core.engine import EMEngine
 from artiseg.core.grid import voxel_centres
 from artiseg.core.mstep import PoseProblem
-from artiseg.core.starts import Starts, merge_clusters
-from artiseg.core.state import EMState
+from artiseg.core.starts import Start, Starts, merge_clusters
+from artiseg.core.state import EMState, IterationRecord
 
 
 def _starts(volumes, parts):
     fields = signed_distance(volumes, torch.ones(3, dtype=torch.float64), smooth=0.0)
     pts, flat = voxel_centres(volumes[0], torch.ones(3), torch.zeros(3))
     problem = PoseProblem(fields, pts, fields[0].flatten()[flat], torch.ones(3), torch.zeros(3))
-    return Starts(_Engine(problem, flat, tuple(volumes.shape[1:]), parts, FitConfig(), 1.0, None)), pts
+    return Starts(EMEngine(problem, flat, tuple(volumes.shape[1:]), parts, FitConfig(), 1.0, None)), pts
 
 
 @pytest.mark.parametrize(("winner", "guessed", "kept"), [("staged", 2, 1), ("clusters", 2, 2), ("clusters", 1, 1)])
@@ -29,21 +31,25 @@ def test_best_keeps_the_start_that_em_ends_higher_on_when_the_staged_start_guess
     starts, pts = _starts(vol, 2)
     engine = starts.engine
 
-    def converged(engine, starts, method, initial, timings):  # each start's EM ends at a known objective
-        starts.guessed = guessed  # parts the staged start seeded by splitting (nothing left unexplained)
+    def start(self, method):  # each start: one part's voxels, and the parts the staged start had to guess
         lam = torch.zeros(3, len(pts))
         lam[1 if method is InitMethod.STAGED else 2] = 1.0
-        score = 10.0 if method.value == winner else 5.0
         rot, trans = torch.eye(3).expand(3, 2, 3, 3).clone(), torch.zeros(3, 2, 3)
-        return EMState(rot, trans, torch.ones(3, 2), torch.zeros(3), torch.zeros(()), lam,
-                       history=[{"expected_loglik": score}])  # fmt: skip
+        state = EMState(rot, trans, torch.ones(3, 2), torch.zeros(3), torch.zeros(()), lam)
+        return Start(state, method, guessed if method is InitMethod.STAGED else 0)
 
-    monkeypatch.setattr(em, "_start_and_converge", converged)
-    monkeypatch.setattr(em._Engine, "finish", lambda self, state: state)
+    def converged(engine, state):  # each start's EM ends at a known objective
+        score = 10.0 if state.posterior[1].any() == (winner == "staged") else 5.0
+        return dataclasses.replace(state, history=[IterationRecord(2, 0.0, 0.0, score)])
+
+    monkeypatch.setattr(Starts, "start", start)
+    monkeypatch.setattr(em, "converge", converged)
+    monkeypatch.setattr(EMEngine, "finish", lambda self, state: state)
     state = em.run_em(engine.problem, engine.flat, engine.shape, 2, FitConfig(), voxel=1.0)
     assert int(state.posterior[:, 0].argmax()) == kept  # one guess: the staged start stands, unjudged
 
 
+@pytest.mark.slow
 def test_cluster_start_fits_the_arm(small_arm):
     # On the arm the staged start is better (0.94 at this size); the cluster start is for long trees of small links.
     r = artiseg.fit(small_arm.volumes, 3, config=FitConfig(init=InitOptions(method="clusters")))
@@ -109,7 +115,5 @@ def test_the_staged_start_counts_the_parts_it_had_to_guess():
     vol = torch.zeros(5, 12, 12, 20, dtype=torch.bool)
     vol[:, 3:9, 3:9, 2:18] = True
     starts, _ = _starts(vol, 3)
-    starts.start(InitMethod.STAGED)
-    assert starts.guessed == 2
-    starts.start(InitMethod.CLUSTERS)
-    assert starts.guessed == 2  # only the staged start counts
+    assert starts.start(InitMethod.STAGED).guessed == 2
+    assert starts.start(InitMethod.CLUSTERS).guessed == 0  # only the staged start guesses

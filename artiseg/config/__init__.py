@@ -20,6 +20,7 @@ from .fit import (
     config_from_dict,
     config_to_dict,
     load_config,
+    overrides_option,
     parse_value,
     replace_option,
 )
@@ -39,6 +40,7 @@ __all__ = [
     "replace_option",
     "parse_value",
     "apply_overrides",
+    "overrides_option",
     "Unseen",
     "OutsideImage",
     "CarveOptions",

@@ -24,12 +24,13 @@ from typing import Any
 import numpy as np
 
 from ..checks import SEED_LIMIT
-from ..errors import ConfigError
+from ..errors import ConfigError, ResultFileError
+from ..io.readers import read_toml
 
 if sys.version_info >= (3, 11):  # pragma: no cover - depends on the interpreter
-    import tomllib
+    pass
 else:  # pragma: no cover
-    import tomli as tomllib
+    pass
 
 __all__ = [
     "PoseOptimizer",
@@ -46,6 +47,7 @@ __all__ = [
     "replace_option",
     "parse_value",
     "apply_overrides",
+    "overrides_option",
 ]
 
 
@@ -130,6 +132,7 @@ def _non_negative(v: Any) -> bool:
 
 def _at_least_one(v: Any) -> bool:
     return v >= 1
+
 
 
 def _fraction(v: Any) -> bool:
@@ -399,14 +402,10 @@ def config_to_dict(config: FitConfig) -> dict[str, dict[str, Any]]:
 
 def load_config(path: str | Path) -> FitConfig:
     """Read a TOML file of options (see ``configs/default.toml``)."""
-    path = Path(path)
     try:
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"config file {path} does not exist") from None
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"config file {path} is not valid TOML: {err}") from None
+        data = read_toml(path, "a TOML file of options")
+    except ResultFileError as err:
+        raise ConfigError(f"config file {err}") from None
     return config_from_dict(data)
 
 
@@ -431,6 +430,11 @@ def apply_overrides(config: FitConfig, items: list[str] | None) -> FitConfig:
             raise ConfigError(f"--set expects section.option=value, got {item!r}")
         values[key.strip()] = parse_value(value.strip())  # spaces around = are the shell's; a later item wins
     return _with_options(config, values)
+
+
+def overrides_option(items: list[str] | None, dotted: str) -> bool:
+    """Whether ``section.option=value`` items (``--set``) set the option ``dotted`` (``"model.hull_penalty"``)."""
+    return any(item.partition("=")[0].strip() == dotted for item in items or [])
 
 
 def replace_option(config: FitConfig, dotted: str, value: Any) -> FitConfig:

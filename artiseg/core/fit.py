@@ -4,19 +4,20 @@ Data flow: volumes -> signed distance fields (:mod:`artiseg.core.distance`) -> f
 EM (:mod:`artiseg.core.em`: warp, likelihood + MRF prior, E-step, M-step, integration over frames) ->
 :class:`~artiseg.core.result.FitResult`.
 
-Internally points are world points relative to ``origin`` (float32 stays exact for large origins); the
+Internally points are in the fit's frame, world points measured from ``origin`` (:mod:`artiseg.core.grid`); the
 result is in plain world coordinates.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
 import sys
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,10 +30,11 @@ from ..errors import InputTypeError
 from ..io.volumes import VolumeSequence
 from .distance import gaussian_smooth, signed_distance
 from .em import run_em
-from .grid import voxel_centres
+from .grid import recentre, voxel_centres
 from .mstep import PoseProblem
 from .poses import nearest_rotations, to_matrix
 from .result import FitResult, FrameDiagnostics
+from .state import EMState, InitialGuess
 
 __all__ = ["fit", "ArticulatedSegmenter"]
 
@@ -77,6 +79,34 @@ def fit(
         (torch.Size([24, 24, 24]), torch.Size([9, 3, 4, 4]))
     """
     config = _check_config(config)
+    volumes, spacing64, origin64 = _inputs(volumes, spacing, origin)
+    occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
+    parts = check_parts(parts, int(occupied0.sum()))
+    init_labels, init_poses = check_initial(init_labels, init_poses, occupied0, volumes.shape[0], parts)
+    timings: dict[str, float] = {}
+    tic = time.perf_counter()
+    with _progress_bar(progress, parts + config.em.iterations + 1) as report:
+        problem, final, flat = _problems(volumes, occupied0, spacing64, config)
+        timings["distance"] = time.perf_counter() - tic
+        initial = None
+        if init_labels is not None:
+            initial = _initial_guess(init_labels, init_poses, flat, origin64)
+        with torch.no_grad():
+            state = run_em(
+                problem, flat, tuple(occupied0.shape), parts, config,  # type: ignore[arg-type]
+                voxel=float(spacing64.min()), progress=report, timings=timings, final_problem=final,
+                initial=initial,
+            )  # fmt: skip
+    timings["total"] = time.perf_counter() - tic
+    return _result(state, occupied0, flat, spacing64, origin64, config, timings)
+
+
+def _inputs(
+    volumes: Tensor | VolumeSequence, spacing: Tensor | Sequence[float] | float | None,
+    origin: Tensor | Sequence[float] | float | None,
+) -> tuple[Tensor, Tensor, Tensor]:  # fmt: skip
+    """The checked volumes ``(T, D, H, W)`` and float64 ``spacing`` and ``origin`` ``(3,)`` (a sequence's own where
+    not given); warns of float volumes that hold only 0 and 1."""
     if isinstance(volumes, VolumeSequence):
         spacing = volumes.spacing if spacing is None else spacing
         origin = volumes.origin if origin is None else origin
@@ -91,63 +121,79 @@ def fit(
         )
     spacing64 = check_vector3(1.0 if spacing is None else spacing, "spacing", positive=True)
     origin64 = check_vector3(0.0 if origin is None else origin, "origin")
-    device = volumes.device
-    occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
-    n_voxels = int(occupied0.sum())
-    parts = check_parts(parts, n_voxels)
-    init_labels, init_poses = check_initial(init_labels, init_poses, occupied0, volumes.shape[0], parts, origin64)
-    timings: dict[str, float] = {}
-    tic = time.perf_counter()
+    return volumes, spacing64, origin64
 
+
+def _problems(
+    volumes: Tensor, occupied0: Tensor, spacing64: Tensor, config: FitConfig
+) -> tuple[PoseProblem, PoseProblem, Tensor]:
+    """The EM's pose problem (fields smoothed to ``distance.smooth``), the final one (``distance.final_smooth``),
+    and the flat indices ``(P,)`` of frame 0's object voxels, in the fit's internal frame (origin 0,
+    :mod:`artiseg.core.grid`) on the volumes' device."""
+    device = volumes.device
+    opts = config.distance
+    final_fields = signed_distance(volumes, spacing64, band=opts.band, smooth=opts.final_smooth).to(device)
+    # The EM fields: the final ones smoothed further, to a total of `smooth` voxels.
+    fields = gaussian_smooth(final_fields, math.sqrt(max(opts.smooth**2 - opts.final_smooth**2, 0.0)), spacing64)
+    spacing32 = spacing64.to(device=device, dtype=torch.float32)
+    zero = torch.zeros(3, dtype=torch.float32, device=device)
+    points, flat = voxel_centres(occupied0.to(device), spacing32, zero)
+    problem = PoseProblem(fields, points, fields[0].flatten()[flat], spacing32, zero)
+    final = PoseProblem(final_fields, points, final_fields[0].flatten()[flat], spacing32, zero)
+    return problem, final, flat
+
+
+def _initial_guess(labels: Tensor, poses: Tensor | None, flat: Tensor, origin64: Tensor) -> InitialGuess:
+    """The checked ``init_labels`` ``(D, H, W)`` and world ``init_poses`` ``(T, R, 4, 4)`` as EM's start: the
+    labels of the object voxels ``flat``, the poses in the fit's internal frame (float32, on ``flat``'s device)."""
+    device = flat.device
+    start = labels.to(device).flatten()[flat]
+    if poses is None:
+        return InitialGuess(start)
+    rot = poses[..., :3, :3]
+    trans = recentre(rot, poses[..., :3, 3], origin64)
+    return InitialGuess(start, rot.to(device=device, dtype=torch.float32), trans.to(device=device, dtype=torch.float32))
+
+
+@contextlib.contextmanager
+def _progress_bar(show: bool, steps: int) -> Iterator[Callable[[str], None]]:
+    """A reporter of the fit's stages: to the log, and to a progress bar of ``steps`` steps on stderr if ``show``
+    (a second start, init.method=best, adds steps); the bar is closed however the fit ends."""
     bar = None
-    if progress:
+    if show:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=parts + config.em.iterations + 1, desc="artiseg fit", unit="step", leave=False)
+        bar = tqdm(total=steps, desc="artiseg fit", unit="step", leave=False)
 
     def report(message: str) -> None:
         log.info(message)
         if bar is not None:
-            if bar.n >= bar.total - 1:  # a second start (init.method=best) adds steps
+            if bar.n >= bar.total - 1:
                 bar.total += 1
             bar.set_postfix_str(message)
             bar.update(1)
 
     try:
-        opts = config.distance
-        final_fields = signed_distance(volumes, spacing64, band=opts.band, smooth=opts.final_smooth).to(device)
-        # The EM fields: the final ones smoothed further, to a total of `smooth` voxels.
-        fields = gaussian_smooth(final_fields, math.sqrt(max(opts.smooth**2 - opts.final_smooth**2, 0.0)), spacing64)
-        timings["distance"] = time.perf_counter() - tic
-        spacing32 = spacing64.to(device=device, dtype=torch.float32)
-        zero = torch.zeros(3, dtype=torch.float32, device=device)
-        points, flat = voxel_centres(occupied0.to(device), spacing32, zero)
-        problem = PoseProblem(fields, points, fields[0].flatten()[flat], spacing32, zero)
-        final = PoseProblem(final_fields, points, final_fields[0].flatten()[flat], spacing32, zero)
-        shape = tuple(int(s) for s in volumes.shape[1:])
-        initial = None
-        if init_labels is not None:
-            start = init_labels.to(device).flatten()[flat]
-            rot0 = None if init_poses is None else init_poses[..., :3, :3].to(device=device, dtype=torch.float32)
-            trans0 = None if init_poses is None else init_poses[..., :3, 3].to(device=device, dtype=torch.float32)
-            initial = (start, rot0, trans0)
-        with torch.no_grad():
-            state = run_em(
-                problem, flat, shape, parts, config,  # type: ignore[arg-type]
-                voxel=float(spacing64.min()), progress=report, timings=timings, final_problem=final,
-                initial=initial,
-            )  # fmt: skip
+        yield report
         if bar is not None:
             bar.update(bar.total - bar.n)
     finally:
         if bar is not None:
             bar.close()
 
+
+def _result(
+    state: EMState, occupied0: Tensor, flat: Tensor, spacing64: Tensor, origin64: Tensor, config: FitConfig,
+    timings: dict[str, float],
+) -> FitResult:  # fmt: skip
+    """The final state as a :class:`~artiseg.core.result.FitResult` on the whole grid, in world coordinates; warns
+    of parts that ended with no voxels."""
+    parts = state.posterior.shape[0] - 1
     lam = state.posterior.float()
     grid = lam.new_zeros(parts + 1, occupied0.numel())
     grid[0] = 1.0
     grid[:, flat] = lam
-    posterior = grid.reshape(parts + 1, *volumes.shape[1:])
+    posterior = grid.reshape(parts + 1, *occupied0.shape)
     labels = posterior.argmax(0)
     sizes = torch.bincount(labels.flatten(), minlength=parts + 1)[1:].tolist()
     empty = [i + 1 for i, n in enumerate(sizes) if n == 0]
@@ -156,11 +202,8 @@ def fit(
             "part(s) %s ended with no voxels: the fit found %d parts that the data tell apart, not %d; fit fewer "
             "parts, or start from labels you have (init_labels, artiseg fit --start)", empty, parts - len(empty), parts,
         )  # fmt: skip
-    # Back to plain world coordinates: x = y + origin, so t_world = t + o - R o.
-    rot, trans = nearest_rotations(state.rotation.double()), state.translation.double()  # exact to float64
-    o = origin64.to(device)
-    trans = trans + o - (rot @ o)
-    poses = to_matrix(rot, trans)
+    rot = nearest_rotations(state.rotation.double())  # exact to float64
+    trans = recentre(rot, state.translation.double(), -origin64.to(rot.device))  # back to world coordinates
     info = state.frame_info
     assert info is not None and state.loglik is not None  # set by EM's last stage, not user input
     diagnostics = FrameDiagnostics(
@@ -169,11 +212,10 @@ def fit(
         iterations=info.iterations.amax(1),
         converged=info.converged.all(1),
     )
-    timings["total"] = time.perf_counter() - tic
     return FitResult(
         labels=labels,
         posterior=posterior,
-        poses=poses,
+        poses=to_matrix(rot, trans),
         spacing=spacing64,
         origin=origin64,
         diagnostics=diagnostics,
@@ -245,7 +287,7 @@ class ArticulatedSegmenter(nn.Module):
 def _outside_stacklevel() -> int:
     """The ``stacklevel`` of :func:`warnings.warn`, called right here, that names the first frame outside artiseg
     and torch: the user's line, whether they called :func:`fit` or an :class:`ArticulatedSegmenter`."""
-    inside = (str(Path(__file__).parent) + os.sep, str(Path(torch.__file__).parent) + os.sep)  # not torchvision's
+    inside = (str(Path(__file__).parents[1]) + os.sep, str(Path(torch.__file__).parent) + os.sep)  # not torchvision's
     frame, level = sys._getframe(1), 1  # the frame that calls warnings.warn
     while frame is not None and frame.f_code.co_filename.startswith(inside):
         frame, level = frame.f_back, level + 1

@@ -25,6 +25,13 @@ Transforms
     the reference frame (frame 0) to its world point in frame ``t``: ``x_t = R @ x_0 + t``. The paper writes the
     inverse, ``T_in`` (frame n to frame 0). artiseg stores and returns ``frame_from_ref`` everywhere: a fit's
     ``poses[t, i]`` is ``frame_from_ref`` of part ``i`` at frame ``t`` and ``poses[0]`` is the identity.
+
+The fit's internal frame
+    Inside a fit (:func:`artiseg.fit` and everything it calls, and :func:`artiseg.kinematics.fit_articulated`)
+    points are world points measured from the grid's ``origin``, ``y = x - origin``, so that float32 stays exact
+    however far the grid lies from the world's origin; the internal grid has origin 0 and the same spacing. A
+    motion ``x' = R x + t`` reads ``y' = R y + (t + R origin - origin)`` there. :func:`recentre` converts a
+    translation between the two, and is the only place that does; results are returned in world coordinates.
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ __all__ = [
     "grid_from_world",
     "voxel_centres",
     "as_vector3",
+    "recentre",
 ]
 
 
@@ -97,3 +105,18 @@ def voxel_centres(mask: Tensor, spacing: Tensor, origin: Tensor) -> tuple[Tensor
     flat = torch.nonzero(mask.flatten(), as_tuple=False).squeeze(1)
     index = torch.stack(torch.unravel_index(flat, mask.shape), dim=-1).to(spacing.dtype)
     return world_from_voxel(index, spacing, origin), flat
+
+
+def recentre(rotation: Tensor, translation: Tensor, centre: Tensor) -> Tensor:
+    """The translation of the motion ``x' = R x + t`` for points measured from ``centre`` (``y = x - centre``):
+    ``y' = R y + (t - centre + R centre)``.
+
+    ``recentre(R, t, origin)`` takes a world pose into the fit's internal frame, ``recentre(R, tau, -origin)`` back.
+
+    Args:
+        rotation: ``(..., 3, 3)``; translation: ``(..., 3)``; centre: ``(3,)``.
+
+    Returns:
+        ``(..., 3)`` the translation; the rotation is the same in both frames.
+    """
+    return translation - centre + rotation @ centre

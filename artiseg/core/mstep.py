@@ -32,11 +32,12 @@ from torch import Tensor
 from ..config.fit import PoseOptimizer
 from .mrf import mrf_log_prior
 from .poses import PoseField, apply_twist, reorthonormalize, transform_points
-from .warp import sample_points
+from .robust import cauchy_rho, cauchy_weight, lbfgs_minimise
+from .state import PoseStepInfo
+from .warp import distance_residuals, sample_points
 
 __all__ = [
     "PoseProblem",
-    "PoseStepInfo",
     "pack_points",
     "cheapest_starts",
     "optimize_poses",
@@ -63,11 +64,10 @@ class PoseProblem:
     origin: Tensor
 
     def residuals(self, rotation: Tensor, translation: Tensor, index: Tensor | None = None) -> Tensor:
-        """``r = S_t(F y) - S_0(y)``: ``(T, K, P')`` for poses ``(T, K, 3, 3)``, ``(T, K, 3)`` and point indices
-        ``(K, P')`` (default: all points for every part)."""
+        """``r = S_t(F y) - S_0(y)``: ``(T, R, P')`` for poses ``(T, R, 3, 3)``, ``(T, R, 3)`` and point indices
+        ``(R, P')`` (default: all points for every part)."""
         pts, ref = self._points(index, rotation.shape[1])
-        moved = transform_points(rotation, translation, pts)
-        return sample_points(self.fields, moved, self.spacing, self.origin) - ref
+        return distance_residuals(self.fields, rotation, translation, pts, ref, self.spacing, self.origin)
 
     def frame(self, t: int) -> PoseProblem:
         """The same points on frame ``t`` alone (a view of its field, ``(1, D, H, W)``)."""
@@ -83,21 +83,11 @@ class PoseProblem:
         return self.points[index], self.ref_values[index]
 
 
-@dataclasses.dataclass
-class PoseStepInfo:
-    """What the pose solver did for each (frame, part): ``iterations``, ``converged`` (bool) and the final
-    weighted ``cost``, each ``(T, K)``."""
-
-    iterations: Tensor
-    converged: Tensor
-    cost: Tensor
-
-
 _GAUSS_NEWTON_POINTS = 1 << 21  # (frame, part, point) triples Gauss-Newton solves (or costs are taken) at once
 
 
 def _frame_spans(frames: int, index: Tensor) -> list[slice]:
-    """The frames a batch at a time, each batch at most :data:`_GAUSS_NEWTON_POINTS` of the ``(K, P')`` points
+    """The frames a batch at a time, each batch at most :data:`_GAUSS_NEWTON_POINTS` of the ``(R, P')`` points
     ``index`` over its frames (at least one frame): bounded working memory, the same results."""
     chunk = max(1, _GAUSS_NEWTON_POINTS // max(int(index.numel()), 1))
     return [slice(s, s + chunk) for s in range(0, frames, chunk)]
@@ -107,10 +97,10 @@ def pack_points(weights: Tensor, min_weight: float) -> tuple[Tensor, Tensor]:
     """For each part, the points whose weight reaches ``min_weight`` (times the part's largest weight).
 
     Args:
-        weights: ``(K, P)`` non-negative.
+        weights: ``(R, P)`` non-negative.
 
     Returns:
-        ``index`` ``(K, P')`` long and ``w`` ``(K, P')``: each part's points padded to the longest list; the
+        ``index`` ``(R, P')`` long and ``w`` ``(R, P')``: each part's points padded to the longest list; the
         padding repeats point 0 with weight 0.
     """
     keep = weights >= min_weight * weights.amax(dim=1, keepdim=True).clamp(min=1e-12)
@@ -122,20 +112,8 @@ def pack_points(weights: Tensor, min_weight: float) -> tuple[Tensor, Tensor]:
     return torch.where(valid, order, torch.zeros_like(order)), w
 
 
-def _rho(r: Tensor, scale: float | None) -> Tensor:
-    if scale is None:
-        return 0.5 * r * r
-    return 0.5 * scale * scale * torch.log1p((r / scale) ** 2)
-
-
-def _irls(r: Tensor, scale: float | None) -> Tensor:
-    if scale is None:
-        return torch.ones_like(r)
-    return 1.0 / (1.0 + (r / scale) ** 2)
-
-
 def _evaluate(problem: PoseProblem, rot: Tensor, trans: Tensor, pts: Tensor, ref: Tensor) -> tuple[Tensor, ...]:
-    """Residuals ``(T, K, P')``, moved points and the gradient of the field there, both ``(T, K, P', 3)``."""
+    """Residuals ``(T, R, P')``, moved points and the gradient of the field there, both ``(T, R, P', 3)``."""
     with torch.enable_grad():
         moved = transform_points(rot, trans, pts).detach().requires_grad_(True)
         values = sample_points(problem.fields, moved, problem.spacing, problem.origin)
@@ -159,13 +137,13 @@ def _gauss_newton(
     w = weights.expand(rot.shape[0], -1, -1) if weights.ndim == 2 else weights
     max_step = 4.0 * float(problem.spacing.min())
     r, q, g = _evaluate(problem, rot, trans, pts, ref)
-    cost = (w * _rho(r, robust_scale)).sum(-1)
+    cost = (w * cauchy_rho(r, robust_scale)).sum(-1)
     mu = torch.full_like(cost, damping)
     # A (frame, part) without weight has nothing to fit: leave it where it is.
     done = w.sum(-1) <= 1e-6
     its = torch.zeros_like(cost, dtype=torch.long)
     for _ in range(iterations):
-        we = w * _irls(r, robust_scale)
+        we = w * cauchy_weight(r, robust_scale)
         norm = we.sum(-1, keepdim=True).clamp(min=1e-12)
         pivot = (we.unsqueeze(-1) * q).sum(-2) / norm
         arm = q - pivot.unsqueeze(-2)
@@ -182,7 +160,7 @@ def _gauss_newton(
         step = step * (max_step / moved_by.clamp(min=max_step)).unsqueeze(-1)
         new_rot, new_trans = apply_twist(rot, trans, step, pivot)
         new_r, new_q, new_g = _evaluate(problem, new_rot, new_trans, pts, ref)
-        new_cost = (w * _rho(new_r, robust_scale)).sum(-1)
+        new_cost = (w * cauchy_rho(new_r, robust_scale)).sum(-1)
         accept = (new_cost <= cost) & ~done
         moved_by = moved_by.clamp(max=max_step)
         its = its + (~done).long()
@@ -223,9 +201,8 @@ def _torch_optimizer(
 
     def loss() -> Tensor:
         new_rot, new_trans = field()
-        moved = transform_points(new_rot, new_trans, pts)
-        r = sample_points(problem.fields, moved, problem.spacing, problem.origin) - ref
-        return (w * _rho(r, robust_scale)).sum() / norm
+        r = distance_residuals(problem.fields, new_rot, new_trans, pts, ref, problem.spacing, problem.origin)
+        return (w * cauchy_rho(r, robust_scale)).sum() / norm
 
     def run(steps: int) -> None:
         if steps <= 0:
@@ -259,7 +236,7 @@ def _torch_optimizer(
     with torch.no_grad():
         new_rot, new_trans = field()
         r = problem.residuals(new_rot, new_trans, index)
-        cost = (w * _rho(r, robust_scale)).sum(-1)
+        cost = (w * cauchy_rho(r, robust_scale)).sum(-1)
         last = field.twist - before
         moved_by = (last[..., :3].norm(dim=-1) + last[..., 3:].norm(dim=-1)) * scale
     frames, parts = rot.shape[:2]
@@ -286,8 +263,8 @@ def optimize_poses(
 
     Args:
         problem: the fields and points.
-        rotation: ``(T, K, 3, 3)``; translation: ``(T, K, 3)``: the start.
-        weights: ``(K, P)`` per-point weight of each part (the posterior), shared by all frames.
+        rotation: ``(T, R, 3, 3)``; translation: ``(T, R, 3)``: the start.
+        weights: ``(R, P)`` per-point weight of each part (the posterior), shared by all frames.
         optimizer: Gauss-Newton (Levenberg-Marquardt), LBFGS or Adam.
         iterations: solver iterations.
         min_weight: points below this weight (relative to the part's largest) are left out.
@@ -295,10 +272,10 @@ def optimize_poses(
         lr: Adam's learning rate.
         tol: world-unit step below which a (frame, part) has converged.
         robust_scale: Cauchy scale (world units) of reweighting, or None for plain least squares.
-        frame_weights: optional ``(T, K, P)`` per-frame factors of the weights (inlier responsibilities).
+        frame_weights: optional ``(T, R, P)`` per-frame factors of the weights (inlier responsibilities).
 
     Returns:
-        The new rotation ``(T, K, 3, 3)``, translation ``(T, K, 3)`` and a :class:`PoseStepInfo`.
+        The new rotation ``(T, R, 3, 3)``, translation ``(T, R, 3)`` and a :class:`PoseStepInfo`.
     """
     rotation = reorthonormalize(rotation)  # the updates' float32 drift, once per call (not per trial step)
     index, w = pack_points(weights, min_weight)
@@ -344,22 +321,22 @@ def cheapest_starts(
 
     Args:
         problem: the fields of the T frames and the points.
-        rotations: ``(C, T, K, 3, 3)`` and translations ``(C, T, K, 3)``: C candidates.
-        weights: ``(K, P)`` per-point weight of each part.
+        rotations: ``(C, T, R, 3, 3)`` and translations ``(C, T, R, 3)``: C candidates.
+        weights: ``(R, P)`` per-point weight of each part.
 
     Returns:
-        ``(T, K, 3, 3)`` and ``(T, K, 3)``.
+        ``(T, R, 3, 3)`` and ``(T, R, 3)``.
     """
     index, w = pack_points(weights, min_weight)
 
-    def cost(span: slice) -> Tensor:  # (C, F, K) of the frames' span
+    def cost(span: slice) -> Tensor:  # (C, F, R) of the frames' span
         sub = problem.frames(span)
         return torch.stack([(w * sub.residuals(r[span], t[span], index).square().clamp(max=cap * cap)).sum(-1)
                             for r, t in zip(rotations, translations, strict=True)])  # fmt: skip
 
     with torch.no_grad():
-        costs = torch.cat([cost(s) for s in _frame_spans(rotations.shape[1], index)], 1)  # (C, T, K)
-    best = costs.argmin(0)  # (T, K): the first of equal costs
+        costs = torch.cat([cost(s) for s in _frame_spans(rotations.shape[1], index)], 1)  # (C, T, R)
+    best = costs.argmin(0)  # (T, R): the first of equal costs
     pick = best[None, ..., None]
     rot = torch.gather(rotations, 0, pick[..., None].expand(1, *rotations.shape[1:]))[0]
     trans = torch.gather(translations, 0, pick.expand(1, *translations.shape[1:]))[0]
@@ -410,17 +387,7 @@ def update_mrf(
         b = beta_max * torch.sigmoid(u) if beta_max > 0 else u * 0
         return -(lam * mrf_log_prior(full, b, kappa)).sum() / n + 1e-6 * (a * a).sum()
 
-    params = [a, u] if beta_max > 0 else [a]
-    opt = torch.optim.LBFGS(params, lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe")
-    with torch.enable_grad():
-
-        def closure() -> Tensor:
-            opt.zero_grad()
-            value = objective()
-            value.backward()
-            return value
-
-        opt.step(closure)
+    lbfgs_minimise([a, u] if beta_max > 0 else [a], objective, iterations=iterations)
     with torch.no_grad():
         new_alpha = torch.cat([a.new_zeros(1), a]).to(alpha.dtype)
         new_beta = (beta_max * torch.sigmoid(u) if beta_max > 0 else u * 0).to(alpha.dtype)

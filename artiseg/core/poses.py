@@ -108,8 +108,8 @@ def interpolate_poses(
     """Fill in poses between known frames (used to warm-start frames that were not tracked).
 
     Args:
-        known: ``(K,)`` increasing frame indices, the first 0 and the last ``frames - 1``.
-        rotation: ``(K, R, 3, 3)`` and translation ``(K, R, 3)`` at those frames.
+        known: ``(N,)`` increasing frame indices, the first 0 and the last ``frames - 1``.
+        rotation: ``(N, R, 3, 3)`` and translation ``(N, R, 3)`` at those frames.
         frames: T.
         centre: optional ``(R, 3)`` frame-0 point of each part (its centroid) that moves on a straight line
             between known frames; default the world origin (the translations interpolated linearly). A part far

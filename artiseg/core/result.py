@@ -6,7 +6,7 @@ float32; ``poses`` (T, R, 4, 4) float64 ``frame_from_ref`` in world units (``pos
 ``iterations`` (T,), ``converged`` (T,), ``alpha`` (R+1,), ``beta`` (), ``format_version`` () and
 ``timings_json`` / ``history_json`` (JSON text); where known, how the result was made: ``config_json`` (the fit's
 :class:`~artiseg.config.fit.FitConfig`, as :func:`~artiseg.config.fit.config_to_dict` writes it) and ``carve_json`` (the
-:class:`~artiseg.hull.carving.CarveOptions` of volumes that ``artiseg fit`` carved from silhouettes). Files without them
+:class:`~artiseg.config.carve.CarveOptions` of volumes that ``artiseg fit`` carved from silhouettes). Files without them
 (older versions) still load.
 """
 
@@ -21,12 +21,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..checks import check_rigid, check_vector3
+from ..checks import check_device, check_rigid, check_vector3
 from ..config.carve import CarveOptions
 from ..config.fit import FitConfig, config_from_dict, config_to_dict
 from ..errors import ConfigError, InputError, InputTypeError, ResultFileError
 from ..io.atomic import save_npz_atomic
-from ..io.volumes import read_npz
+from ..io.readers import read_npz
+from ..io.volumes import VolumeSequence
+from .state import IterationRecord
 
 __all__ = ["FrameDiagnostics", "FitResult", "FORMAT_VERSION"]
 
@@ -65,7 +67,7 @@ class FitResult:
             like a tensor's shape; :meth:`to` leaves them there).
         diagnostics: :class:`FrameDiagnostics`.
         alpha: ``(R + 1,)``, beta: float: the estimated MRF parameters.
-        history: one dict per EM iteration.
+        history: one :class:`~artiseg.core.state.IterationRecord` per EM iteration.
         converged: EM stopped because labels stopped changing.
         timings: seconds per stage.
         config: the options of the fit (None where unknown: a file from before they were recorded).
@@ -81,7 +83,7 @@ class FitResult:
     diagnostics: FrameDiagnostics
     alpha: Tensor
     beta: float
-    history: list[dict[str, float]]
+    history: list[IterationRecord]
     converged: bool
     timings: dict[str, float]
     config: FitConfig | None = None
@@ -101,22 +103,21 @@ class FitResult:
         return (f"FitResult(parts={self.parts}, frames={self.poses.shape[0]}, grid={shape}, "
                 f"device={self.labels.device}, converged={self.converged})")  # fmt: skip
 
+    def same_grid(self, sequence: VolumeSequence) -> bool:
+        """Whether the labels lie on the grid of ``sequence`` (its shape, spacing and origin): a start or a refit
+        from this result reads the same voxels as the same places."""
+        return (
+            tuple(self.labels.shape) == tuple(sequence.volumes.shape[1:])
+            and torch.allclose(self.spacing.double(), sequence.spacing.double().cpu())
+            and torch.allclose(self.origin.double(), sequence.origin.double().cpu())
+        )
+
     def to(self, device: torch.device | str) -> FitResult:
         """This result with its tensors on ``device`` (dtypes unchanged; ``spacing`` and ``origin`` stay on the
         CPU). A dtype is refused: labels are integers, and the posterior's float32 is what a result file holds."""
         if isinstance(device, torch.dtype):
             raise InputTypeError(f"FitResult.to takes a device, not a dtype ({device}): its tensors keep their dtypes")
-        try:
-            device = torch.device(device)
-        except (RuntimeError, TypeError):
-            raise InputTypeError(f"FitResult.to takes a device such as 'cpu' or 'cuda', got {device!r}") from None
-        if device.type == "meta":
-            raise InputError("FitResult.to('meta') would drop the result's data; use cpu or cuda")
-        if device.type == "cuda" and (
-            not torch.cuda.is_available() or (device.index or 0) >= torch.cuda.device_count()
-        ):
-            raise InputError(f"FitResult.to({str(device)!r}): this machine has {torch.cuda.device_count()} CUDA "
-                             "device(s) for torch; use cpu or an existing cuda device")  # fmt: skip
+        device = check_device(device, "FitResult.to")
 
         def move(x: Tensor) -> Tensor:
             return x.to(device)
@@ -146,7 +147,7 @@ class FitResult:
             "em_converged": np.asarray(self.converged),
             "format_version": np.asarray(FORMAT_VERSION),
             "timings_json": np.asarray(json.dumps(self.timings)),
-            "history_json": np.asarray(json.dumps(self.history)),
+            "history_json": np.asarray(json.dumps([record.as_dict() for record in self.history])),
             **({} if self.config is None else {"config_json": np.asarray(json.dumps(config_to_dict(self.config)))}),
             **({} if self.carve is None else {"carve_json": np.asarray(json.dumps(self.carve))}),
         }
@@ -243,12 +244,22 @@ class FitResult:
             diagnostics=diagnostics,
             alpha=get("alpha", np.zeros(r + 1)),
             beta=float(arrays.get("beta", 0.0)),
-            history=text("history_json", []),
+            history=_history(text("history_json", []), path),
             converged=bool(arrays.get("em_converged", True)),
             timings=text("timings_json", {}),
             config=_config(text("config_json", None), path),
             carve=_carve(text("carve_json", None), path),
         )
+
+
+def _history(data: Any, path: str | Path) -> list[IterationRecord]:
+    """The EM iterations recorded in ``history_json`` (a list of :meth:`IterationRecord.as_dict` dicts)."""
+    if not isinstance(data, list):
+        raise ResultFileError(f"{path}: history_json must be a list of EM iterations; the file is damaged")
+    try:
+        return [IterationRecord.from_dict(item) for item in data]
+    except ValueError as err:
+        raise ResultFileError(f"{path}: history_json: {err}; the file is damaged") from None
 
 
 def _config(data: Any, path: str | Path) -> FitConfig | None:
@@ -265,7 +276,7 @@ def _config(data: Any, path: str | Path) -> FitConfig | None:
 
 
 def _is_carve_record(data: object) -> bool:
-    """Whether ``data`` is a dict of :class:`~artiseg.hull.carving.CarveOptions` fields that make valid options."""
+    """Whether ``data`` is a dict of :class:`~artiseg.config.carve.CarveOptions` fields that make valid options."""
     try:
         CarveOptions(**data)  # type: ignore[arg-type]
     except (TypeError, InputError):

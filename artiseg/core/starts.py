@@ -13,7 +13,7 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
 * **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R
   (:func:`merge_clusters`): on long trees of small links the staged start can spend a part on half of a rigid link.
 * **best** (the default, chosen in :func:`artiseg.core.em.run_em`) -- staged and, when it guessed two or more parts
-  (:attr:`Starts.guessed`), clusters as well, each run to convergence; the one whose EM ends at the higher expected
+  (:attr:`Start.guessed`), clusters as well, each run to convergence; the one whose EM ends at the higher expected
   log-likelihood wins.
 * a given segmentation (and, optionally, poses): ``fit(init_labels=, init_poses=)``.
 """
@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -30,14 +29,13 @@ from scipy import ndimage
 from torch import Tensor
 
 from ..config.fit import InitMethod
+from .engine import EMEngine
 from .mstep import optimize_poses
 from .poses import identity_poses, interpolate_poses
-from .state import EMState, select_frames
+from .robust import mad_sigma
+from .state import EMState, InitialGuess, select_frames
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .em import _Engine
-
-__all__ = ["Starts", "kmeans", "merge_clusters"]
+__all__ = ["Start", "Starts", "kmeans", "merge_clusters"]
 
 log = logging.getLogger("artiseg")
 
@@ -101,28 +99,39 @@ def kmeans(points: Tensor, clusters: int, seed: int = 0) -> Tensor:
     return torch.cdist(points, centres).argmin(1)
 
 
-class Starts:
-    """The starts of one fit, over the fixed data of its EM engine (problem, frames, options)."""
+@dataclasses.dataclass(frozen=True)
+class Start:
+    """What a start hands EM.
 
-    def __init__(self, engine: _Engine) -> None:
+    Attributes:
+        state: the first :class:`~artiseg.core.state.EMState`, with all R parts.
+        method: how it was made (None: from an :class:`~artiseg.core.state.InitialGuess`).
+        guessed: the parts the staged start seeded by splitting a part, with nothing left unexplained (0 for the
+            other starts).
+    """
+
+    state: EMState
+    method: InitMethod | None
+    guessed: int = 0
+
+
+class Starts:
+    """The starts of one fit, over the fixed data of its EM engine (problem, frames, options); each returns a
+    :class:`Start`."""
+
+    def __init__(self, engine: EMEngine) -> None:
         self.engine = engine
-        self.problem, self.config, self.voxel = engine.problem, engine.config, engine.voxel
-        self.frames, self.parts, self.counts = engine.frames, engine.parts, engine.counts
-        self.flat, self.shape, self.sigma_min = engine.flat, engine.shape, engine.sigma_min
-        self.em_frames, self.em_problem, self.progress = engine.em_frames, engine.em_problem, engine.progress
-        self.zscores: list[Tensor] = []  # (P,) misfit of every part started so far, as it was tracked
-        self.guessed = 0  # parts the last staged start seeded by splitting a part, with nothing left unexplained
 
     def track(
         self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None, stride: int | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Track new parts ``(T, K', 3, 3)``, ``(T, K', 3)`` over every ``track_stride``-th frame, each frame
-        warm-started from the last; ``weights`` ``(K', P)`` are their voxels, ``rotation`` holds the parts
-        ``(T, K, 3, 3)`` so far and ``parent`` the part whose motion carries the warm start (None: none);
+        """Track new parts ``(T, R', 3, 3)``, ``(T, R', 3)`` over every ``track_stride``-th frame, each frame
+        warm-started from the last; ``weights`` ``(R', P)`` are their voxels, ``rotation`` holds the parts
+        ``(T, R, 3, 3)`` so far and ``parent`` the part whose motion carries the warm start (None: none);
         ``stride`` overrides ``init.track_stride``."""
-        cfg = self.config.init
-        p = self.problem
-        frames = select_frames(self.frames, stride or cfg.track_stride, device=p.points.device)
+        cfg = self.engine.config.init
+        p = self.engine.problem
+        frames = select_frames(self.engine.frames, stride or cfg.track_stride, device=p.points.device)
         count = weights.shape[0]
         rot_k = [torch.eye(3, dtype=rotation.dtype, device=rotation.device).expand(count, 3, 3)]
         trans_k = [rotation.new_zeros(count, 3)]
@@ -138,44 +147,43 @@ class Starts:
             sub = p.frame(t)
             r, tr, _ = optimize_poses(
                 sub, r0[None], t0[None], weights,
-                iterations=cfg.track_iterations, min_weight=self.config.pose.min_weight,
-                damping=self.config.pose.damping, tol=self.config.pose.tol * self.voxel,
-                robust_scale=cfg.robust_scale * self.voxel,
+                iterations=cfg.track_iterations, min_weight=self.engine.config.pose.min_weight,
+                damping=self.engine.config.pose.damping, tol=self.engine.config.pose.tol * self.engine.voxel,
+                robust_scale=cfg.robust_scale * self.engine.voxel,
             )  # fmt: skip
             rot_k.append(r[0])
             trans_k.append(tr[0])
             prev = t
         known = torch.cat([frames.new_zeros(1), frames])
-        return interpolate_poses(known, torch.stack(rot_k), torch.stack(trans_k), self.frames)
+        return interpolate_poses(known, torch.stack(rot_k), torch.stack(trans_k), self.engine.frames)
 
     def zscore(self, rotation: Tensor, translation: Tensor, weights: Tensor) -> Tensor:
         """How badly a tracked motion ``(T, 3, 3)``, ``(T, 3)`` explains each voxel: the RMS over the EM frames of
         its residual in units of each frame's robust noise level (1.4826 MAD over the voxels with
         ``weights > 0``), ``(P,)``."""
-        fr = self.em_frames
-        res = self.em_problem.residuals(rotation[fr, None], translation[fr, None])[:, 0]  # (F, P)
+        fr = self.engine.em_frames
+        res = self.engine.em_problem.residuals(rotation[fr, None], translation[fr, None])[:, 0]  # (F, P)
         mask = weights > 0
-        mad = res[:, mask].abs().median(dim=1).values
-        sigma = (1.4826 * mad).clamp(min=self.sigma_min)
+        sigma = mad_sigma(res[:, mask], dim=1).clamp(min=self.engine.sigma_min)
         return ((res / sigma[:, None]) ** 2).mean(0).sqrt()
 
     def _grid(self, mask: Tensor) -> tuple[np.ndarray, np.ndarray]:
         """A mask ``(P,)`` over the object's voxels as a ``(D, H, W)`` numpy grid, and the voxels' flat indices."""
-        grid = np.zeros(self.shape[0] * self.shape[1] * self.shape[2], dtype=bool)
-        flat = self.flat.cpu().numpy()
+        grid = np.zeros(self.engine.shape[0] * self.engine.shape[1] * self.engine.shape[2], dtype=bool)
+        flat = self.engine.flat.cpu().numpy()
         grid[flat] = mask.cpu().numpy()
-        return grid.reshape(self.shape), flat
+        return grid.reshape(self.engine.shape), flat
 
     def _compact(self, region: Tensor) -> Tensor:
         """A compact seed inside ``region`` ``(P,)`` bool: the ball around its deepest voxel (farthest from the
         region's boundary), of radius ``seed_radius`` times that depth."""
         grid, flat = self._grid(region)
-        sp = self.problem.spacing.double().cpu()
+        sp = self.engine.problem.spacing.double().cpu()
         depth = ndimage.distance_transform_edt(grid, sampling=(sp / sp.min()).numpy()).ravel()[flat]  # voxels
         centre = int(np.argmax(depth))
-        points = self.problem.points
-        dist = (points - points[centre]).norm(dim=-1) / self.voxel
-        return region & (dist <= self.config.init.seed_radius * float(depth[centre]))
+        points = self.engine.problem.points
+        dist = (points - points[centre]).norm(dim=-1) / self.engine.voxel
+        return region & (dist <= self.engine.config.init.seed_radius * float(depth[centre]))
 
     def _largest_component(self, mask: Tensor, min_voxels: int) -> Tensor | None:
         """The largest 26-connected component ``(P,)`` bool of ``mask``, or None if it is under ``min_voxels``."""
@@ -190,27 +198,28 @@ class Starts:
             return None
         return torch.from_numpy(comp.ravel()[flat] == best).to(mask.device)
 
-    def seed(self, state: EMState) -> tuple[Tensor, int | None]:
-        """Voxels ``(P,)`` bool that seed the next part, and the part it is attached to (None for the first)."""
+    def seed(self, state: EMState) -> tuple[Tensor, int | None, bool]:
+        """Voxels ``(P,)`` bool that seed the next part, the part it is attached to (None for the first), and
+        whether the seed is a guess (nothing was left unexplained, so the worst-fitting part was split)."""
         p = state.posterior
         n = p.shape[1]
         if p.shape[0] == 1:
-            return self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None
-        min_voxels = max(8, int(self.config.init.min_part_voxels * n))
+            return self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None, False
+        min_voxels = max(8, int(self.engine.config.init.min_part_voxels * n))
         region = self._largest_component(p[0] > 0.5, min_voxels)
         if region is None:
             # Too little is unexplained: split the part that fits worst, at its end farthest from the other parts
             # (a chain of two rigid links under one compromise motion fits worst at its far end).
             with torch.no_grad():
-                fr = self.em_frames
-                res = self.em_problem.residuals(state.rotation[fr], state.translation[fr])
-                err = (res**2).mean(0)  # (K, P)
+                fr = self.engine.em_frames
+                res = self.engine.em_problem.residuals(state.rotation[fr], state.translation[fr])
+                err = (res**2).mean(0)  # (R, P)
                 own = p[1:].argmax(0)
                 mine = err.gather(0, own[None])[0]
                 count = torch.bincount(own, minlength=p.shape[0] - 1).clamp(min=1)
                 worst = int((torch.bincount(own, weights=mine, minlength=p.shape[0] - 1) / count).argmax())
                 inside = own == worst
-                pts = self.problem.points
+                pts = self.engine.problem.points
                 others = pts[~inside]
                 mine_pts = pts[inside]
                 if len(others):
@@ -219,28 +228,30 @@ class Starts:
                     far = (mine_pts - mine_pts.mean(0)).norm(dim=-1)
                 tip = mine_pts[int(far.argmax())]
                 extent = float((mine_pts - tip).norm(dim=-1).max())
-                ball = (pts - tip).norm(dim=-1) <= self.config.init.split_fraction * extent
+                ball = (pts - tip).norm(dim=-1) <= self.engine.config.init.split_fraction * extent
             log.info("nothing left unexplained: splitting part %d at its far end", worst + 1)
-            self.guessed += 1
-            return inside & ball, worst
+            return inside & ball, worst, True
         seed = self._compact(region)
-        touching = self.counts(region.to(p.dtype)[None])[0] > 0
+        touching = self.engine.counts(region.to(p.dtype)[None])[0] > 0
         mass = (p[1:] * (touching & ~region).to(p.dtype)).sum(1)
-        return seed, int(mass.argmax())
+        return seed, int(mass.argmax()), False
 
-    def add_part(self, state: EMState) -> EMState:
-        seed, parent = self.seed(state)
+    def add_part(self, state: EMState, zscores: list[Tensor]) -> tuple[EMState, bool]:
+        """The state with one more part, seeded by :meth:`seed` and tracked, and whether its seed was a guess;
+        ``zscores`` holds the misfit ``(P,)`` of every part started so far, as it was tracked, and gains the new
+        part's."""
+        seed, parent, guess = self.seed(state)
         weights = seed.to(state.posterior.dtype)
         rot, trans = self.track(state.rotation, state.translation, weights[None], parent)
         rot, trans = rot[:, 0], trans[:, 0]
         # The new part takes the voxels it explains that are unexplained or that it explains better.
         current = state.posterior.argmax(0)
         z = self.zscore(rot, trans, weights)
-        take = (z < self.config.init.inlier_threshold) & (current == 0)
-        if self.zscores:
-            z_current = torch.stack(self.zscores).gather(0, (current - 1).clamp(min=0)[None])[0]
-            take |= (z < self.config.init.inlier_threshold) & (current > 0) & (z < z_current)
-        self.zscores.append(z)
+        take = (z < self.engine.config.init.inlier_threshold) & (current == 0)
+        if zscores:
+            z_current = torch.stack(zscores).gather(0, (current - 1).clamp(min=0)[None])[0]
+            take |= (z < self.engine.config.init.inlier_threshold) & (current > 0) & (z < z_current)
+        zscores.append(z)
         lam = state.posterior.clone()
         lam[0] = torch.where(take, torch.zeros_like(lam[0]), lam[0])
         lam[1:] = torch.where(take, torch.zeros_like(lam[1:]), lam[1:])
@@ -248,64 +259,69 @@ class Starts:
         lam = lam / lam.sum(0, keepdim=True).clamp(min=1e-12)
         log.info("part %d seeded with %d voxels (%s)", lam.shape[0] - 1, int(seed.sum()),
                  "the first part" if parent is None else f"attached to part {parent + 1}")  # fmt: skip
-        return dataclasses.replace(
+        grown = dataclasses.replace(
             state,
             rotation=torch.cat([state.rotation, rot[:, None]], dim=1),
             translation=torch.cat([state.translation, trans[:, None]], dim=1),
-            sigma=torch.cat([state.sigma, state.sigma.new_full((self.frames, 1), self.voxel)], dim=1),
+            sigma=torch.cat([state.sigma, state.sigma.new_full((self.engine.frames, 1), self.engine.voxel)], dim=1),
             alpha=torch.cat([state.alpha, state.alpha.new_zeros(1)]),
             posterior=lam,
         )
+        return grown, guess
 
-    def start_from(self, labels: Tensor, rotation: Tensor | None, translation: Tensor | None) -> EMState:
-        """Start from given labels ``(P,)`` (0..K) of the frame-0 voxels and, optionally, the parts' poses
-        ``(T, K, 3, 3)``, ``(T, K, 3)``; without poses, each part's motion is tracked from its voxels."""
-        p = self.problem
-        lam = torch.nn.functional.one_hot(labels, self.parts + 1).T.to(p.points.dtype)
+    def start_from(self, initial: InitialGuess) -> Start:
+        """Start from given labels of the frame-0 voxels and, optionally, the parts' poses; without poses, each
+        part's motion is tracked from its voxels."""
+        p = self.engine.problem
+        labels, rotation, translation = initial.labels, initial.rotation, initial.translation
+        lam = torch.nn.functional.one_hot(labels, self.engine.parts + 1).T.to(p.points.dtype)
         if rotation is None or translation is None:
-            rot0, trans0 = identity_poses(self.frames, 0, like=p.points)
+            rot0, trans0 = identity_poses(self.engine.frames, 0, like=p.points)
             rotation, translation = self.track(rot0, trans0, lam[1:], None)
-        return self._all_parts(rotation.to(p.points.dtype), translation.to(p.points.dtype), lam)
+        return Start(self._all_parts(rotation.to(p.points.dtype), translation.to(p.points.dtype), lam), None)
 
     def _all_parts(self, rotation: Tensor, translation: Tensor, posterior: Tensor) -> EMState:
         """The state of a start that places all R parts at once: their poses ``(T, R, 3, 3)``, ``(T, R, 3)`` and
         posterior ``(R + 1, P)``, unit noise levels, a flat prior."""
-        pts = self.problem.points
+        pts = self.engine.problem.points
         return EMState(
-            rotation=rotation, translation=translation, sigma=pts.new_full((self.frames, self.parts), self.voxel),
-            alpha=pts.new_zeros(self.parts + 1), beta=pts.new_zeros(()), posterior=posterior,
+            rotation=rotation, translation=translation, sigma=pts.new_full((self.engine.frames, self.engine.parts), self.engine.voxel),
+            alpha=pts.new_zeros(self.engine.parts + 1), beta=pts.new_zeros(()), posterior=posterior,
         )  # fmt: skip
 
-    def start(self, method: InitMethod) -> EMState:
-        p = self.problem
+    def start(self, method: InitMethod) -> Start:
+        """The automatic start ``method`` (STAGED, KMEANS or CLUSTERS; BEST is :func:`~artiseg.core.em.run_em`'s
+        choice between two of them)."""
+        p = self.engine.problem
         n = p.points.shape[0]
-        rot, trans = identity_poses(self.frames, 0, like=p.points)
+        rot, trans = identity_poses(self.engine.frames, 0, like=p.points)
         state = EMState(
-            rotation=rot, translation=trans, sigma=p.points.new_zeros(self.frames, 0),
+            rotation=rot, translation=trans, sigma=p.points.new_zeros(self.engine.frames, 0),
             alpha=p.points.new_zeros(1), beta=p.points.new_zeros(()),
             posterior=p.points.new_ones(1, n),
         )  # fmt: skip
         if method is InitMethod.KMEANS:
-            return self._kmeans_start(state)
+            return Start(self._kmeans_start(state), method)
         if method is InitMethod.CLUSTERS:
-            return self._cluster_start(state)
-        self.zscores = []
-        self.guessed = 0
-        for k in range(self.parts):
-            state = self.add_part(state)
-            self.progress(f"part {k + 1}/{self.parts}")
-            for _ in range(self.config.em.stage_iterations):
+            return Start(self._cluster_start(state), method)
+        zscores: list[Tensor] = []
+        guessed = 0
+        for k in range(self.engine.parts):
+            state, guess = self.add_part(state, zscores)
+            guessed += guess
+            self.engine.progress(f"part {k + 1}/{self.engine.parts}")
+            for _ in range(self.engine.config.em.stage_iterations):
                 state = self.engine.iterate(state, robust=False)
-        return state
+        return Start(state, InitMethod.STAGED, guessed)
 
     def _touching(self, onehot: Tensor) -> Tensor:
-        """``(K, K)`` bool: which of the voxel sets ``onehot`` ``(K, P)`` share a 26-neighbour boundary."""
-        return (onehot @ (self.counts(onehot) > 0).to(onehot.dtype).T) > 0
+        """``(R, R)`` bool: which of the voxel sets ``onehot`` ``(R, P)`` share a 26-neighbour boundary."""
+        return (onehot @ (self.engine.counts(onehot) > 0).to(onehot.dtype).T) > 0
 
     def _kmeans_start(self, state: EMState) -> EMState:
-        pts = self.problem.points
-        assign = kmeans(self.problem.points, self.parts, self.config.init.seed)
-        onehot = torch.nn.functional.one_hot(assign, self.parts).T.to(pts.dtype)
+        pts = self.engine.problem.points
+        assign = kmeans(self.engine.problem.points, self.engine.parts, self.engine.config.init.seed)
+        onehot = torch.nn.functional.one_hot(assign, self.engine.parts).T.to(pts.dtype)
         rot, trans = self.track(state.rotation, state.translation, onehot, None)
         return self._all_parts(rot, trans, torch.cat([torch.zeros_like(pts[:, 0])[None], onehot]))
 
@@ -313,26 +329,26 @@ class Starts:
         """Over-segment the voxels into compact clusters, track every cluster's motion, then merge touching
         clusters, the pair whose shared motion costs least first, until R remain (each keeps the member motion
         that explains it best)."""
-        pts = self.problem.points
+        pts = self.engine.problem.points
         n = len(pts)
-        clusters = max(self.parts, min(self.config.init.clusters_per_part * self.parts, n // 8))
-        assign = kmeans(pts, clusters, self.config.init.seed)
+        clusters = max(self.engine.parts, min(self.engine.config.init.clusters_per_part * self.engine.parts, n // 8))
+        assign = kmeans(pts, clusters, self.engine.config.init.seed)
         onehot = torch.nn.functional.one_hot(assign, clusters).T.to(pts.dtype)  # (C, P)
         # Small clusters far down a chain move a lot between tracked frames and nothing carries their warm start:
         # at least _CLUSTER_STEPS steps over the sequence (every frame of a short one), every `track_stride`-th at most.
-        stride = max(1, min(self.config.init.track_stride, (self.frames - 1) // _CLUSTER_STEPS))
+        stride = max(1, min(self.engine.config.init.track_stride, (self.engine.frames - 1) // _CLUSTER_STEPS))
         rot, trans = self.track(state.rotation, state.translation, onehot, None, stride=stride)
-        fr = self.em_frames
+        fr = self.engine.em_frames
         with torch.no_grad():
             sq = torch.zeros_like(onehot)  # (C motions, P): mean squared residual over the EM frames, frame by frame
             for f in fr.tolist():  # one frame at a time: (C, P) instead of (F, C, P)
-                sub = self.problem.frame(f)
+                sub = self.engine.problem.frame(f)
                 sq += sub.residuals(rot[f : f + 1], trans[f : f + 1])[0] ** 2 / len(fr)
             cost = sq @ onehot.T  # (motions, clusters): summed misfit of each cluster under each motion
             touch = self._touching(onehot)  # (C, C)
-        label, pick = merge_clusters(cost.double().cpu().numpy(), touch.cpu().numpy(), self.parts)
+        label, pick = merge_clusters(cost.double().cpu().numpy(), touch.cpu().numpy(), self.engine.parts)
         lab = torch.from_numpy(label).to(assign.device)[assign]
-        lam = torch.cat([pts.new_zeros(1, n), torch.nn.functional.one_hot(lab, self.parts).T.to(pts.dtype)])
+        lam = torch.cat([pts.new_zeros(1, n), torch.nn.functional.one_hot(lab, self.engine.parts).T.to(pts.dtype)])
         idx = torch.from_numpy(pick).to(rot.device)
-        log.info("cluster start: %d clusters merged into %d parts", clusters, self.parts)
+        log.info("cluster start: %d clusters merged into %d parts", clusters, self.engine.parts)
         return self._all_parts(rot[:, idx], trans[:, idx], lam)

@@ -1,31 +1,100 @@
-"""What EM carries from step to step (:class:`EMState`), and the frames it samples."""
+"""The records EM passes between its stages: the state it estimates (:class:`EMState`), the start it may be
+given (:class:`InitialGuess`), what each iteration and each pose solve did, and the frames it samples.
+
+Shape:
+    T frames, R parts (a start's states hold fewer while it adds them), P frame-0 object voxels, F EM frames.
+"""
 
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Mapping
 
 import torch
 from torch import Tensor
 
-from .mstep import PoseStepInfo
-
-__all__ = ["EMState", "select_frames"]
+__all__ = ["EMState", "InitialGuess", "IterationRecord", "PoseStepInfo", "select_frames"]
 
 
-@dataclasses.dataclass
-class EMState:
-    """Everything EM estimates.
+@dataclasses.dataclass(frozen=True)
+class PoseStepInfo:
+    """What the pose solver did for each (frame, part): ``iterations``, ``converged`` (bool) and the final
+    weighted ``cost``, each ``(T, R)``."""
+
+    iterations: Tensor
+    converged: Tensor
+    cost: Tensor
+
+
+@dataclasses.dataclass(frozen=True)
+class IterationRecord:
+    """One EM iteration.
 
     Attributes:
-        rotation: ``(T, K, 3, 3)``; translation: ``(T, K, 3)``: ``frame_from_ref`` of every part.
-        sigma: ``(T, K)`` noise levels (world units).
-        alpha: ``(K + 1,)``; beta: scalar: MRF parameters.
-        posterior: ``(K + 1, P)`` over label 0 and the parts.
-        history: one dict per EM iteration (stage, parts, label changes, beta, expected log-likelihood).
+        parts: the parts it ran with.
+        label_change: the fraction of voxels whose most probable label changed.
+        beta: the MRF's neighbour weight after the iteration.
+        expected_loglik: the expected log-likelihood of the data under the new posterior (the term the M-step
+            maximises, the prior's terms left out).
+    """
+
+    parts: int
+    label_change: float
+    beta: float
+    expected_loglik: float
+
+    def as_dict(self) -> dict[str, float]:
+        """Plain numbers, as the result file stores them: ``IterationRecord.from_dict(r.as_dict()) == r``."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, object]) -> IterationRecord:
+        """The record of :meth:`as_dict`'s dict; raises ``ValueError`` naming what is missing or not a number."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        if not isinstance(data, Mapping) or set(data) != set(names):
+            raise ValueError(f"an EM iteration must have exactly the keys {names}, got {data!r:.80}")
+        values = {}
+        for name in names:
+            value = data[name]
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"an EM iteration's {name} must be a number, got {value!r:.40}")
+            values[name] = float(value)
+        parts = values.pop("parts")
+        if not (math.isfinite(parts) and parts == int(parts) and parts >= 0):
+            raise ValueError(f"an EM iteration's parts must be a whole number, got {parts!r}")
+        return cls(parts=int(parts), **values)
+
+
+@dataclasses.dataclass(frozen=True)
+class InitialGuess:
+    """A start given to EM instead of the automatic one (``fit(init_labels=, init_poses=)``).
+
+    Attributes:
+        labels: ``(P,)`` long, 0..R, of the frame-0 object voxels.
+        rotation: ``(T, R, 3, 3)`` and translation ``(T, R, 3)``: ``frame_from_ref`` poses in the fit's internal
+            frame (:mod:`artiseg.core.grid`), or both None to track each part's motion from its voxels.
+    """
+
+    labels: Tensor
+    rotation: Tensor | None = None
+    translation: Tensor | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class EMState:
+    """Everything EM estimates (a new state per step: ``dataclasses.replace``).
+
+    Attributes:
+        rotation: ``(T, R, 3, 3)``; translation: ``(T, R, 3)``: ``frame_from_ref`` of every part.
+        sigma: ``(T, R)`` noise levels (world units).
+        alpha: ``(R + 1,)``; beta: scalar: MRF parameters.
+        posterior: ``(R + 1, P)`` over label 0 and the parts.
+        history: one :class:`IterationRecord` per EM iteration.
         frame_info: the last pose solve over all frames.
         loglik: ``(T,)`` expected log-likelihood of each frame's evidence under the final posterior.
         converged: EM stopped because labels stopped changing.
-        inlier: ``(F, K, P)`` inlier responsibilities of the EM frames (robust likelihood), or None.
+        inlier: ``(F, R, P)`` inlier responsibilities of the EM frames (robust likelihood), or None.
     """
 
     rotation: Tensor
@@ -34,7 +103,7 @@ class EMState:
     alpha: Tensor
     beta: Tensor
     posterior: Tensor
-    history: list[dict[str, float]] = dataclasses.field(default_factory=list)
+    history: list[IterationRecord] = dataclasses.field(default_factory=list)
     frame_info: PoseStepInfo | None = None
     loglik: Tensor | None = None
     converged: bool = False

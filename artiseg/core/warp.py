@@ -19,7 +19,7 @@ from torch import Tensor
 from .grid import grid_from_world, voxel_from_world, world_from_voxel
 from .poses import transform_points
 
-__all__ = ["sample_points", "warp_volume", "move_labels"]
+__all__ = ["sample_points", "distance_residuals", "warp_volume", "move_labels"]
 
 
 def sample_points(fields: Tensor, points: Tensor, spacing: Tensor, origin: Tensor) -> Tensor:
@@ -40,6 +40,26 @@ def sample_points(fields: Tensor, points: Tensor, spacing: Tensor, origin: Tenso
     out = F.grid_sample(vol, grid.to(vol.dtype), mode="bilinear", padding_mode="border", align_corners=True)
     out = out.reshape(batch, vol.shape[1], *rest)
     return out if fields.ndim == 5 else out.squeeze(1)
+
+
+def distance_residuals(
+    fields: Tensor, rotation: Tensor, translation: Tensor, points: Tensor, ref_values: Tensor, spacing: Tensor,
+    origin: Tensor,
+) -> Tensor:  # fmt: skip
+    """The data term's residual ``r = S_t(R y + t) - S_0(y)``: each frame's distance field at the frame-0 points
+    moved by each part's motion, less their frame-0 distance (:mod:`artiseg.core.likelihood`).
+
+    Args:
+        fields: ``(T, D, H, W)`` distance fields of the frames compared.
+        rotation: ``(T, R, 3, 3)``; translation: ``(T, R, 3)``: ``frame_from_ref`` of every part.
+        points: ``(R, P, 3)`` or ``(P, 3)`` frame-0 world points; ref_values: their frame-0 distance, broadcast
+            against the result.
+        spacing, origin: ``(3,)`` of the fields' grid.
+
+    Returns:
+        ``(T, R, P)``; differentiable in the poses.
+    """
+    return sample_points(fields, transform_points(rotation, translation, points), spacing, origin) - ref_values
 
 
 def warp_volume(

@@ -1,21 +1,18 @@
-"""Visual hulls: volumes carved from calibrated silhouettes, and the silhouette files they come from."""
+"""Visual hulls: volumes carved from calibrated silhouettes, and the silhouette files they come from.
+
+- :mod:`~artiseg.hull.cameras`: OpenCV cameras and projection;
+- :mod:`~artiseg.hull.carving`: the carve (volume intersection);
+- :mod:`~artiseg.hull.silhouettes`: silhouette files (an ``.npz``, or a folder of masks with ``cameras.json``);
+- :mod:`~artiseg.hull.rigs`: synthetic camera rings and silhouettes rendered from volumes (the carved scenes).
+"""
 
 from __future__ import annotations
 
-from .carving import (
-    Cameras,
-    CarveOptions,
-    OutsideImage,
-    Unseen,
-    arm_cameras,
-    camera_ring,
-    carve,
-    carve_synthetic,
-    grid_box,
-    load_silhouettes,
-    project,
-    render_silhouettes,
-)
+from ..config.carve import CarveOptions, OutsideImage, Unseen
+from .cameras import Cameras, grid_box, project
+from .carving import carve
+from .rigs import arm_cameras, camera_ring, carve_synthetic, render_silhouettes
+from .silhouettes import is_silhouettes, load_sequence, load_silhouettes
 
 __all__ = [
     "Cameras",
@@ -28,6 +25,8 @@ __all__ = [
     "carve",
     "grid_box",
     "load_silhouettes",
+    "is_silhouettes",
+    "load_sequence",
     "arm_cameras",
     "carve_synthetic",
 ]

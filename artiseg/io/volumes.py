@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +21,11 @@ import torch
 from torch import Tensor
 
 from ..checks import check_vector3, check_volumes
-from ..errors import InputError, ResultFileError
+from ..errors import InputError
 from .atomic import save_npz_atomic
+from .readers import read_npy, read_npz
 
-__all__ = ["VolumeSequence", "load_volumes", "save_volumes", "read_npz"]
+__all__ = ["VolumeSequence", "load_volumes", "save_volumes"]
 
 
 @dataclasses.dataclass(repr=False)
@@ -67,27 +67,6 @@ class VolumeSequence:
         return int(self.volumes.shape[0])
 
 
-def read_npz(path: str | Path) -> dict[str, np.ndarray]:
-    """Read every array of an ``.npz`` file, with a clear error for a missing or unreadable file."""
-    path = Path(path)
-    if not path.is_file():
-        raise ResultFileError(f"{path} does not exist or is not a file")
-    if not zipfile.is_zipfile(path):
-        with open(path, "rb") as fh:
-            single = fh.read(6) == b"\x93NUMPY"
-        what = "holds a single array (.npy)" if single else "is not an .npz archive (a zip of named arrays)"
-        raise ResultFileError(f"{path} {what}; artiseg reads the named arrays of an .npz file")
-    try:
-        data = np.load(path, allow_pickle=False)
-        if isinstance(data, np.lib.npyio.NpzFile):
-            with data:
-                return {k: data[k] for k in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as err:
-        raise ResultFileError(f"{path} is not a readable .npz file ({err.__class__.__name__}: {err})") from None
-    # an .npy whose last bytes happen to look like a zip's end record
-    raise ResultFileError(f"{path} holds a single array (.npy); artiseg reads the named arrays of an .npz file")
-
-
 def _require(arrays: dict[str, np.ndarray], key: str, path: Path) -> np.ndarray:
     if key in arrays:
         return arrays[key]
@@ -110,18 +89,7 @@ def load_volumes(path: str | Path) -> VolumeSequence:
     """Load a volume sequence from ``.npz`` (keys above) or ``.npy``."""
     path = Path(path)
     if path.suffix.lower() == ".npy":
-        if not path.is_file():
-            raise ResultFileError(f"{path} does not exist or is not a file")
-        with open(path, "rb") as fh:
-            head = fh.read(4)
-        if head == b"PK\x03\x04":  # a zip's first bytes (as np.load decides; is_zipfile scans the tail)
-            raise ResultFileError(f"{path} is a zip archive (an .npz of named arrays), not an .npy array: name it .npz")
-        try:
-            array = np.load(path, allow_pickle=False)
-        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
-            raise ResultFileError(f"{path} is not a readable .npy file ({err.__class__.__name__}: {err})") from None
-        if not isinstance(array, np.ndarray):  # pragma: no cover - np.load gives an NpzFile only for zips, caught above
-            raise ResultFileError(f"{path} is not an .npy array")
+        array = read_npy(path)
         return VolumeSequence(_volume_tensor(array, path))
     if path.suffix.lower() != ".npz":
         raise InputError(f"{path}: expected a .npz or .npy file, got suffix {path.suffix!r}")

@@ -36,17 +36,17 @@ import dataclasses
 import numbers
 
 import torch
-from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
 from ..checks import check_number, check_poses, check_vector3, check_volumes
 from ..config.fit import DistanceOptions
 from ..core.distance import signed_distance
-from ..core.grid import voxel_centres
-from ..core.poses import apply_twist, nearest_rotations, to_matrix, transform_points
-from ..core.warp import sample_points
+from ..core.grid import recentre, voxel_centres
+from ..core.poses import apply_twist, nearest_rotations, to_matrix
+from ..core.robust import cauchy_rho, lbfgs_minimise
+from ..core.warp import distance_residuals
 from ..errors import InputError
-from .tree import Joint, JointType, KinematicTree, pose_parts
+from .tree import Joint, JointType, KinematicTree, joint_motion, pose_parts
 
 __all__ = ["ArticulatedFit", "fit_articulated"]
 
@@ -109,7 +109,7 @@ class _Model:
         kw = {"dtype": torch.float32, "device": device}
         root = tree.root_poses[1:].double().cpu()
         self.root_rot = root[:, :3, :3].to(**kw)
-        self.root_trans = (root[:, :3, :3] @ self.origin + root[:, :3, 3] - self.origin).to(**kw)
+        self.root_trans = recentre(root[:, :3, :3], root[:, :3, 3], self.origin).to(**kw)
         self.pivot = centroid.to(**kw)
         frames = self.root_rot.shape[0]
         self.twist = torch.zeros(frames, 6, **kw, requires_grad=True)
@@ -132,17 +132,12 @@ class _Model:
     def relative(self, joint: Joint) -> tuple[Tensor, Tensor]:
         """``X_j(q_t)``: rotation ``(T-1, 3, 3)`` and translation ``(T-1, 3)``."""
         q = self.params[joint.child]
-        frames = self.twist.shape[0]
-        eye = torch.eye(3, dtype=self.twist.dtype, device=self.twist.device).expand(frames, 3, 3)
         if joint.type is JointType.RIGID:
-            return eye, self.twist.new_zeros(frames, 3)
+            return joint_motion(joint.type, self.twist.new_zeros(self.twist.shape[0]))
+        unit = q["axis"] / q["axis"].norm() if "axis" in q else None
         if joint.type is JointType.SLIDER:
-            unit = q["axis"] / q["axis"].norm()
-            return eye, (q["value"] * self.voxel)[:, None] * unit
-        vec = q["value"][:, None] * (q["axis"] / q["axis"].norm()) if joint.type is JointType.HINGE else q["value"]
-        rot = axis_angle_to_rotation_matrix(vec)
-        p = q["point"] * self.voxel
-        return rot, p - rot @ p
+            return joint_motion(joint.type, q["value"] * self.voxel, unit)
+        return joint_motion(joint.type, q["value"], unit, q["point"] * self.voxel)
 
     def poses(self) -> tuple[Tensor, Tensor]:
         """Rotations ``(T-1, R, 3, 3)`` and translations ``(T-1, R, 3)`` of every part (relative to the origin)."""
@@ -166,7 +161,7 @@ class _Model:
         rotations projected onto the nearest rotations, so that they are exact)."""
         rot, trans = self.poses()
         r = nearest_rotations(rot[:, self.tree.root - 1].detach().double().cpu())
-        t = trans[:, self.tree.root - 1].detach().double().cpu() - r @ self.origin + self.origin
+        t = recentre(r, trans[:, self.tree.root - 1].detach().double().cpu(), -self.origin)
         return torch.cat([torch.eye(4, dtype=torch.float64)[None], to_matrix(r, t)])
 
     def joints(self) -> list[Joint]:
@@ -330,9 +325,8 @@ def fit_articulated(
     c = scale * voxel
 
     def loss_of(rot: Tensor, trans: Tensor) -> Tensor:
-        moved = transform_points(rot, trans, points)  # (T-1, R, n, 3)
-        r = sample_points(fields[1:], moved, sp, zero) - ref
-        return (weight * (0.5 * c * c) * torch.log1p((r / c) ** 2)).sum() / (total * voxel**2)
+        r = distance_residuals(fields[1:], rot, trans, points, ref, sp, zero)  # (T-1, R, n)
+        return (weight * cauchy_rho(r, c)).sum() / (total * voxel**2)
 
     root_pts = points[tree.root - 1][weight[tree.root - 1] > 0]
     model = _Model(tree, root_pts.mean(0), voxel, origin64, device=dev)
@@ -341,20 +335,9 @@ def fit_articulated(
         free = float("nan")
         if free_poses is not None:
             fp = free_poses[1:]
-            local = fp[..., :3, :3] @ origin64 + fp[..., :3, 3] - origin64
+            local = recentre(fp[..., :3, :3], fp[..., :3, 3], origin64)
             free = float(loss_of(fp[..., :3, :3].to(dev, torch.float32), local.to(dev, torch.float32)))
-    opt = torch.optim.LBFGS(
-        model.tensors(), lr=1.0, max_iter=iterations, history_size=20, line_search_fn="strong_wolfe"
-    )
-
-    def closure() -> Tensor:
-        opt.zero_grad()
-        value = loss_of(*model.poses())
-        value.backward()
-        return value
-
-    with torch.enable_grad():
-        opt.step(closure)
+    lbfgs_minimise(model.tensors(), lambda: loss_of(*model.poses()), iterations=iterations, history_size=20)
     with torch.no_grad():
         loss = float(loss_of(*model.poses()))
     if not loss <= start:  # LBFGS's line search only accepts descent; this guards NaN all the same

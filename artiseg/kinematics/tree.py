@@ -41,6 +41,7 @@ from ..checks import check_number, check_rigid
 from ..core.grid import voxel_centres
 from ..core.mrf import grid_neighbour_counts
 from ..core.poses import to_matrix, transform_points, unwrap_angles
+from ..core.robust import lbfgs_minimise
 from ..core.warp import move_labels
 from ..errors import InputError
 
@@ -48,6 +49,7 @@ log = logging.getLogger("artiseg")
 
 __all__ = [
     "JointType",
+    "joint_motion",
     "Joint",
     "KinematicTree",
     "contacts",
@@ -72,6 +74,35 @@ class JointType(str, enum.Enum):
 
 
 _DOF = {JointType.RIGID: 0, JointType.SLIDER: 1, JointType.HINGE: 1, JointType.BALL: 3}
+
+
+def joint_motion(
+    kind: JointType, value: Tensor, axis: Tensor | None = None, point: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
+    """The relative motion ``X(q) = (R, t)`` of a joint for joint values ``q``.
+
+    - rigid: ``R = I``, ``t = 0``;
+    - slider: ``R = I``, ``t = q a`` (``q`` a length along the unit ``axis`` ``a``);
+    - hinge: ``R = exp(q [a]_x)`` (``q`` an angle about the unit ``axis``), ``t = p - R p`` (it fixes ``point`` p);
+    - ball: ``R = exp([q]_x)`` (``q`` ``(..., 3)`` an axis-angle vector), ``t = p - R p``.
+
+    Args:
+        kind: the joint's type.
+        value: ``(...,)`` joint values (``(..., 3)`` for a ball joint).
+        axis: ``(3,)`` unit axis (slider, hinge); point: ``(3,)`` fixed point (hinge, ball).
+
+    Returns:
+        Rotations ``(..., 3, 3)`` and translations ``(..., 3)``, in ``value``'s dtype and device.
+    """
+    batch = value.shape[:-1] if kind is JointType.BALL else value.shape
+    if kind in (JointType.RIGID, JointType.SLIDER):
+        eye = torch.eye(3, dtype=value.dtype, device=value.device).expand(*batch, 3, 3)
+        if kind is JointType.RIGID:
+            return eye, value.new_zeros(*batch, 3)
+        return eye, value[..., None] * axis
+    vec = value[..., None] * axis if kind is JointType.HINGE else value
+    rot = axis_angle_to_rotation_matrix(vec.reshape(-1, 3)).reshape(*batch, 3, 3)
+    return rot, point - rot @ point
 
 
 @dataclasses.dataclass
@@ -103,16 +134,7 @@ class Joint:
         """The relative motion ``X`` ``(..., 4, 4)`` of the child in the parent's frame-0 coordinates for joint
         values ``(...,)`` (``(..., 3)`` for a ball joint)."""
         value = torch.as_tensor(value, dtype=torch.float64)
-        p, a = self.point.double(), self.axis.double()
-        if self.type is JointType.RIGID:
-            shape = value.shape
-            return torch.eye(4, dtype=torch.float64).expand(*shape, 4, 4).clone()
-        if self.type is JointType.SLIDER:
-            eye = torch.eye(3, dtype=torch.float64).expand(*value.shape, 3, 3)
-            return to_matrix(eye, value[..., None] * a)
-        vec = value[..., None] * a if self.type is JointType.HINGE else value
-        rot = axis_angle_to_rotation_matrix(vec.reshape(-1, 3)).reshape(*vec.shape[:-1], 3, 3)
-        return to_matrix(rot, p - rot @ p)
+        return to_matrix(*joint_motion(self.type, value, self.axis.double(), self.point.double()))
 
 
 @dataclasses.dataclass
@@ -285,19 +307,12 @@ def _refine_hinge(
     idx = torch.randperm(len(pts), generator=torch.Generator().manual_seed(0))[:2000]
     goal = moved[:, idx]
     src = pts[idx]
-    opt = torch.optim.LBFGS([a, p, th], lr=1.0, max_iter=iterations, line_search_fn="strong_wolfe")
 
-    def closure() -> Tensor:
-        opt.zero_grad()
-        unit = a / a.norm()
-        rot = axis_angle_to_rotation_matrix(th[:, None] * unit)
-        model = transform_points(rot, p - rot @ p, src)
-        loss = ((model - goal) ** 2).sum(-1).mean()
-        loss.backward()
-        return loss
+    def misfit() -> Tensor:
+        model = transform_points(*joint_motion(JointType.HINGE, th, a / a.norm(), p), src)
+        return ((model - goal) ** 2).sum(-1).mean()
 
-    with torch.enable_grad():
-        opt.step(closure)
+    lbfgs_minimise([a, p, th], misfit, iterations=iterations)
     with torch.no_grad():
         unit = a / a.norm()
         if float(unit @ axis) < 0:

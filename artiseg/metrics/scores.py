@@ -25,12 +25,12 @@ import torch
 from scipy.optimize import linear_sum_assignment
 from torch import Tensor
 
-from .checks import check_number, check_poses, check_vector3, check_volumes
-from .core.distance import signed_distance
-from .core.grid import voxel_centres
-from .core.poses import transform_points
-from .core.warp import sample_points
-from .errors import InputError, InputTypeError
+from ..checks import check_number, check_poses, check_vector3, check_volumes
+from ..core.distance import signed_distance
+from ..core.grid import voxel_centres
+from ..core.poses import transform_points
+from ..core.warp import distance_residuals
+from ..errors import InputError, InputTypeError
 
 __all__ = [
     "DECIDABLE_MARGIN",
@@ -238,9 +238,9 @@ def evidence_margin(
     sq = torch.zeros(parts, len(pts), dtype=torch.float64)
     voxel = float(spacing64.min())
     for t in range(1, volumes.shape[0]):  # one frame at a time: (R, P) instead of (T, R, P)
-        moved = transform_points(true_poses[t, :, :3, :3], true_poses[t, :, :3, 3], pts)  # (R, P, 3), float64
-        sampled = sample_points(fields[t : t + 1], moved.reshape(1, -1, 3).float(), sp32, o32).reshape(parts, -1)
-        sq += ((sampled.double() - ref) / voxel) ** 2
+        pose = true_poses[t : t + 1]  # (1, R, 4, 4): the points moved in float64, sampled in float32
+        res = distance_residuals(fields[t : t + 1], pose[..., :3, :3], pose[..., :3, 3], pts, ref, sp32, o32)[0]
+        sq += (res / voxel) ** 2
     own = true_labels.flatten()[flat] - 1
     mine = sq.gather(0, own[None])[0]
     others = sq.scatter(0, own[None], float("inf")).amin(0)

@@ -1,0 +1,76 @@
+"""``artiseg fit``: segment frame 0 into parts and recover their motions."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..checks import check_device
+from ..config.fit import overrides_option
+from ..core.fit import fit
+from ..core.result import FitResult
+from ..errors import InputError
+from ..hull.silhouettes import is_silhouettes, load_sequence
+from .common import (
+    add_carve_options,
+    add_fit_options,
+    carve_options,
+    check_out,
+    fit_config,
+    given_carve_flags,
+    npz_path,
+)
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("fit", parents=[common], help="segment frame 0 into parts and recover their motions")
+    p.add_argument("input", help="volumes: .npz (key 'volumes', optional 'spacing', 'origin') or .npy (T, D, H, W); "
+                   "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first")  # fmt: skip
+    p.add_argument("--parts", "-R", type=int, required=True, help="number of rigid parts R")
+    p.add_argument("--out", "-o", required=True, type=npz_path, help="result .npz")
+    p.add_argument("--start", metavar="RESULT.npz", help="start EM from a previous result's labels (and poses, "
+                   "if it has the same frames) instead of the automatic start")  # fmt: skip
+    p.add_argument("--hulls", action="store_true", help="the volumes are visual hulls carved elsewhere: turn on the "
+                   "hull-consistency term (model.hull_penalty=1; implied for silhouettes; only --set model.hull_penalty=... "
+                   "overrides it)")  # fmt: skip
+    add_fit_options(p)
+    add_carve_options(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    config = fit_config(args)
+    device = check_device(args.device, "--device")
+    check_out(args.out, args.input)  # --out may be --start: refining a result in place is safe (read first)
+    silhouettes = is_silhouettes(args.input)
+    if (args.hulls or silhouettes) and not overrides_option(args.set, "model.hull_penalty"):
+        config = config.for_hulls()
+    start = None
+    if args.start:  # checked before the (possibly long) carving
+        start = FitResult.load(args.start)
+        if start.parts != args.parts:
+            raise InputError(f"--start {args.start} has {start.parts} parts but --parts is {args.parts}")
+    given = given_carve_flags(args)
+    if given and not silhouettes:
+        raise InputError(f"{', '.join(given)}: carving options, but {args.input} holds volumes, not silhouettes; "
+                         "drop them (carve elsewhere with artiseg carve)")  # fmt: skip
+    carve = carve_options(args)
+    seq, _ = load_sequence(args.input, carve=carve, device=device, progress=not args.quiet)
+    init_labels = init_poses = None
+    if start is not None:
+        if not start.same_grid(seq):
+            raise InputError(
+                f"--start {args.start} is on another grid ({tuple(start.labels.shape)} voxels, spacing "
+                f"{start.spacing.tolist()}, origin {start.origin.tolist()}) than the input "
+                f"({tuple(seq.volumes.shape[1:])}, spacing {seq.spacing.tolist()}, origin {seq.origin.tolist()})"
+            )
+        init_labels = start.labels
+        # its poses too when it covers the same frames; otherwise each part's motion is tracked from its voxels
+        init_poses = start.poses if start.poses.shape[0] == seq.volumes.shape[0] else None
+    result = fit(
+        seq, args.parts, config=config, progress=not args.quiet, init_labels=init_labels, init_poses=init_poses
+    )
+    if silhouettes:  # recorded, so that export --refine carves the same volumes
+        result.carve = carve.as_dict()
+    out = result.save(args.out)
+    print(f"wrote {out}: {result.parts} parts, {result.poses.shape[0]} frames, fit in {result.timings['total']:.1f} s")
+    return 0

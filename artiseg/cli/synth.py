@@ -1,0 +1,81 @@
+"""``artiseg synth``: a synthetic sequence with ground truth (the paper's arm, or a robot from a URDF)."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..errors import InputError
+from ..hull import arm_cameras, grid_box, render_silhouettes
+from ..io.atomic import save_npz_atomic
+from ..scenes.arm import make_arm
+from .common import check_out, npz_path
+
+
+def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser("synth", parents=[common], help="generate a synthetic sequence with ground truth")
+    p.add_argument(
+        "kind", choices=["arm", "robot"], help="the paper's arm, or a robot from a URDF (needs artiseg[scenes])"
+    )
+    p.add_argument("name", nargs="?", help="robot: panda, xarm6, a1, mini_cheetah, or a .urdf file (its path, or one in "
+                   "pybullet_data)")  # fmt: skip
+    p.add_argument("--out", "-o", required=True, type=npz_path, help="sequence .npz")
+    p.add_argument("--frames", type=int, default=201, help="frames T (default 201)")
+    p.add_argument("--grid", type=int, default=64, help="voxels along each axis of the cubic grid (default 64)")
+    p.add_argument("--amplitude", type=float, default=1.0, help="scale of the joint angles (default 1)")
+    p.add_argument("--noise", type=float, help="arm: surface noise, voxels (default 0)")
+    p.add_argument("--spacing", type=float, help="arm: voxel size in world units (default 1)")
+    p.add_argument("--staggered", action="store_true", help="robot: each joint sweeps over its own stretch of the "
+                   "sequence instead of all in step")  # fmt: skip
+    p.add_argument(
+        "--seed", type=int, default=0, help="random seed: the arm's noise, a robot's joint directions (default 0)"
+    )
+    p.add_argument("--cameras", type=int, default=0, help="also render silhouettes from a ring of this many cameras")
+    p.add_argument(
+        "--image-size", type=int, help="with --cameras: images of this many pixels square, 8 to 8192 (default 256)"
+    )
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    check_out(args.out)
+    if args.image_size is not None and not args.cameras:
+        raise InputError("--image-size: the size of the cameras' images, but no --cameras were asked for; add "
+                         "--cameras N or drop it")  # fmt: skip
+    image_size = 256 if args.image_size is None else args.image_size
+    if not 8 <= image_size <= 8192:  # before the scene is made: 8192 pixels square is 64 MiB a mask already
+        raise InputError(f"--image-size must be 8 to 8192 pixels, got {image_size}")
+    if args.kind == "robot":
+        from ..scenes.robots import ROBOTS, make_robot  # the optional extra artiseg[scenes]
+
+        if not args.name:
+            raise InputError(f"synth robot needs a robot: one of {', '.join(ROBOTS)}, or a .urdf file")
+        unused = [flag for flag, value in (("--noise", args.noise), ("--spacing", args.spacing)) if value is not None]
+        if unused:
+            raise InputError(f"{' and '.join(unused)}: synth arm only; a robot keeps its URDF's units (metres) "
+                             "and has exact volumes")  # fmt: skip
+        scene = make_robot(args.name, frames=args.frames, grid=args.grid, amplitude=args.amplitude, seed=args.seed,
+                           staggered=args.staggered)  # fmt: skip
+    else:
+        if args.staggered:
+            raise InputError("--staggered: synth robot only; the arm's joints follow the paper's motion")
+        if args.name:
+            from ..scenes.robots import ROBOTS
+
+            robot = args.name in ROBOTS or args.name.lower().endswith(".urdf")
+            hint = f"for a robot: synth robot {args.name}" if robot else f"robots: {', '.join(ROBOTS)}"
+            raise InputError(f"synth arm takes no name (got {args.name!r}); {hint}")
+        scene = make_arm(frames=args.frames, grid=args.grid, amplitude=args.amplitude, noise=args.noise or 0.0,
+                         spacing=1.0 if args.spacing is None else args.spacing, seed=args.seed)  # fmt: skip
+    arrays = scene.arrays()
+    what = "volumes"
+    if args.cameras:
+        cams = arm_cameras(scene, args.cameras, image_size)
+        bounds, resolution = grid_box(tuple(scene.labels.shape), scene.spacing, scene.origin)
+        masks = render_silhouettes(scene.volumes, scene.spacing, scene.origin, cams)
+        arrays.update(masks=masks.numpy(), K=cams.K.numpy(), Rt=cams.Rt.numpy(), bounds=bounds.numpy(),
+                      resolution=resolution.numpy())  # fmt: skip
+        what = f"volumes and silhouettes from {args.cameras} cameras"
+    out = save_npz_atomic(args.out, arrays)
+    print(f"wrote {out}: {args.name or 'arm'} {what}, {args.frames} frames of {args.grid}^3, "
+          f"{len(scene.part_names)} parts: {', '.join(scene.part_names)}")  # fmt: skip
+    return 0

@@ -1,0 +1,224 @@
+r"""The EM engine: one fit's fixed data, and the steps of EM over it.
+
+:class:`EMEngine` holds what does not change during a fit -- the pose problem (distance fields and frame-0 object
+voxels), the MRF's neighbour counts, the frames EM runs on, the options -- and offers the steps that move an
+:class:`~artiseg.core.state.EMState`:
+
+- :meth:`EMEngine.iterate`: one EM iteration on the EM frames: noise levels, the robust likelihood of every
+  (frame, part, voxel), its integration over frames (:mod:`artiseg.core.likelihood`), the E-step with the MRF prior
+  (:mod:`artiseg.core.estep`), then the M-step: MRF parameters and every (frame, part) motion at once
+  (:mod:`artiseg.core.mstep`);
+- :meth:`EMEngine.finish`: every frame's poses refined once more under the final posterior, which then integrates
+  the evidence of all frames.
+
+The starts (:mod:`artiseg.core.starts`) and the loop to convergence (:mod:`artiseg.core.em`) use it through these.
+
+Shape:
+    T frames, F EM frames, R parts (a start's states hold fewer while it adds them), P frame-0 object voxels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from ..config.fit import FitConfig, HullFinal
+from .estep import e_step
+from .likelihood import frame_weights, hull_loglik, integrate_frames, outlier_loglik, robust_loglik
+from .mrf import NeighbourCounts
+from .mstep import PoseProblem, cheapest_starts, optimize_poses, update_mrf, update_sigma
+from .poses import interpolate_poses, neighbour_poses
+from .robust import mad_sigma
+from .state import EMState, IterationRecord, PoseStepInfo, select_frames
+
+__all__ = ["EMEngine"]
+
+log = logging.getLogger("artiseg")
+
+
+class EMEngine:
+    """One fit's fixed data and the steps of EM over it.
+
+    Args:
+        problem: the EM's pose problem: smoothed distance fields ``(T, D, H, W)`` and the frame-0 object voxels.
+        flat: ``(P,)`` flat grid indices of those voxels; shape: ``(D, H, W)``.
+        parts: R.
+        config: options.
+        voxel: the smallest spacing (lengths in the options are multiples of it).
+        progress: called with a short status after each stage and iteration (default: nothing).
+        final_problem: the same voxels on less smoothed fields, for :meth:`finish` (default: ``problem``).
+
+    Attributes:
+        frames: T. em_frames: ``(F,)`` the frames EM iterates on (``em.frame_stride``); em_problem: those frames'
+        problem. counts: the MRF's 26-neighbour counts on the voxels. outlier: label 0's log-likelihood.
+        sigma_min: the smallest noise level (world units).
+    """
+
+    def __init__(
+        self,
+        problem: PoseProblem,
+        flat: Tensor,
+        shape: tuple[int, int, int],
+        parts: int,
+        config: FitConfig,
+        voxel: float,
+        progress: Callable[[str], None] | None,
+        final_problem: PoseProblem | None = None,
+    ) -> None:
+        self.problem = problem
+        self.final_problem = final_problem or problem
+        self.flat, self.shape = flat, shape
+        self.parts = parts
+        self.config = config
+        self.voxel = voxel
+        self.frames = int(problem.fields.shape[0])
+        self.counts = NeighbourCounts(flat, shape).to(problem.points.device)
+        self.outlier = outlier_loglik(config.model.outlier_width, voxel)
+        self.sigma_min = config.model.sigma_min * voxel
+        self.progress = progress or (lambda _: None)
+        dev = problem.points.device
+        self.em_frames = select_frames(self.frames, config.em.frame_stride, device=dev)
+        self.em_problem = self.subproblem(self.em_frames)
+        if config.model.hull_final is HullFinal.STRICT and config.model.hull_penalty <= 0:
+            log.warning("model.hull_final=strict does nothing while the hull term is off (model.hull_penalty=0); "
+                        "it is for visual hulls: FitConfig.for_hulls(), artiseg fit --hulls")  # fmt: skip
+
+    def subproblem(self, frames: Tensor, problem: PoseProblem | None = None) -> PoseProblem:
+        p = problem or self.problem
+        if len(frames) == self.frames - 1:  # all frames but 0: a view, no copy
+            fields = p.fields[1:]
+        else:
+            fields = p.fields[frames]
+        return PoseProblem(fields, p.points, p.ref_values, p.spacing, p.origin)
+
+    # -- one EM iteration on the EM frames ---------------------------------------------------------------
+    def iterate(self, state: EMState, *, robust: bool = True) -> EMState:
+        """One EM iteration; ``robust=False`` uses the plain Gaussian (the staged start)."""
+        cfg = self.config
+        fr = self.em_frames
+        eps = cfg.model.frame_outlier if robust else 0.0
+        rot, trans = state.rotation[fr], state.translation[fr]
+        with torch.no_grad():
+            res = self.em_problem.residuals(rot, trans)
+            inlier = state.inlier if state.inlier is not None and eps > 0 else None
+            if robust:
+                w_sigma = state.posterior[1:] if inlier is None else state.posterior[1:] * inlier
+                sigma = update_sigma(res, w_sigma, self.sigma_min)
+            else:  # staged start: a robust noise level, so that a part does not creep into its neighbours
+                sigma = self.robust_sigma(res, state.posterior)
+            ll, inlier = robust_loglik(res, sigma, eps, self.outlier)
+            evidence = self._integrate(ll, res, self.em_problem)
+            lam, kappa = e_step(
+                evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
+            )
+        alpha, beta = update_mrf(lam, kappa, state.alpha, state.beta, beta_max=cfg.model.beta_max)
+        new_rot, new_trans, _ = optimize_poses(
+            self.em_problem, rot, trans, lam[1:],
+            optimizer=cfg.pose.optimizer, iterations=cfg.pose.iterations,
+            min_weight=cfg.pose.min_weight, damping=cfg.pose.damping, lr=cfg.pose.lr,
+            tol=cfg.pose.tol * self.voxel, frame_weights=inlier if eps > 0 else None,
+        )  # fmt: skip
+        rotation, translation = state.rotation.clone(), state.translation.clone()
+        rotation[fr], translation[fr] = new_rot, new_trans
+        full_sigma = state.sigma.clone()
+        full_sigma[fr] = sigma
+        change = float((lam.argmax(0) != state.posterior.argmax(0)).float().mean())
+        expected = float((lam * evidence).sum())
+        record = IterationRecord(
+            parts=lam.shape[0] - 1, label_change=change, beta=float(beta), expected_loglik=expected
+        )
+        history = [*state.history, record]
+        return dataclasses.replace(
+            state, rotation=rotation, translation=translation, sigma=full_sigma, alpha=alpha, beta=beta,
+            posterior=lam, history=history, inlier=inlier if eps > 0 else None,
+        )  # fmt: skip
+
+    def robust_sigma(self, res: Tensor, posterior: Tensor) -> Tensor:
+        """``(F, R)``: 1.4826 times the median absolute residual over each part's voxels (posterior > 0.5)."""
+        own = posterior[1:] > 0.5
+        out = []
+        for k in range(res.shape[1]):
+            r = res[:, k, own[k]] if bool(own[k].any()) else res[:, k]
+            out.append(mad_sigma(r, dim=1))
+        return torch.stack(out, dim=1).clamp(min=self.sigma_min)
+
+    def _integrate(self, ll: Tensor, res: Tensor, problem: PoseProblem, *, final: bool = False) -> Tensor:
+        """The evidence ``(R + 1, P)`` of the frames' log-likelihoods ``ll`` and residuals ``res`` ``(F, R, P)``
+        on ``problem``: the weighted sum over frames, plus the parts' hull consistency (its ``final`` settings
+        for the final posterior)."""
+        m = self.config.model
+        weights = frame_weights(ll.shape[0], m.evidence_frames, like=ll)
+        evidence = integrate_frames(ll, self.outlier, weights)
+        if m.hull_penalty <= 0:
+            return evidence
+        margin, penalty, tolerance = m.hull_margin, m.hull_penalty, m.hull_tolerance
+        if final and m.hull_final is HullFinal.STRICT:
+            margin, penalty, tolerance = 0.0, 3.0 * m.hull_penalty, 0.02
+        hull = hull_loglik(res + problem.ref_values, margin * self.voxel, penalty, self.frames - 1, tolerance)
+        return torch.cat([evidence[:1], evidence[1:] + hull])
+
+    def _warm_starts(self, state: EMState, sub: PoseProblem) -> tuple[Tensor, Tensor]:
+        """Every frame's start for the final refinement from the EM frames' poses: for a frame between two EM
+        frames, the cheapest (:func:`~artiseg.core.mstep.cheapest_starts`, capped at 2 voxels) of the geodesic
+        interpolations about the world origin and about each part's centroid, and the two EM frames' own poses. A
+        small part that turns far between EM frames can be started off its path by interpolation alone, and the
+        refinement then loses it (its voxels outside the later hulls, its posterior gone)."""
+        known = torch.cat([self.em_frames.new_zeros(1), self.em_frames])
+        kr, kt = state.rotation[known], state.translation[known]
+        w = state.posterior[1:]
+        centre = (w @ self.problem.points) / w.sum(1, keepdim=True).clamp(min=1e-12)  # (R, 3)
+        candidates = [interpolate_poses(known, kr, kt, self.frames),
+                      interpolate_poses(known, kr, kt, self.frames, centre=centre)]  # fmt: skip
+        near_r, near_t = neighbour_poses(known, kr, kt, self.frames)
+        rots = torch.stack([candidates[0][0], candidates[1][0], near_r[0], near_r[1]])
+        trans = torch.stack([candidates[0][1], candidates[1][1], near_t[0], near_t[1]])
+        r, t = cheapest_starts(sub, rots[:, 1:], trans[:, 1:], w, cap=2.0 * self.voxel,
+                               min_weight=self.config.pose.min_weight)  # fmt: skip
+        return torch.cat([kr[:1], r]), torch.cat([kt[:1], t])
+
+    def finish(self, state: EMState) -> EMState:
+        """Refine every frame's poses with the final posterior and integrate the evidence of all frames."""
+        cfg = self.config
+        p = self.problem
+        rot, trans = state.rotation, state.translation
+        every = select_frames(self.frames, 1, device=p.points.device)
+        sub = self.subproblem(every, self.final_problem)
+        if len(self.em_frames) != self.frames - 1:
+            rot, trans = self._warm_starts(state, sub)
+        eps = cfg.model.frame_outlier
+        with torch.no_grad():
+            res = sub.residuals(rot[1:], trans[1:])
+            sigma = update_sigma(res, state.posterior[1:], self.sigma_min)
+            _, inlier = robust_loglik(res, sigma, eps, self.outlier)
+        r, t, info = optimize_poses(
+            sub, rot[1:], trans[1:], state.posterior[1:],
+            optimizer=cfg.pose.optimizer, iterations=cfg.pose.final_iterations, min_weight=cfg.pose.min_weight,
+            damping=cfg.pose.damping, lr=cfg.pose.lr, tol=cfg.pose.tol * self.voxel,
+            frame_weights=inlier if eps > 0 else None,
+        )  # fmt: skip
+        rot, trans = rot.clone(), trans.clone()
+        rot[1:], trans[1:] = r, t
+        with torch.no_grad():
+            res = sub.residuals(r, t)
+            sigma = update_sigma(res, state.posterior[1:] * inlier, self.sigma_min)
+            ll, _ = robust_loglik(res, sigma, eps, self.outlier)
+            evidence = self._integrate(ll, res, sub, final=True)
+            lam, _ = e_step(
+                evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
+            )
+            per_frame = torch.einsum("rp,trp->t", lam[1:], ll) + lam[0].sum() * self.outlier
+        full_sigma = torch.cat([sigma.new_full((1, sigma.shape[1]), self.sigma_min), sigma])
+        zeros = info.iterations.new_zeros(1, info.iterations.shape[1])
+        frame_info = PoseStepInfo(
+            torch.cat([zeros, info.iterations]),
+            torch.cat([zeros.bool() | True, info.converged]),
+            torch.cat([info.cost.new_zeros(1, info.cost.shape[1]), info.cost]),
+        )
+        return dataclasses.replace(
+            state, rotation=rot, translation=trans, sigma=full_sigma, posterior=lam, frame_info=frame_info,
+            loglik=torch.cat([per_frame.new_zeros(1), per_frame]),
+        )  # fmt: skip
