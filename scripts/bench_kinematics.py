@@ -31,7 +31,7 @@ CASES = {"arm": 201, "xarm6": 41, "panda": 41, "a1": 41, "mini_cheetah": 41}
 
 def joint_rows(tree, seq, true_of: dict[int, int]) -> list[dict]:  # type: ignore[no-untyped-def]
     """Per true joint of ``seq``: the recovered joint's type, position and axis errors and residuals."""
-    from artiseg.kinematics.tree import JointType
+    from artiseg.kinematics import JointType
 
     fitted = {tuple(sorted((true_of[j.parent], true_of[j.child]))): j for j in tree.joints}
     voxel = float(seq.spacing.min())
@@ -59,7 +59,7 @@ def run_case(name: str, grid: int, frames: int, cameras: int, from_truth: bool =
     import torch
 
     import artiseg
-    from artiseg.kinematics.tree import kinematic_tree
+    from artiseg.kinematics import kinematic_tree
     from artiseg.metrics import match_parts
 
     if name == "arm":

@@ -12,8 +12,8 @@ from artiseg.core.grid import voxel_centres
 from artiseg.core.poses import to_matrix
 from artiseg.core.warp import move_labels
 from artiseg.errors import InputError
+from artiseg.kinematics import JointType, KinematicTree, kinematic_tree, pose_parts
 from artiseg.kinematics.articulate import fit_articulated
-from artiseg.kinematics.tree import JointType, KinematicTree, kinematic_tree, pose_parts
 from artiseg.scenes.arm import make_arm
 
 

@@ -25,7 +25,7 @@ from artiseg.export import (
     write_urdf,
 )
 from artiseg.export.meshes import part_meshes
-from artiseg.kinematics.tree import kinematic_tree
+from artiseg.kinematics import kinematic_tree
 
 T = 11
 
@@ -593,7 +593,7 @@ def test_joint_plot_legend_of_many_joints_fits_in_its_panel():
 
 def test_joint_ranges_and_units_follow_the_urdf_joints():
     from artiseg.export.motion import joint_range, joint_units
-    from artiseg.kinematics.tree import Joint, JointType, KinematicTree
+    from artiseg.kinematics import Joint, JointType, KinematicTree
 
     def joint(kind, values, child):
         return Joint(parent=1, child=child, type=kind, residuals={}, point=torch.zeros(3, dtype=torch.float64),
@@ -659,7 +659,7 @@ def test_urdf_of_slider_ball_and_fixed_joints_reproduces_the_poses(tmp_path):
         for k, pose in enumerate(link_poses(t)):
             predicted = tree.root_poses[t] @ pose @ torch.linalg.inv(rest[k])
             assert torch.allclose(predicted, poses[t, k], atol=1e-6), (t, k)
-    from artiseg.kinematics.tree import pose_parts
+    from artiseg.kinematics import pose_parts
 
     for t in (1, T // 2, T - 1):  # artiseg's own forward kinematics of the slider and the ball, not only the URDF's
         posed = pose_parts(tree, {j.child: j.values[t] for j in tree.joints}, tree.root_poses[t])

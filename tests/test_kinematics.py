@@ -9,7 +9,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from artiseg.core.poses import to_matrix
 from artiseg.errors import InputError
-from artiseg.kinematics.tree import JointType, contacts, fit_joint, kinematic_tree, pose_parts, repose
+from artiseg.kinematics import JointType, contacts, fit_joint, kinematic_tree, pose_parts, repose
 from artiseg.scenes.arm import _AXES, _JOINTS, make_arm
 
 T = 12
@@ -59,7 +59,7 @@ def test_a_hinge_that_wobbles_stays_a_hinge_and_its_fit_is_refined():
 def test_the_hinge_is_refined_by_least_squares_on_the_childs_points(monkeypatch):
     # the child's translations jitter by 0.08 voxel: the closed form (the axis from the rotations, the point from
     # the translations) is not the hinge that fits the child's points best, and the refinement lowers the residual
-    import artiseg.kinematics.tree as kin
+    import artiseg.kinematics.joints as kin
 
     axis = torch.tensor([0.3, 1.0, 0.2], dtype=torch.float64)
     axis = axis / axis.norm()

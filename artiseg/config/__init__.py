@@ -6,43 +6,8 @@ from here.
 
 from __future__ import annotations
 
-from .carve import MAX_SUBSAMPLES, CarveOptions, OutsideImage, Unseen
-from .fit import (
-    DistanceOptions,
-    EMOptions,
-    FitConfig,
-    InitMethod,
-    InitOptions,
-    ModelOptions,
-    PoseOptimizer,
-    PoseOptions,
-    apply_overrides,
-    config_from_dict,
-    config_to_dict,
-    load_config,
-    overrides_option,
-    parse_value,
-    replace_option,
-)
+from . import carve, fit
+from .carve import *  # noqa: F403
+from .fit import *  # noqa: F403
 
-__all__ = [
-    "PoseOptimizer",
-    "InitMethod",
-    "DistanceOptions",
-    "ModelOptions",
-    "EMOptions",
-    "PoseOptions",
-    "InitOptions",
-    "FitConfig",
-    "config_from_dict",
-    "config_to_dict",
-    "load_config",
-    "replace_option",
-    "parse_value",
-    "apply_overrides",
-    "overrides_option",
-    "Unseen",
-    "OutsideImage",
-    "CarveOptions",
-    "MAX_SUBSAMPLES",
-]
+__all__ = [*fit.__all__, *carve.__all__]

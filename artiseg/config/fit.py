@@ -6,6 +6,9 @@ lists the valid ones, so a typo never silently falls back to a default.
 
 Lengths are in **voxels** (multiples of the smallest spacing) unless a name says otherwise, so one
 configuration works for any grid spacing.
+
+Over 400 lines, on purpose: most of it is the documentation of every option, one dataclass per stage, and the
+options of one fit read best in one place (``configs/default.toml`` mirrors it).
 """
 
 from __future__ import annotations

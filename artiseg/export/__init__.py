@@ -8,40 +8,12 @@
 
 from __future__ import annotations
 
-from .figures import PALETTE, joint_plot, motion_gif, part_colours, projection, save_png, segmentation_figure
-from .gltf import write_glb
-from .meshes import decimate, part_meshes, save_meshes
-from .motion import (
-    ball_euler,
-    ball_euler_path,
-    joint_range,
-    joint_units,
-    joint_values,
-    motion_table,
-    write_motion_csv,
-    write_motion_npz,
-)
-from .urdf import write_urdf
+from . import figures, gltf, meshes, model, motion, urdf
+from .figures import *  # noqa: F403
+from .gltf import *  # noqa: F403
+from .meshes import *  # noqa: F403
+from .model import *  # noqa: F403
+from .motion import *  # noqa: F403
+from .urdf import *  # noqa: F403
 
-__all__ = [
-    "decimate",
-    "part_meshes",
-    "save_meshes",
-    "PALETTE",
-    "part_colours",
-    "projection",
-    "segmentation_figure",
-    "joint_plot",
-    "motion_gif",
-    "save_png",
-    "motion_table",
-    "write_motion_csv",
-    "write_motion_npz",
-    "write_glb",
-    "joint_values",
-    "joint_range",
-    "joint_units",
-    "write_urdf",
-    "ball_euler",
-    "ball_euler_path",
-]
+__all__ = [*meshes.__all__, *figures.__all__, *motion.__all__, *gltf.__all__, *urdf.__all__, *model.__all__]

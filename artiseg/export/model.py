@@ -22,8 +22,8 @@ from ..errors import InputError, InputTypeError
 from ..hull.silhouettes import load_sequence
 from ..io.atomic import atomic_write, check_output_file
 from ..io.staging import staged_folder
+from ..kinematics import JointType, KinematicTree, check_tree_options, default_root, kinematic_tree
 from ..kinematics.articulate import fit_articulated
-from ..kinematics.tree import JointType, KinematicTree, check_tree_options, default_root, kinematic_tree
 from .figures import joint_plot, motion_gif, save_png, segmentation_figure
 from .gltf import write_glb
 from .meshes import part_meshes, save_meshes

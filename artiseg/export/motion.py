@@ -16,7 +16,7 @@ from torch import Tensor
 
 from ..core.poses import unwrap_angles
 from ..io.atomic import atomic_write, save_npz_atomic
-from ..kinematics.tree import Joint, JointType, KinematicTree
+from ..kinematics import Joint, JointType, KinematicTree
 
 __all__ = [
     "number_text",

@@ -17,7 +17,7 @@ import trimesh
 from torch import Tensor
 
 from ..io.atomic import atomic_write
-from ..kinematics.tree import JointType, KinematicTree
+from ..kinematics import JointType, KinematicTree
 from .motion import joint_names, joint_values, motion_table, number_text, write_rows
 
 __all__ = ["write_urdf"]

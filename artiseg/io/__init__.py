@@ -4,24 +4,10 @@
 
 from __future__ import annotations
 
-from .atomic import atomic_write, check_output_file, current_umask, save_npz_atomic
-from .readers import native, read_json, read_npy, read_npz, read_toml, reading
-from .staging import staged_folder
-from .volumes import VolumeSequence, load_volumes, save_volumes
+from . import atomic, readers, staging, volumes
+from .atomic import *  # noqa: F403
+from .readers import *  # noqa: F403
+from .staging import *  # noqa: F403
+from .volumes import *  # noqa: F403
 
-__all__ = [
-    "atomic_write",
-    "check_output_file",
-    "save_npz_atomic",
-    "current_umask",
-    "reading",
-    "native",
-    "read_npz",
-    "read_npy",
-    "read_toml",
-    "read_json",
-    "staged_folder",
-    "VolumeSequence",
-    "load_volumes",
-    "save_volumes",
-]
+__all__ = [*atomic.__all__, *readers.__all__, *staging.__all__, *volumes.__all__]

@@ -1,37 +1,12 @@
-"""The kinematic structure of a fit (:mod:`~artiseg.kinematics.tree`) and the kinematic model refitted to
-the volumes (:mod:`~artiseg.kinematics.articulate`)."""
+"""The kinematic structure of a fit: the joint models between two parts (:mod:`~artiseg.kinematics.joints`), the
+tree they form and forward kinematics on it (:mod:`~artiseg.kinematics.tree`), and that tree's own model refitted
+to the volumes (:mod:`~artiseg.kinematics.articulate`)."""
 
 from __future__ import annotations
 
-from .articulate import ArticulatedFit, fit_articulated
-from .tree import (
-    Joint,
-    JointType,
-    KinematicTree,
-    PosedModel,
-    check_tree_options,
-    contacts,
-    default_root,
-    fit_joint,
-    kinematic_tree,
-    pose_parts,
-    relative_motion,
-    repose,
-)
+from . import articulate, joints, tree
+from .articulate import *  # noqa: F403
+from .joints import *  # noqa: F403
+from .tree import *  # noqa: F403
 
-__all__ = [
-    "JointType",
-    "Joint",
-    "KinematicTree",
-    "contacts",
-    "relative_motion",
-    "fit_joint",
-    "check_tree_options",
-    "default_root",
-    "kinematic_tree",
-    "pose_parts",
-    "PosedModel",
-    "repose",
-    "ArticulatedFit",
-    "fit_articulated",
-]
+__all__ = [*joints.__all__, *tree.__all__, *articulate.__all__]

@@ -46,7 +46,8 @@ from ..core.poses import apply_twist, nearest_rotations, to_matrix
 from ..core.robust import cauchy_rho, lbfgs_minimise
 from ..core.warp import distance_residuals
 from ..errors import InputError
-from .tree import Joint, JointType, KinematicTree, joint_motion, pose_parts
+from .joints import Joint, JointType, joint_motion
+from .tree import KinematicTree, pose_parts
 
 __all__ = ["ArticulatedFit", "fit_articulated"]
 
@@ -277,7 +278,7 @@ def fit_articulated(
             form a tree; NaN; a part without voxels.
 
     Example:
-        >>> from artiseg.kinematics.tree import kinematic_tree
+        >>> from artiseg.kinematics import kinematic_tree
         >>> from artiseg.scenes.arm import make_arm
         >>> arm = make_arm(frames=5, grid=20)
         >>> post = torch.nn.functional.one_hot(arm.labels, 4).permute(3, 0, 1, 2).float()

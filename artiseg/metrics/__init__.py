@@ -3,26 +3,8 @@
 
 from __future__ import annotations
 
-from .scores import (
-    DECIDABLE_MARGIN,
-    SegmentationScores,
-    end_point_error,
-    evaluate,
-    evidence_margin,
-    match_parts,
-    segmentation_scores,
-)
-from .truth import GroundTruth, load_truth, score_result
+from . import scores, truth
+from .scores import *  # noqa: F403
+from .truth import *  # noqa: F403
 
-__all__ = [
-    "DECIDABLE_MARGIN",
-    "SegmentationScores",
-    "match_parts",
-    "segmentation_scores",
-    "end_point_error",
-    "evidence_margin",
-    "evaluate",
-    "GroundTruth",
-    "load_truth",
-    "score_result",
-]
+__all__ = [*scores.__all__, *truth.__all__]

@@ -3,17 +3,8 @@
 
 from __future__ import annotations
 
-from .arm import ARM_PARTS, SyntheticSequence, TrueJoint, check_scene_size, make_arm
-from .robots import ROBOTS, load_robot, make_robot, rigid_groups
+from . import arm, robots
+from .arm import *  # noqa: F403
+from .robots import *  # noqa: F403
 
-__all__ = [
-    "TrueJoint",
-    "SyntheticSequence",
-    "make_arm",
-    "check_scene_size",
-    "ARM_PARTS",
-    "ROBOTS",
-    "load_robot",
-    "rigid_groups",
-    "make_robot",
-]
+__all__ = [*arm.__all__, *robots.__all__]
