@@ -1,6 +1,7 @@
 # One command for the main job and one for the tests; both set themselves up from a fresh clone.
 #   make demo   # virtual environment, pinned torch, artiseg; then the arm demo (writes demo_out/)
-#   make test   # the same set-up; then the test suite
+#   make test   # the same set-up; then the test suite, and its numerical tests again under each CPU kernel set
+#   (make test-fast: the suite without the tests marked slow)
 # Override the tested torch pin with e.g. `make test TORCH_VERSION=2.5.1`, the interpreter with PYTHON=python3.12,
 # the index torch comes from with TORCH_INDEX=https://download.pytorch.org/whl/cpu (a CPU build on Linux).
 
@@ -11,7 +12,16 @@ TORCH_INDEX ?=
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.artiseg-installed-torch-$(TORCH_VERSION)
 
-.PHONY: setup demo test bench lint clean
+# The numerical tests, run again under each SIMD kernel set torch can pick on this CPU and on one thread: float32
+# results differ with the kernels, and the suite must hold on any CPU (the tolerances come from the float32 error of
+# what is compared). avx2 and avx512 only where the CPU has them.
+NUMERICAL := tests/test_grid.py tests/test_distance.py tests/test_warp.py tests/test_likelihood.py tests/test_mrf.py \
+	tests/test_mstep.py tests/test_start.py tests/test_fit.py tests/test_metrics.py tests/test_kinematics.py \
+	tests/test_articulate.py $(wildcard tests/test_properties.py)
+CAPABILITIES := default $(shell grep -qw avx2 /proc/cpuinfo 2>/dev/null && echo avx2) \
+	$(shell grep -qw avx512f /proc/cpuinfo 2>/dev/null && echo avx512)
+
+.PHONY: setup demo test test-fast test-cpus bench lint clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +38,21 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+	$(MAKE) --no-print-directory test-cpus SKIP_CAPABILITY=$$($(BIN)/python -c "import torch; \
+		print(torch.backends.cpu.get_cpu_capability().lower())")
+
+test-fast: setup
+	$(BIN)/python -m pytest -q -m "not slow"
+
+# SKIP_CAPABILITY: the kernel set the suite just ran with (make test), not run twice
+test-cpus: setup
+	@set -e; for cap in $(CAPABILITIES); do \
+		if [ "$$cap" = "$(SKIP_CAPABILITY)" ]; then echo "== ATEN_CPU_CAPABILITY=$$cap: the suite above ran with it"; continue; fi; \
+		echo "== numerical tests with ATEN_CPU_CAPABILITY=$$cap"; \
+		ATEN_CPU_CAPABILITY=$$cap $(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" $(NUMERICAL); \
+	done; \
+	echo "== numerical tests with OMP_NUM_THREADS=1"; \
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" $(NUMERICAL)
 
 bench: setup
 	$(BIN)/python scripts/bench.py

@@ -102,9 +102,24 @@ def _contiguous(value: object) -> object:
     return np.ascontiguousarray(value) if isinstance(value, np.ndarray) else value
 
 
+def _is_boolean(value: object) -> bool:
+    """Whether ``value`` is a bool, or an array, tensor or sequence of them (True is 1 to torch, not a size)."""
+    if isinstance(value, (bool, np.bool_)):
+        return True
+    if isinstance(value, (np.ndarray, Tensor)):
+        return value.dtype in (np.bool_, torch.bool)
+    if isinstance(value, (list, tuple)):
+        return len(value) > 0 and all(isinstance(v, (bool, np.bool_)) for v in value)
+    return False
+
+
 def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor:
     """Check a ``(3,)`` vector of finite numbers (a scalar is repeated); a float64 CPU copy, detached (a caller's
     later in-place change, or its autograd graph, does not reach what holds it)."""
+    if isinstance(value, np.ndarray) and value.dtype.byteorder not in ("=", "|"):
+        value = value.astype(value.dtype.newbyteorder("="))  # torch reads only the machine's byte order
+    if _is_boolean(value):
+        raise InputTypeError(f"{name} must be 3 numbers, got booleans {value!r}")
     try:
         out = torch.as_tensor(value.detach() if isinstance(value, Tensor) else value, dtype=torch.float64).cpu().clone()
     except (TypeError, ValueError, RuntimeError):

@@ -190,7 +190,8 @@ def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("extra, pattern", [(["--image-size", "0"], "--image-size must be 8 to 8192 pixels"),
                                             (["--image-size", "20000"], "--image-size must be 8 to 8192 pixels"),
-                                            (["--cameras", "-2"], "camera count must be a whole number")])  # fmt: skip
+                                            (["--cameras", "-2"], "--cameras must be 1 to 256 cameras"),
+                                            (["--cameras", "0"], "--cameras must be 1 to 256 cameras")])  # fmt: skip
 def test_bad_synthetic_cameras(extra, pattern, tmp_path, capsys):
     out = tmp_path / "s.npz"
     assert main(["synth", "arm", "--out", str(out), "--frames", "3", "--grid", "16", "--cameras", "4", *extra]) == 2

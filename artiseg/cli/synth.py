@@ -10,6 +10,8 @@ from ..io.atomic import save_npz_atomic
 from ..scenes.arm import make_arm
 from .common import check_out, npz_path
 
+MAX_CAMERAS = 256
+
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("synth", parents=[common], help="generate a synthetic sequence with ground truth")
@@ -29,7 +31,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument(
         "--seed", type=int, default=0, help="random seed: the arm's noise, a robot's joint directions (default 0)"
     )
-    p.add_argument("--cameras", type=int, default=0, help="also render silhouettes from a ring of this many cameras")
+    p.add_argument("--cameras", type=int, help=f"also render silhouettes from a ring of this many cameras, 1 to "
+                   f"{MAX_CAMERAS}")  # fmt: skip
     p.add_argument(
         "--image-size", type=int, help="with --cameras: images of this many pixels square, 8 to 8192 (default 256)"
     )
@@ -38,6 +41,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 def run(args: argparse.Namespace) -> int:
     check_out(args.out)
+    if args.cameras is not None and not 1 <= args.cameras <= MAX_CAMERAS:
+        raise InputError(f"--cameras must be 1 to {MAX_CAMERAS} cameras, got {args.cameras}; leave it out for volumes "
+                         "alone")  # fmt: skip
     if args.image_size is not None and not args.cameras:
         raise InputError("--image-size: the size of the cameras' images, but no --cameras were asked for; add "
                          "--cameras N or drop it")  # fmt: skip

@@ -137,6 +137,16 @@ def _at_least_one(v: Any) -> bool:
     return v >= 1
 
 
+MAX_ITERATIONS = 10_000  # any iteration count: far past convergence, and hours of work on a large grid
+
+
+def _count(v: Any) -> bool:
+    return 1 <= v <= MAX_ITERATIONS
+
+
+def _count0(v: Any) -> bool:
+    return 0 <= v <= MAX_ITERATIONS
+
 
 def _fraction(v: Any) -> bool:
     return 0 <= v < 1
@@ -223,7 +233,7 @@ class ModelOptions:
         _check(
             "model", self,
             outlier_width=(_positive, "> 0"), frame_outlier=(_fraction, "in [0, 1)"), sigma_min=(_positive, "> 0"),
-            evidence_frames=(_non_negative, ">= 0"), beta_max=(_non_negative, ">= 0"), mrf_sweeps=(_at_least_one, ">= 1"),
+            evidence_frames=(_non_negative, ">= 0"), beta_max=(_non_negative, ">= 0"), mrf_sweeps=(_count, f"1..{MAX_ITERATIONS}"),
             hull_penalty=(_non_negative, ">= 0"), hull_margin=(_non_negative, ">= 0"),
             hull_tolerance=(_fraction, "in [0, 1)"),
         )  # fmt: skip
@@ -251,8 +261,8 @@ class EMOptions:
         _check_types("em", self)
         _check(
             "em", self,
-            iterations=(_at_least_one, ">= 1"), frame_stride=(_at_least_one, ">= 1"),
-            stage_iterations=(_non_negative, ">= 0"), tol=(_non_negative, ">= 0"),
+            iterations=(_count, f"1..{MAX_ITERATIONS}"), frame_stride=(_at_least_one, ">= 1"),
+            stage_iterations=(_count0, f"0..{MAX_ITERATIONS}"), tol=(_non_negative, ">= 0"),
         )  # fmt: skip
 
 
@@ -284,7 +294,8 @@ class PoseOptions:
         object.__setattr__(self, "optimizer", _enum(PoseOptimizer, self.optimizer, "pose.optimizer"))
         _check(
             "pose", self,
-            iterations=(_at_least_one, ">= 1"), final_iterations=(_at_least_one, ">= 1"), lr=(_positive, "> 0"),
+            iterations=(_count, f"1..{MAX_ITERATIONS}"), final_iterations=(_count, f"1..{MAX_ITERATIONS}"),
+            lr=(_positive, "> 0"),
             damping=(_positive, "> 0"), tol=(_positive, "> 0"), min_weight=(_fraction, "in [0, 1)"),
         )  # fmt: skip
 
@@ -329,10 +340,10 @@ class InitOptions:
         object.__setattr__(self, "method", _enum(InitMethod, self.method, "init.method"))
         _check(
             "init", self,
-            track_stride=(_at_least_one, ">= 1"), track_iterations=(_at_least_one, ">= 1"),
+            track_stride=(_at_least_one, ">= 1"), track_iterations=(_count, f"1..{MAX_ITERATIONS}"),
             robust_scale=(_positive, "> 0"), inlier_threshold=(_positive, "> 0"), seed_radius=(_positive, "> 0"),
             split_fraction=(_open_fraction, "in (0, 1)"), min_part_voxels=(_open_fraction, "in (0, 1)"),
-            clusters_per_part=(_at_least_one, ">= 1"), seed=(_seed, "a whole number in [0, 2^63)"),
+            clusters_per_part=(_count, f"1..{MAX_ITERATIONS}"), seed=(_seed, "a whole number in [0, 2^63)"),
         )  # fmt: skip
 
 

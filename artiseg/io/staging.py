@@ -23,7 +23,7 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from .atomic import current_umask
+from .atomic import current_umask, signals_held
 
 __all__ = ["staged_folder"]
 
@@ -57,7 +57,8 @@ def staged_folder(out: str | Path, *, replace: str = "all", label: str = "stage"
         else:
             out.parent.mkdir(parents=True, exist_ok=True)
             where, prefix = out.parent, f".{out.name}."
-        stage = Path(tempfile.mkdtemp(prefix=prefix, dir=where))
+        with signals_held():  # made and known to the cleanup below with no signal in between
+            stage = Path(tempfile.mkdtemp(prefix=prefix, dir=where))
         yield stage
         if replace == "names":
             _replace_names(stage, out)
@@ -65,7 +66,8 @@ def staged_folder(out: str | Path, *, replace: str = "all", label: str = "stage"
             _replace_all(stage, out)
     finally:
         if stage is not None:
-            shutil.rmtree(stage, ignore_errors=True)  # gone already when ``out`` was new
+            with signals_held():  # a signal waits until the cleanup is done
+                shutil.rmtree(stage, ignore_errors=True)  # gone already when ``out`` was new
 
 
 def _replace_names(stage: Path, out: Path) -> None:
@@ -86,14 +88,17 @@ def _replace_all(stage: Path, out: Path) -> None:
     moved: list[str] = []
     placed: list[str] = []
     try:
-        old = Path(tempfile.mkdtemp(prefix=".artiseg-old.", dir=out))
+        with signals_held():
+            old = Path(tempfile.mkdtemp(prefix=".artiseg-old.", dir=out))
         for entry in sorted(out.iterdir()):
             if entry not in (stage, old):
-                os.replace(entry, old / entry.name)
-                moved.append(entry.name)
+                with signals_held():  # a move is recorded with no signal in between, so that it can be undone
+                    os.replace(entry, old / entry.name)
+                    moved.append(entry.name)
         for entry in sorted(stage.iterdir()):
-            os.replace(entry, out / entry.name)
-            placed.append(entry.name)
+            with signals_held():
+                os.replace(entry, out / entry.name)
+                placed.append(entry.name)
     except BaseException:
         for name in placed:
             os.replace(out / name, stage / name)
@@ -103,7 +108,8 @@ def _replace_all(stage: Path, out: Path) -> None:
             old.rmdir()  # left in place, with whatever it still holds, if a step above failed
         raise
     try:
-        shutil.rmtree(old)
+        with signals_held():  # the new content is in place: a signal now waits until the old is gone
+            shutil.rmtree(old)
     except OSError as err:  # the new export is complete; only the old content could not all be deleted
         log.warning("the export is in place, but the old content moved to %s could not all be deleted (%s); "
                     "delete it by hand", old, err)  # fmt: skip

@@ -20,7 +20,7 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
-from ..checks import check_number, check_seed
+from ..checks import check_number, check_seed, whole_number
 from ..core.poses import to_matrix
 from ..errors import InputError
 
@@ -109,12 +109,18 @@ def _about(rot: Tensor, point: Tensor) -> Tensor:
     return to_matrix(rot, point - rot @ point)
 
 
+MAX_SCENE_FRAMES = 10_000
+MAX_SCENE_GRID = 512  # 512^3 voxels a frame: 128 MiB of occupancy each, and minutes to make
+
+
 def check_scene_size(frames: int, grid: int) -> None:
-    """The size of a synthetic scene: at least 2 frames and a 16-voxel grid."""
-    if frames < 2:
-        raise InputError(f"frames must be >= 2, got {frames}")
-    if grid < 16:
-        raise InputError(f"grid must be >= 16 voxels, got {grid}")
+    """The size of a synthetic scene: 2 to ``MAX_SCENE_FRAMES`` frames on a cubic grid of 16 to ``MAX_SCENE_GRID``
+    voxels along each axis."""
+    count, size = whole_number(frames), whole_number(grid)
+    if count is None or not 2 <= count <= MAX_SCENE_FRAMES:
+        raise InputError(f"frames must be a whole number from 2 to {MAX_SCENE_FRAMES}, got {frames!r}")
+    if size is None or not 16 <= size <= MAX_SCENE_GRID:
+        raise InputError(f"grid must be a whole number of voxels from 16 to {MAX_SCENE_GRID}, got {grid!r}")
 
 
 def make_arm(
