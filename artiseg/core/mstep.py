@@ -11,8 +11,9 @@ splits into independent pieces:
   Levenberg-Marquardt, batched over every (frame, part): with the spatial gradient :math:`g` of :math:`S_t` at
   the moved point :math:`q` (from autograd through ``grid_sample``) and a left twist
   :math:`(\omega, v)` about the pivot :math:`c`, the Jacobian row is :math:`[(q - c) \times g,\; g]` and the step
-  solves :math:`(H + \mu\,\mathrm{diag} H)\,\delta = -J^\top W r`. A step that raises the cost is refused and
-  :math:`\mu` grows tenfold. Adam and LBFGS on the same objective are selectable (:class:`~artiseg.config.
+  solves :math:`(H + \mu\,\mathrm{diag} H)\,\delta = -J^\top W r` (summed in float64). A step that raises the cost
+  is refused and :math:`\mu` grows tenfold, to 1 at least. A step below ``tol``, or whose predicted gain is below
+  the float32 rounding of the cost, has converged. Adam and LBFGS on the same objective are selectable (:class:`~artiseg.config.
   PoseOptimizer`).
 * **noise** -- closed form, :math:`\sigma_{ti}^2 = \sum_y \lambda_i r_{ti}^2 / \sum_y \lambda_i`, floored.
 * **MRF** -- :math:`\alpha, \beta` maximise :math:`\sum_{y,i} \lambda_i \log \pi_i`, a concave multinomial
@@ -136,6 +137,9 @@ def _gauss_newton(
     pts, ref = problem.points[index], problem.ref_values[index]
     w = weights.expand(rot.shape[0], -1, -1) if weights.ndim == 2 else weights
     max_step = 4.0 * float(problem.spacing.min())
+    # float32 rounds a moved point (its world coordinates, then its place in the grid) by about eps * span
+    span = float((problem.origin.abs() + problem.spacing * problem.spacing.new_tensor(problem.fields.shape[-3:])).max())
+    rounding = 4.0 * torch.finfo(problem.fields.dtype).eps * span
     r, q, g = _evaluate(problem, rot, trans, pts, ref)
     cost = (w * cauchy_rho(r, robust_scale)).sum(-1)
     mu = torch.full_like(cost, damping)
@@ -148,11 +152,15 @@ def _gauss_newton(
         pivot = (we.unsqueeze(-1) * q).sum(-2) / norm
         arm = q - pivot.unsqueeze(-2)
         jac = torch.cat([torch.cross(arm, g, dim=-1), g], dim=-1)
-        hess = torch.einsum("tkpa,tkp,tkpb->tkab", jac, we, jac)
-        grad = torch.einsum("tkpa,tkp->tka", jac, we * r)
+        # The normal equations summed in float64: a float32 sum over the points rounds with the kernel the batch
+        # size picks (a chunk of frames solved alone would take another path), a float64 one far below float32.
+        wjac = (we.unsqueeze(-1) * jac).double()
+        hess = torch.einsum("tkpa,tkpb->tkab", wjac, jac.double())
+        grad = torch.einsum("tkpa,tkp->tka", wjac, r.double())
         diag = torch.diagonal(hess, dim1=-2, dim2=-1)
-        lm = hess + (mu.unsqueeze(-1) * diag + 1e-9 * diag.sum(-1, keepdim=True) + 1e-12).diag_embed()
+        lm = hess + (mu.double().unsqueeze(-1) * diag + 1e-9 * diag.sum(-1, keepdim=True) + 1e-12).diag_embed()
         step = -torch.linalg.solve(lm, grad.unsqueeze(-1)).squeeze(-1)
+        hess, grad, step = hess.to(r.dtype), grad.to(r.dtype), step.to(r.dtype)
         step = torch.where(done.unsqueeze(-1) | ~torch.isfinite(step), torch.zeros_like(step), step)
         # Trust region: no step moves a point by more than `max_step` (a few voxels).
         radius = arm.norm(dim=-1).amax(-1)
@@ -161,7 +169,12 @@ def _gauss_newton(
         new_rot, new_trans = apply_twist(rot, trans, step, pivot)
         new_r, new_q, new_g = _evaluate(problem, new_rot, new_trans, pts, ref)
         new_cost = (w * cauchy_rho(new_r, robust_scale)).sum(-1)
-        accept = (new_cost <= cost) & ~done
+        # Rounding the points moves a cost by about rounding * sqrt(sum_p (w_p rho'(r_p) |g_p|)^2) (a random walk; the
+        # sum's own rounding is far less). A step whose model gain is no more has converged and is not taken:
+        # comparing the two costs would decide it, and whether the solve goes on, by their last bits.
+        gain = -(grad * step).sum(-1) - 0.5 * torch.einsum("tka,tkab,tkb->tk", step, hess, step)
+        flat = gain <= rounding * ((we * r).square() * g.square().sum(-1)).sum(-1).sqrt()
+        accept = (new_cost <= cost) & ~done & ~flat
         moved_by = moved_by.clamp(max=max_step)
         its = its + (~done).long()
         rot = torch.where(accept[..., None, None], new_rot, rot)
@@ -170,8 +183,9 @@ def _gauss_newton(
         q = torch.where(accept[..., None, None], new_q, q)
         g = torch.where(accept[..., None, None], new_g, g)
         cost = torch.where(accept, new_cost, cost)
-        mu = torch.where(accept, mu * 0.3, mu * 10).clamp(1e-8, 1e8)
-        done = done | (accept & (moved_by < tol)) | (mu >= 1e8)
+        # A refused step is followed by one about half as long at most (mu >= 1), however low mu had fallen.
+        mu = torch.where(accept, mu * 0.3, (mu * 10).clamp(min=1.0)).clamp(1e-8, 1e8)
+        done = done | flat | (accept & (moved_by < tol)) | (mu >= 1e8)
         if bool(done.all()):
             break
     return rot, trans, PoseStepInfo(its, done, cost)
@@ -270,7 +284,8 @@ def optimize_poses(
         min_weight: points below this weight (relative to the part's largest) are left out.
         damping: initial Levenberg-Marquardt damping.
         lr: Adam's learning rate.
-        tol: world-unit step below which a (frame, part) has converged.
+        tol: world-unit step below which a (frame, part) has converged (Gauss-Newton also stops where the model's
+            gain of a step is below the rounding of the float32 cost).
         robust_scale: Cauchy scale (world units) of reweighting, or None for plain least squares.
         frame_weights: optional ``(T, R, P)`` per-frame factors of the weights (inlier responsibilities).
 
@@ -282,9 +297,10 @@ def optimize_poses(
     if frame_weights is not None:
         w = w * torch.gather(frame_weights, 2, index.expand(frame_weights.shape[0], -1, -1))
     if optimizer is PoseOptimizer.GAUSS_NEWTON:
-        # Each (frame, part) is its own problem: solving the frames a chunk at a time gives the same poses (to
-        # float32 rounding: batched reductions round with the batch size) and bounds the solver's working memory
-        # (some 40 floats per frame, part and point: 0.9 GB at once for the 128^3 arm's 201 frames).
+        # Each (frame, part) is its own problem: solving the frames a chunk at a time gives the same poses (the
+        # normal equations are summed in float64, which float32 batched reductions, rounding with the batch size,
+        # would not) and bounds the solver's working memory (some 50 floats per frame, part and point: about 1.2 GB
+        # at once for the 128^3 arm's 201 frames).
         solved = [
             _gauss_newton(
                 problem.frames(s), rotation[s], translation[s], index, w[s] if w.ndim == 3 else w,

@@ -44,9 +44,9 @@ class FrameDiagnostics:
         loglik: ``(T,)`` expected log-likelihood of each frame's evidence (frame 0: 0).
         sigma: ``(T, R)`` noise level of every part in every frame (world units).
         iterations: ``(T,)`` pose-solver iterations (the most over parts).
-        converged: ``(T,)`` bool, every part's pose step fell below ``pose.tol`` within ``pose.final_iterations``
-            (the default 8 is a budget that the refinement usually spends: False there is not a failure, the EPE of
-            the benchmark is measured with it).
+        converged: ``(T,)`` bool, every part's pose step fell below ``pose.tol`` (or gained less than the float32
+            cost resolves) within ``pose.final_iterations`` (the default 8 is a budget that the refinement often
+            spends: False there is not a failure, the EPE of the benchmark is measured with it).
     """
 
     loglik: Tensor
