@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 SEED = 20240601
-GRID, FRAMES, CAMERAS, IMAGE = 16, 5, 2, 16
+GRID, FRAMES, CAMERAS, IMAGE = 20, 5, 2, 16  # 20^3: the hand keeps voxels (at 16^3 it has 4)
 CASE_LIMIT_S = 30.0  # a damaged file must never make a command run for long; --smooth 1e9 gets 3 s (a plain export takes under 1 s)
 QUICK_FIT = ["--quiet", "--set", "em.iterations=1", "--set", "init.method=staged", "--set", "pose.final_iterations=1"]
 

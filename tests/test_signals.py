@@ -14,6 +14,7 @@ import tempfile
 import numpy as np
 import pytest
 
+import artiseg
 from artiseg.cli import main
 
 pytestmark = pytest.mark.skipif(
@@ -78,10 +79,9 @@ def test_a_killed_write_of_one_file_leaves_nothing_or_the_whole_file(tmp_path_fa
 
 @pytest.fixture(scope="module")
 def result_file(tmp_path_factory):
-    d = tmp_path_factory.mktemp("result")
-    assert main(["synth", "arm", "--out", str(d / "arm.npz"), "--frames", "3", "--grid", "16"]) == 0
-    quick = ["--set", "em.iterations=2", "--set", "init.method=staged", "--quiet"]
-    assert main(["fit", str(d / "arm.npz"), "-R", "3", "--out", str(d / "r.npz"), *quick]) == 0
+    d = tmp_path_factory.mktemp("result")  # 20^3: every part keeps voxels (at 16^3 the hand has 4)
+    arm = artiseg.make_arm(frames=3, grid=20)
+    artiseg.fit(arm.volumes, 3, config=artiseg.config_from_dict({"em": {"iterations": 2}})).save(d / "r.npz")
     return d / "r.npz"
 
 

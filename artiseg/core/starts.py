@@ -176,12 +176,20 @@ class Starts:
 
     def _compact(self, region: Tensor) -> Tensor:
         """A compact seed inside ``region`` ``(P,)`` bool: the ball around its deepest voxel (farthest from the
-        region's boundary), of radius ``seed_radius`` times that depth."""
+        region's boundary), of radius ``seed_radius`` times that depth. Of voxels equally deep (a region's core often
+        holds dozens), the one farthest from the region's centroid: the far end of the deepest core, inside an end
+        link, away from the joints a region of several links has near its middle. Taking the first in grid order
+        instead would make the seed, and the whole fit, depend on which way the grid's axes run."""
         grid, flat = self._grid(region)
         sp = self.engine.problem.spacing.double().cpu()
         depth = ndimage.distance_transform_edt(grid, sampling=(sp / sp.min()).numpy()).ravel()[flat]  # voxels
-        centre = int(np.argmax(depth))
         points = self.engine.problem.points
+        deepest = np.flatnonzero(depth >= depth.max() * (1.0 - 1e-9))  # the exact distances of a grid tie exactly
+        if len(deepest) > 1:
+            tied = points[torch.from_numpy(deepest).to(points.device)].double()
+            centre = int(deepest[int((tied - points[region].double().mean(0)).norm(dim=-1).argmax())])
+        else:
+            centre = int(deepest[0])
         dist = (points - points[centre]).norm(dim=-1) / self.engine.voxel
         return region & (dist <= self.engine.config.init.seed_radius * float(depth[centre]))
 
