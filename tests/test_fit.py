@@ -392,3 +392,15 @@ def test_result_to_takes_a_device_and_save_an_npz_name(tmp_path, small_fit):
     with pytest.raises(InputError, match="must end in .npz"):
         small_fit.save(tmp_path / "result")
     assert not (tmp_path / "result").exists()
+
+
+def test_em_iteration_records_round_trip_and_refuse_what_is_not_one():
+    from artiseg.core.state import IterationRecord
+
+    record = IterationRecord(parts=3, label_change=0.125, beta=0.5, expected_loglik=-10.0)
+    assert IterationRecord.from_dict(record.as_dict()) == record
+    assert IterationRecord.from_dict({**record.as_dict(), "stage": "em"}) == record  # another writer's extra key
+    for bad, why in (({"parts": 3}, "must have the keys"), ({**record.as_dict(), "beta": True}, "must be a number"),
+                     ({**record.as_dict(), "parts": 2.5}, "whole number")):  # fmt: skip
+        with pytest.raises(ValueError, match=why):
+            IterationRecord.from_dict(bad)

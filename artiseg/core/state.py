@@ -50,10 +50,11 @@ class IterationRecord:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, object]) -> IterationRecord:
-        """The record of :meth:`as_dict`'s dict; raises ``ValueError`` naming what is missing or not a number."""
+        """The record of :meth:`as_dict`'s dict (other keys, as other writers may add, are ignored); raises
+        ``ValueError`` naming what is missing or not a number."""
         names = [f.name for f in dataclasses.fields(cls)]
-        if not isinstance(data, Mapping) or set(data) != set(names):
-            raise ValueError(f"an EM iteration must have exactly the keys {names}, got {data!r:.80}")
+        if not isinstance(data, Mapping) or not set(names) <= set(data):
+            raise ValueError(f"an EM iteration must have the keys {names}, got {data!r:.80}")
         values = {}
         for name in names:
             value = data[name]

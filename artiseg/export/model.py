@@ -145,7 +145,7 @@ def refine_volumes(path: str | Path, result: FitResult) -> tuple[Tensor, dict[st
     return seq.volumes, record
 
 
-def check_export(result: FitResult, out: str | Path, options: ExportOptions) -> int:
+def _check_export(result: FitResult, out: str | Path, options: ExportOptions) -> int:
     """Everything :func:`export_model` can check before the work: the tree options against the result, parts with
     voxels, and an output folder that can be written (and may be replaced). Returns the tree's root."""
     try:
@@ -206,7 +206,7 @@ def export_model(
     options = options or ExportOptions()
     if not isinstance(options, ExportOptions):
         raise InputTypeError(f"options must be an ExportOptions, got {type(options).__name__}")
-    root = check_export(result, out, options)
+    root = _check_export(result, out, options)
     with staged_folder(out, replace="all", label="export") as stage:
         meshes = part_meshes(result.posterior, result.spacing, result.origin, smooth=options.smooth,
                              keep=options.decimate)  # fmt: skip

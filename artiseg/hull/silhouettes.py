@@ -15,7 +15,7 @@ from torch import Tensor
 
 from ..config.carve import CarveOptions
 from ..errors import InputError, InputTypeError
-from ..io.readers import native, read_json, reading
+from ..io.readers import native, read_json, read_npz, reading
 from ..io.volumes import VolumeSequence, load_volumes
 from .cameras import Cameras
 from .carving import carve as carve_hulls
@@ -43,8 +43,6 @@ def load_silhouettes(path: str | Path) -> tuple[Tensor, Cameras, Tensor, Tensor]
     Returns:
         ``masks`` ``(T, C, H, W)`` bool, the :class:`Cameras`, ``bounds`` and ``resolution``.
     """
-    from ..io.readers import read_npz
-
     if not isinstance(path, (str, os.PathLike)):
         raise InputTypeError(f"path must be a file or folder name, got {type(path).__name__}")
     path = Path(path)
