@@ -37,7 +37,7 @@ def reading(path: str | Path, what: str) -> Iterator[None]:
     and running out of memory pass through."""
     try:
         yield
-    except (ArtisegError, MemoryError, KeyboardInterrupt):
+    except (ArtisegError, MemoryError):  # artiseg's own messages, and the command line's out-of-memory line
         raise
     except FileNotFoundError:
         raise ResultFileError(f"{path} does not exist or is not a file") from None
