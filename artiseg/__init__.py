@@ -27,14 +27,46 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+import importlib
+from typing import TYPE_CHECKING, Any
+
 from . import _legacy  # noqa: F401  (the finder of the old module names)
-from .config import FitConfig, config_from_dict, load_config
-from .core.fit import ArticulatedSegmenter, fit
-from .core.result import FitResult, FrameDiagnostics
 from .errors import ArtisegError, ConfigError, InputError, ResultFileError
-from .io.volumes import VolumeSequence, load_volumes, save_volumes
-from .metrics import SegmentationScores, evaluate
-from .scenes.arm import SyntheticSequence, make_arm
+
+# The names below are imported on first use (PEP 562), so that ``import artiseg`` -- and the command line's
+# ``--help`` -- do not wait for torch. ``from artiseg import fit`` and ``artiseg.fit(...)`` work as before.
+_LAZY = {  # name -> the module under artiseg that defines it
+    "FitConfig": "config", "config_from_dict": "config", "load_config": "config",
+    "ArticulatedSegmenter": "core.fit", "fit": "core.fit",
+    "FitResult": "core.result", "FrameDiagnostics": "core.result",
+    "VolumeSequence": "io.volumes", "load_volumes": "io.volumes", "save_volumes": "io.volumes",
+    "SegmentationScores": "metrics", "evaluate": "metrics",
+    "SyntheticSequence": "scenes.arm", "make_arm": "scenes.arm",
+}  # fmt: skip
+_SUBPACKAGES = ("checks", "scalars", "config", "io", "core", "hull", "metrics", "kinematics", "scenes", "export", "cli")
+
+if TYPE_CHECKING:  # what type checkers and IDEs see
+    from .config import FitConfig, config_from_dict, load_config
+    from .core.fit import ArticulatedSegmenter, fit
+    from .core.result import FitResult, FrameDiagnostics
+    from .io.volumes import VolumeSequence, load_volumes, save_volumes
+    from .metrics import SegmentationScores, evaluate
+    from .scenes.arm import SyntheticSequence, make_arm
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        globals()[name] = value  # once: later lookups find it without this hook
+        return value
+    if name in _SUBPACKAGES:
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'artiseg' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_LAZY, *_SUBPACKAGES})
+
 
 __all__ = [
     "__version__",

@@ -174,15 +174,15 @@ def test_carve_and_fit_from_silhouettes(tmp_path, monkeypatch):
         assert r["poses"].shape == (9, 3, 4, 4)
     # which inputs get the hull-consistency term: silhouettes and --hulls, unless --set says otherwise
     seen = []
-    import artiseg.cli.fit as fit_command
+    import artiseg.core.fit as fit_module
 
-    real = fit_command.fit
+    real = fit_module.fit
 
     def spy(*args, **kwargs):
         seen.append(kwargs["config"].model.hull_penalty)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(fit_command, "fit", spy)  # the library function the command calls
+    monkeypatch.setattr(fit_module, "fit", spy)  # the library function the command calls (imported as it runs)
     for extra, src in (([], sil), ([], vol), (["--hulls"], vol), (["--set", "model.hull_penalty=2.5"], sil)):
         assert main(["fit", str(src), "-R", "3", "--out", str(out), "--quiet", *extra]) == 0
     assert seen == [1.0, 0.0, 1.0, 2.5]
@@ -304,11 +304,9 @@ def test_outputs_are_checked_before_the_work_and_never_replace_an_input(arm_file
     def boom(*args, **kwargs):
         raise AssertionError("the fit ran before the output was checked")
 
-    import artiseg.cli.demo
-    import artiseg.cli.fit
+    import artiseg.core.fit
 
-    monkeypatch.setattr(artiseg.cli.fit, "fit", boom)
-    monkeypatch.setattr(artiseg.cli.demo, "fit", boom)
+    monkeypatch.setattr(artiseg.core.fit, "fit", boom)  # the commands import it when they run
     before = arm_file.read_bytes()
     (tmp_path / "afile").write_text("x")
     (tmp_path / "demo").mkdir()
@@ -334,7 +332,7 @@ def test_outputs_are_checked_before_the_work_and_never_replace_an_input(arm_file
 
 
 def test_a_demo_that_fails_on_the_way_leaves_its_folder_as_it_was(tmp_path, capsys, monkeypatch):
-    import artiseg.cli.demo
+    import artiseg.export.figures
 
     out = tmp_path / "demo"
     out.mkdir()
@@ -343,7 +341,7 @@ def test_a_demo_that_fails_on_the_way_leaves_its_folder_as_it_was(tmp_path, caps
     def broken(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(artiseg.cli.demo, "save_png", broken)  # after result.npz and input.npz are written
+    monkeypatch.setattr(artiseg.export.figures, "save_png", broken)  # after result.npz and input.npz are written
     assert main(["demo", "--out", str(out), "--frames", "5", "--grid", "16", "--quiet"]) == 2
     assert "No space left" in capsys.readouterr().err
     assert [p.name for p in out.iterdir()] == ["notes.txt"]  # no result.npz, no hidden stage left behind
@@ -423,9 +421,9 @@ def test_running_out_of_memory_is_one_line(tmp_path, capsys, monkeypatch, error)
     def fail(*args, **kwargs):
         raise error
 
-    import artiseg.cli.fit
+    import artiseg.core.fit
 
-    monkeypatch.setattr(artiseg.cli.fit, "fit", fail)  # the library function the command calls
+    monkeypatch.setattr(artiseg.core.fit, "fit", fail)  # the library function the command calls
     capsys.readouterr()
     assert main(["fit", str(arm), "-R", "3", "--out", str(tmp_path / "r.npz"), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -13,7 +13,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1] / "artiseg"
 
 LAYERS = [  # lowest first
-    {"errors", "checks", "_legacy"},
+    {"errors", "scalars", "checks", "_legacy"},
     {"config", "io"},
     {"core"},
     {"hull", "metrics", "kinematics"},

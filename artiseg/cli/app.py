@@ -17,8 +17,6 @@ import warnings
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
-import torch
-
 from .. import __version__
 from ..errors import ArtisegError
 from . import carve, demo, evaluate, export, fit, synth
@@ -111,6 +109,8 @@ def _one_line_warning(message: Warning | str, category: type[Warning], *_: Any, 
 
 def _out_of_memory(err: BaseException) -> bool:
     """An allocation failure (numpy's MemoryError, torch's CPU allocator or CUDA out of memory)."""
+    import torch
+
     text = str(err)
     cuda_oom = getattr(torch, "OutOfMemoryError", torch.cuda.OutOfMemoryError)  # torch.OutOfMemoryError: 2.5 on
     return (

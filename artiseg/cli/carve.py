@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from ..checks import check_device
-from ..hull import carve, load_silhouettes
-from ..io.volumes import save_volumes
 from .common import add_carve_options, carve_options, check_out, npz_path
 
 
@@ -21,6 +18,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..checks import check_device
+    from ..hull import carve, load_silhouettes
+    from ..io.volumes import save_volumes
+
     device = check_device(args.device, "--device")
     check_out(args.out, args.silhouettes)
     masks, cameras, bounds, resolution = load_silhouettes(args.silhouettes)

@@ -7,20 +7,11 @@ import platform
 import time
 from pathlib import Path
 
-import torch
-
 from .. import __version__
-from ..checks import check_device
-from ..core.fit import fit
 from ..errors import InputError
-from ..export.figures import save_png, segmentation_figure
-from ..export.meshes import part_meshes, save_meshes
 from ..io.atomic import save_npz_atomic
 from ..io.staging import staged_folder
-from ..metrics import evaluate
-from ..scenes.arm import make_arm
 from .common import add_fit_options, check_out, fit_config, folder_path
-from .evaluate import print_scores
 
 _FILES = ("result.npz", "input.npz", "segmentation.png", "part_1.ply", "part_2.ply", "part_3.ply")
 
@@ -39,6 +30,16 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from ..checks import check_device
+    from ..core.fit import fit
+    from ..export.figures import save_png, segmentation_figure
+    from ..export.meshes import part_meshes, save_meshes
+    from ..metrics import evaluate
+    from ..scenes.arm import make_arm
+    from .evaluate import print_scores
+
     device = check_device(args.device, "--device")
     config = fit_config(args)
     out = Path(args.out)

@@ -7,9 +7,6 @@ import json
 import math
 from typing import Any
 
-from ..core.result import FitResult
-from ..metrics import load_truth, score_result
-
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("eval", parents=[common], help="score a result against ground truth")
@@ -20,6 +17,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..core.result import FitResult
+    from ..metrics import load_truth, score_result
+
     scores = score_result(FitResult.load(args.result), load_truth(args.truth))
     if args.json:  # strict JSON: a score that could not be computed (NaN) is null
         print(json.dumps(_no_nan(scores), indent=2, allow_nan=False))

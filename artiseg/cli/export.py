@@ -6,9 +6,8 @@ import argparse
 import dataclasses
 from pathlib import Path
 
-from ..core.result import FitResult
+from ..config.export import ExportOptions
 from ..errors import InputError
-from ..export.model import ExportOptions, export_model, refine_volumes
 from .common import folder_path
 
 _FLAGS = {"mesh_formats": "--mesh-format", "smooth": "--smooth", "decimate": "--decimate", "fps": "--fps",
@@ -46,6 +45,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..core.result import FitResult
+    from ..export.model import export_model, refine_volumes
+
     result = FitResult.load(args.result)
     options = _options(args)
     out = Path(args.out).resolve()

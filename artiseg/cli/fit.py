@@ -4,12 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-from ..checks import check_device
 from ..config.fit import overrides_option
-from ..core.fit import fit
-from ..core.result import FitResult
 from ..errors import InputError
-from ..hull.silhouettes import is_silhouettes, load_sequence
 from .common import (
     add_carve_options,
     add_fit_options,
@@ -38,6 +34,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..checks import check_device
+    from ..core.fit import fit
+    from ..core.result import FitResult
+    from ..hull.silhouettes import is_silhouettes, load_sequence
+
     config = fit_config(args)
     device = check_device(args.device, "--device")
     check_out(args.out, args.input)  # --out may be --start: refining a result in place is safe (read first)

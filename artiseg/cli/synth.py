@@ -5,9 +5,7 @@ from __future__ import annotations
 import argparse
 
 from ..errors import InputError
-from ..hull import arm_cameras, grid_box, render_silhouettes
 from ..io.atomic import save_npz_atomic
-from ..scenes.arm import make_arm
 from .common import check_out, npz_path
 
 MAX_CAMERAS = 256
@@ -40,6 +38,9 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
 
 
 def run(args: argparse.Namespace) -> int:
+    from ..hull import arm_cameras, grid_box, render_silhouettes
+    from ..scenes.arm import make_arm
+
     check_out(args.out)
     if args.cameras is not None and not 1 <= args.cameras <= MAX_CAMERAS:
         raise InputError(f"--cameras must be 1 to {MAX_CAMERAS} cameras, got {args.cameras}; leave it out for volumes "

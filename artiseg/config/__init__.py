@@ -6,8 +6,9 @@ from here.
 
 from __future__ import annotations
 
-from . import carve, fit
+from . import carve, export, fit
 from .carve import *  # noqa: F403
+from .export import *  # noqa: F403
 from .fit import *  # noqa: F403
 
-__all__ = [*fit.__all__, *carve.__all__]
+__all__ = [*fit.__all__, *carve.__all__, *export.__all__]

@@ -9,8 +9,8 @@ from __future__ import annotations
 import dataclasses
 import enum
 
-from ..checks import whole_number
 from ..errors import InputError
+from ..scalars import whole_number
 
 __all__ = ["Unseen", "OutsideImage", "CarveOptions", "MAX_SUBSAMPLES"]
 

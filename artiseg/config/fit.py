@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from ..checks import SEED_LIMIT
 from ..errors import ConfigError, ResultFileError
 from ..io.readers import read_toml
+from ..scalars import SEED_LIMIT
 
 if sys.version_info >= (3, 11):  # pragma: no cover - depends on the interpreter
     pass

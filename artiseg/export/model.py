@@ -9,20 +9,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from torch import Tensor
 
-from ..checks import check_number, whole_number
+from ..config.export import MESH_FORMATS, ExportOptions
 from ..config.fit import FitConfig
 from ..core.result import FitResult
 from ..errors import InputError, InputTypeError
 from ..hull.silhouettes import load_sequence
 from ..io.atomic import atomic_write, check_output_file
 from ..io.staging import staged_folder
-from ..kinematics import JointType, KinematicTree, check_tree_options, default_root, kinematic_tree
+from ..kinematics import KinematicTree, check_tree_options, default_root, kinematic_tree
 from ..kinematics.articulate import fit_articulated
 from .figures import joint_plot, motion_gif, save_png, segmentation_figure
 from .gltf import write_glb
@@ -31,81 +30,6 @@ from .motion import joint_range, joint_units, joint_values, write_motion_csv, wr
 from .urdf import write_urdf
 
 __all__ = ["MESH_FORMATS", "ExportOptions", "ExportReport", "export_model", "refine_volumes", "kinematics_summary"]
-
-MESH_FORMATS = ("ply", "obj", "glb", "stl")
-MAX_SMOOTH = 1000  # Taubin iterations: far past any visible change, and seconds per part on a fine mesh
-MAX_FPS = 1000.0
-
-
-@dataclasses.dataclass(frozen=True)
-class ExportOptions:
-    """Options of :func:`export_model` (``artiseg export``'s flags).
-
-    Attributes:
-        mesh_formats: the mesh files written for every part, a subset of ``MESH_FORMATS``.
-        smooth: Taubin smoothing iterations of the meshes, 0 to ``MAX_SMOOTH``.
-        decimate: the fraction of each mesh's faces kept, in ``(0, 1]`` (1: none).
-        fps: frames per second of the animations, in ``(0, MAX_FPS]``.
-        tolerance: voxels by which a simpler joint may fit worse than the best one and still win (>= 0).
-        root: the root part of the kinematic tree (None: the largest).
-        joints: forced joint types, ``{child part: type}``.
-        overwrite: an export into a folder that is not empty replaces its whole content.
-    """
-
-    mesh_formats: tuple[str, ...] = ("ply",)
-    smooth: int = 0
-    decimate: float = 1.0
-    fps: float = 25.0
-    tolerance: float = 0.5
-    root: int | None = None
-    joints: Mapping[int, JointType] = dataclasses.field(default_factory=dict)
-    overwrite: bool = False
-
-    def __post_init__(self) -> None:
-        formats = (self.mesh_formats,) if isinstance(self.mesh_formats, str) else tuple(self.mesh_formats)
-        formats = tuple(str(f).strip().lower() for f in formats)
-        bad = sorted(set(formats) - set(MESH_FORMATS))
-        if bad:
-            raise InputError(
-                f"mesh_formats names unknown format(s) {', '.join(bad)}; choose from {', '.join(MESH_FORMATS)}"
-            )
-        if not formats:
-            raise InputError(f"mesh_formats names no format; choose from {', '.join(MESH_FORMATS)}")
-        object.__setattr__(self, "mesh_formats", formats)
-        smooth = whole_number(self.smooth)
-        if smooth is None or not 0 <= smooth <= MAX_SMOOTH:
-            raise InputError(
-                f"smooth must be a whole number of smoothing iterations, 0 to {MAX_SMOOTH}, got {self.smooth!r}"
-            )
-        object.__setattr__(self, "smooth", smooth)
-        keep = check_number(self.decimate, "decimate", low=0.0, strict=True, unit="the fraction of faces to keep")
-        if keep > 1.0:
-            raise InputError(f"decimate must be the fraction of faces to keep, in (0, 1], got {self.decimate!r}")
-        fps = check_number(self.fps, "fps", low=0.0, strict=True, unit="frames per second")
-        if fps > MAX_FPS:
-            raise InputError(f"fps must be at most {MAX_FPS:g} frames per second, got {self.fps!r}")
-        tolerance = check_number(self.tolerance, "tolerance", low=0.0, unit="voxels")
-        object.__setattr__(self, "decimate", keep)
-        object.__setattr__(self, "fps", fps)
-        object.__setattr__(self, "tolerance", tolerance)
-        if self.root is not None and (whole_number(self.root) is None or whole_number(self.root) < 1):
-            raise InputError(f"root must be a part label >= 1, got {self.root!r}")
-        if not isinstance(self.joints, Mapping):
-            raise InputTypeError(f"joints must map part labels to joint types, got {type(self.joints).__name__}")
-        joints = {}
-        for part, kind in self.joints.items():
-            label = whole_number(part)
-            if label is None or label < 1:
-                raise InputError(f"joints: {part!r} is not a part label >= 1")
-            try:
-                joints[label] = JointType(str(getattr(kind, "value", kind)).strip().lower())
-            except ValueError:
-                valid = ", ".join(t.value for t in JointType)
-                raise InputError(
-                    f"joints: unknown joint type {str(kind).strip()!r} for part {label}; choose one of {valid}"
-                ) from None
-        object.__setattr__(self, "joints", joints)
-        object.__setattr__(self, "overwrite", bool(self.overwrite))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -4,10 +4,26 @@
 
 from __future__ import annotations
 
-from . import atomic, readers, staging, volumes
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from . import atomic, readers, staging
 from .atomic import *  # noqa: F403
 from .readers import *  # noqa: F403
 from .staging import *  # noqa: F403
-from .volumes import *  # noqa: F403
 
-__all__ = [*atomic.__all__, *readers.__all__, *staging.__all__, *volumes.__all__]
+# Volume files need torch: imported on first use (PEP 562), so the readers and atomic writes load without it.
+_VOLUMES = ("VolumeSequence", "load_volumes", "save_volumes")
+
+if TYPE_CHECKING:
+    from . import volumes  # noqa: F401
+    from .volumes import VolumeSequence, load_volumes, save_volumes  # noqa: F401
+
+__all__ = [*atomic.__all__, *readers.__all__, *staging.__all__, *_VOLUMES]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "volumes" or name in _VOLUMES:
+        module = importlib.import_module(".volumes", __name__)
+        return module if name == "volumes" else getattr(module, name)
+    raise AttributeError(f"module 'artiseg.io' has no attribute {name!r}")

@@ -30,7 +30,6 @@ The tree these joints form, and forward kinematics on it: :mod:`artiseg.kinemati
 from __future__ import annotations
 
 import dataclasses
-import enum
 import logging
 
 import torch
@@ -38,6 +37,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix, rotation_
 from torch import Tensor
 
 from ..checks import check_number, check_rigid
+from ..config.export import JointType
 from ..core.grid import voxel_centres
 from ..core.mrf import grid_neighbour_counts
 from ..core.poses import to_matrix, transform_points, unwrap_angles
@@ -56,15 +56,6 @@ __all__ = [
     "relative_motion",
     "fit_joint",
 ]
-
-
-class JointType(str, enum.Enum):
-    """How two touching parts are joined."""
-
-    RIGID = "rigid"
-    SLIDER = "slider"
-    HINGE = "hinge"
-    BALL = "ball"
 
 
 _DOF = {JointType.RIGID: 0, JointType.SLIDER: 1, JointType.HINGE: 1, JointType.BALL: 3}
