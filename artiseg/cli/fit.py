@@ -21,7 +21,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p = sub.add_parser("fit", parents=[common], help="segment frame 0 into parts and recover their motions")
     p.add_argument("input", help="volumes: .npz (key 'volumes', optional 'spacing', 'origin') or .npy (T, D, H, W); "
                    "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first")  # fmt: skip
-    p.add_argument("--parts", "-R", type=int, required=True, help="number of rigid parts R")
+    p.add_argument("--parts", "-R", type=_part_count, required=True, metavar="R|auto",
+                   help="number of rigid parts R, or auto: as many as the motion tells apart (at most --max-parts)")  # fmt: skip
+    p.add_argument("--max-parts", type=int, metavar="N", help="with --parts auto: start from N parts and merge what "
+                   "the motion does not tell apart (default parts.max_parts, 16)")  # fmt: skip
     p.add_argument("--out", "-o", required=True, type=npz_path, help="result .npz")
     p.add_argument("--start", metavar="RESULT.npz", help="start EM from a previous result's labels (and poses, "
                    "if it has the same frames) instead of the automatic start")  # fmt: skip
@@ -31,6 +34,15 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     add_fit_options(p)
     add_carve_options(p)
     p.set_defaults(run=run)
+
+
+def _part_count(text: str) -> int | str:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give a whole number of parts, or auto") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,6 +57,10 @@ def run(args: argparse.Namespace) -> int:
     silhouettes = is_silhouettes(args.input)
     if (args.hulls or silhouettes) and not overrides_option(args.set, "model.hull_penalty"):
         config = config.for_hulls()
+    if args.max_parts is not None and args.parts != "auto":
+        raise InputError(f"--max-parts is the ceiling of --parts auto, but --parts is {args.parts}; drop --max-parts")
+    if args.start and args.parts == "auto":
+        raise InputError("--parts auto chooses its own start; with --start give the count (--parts R)")
     start = None
     if args.start:  # checked before the (possibly long) carving
         start = FitResult.load(args.start)
@@ -68,10 +84,21 @@ def run(args: argparse.Namespace) -> int:
         # its poses too when it covers the same frames; otherwise each part's motion is tracked from its voxels
         init_poses = start.poses if start.poses.shape[0] == seq.volumes.shape[0] else None
     result = fit(
-        seq, args.parts, config=config, progress=not args.quiet, init_labels=init_labels, init_poses=init_poses
+        seq,
+        args.parts,
+        config=config,
+        progress=not args.quiet,
+        init_labels=init_labels,
+        init_poses=init_poses,
+        max_parts=args.max_parts,
     )
     if silhouettes:  # recorded, so that export --refine carves the same volumes
         result.carve = carve.as_dict()
     out = result.save(args.out)
     print(f"wrote {out}: {result.parts} parts, {result.poses.shape[0]} frames, fit in {result.timings['total']:.1f} s")
+    if result.part_count is not None:
+        tried = ", ".join(f"{n} ({ok} told apart)" for n, ok in result.part_count.tried)
+        print(f"parts: chose {result.part_count.chosen} of at most {result.part_count.max_parts} (fits: {tried})")
+    if result.confidence is not None:
+        print(f"confidence: {result.confidence.summary()}")
     return 0

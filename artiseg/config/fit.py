@@ -38,10 +38,12 @@ else:  # pragma: no cover
 __all__ = [
     "PoseOptimizer",
     "InitMethod",
+    "Unidentified",
     "DistanceOptions",
     "ModelOptions",
     "EMOptions",
     "PoseOptions",
+    "PartsOptions",
     "InitOptions",
     "FitConfig",
     "config_from_dict",
@@ -76,6 +78,13 @@ class HullFinal(str, enum.Enum):
 
     SAME = "same"  #: as during EM (``hull_margin``, ``hull_penalty``, ``hull_tolerance``)
     STRICT = "strict"  #: margin 0, three times ``hull_penalty``, tolerance 0.02: any step outside a later hull counts
+
+
+class Unidentified(str, enum.Enum):
+    """What a fit with a given part count does with parts the motion does not tell apart (:class:`PartsOptions`)."""
+
+    MERGE = "merge"  #: fold each into the part it cannot be told from, refit, and leave it empty (flagged)
+    KEEP = "keep"  #: keep the parts as EM left them (flagged all the same)
 
 
 def _enum(kind: type[enum.Enum], value: Any, name: str) -> Any:
@@ -138,6 +147,7 @@ def _at_least_one(v: Any) -> bool:
 
 
 MAX_ITERATIONS = 10_000  # any iteration count: far past convergence, and hours of work on a large grid
+MAX_PARTS = 1000  # parts of one fit: past any object's links, and (T, R, P) work that no machine holds
 
 
 def _count(v: Any) -> bool:
@@ -348,6 +358,44 @@ class InitOptions:
 
 
 @dataclasses.dataclass(frozen=True)
+class PartsOptions:
+    """How many parts the motion shows (:mod:`artiseg.core.confidence`): ``fit(parts="auto")``, and the parts of a
+    given count that the data cannot fill.
+
+    Attributes:
+        max_parts: ``parts="auto"`` starts from this many parts (over-segments) and merges what cannot be told
+            apart; more than the object can have (a tree with more links needs ``fit(max_parts=)``).
+        merge_cost: voxel^2 per voxel and frame: two touching parts are told apart when one rigid motion fitted to
+            both explains them worse than their own motions by at least this much, per voxel of the smaller part
+            and per frame (:mod:`artiseg.core.confidence`); 0.1 is a relative motion of about 0.3 voxel RMS.
+        decided_margin: voxel^2: a voxel is decided when its part's motion explains it by at least this much
+            better, summed over frames, than another's (the threshold of ``artiseg.metrics.evidence_margin``); it
+            only reports (``FitResult.confidence``).
+        unidentified: a given part count the data cannot fill: ``"keep"`` (default) leaves EM's parts, names the
+            parts that cannot be told apart in a warning and flags them (``FitResult.confidence``); ``"merge"``
+            folds each into the part it follows, refits, and returns it empty and flagged (the result keeps R
+            parts). Not the default: on short sequences the test flags parts that the truth holds apart (a 2-link
+            chain over 4 frames, where most of one link's voxels are undecided), and merging them costs accuracy.
+        rounds: the most merge-and-refit rounds (each part takes part in one merge a round).
+    """
+
+    max_parts: int = 16
+    merge_cost: float = 0.1
+    decided_margin: float = 1.0
+    unidentified: Unidentified = Unidentified.KEEP
+    rounds: int = 12
+
+    def __post_init__(self) -> None:
+        _check_types("parts", self)
+        object.__setattr__(self, "unidentified", _enum(Unidentified, self.unidentified, "parts.unidentified"))
+        _check(
+            "parts", self,
+            max_parts=(lambda v: 1 <= v <= MAX_PARTS, f"1..{MAX_PARTS}"), merge_cost=(_non_negative, ">= 0"),
+            decided_margin=(_non_negative, ">= 0"), rounds=(_count0, f"0..{MAX_ITERATIONS}"),
+        )  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
 class FitConfig:
     """Every option of a fit, grouped by stage. ``FitConfig()`` is the tested default."""
 
@@ -356,6 +404,7 @@ class FitConfig:
     em: EMOptions = dataclasses.field(default_factory=EMOptions)
     pose: PoseOptions = dataclasses.field(default_factory=PoseOptions)
     init: InitOptions = dataclasses.field(default_factory=InitOptions)
+    parts: PartsOptions = dataclasses.field(default_factory=PartsOptions)
 
     def for_hulls(self, penalty: float = 1.0) -> FitConfig:
         """These options for visual hulls: the hull-consistency term on (``model.hull_penalty``), unless it is

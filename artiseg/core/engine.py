@@ -27,6 +27,7 @@ import torch
 from torch import Tensor
 
 from ..config.fit import FitConfig, HullFinal
+from .confidence import accumulate_squares
 from .estep import e_step
 from .likelihood import frame_weights, hull_loglik, integrate_frames, outlier_loglik, robust_loglik
 from .mrf import NeighbourCounts
@@ -211,6 +212,7 @@ class EMEngine:
                 evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
             )
             per_frame = torch.einsum("rp,trp->t", lam[1:], ll) + lam[0].sum() * self.outlier
+            squares = accumulate_squares(res, self.voxel)
         full_sigma = torch.cat([sigma.new_full((1, sigma.shape[1]), self.sigma_min), sigma])
         zeros = info.iterations.new_zeros(1, info.iterations.shape[1])
         frame_info = PoseStepInfo(
@@ -220,5 +222,5 @@ class EMEngine:
         )
         return dataclasses.replace(
             state, rotation=rot, translation=trans, sigma=full_sigma, posterior=lam, frame_info=frame_info,
-            loglik=torch.cat([per_frame.new_zeros(1), per_frame]),
+            loglik=torch.cat([per_frame.new_zeros(1), per_frame]), squares=squares,
         )  # fmt: skip

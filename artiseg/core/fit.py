@@ -26,14 +26,16 @@ from torch import Tensor, nn
 
 from ..checks import check_initial, check_parts, check_vector3, check_volumes, is_occupancy
 from ..config.fit import FitConfig, config_from_dict, config_to_dict
-from ..errors import InputTypeError
+from ..errors import InputError, InputTypeError
 from ..io.volumes import VolumeSequence
+from .confidence import PartEvidence
 from .distance import gaussian_smooth, signed_distance
 from .em import run_em
 from .grid import recentre, voxel_centres
 from .mstep import PoseProblem
+from .partcount import Settled, settle_parts
 from .poses import nearest_rotations, to_matrix
-from .result import FitResult, FrameDiagnostics
+from .result import Confidence, FitResult, FrameDiagnostics, PartCount
 from .state import EMState, InitialGuess
 
 __all__ = ["fit", "ArticulatedSegmenter"]
@@ -44,7 +46,7 @@ log = logging.getLogger("artiseg")
 @torch.inference_mode(False)  # the M-step differentiates: a caller's inference mode must not reach it
 def fit(
     volumes: Tensor | VolumeSequence,
-    parts: int,
+    parts: int | str,
     *,
     spacing: Tensor | Sequence[float] | float | None = None,
     origin: Tensor | Sequence[float] | float | None = None,
@@ -52,13 +54,17 @@ def fit(
     progress: bool = False,
     init_labels: Tensor | None = None,
     init_poses: Tensor | None = None,
+    max_parts: int | None = None,
 ) -> FitResult:
     """Segment frame 0 of a volume sequence into ``parts`` rigid parts and recover every part's motion.
 
     Args:
         volumes: ``(T, D, H, W)`` occupancy (bool / 0-1 integers) or the paper's distances (float, 0 outside),
             or a :class:`~artiseg.io.volumes.VolumeSequence`. The fit runs on the tensor's device.
-        parts: R, the number of rigid parts.
+        parts: R, the number of rigid parts; or ``"auto"``: as many as the motion tells apart, at most
+            ``max_parts`` (:mod:`artiseg.core.partcount`; ``result.part_count`` records the counts tried). With a
+            given R, parts that the data cannot tell apart are named in a warning and in ``result.confidence``, and
+            with ``parts.unidentified="merge"`` folded into the part they follow and left empty.
         spacing: ``(3,)`` voxel size (default 1, or the sequence's).
         origin: ``(3,)`` world point of voxel ``(0, 0, 0)`` (default 0, or the sequence's).
         config: options (default :class:`~artiseg.config.fit.FitConfig`).
@@ -67,6 +73,7 @@ def fit(
             previous fit's ``labels``, a user's rough segmentation, the ground truth of a benchmark).
         init_poses: ``(T, R, 4, 4)`` ``frame_from_ref`` poses (world units) to start from with ``init_labels``;
             without them each part's motion is tracked from its start voxels.
+        max_parts: with ``parts="auto"``: the count it starts from and merges down (default ``parts.max_parts``).
 
     Returns:
         A :class:`~artiseg.core.result.FitResult`.
@@ -81,7 +88,7 @@ def fit(
     config = _check_config(config)
     volumes, spacing64, origin64 = _inputs(volumes, spacing, origin)
     occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
-    parts = check_parts(parts, int(occupied0.sum()))
+    auto, parts = _part_count(parts, max_parts, int(occupied0.sum()), config, init_labels is not None)
     init_labels, init_poses = check_initial(init_labels, init_poses, occupied0, volumes.shape[0], parts)
     timings: dict[str, float] = {}
     tic = time.perf_counter()
@@ -97,8 +104,37 @@ def fit(
                 voxel=float(spacing64.min()), progress=report, timings=timings, final_problem=final,
                 initial=initial,
             )  # fmt: skip
+            settled = settle_parts(
+                state, problem, final, flat, tuple(occupied0.shape), config,  # type: ignore[arg-type]
+                voxel=float(spacing64.min()), auto=auto, timings=timings,
+            )  # fmt: skip
     timings["total"] = time.perf_counter() - tic
-    return _result(state, occupied0, flat, spacing64, origin64, config, timings)
+    result = _result(settled.state, occupied0, flat, spacing64, origin64, config, timings, settled)
+    if auto:
+        result.part_count = PartCount(chosen=result.parts, tried=settled.tried, max_parts=parts)
+        log.info("parts=auto: %d parts (tried %s)", result.parts, settled.tried)
+    return result
+
+
+def _part_count(
+    parts: object, max_parts: object, voxels: int, config: FitConfig, started: bool
+) -> tuple[bool, int]:  # fmt: skip
+    """Whether the count is automatic, and the count EM starts with (``max_parts`` for ``"auto"``, capped at what
+    the object's voxels hold)."""
+    if isinstance(parts, str):
+        if parts.strip().lower() != "auto":
+            raise InputError(f"parts must be a whole number >= 1 or 'auto', got {parts!r}")
+        if started:
+            raise InputError("parts='auto' chooses its own start; with init_labels give the count (parts=R)")
+        top = config.parts.max_parts if max_parts is None else max_parts
+        top = check_parts(top)
+        cap = max(voxels // 8, 1)  # the 8 voxels a part needs at the least (check_parts)
+        if top > cap:
+            log.info("max_parts=%d: the object's %d voxels hold at most %d parts", top, voxels, cap)
+        return True, check_parts(min(top, cap), voxels)
+    if max_parts is not None:
+        raise InputError(f"max_parts is the ceiling of parts='auto', but parts={parts!r} is given; drop max_parts")
+    return False, check_parts(parts, voxels)
 
 
 def _inputs(
@@ -184,10 +220,10 @@ def _progress_bar(show: bool, steps: int) -> Iterator[Callable[[str], None]]:
 
 def _result(
     state: EMState, occupied0: Tensor, flat: Tensor, spacing64: Tensor, origin64: Tensor, config: FitConfig,
-    timings: dict[str, float],
+    timings: dict[str, float], settled: Settled,
 ) -> FitResult:  # fmt: skip
     """The final state as a :class:`~artiseg.core.result.FitResult` on the whole grid, in world coordinates; warns
-    of parts that ended with no voxels."""
+    of parts that ended with no voxels and of parts the motion does not tell apart."""
     parts = state.posterior.shape[0] - 1
     lam = state.posterior.float()
     grid = lam.new_zeros(parts + 1, occupied0.numel())
@@ -196,7 +232,8 @@ def _result(
     posterior = grid.reshape(parts + 1, *occupied0.shape)
     labels = posterior.argmax(0)
     sizes = torch.bincount(labels.flatten(), minlength=parts + 1)[1:].tolist()
-    empty = [i + 1 for i, n in enumerate(sizes) if n == 0]
+    empty = [i + 1 for i, n in enumerate(sizes) if n == 0 and not settled.folded.get(i + 1)]
+    _warn_unidentified(settled, parts)
     if empty:
         log.warning(
             "part(s) %s ended with no voxels: the fit found %d parts that the data tell apart, not %d; fit fewer "
@@ -225,7 +262,43 @@ def _result(
         converged=state.converged,
         timings=timings,
         config=config,
+        confidence=_confidence(settled.evidence, flat, occupied0, config),
     )
+
+
+def _confidence(evidence: PartEvidence, flat: Tensor, occupied0: Tensor, config: FitConfig) -> Confidence:
+    """The evidence of the parts on the whole grid (margins NaN off the object)."""
+    margin = torch.full((occupied0.numel(),), float("nan"), dtype=torch.float32, device=flat.device)
+    margin[flat] = evidence.margin.float()
+    return Confidence(
+        margin=margin.reshape(occupied0.shape), decided=evidence.decided.double().cpu(),
+        merge_cost=evidence.merge_cost.double().cpu(), separation=evidence.separation.double().cpu(), closest=evidence.closest.long().cpu(),
+        identified=evidence.identified.bool().cpu(), decided_margin=config.parts.decided_margin,
+    )  # fmt: skip
+
+
+def _warn_unidentified(settled: Settled, parts: int) -> None:
+    """Name the parts of a given count that the motion does not tell apart (the folded ones, or with
+    ``parts.unidentified="keep"`` those EM left), and what was done with them."""
+    folded = {p: q for p, q in settled.folded.items() if q}
+    if folded:
+        told = ", ".join(f"{p} from {q}" for p, q in sorted(folded.items()))
+        warnings.warn(
+            f"the motion tells {parts - len(folded)} parts apart, not {parts}: part {told} could not be told "
+            "apart, so each was folded into that part and is left empty (result.confidence names them; fit "
+            "parts='auto' to choose the count)",
+            stacklevel=_outside_stacklevel(),
+        )  # fmt: skip
+        return
+    lost = {p: q for p, q in settled.evidence.unidentified().items() if q}
+    if lost:
+        told = ", ".join(f"{p} from {q}" for p, q in sorted(lost.items()))
+        warnings.warn(
+            f"parts the motion does not tell apart: part {told} (one rigid motion explains each with that part "
+            "nearly as well as their own motions do); result.confidence names them, fit parts='auto' chooses the "
+            "count",
+            stacklevel=_outside_stacklevel(),
+        )  # fmt: skip
 
 
 class ArticulatedSegmenter(nn.Module):

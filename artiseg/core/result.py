@@ -7,7 +7,10 @@ float32; ``poses`` (T, R, 4, 4) float64 ``frame_from_ref`` in world units (``pos
 ``timings_json`` / ``history_json`` (JSON text); where known, how the result was made: ``config_json`` (the fit's
 :class:`~artiseg.config.fit.FitConfig`, as :func:`~artiseg.config.fit.config_to_dict` writes it) and ``carve_json`` (the
 :class:`~artiseg.config.carve.CarveOptions` of volumes that ``artiseg fit`` carved from silhouettes). Files without them
-(older versions) still load.
+(older versions) still load. The confidence of the labels (:class:`Confidence`, :mod:`artiseg.core.confidence`):
+``margin`` (D, H, W) float32 voxel^2 (NaN off the object), ``part_decided``, ``part_merge_cost``, ``part_separation`` (R,) float64,
+``part_closest`` (R,) int, ``part_identified`` (R,) bool, ``decided_margin`` (); and ``part_count_json``, the
+candidate counts of ``fit(parts="auto")`` (:class:`PartCount`).
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ from ..io.readers import read_npz
 from ..io.volumes import VolumeSequence
 from .state import IterationRecord
 
-__all__ = ["FrameDiagnostics", "FitResult", "FORMAT_VERSION"]
+__all__ = ["FrameDiagnostics", "Confidence", "PartCount", "FitResult", "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 _REQUIRED = ("labels", "posterior", "poses", "spacing", "origin")
@@ -55,6 +58,70 @@ class FrameDiagnostics:
     converged: Tensor
 
 
+@dataclasses.dataclass(eq=False)
+class Confidence:
+    """How clearly the data decide the labels, measured from the fit itself, without ground truth
+    (:mod:`artiseg.core.confidence` defines each measure).
+
+    Attributes:
+        margin: ``(D, H, W)`` float32, voxel^2: how much better, summed over frames, the voxel's own part's fitted
+            motion explains it than the best other part's; NaN off the object. Decided: ``>= decided_margin``.
+        decided: ``(R,)`` the fraction of each part's voxels that are decided.
+        merge_cost: ``(R,)`` voxel^2 per voxel and frame: what one rigid motion for the part and its closest
+            neighbour loses against their own motions (``inf``: no neighbour).
+        separation: ``(R,)`` voxels: how far apart the part's and its closest neighbour's motions carry the smaller
+            one's voxels (95th percentile over frames).
+        closest: ``(R,)`` int64: that neighbour, 1..R (0: none).
+        identified: ``(R,)`` bool: the part is told apart from every neighbour.
+        decided_margin: the threshold of a decided voxel, voxel^2.
+    """
+
+    margin: Tensor
+    decided: Tensor
+    merge_cost: Tensor
+    separation: Tensor
+    closest: Tensor
+    identified: Tensor
+    decided_margin: float = 1.0
+
+    def unidentified(self) -> dict[int, int]:
+        """``{part: the part it cannot be told from}`` (labels 1..R; 0: an empty part, told from nothing)."""
+        return {i + 1: int(self.closest[i]) for i in torch.nonzero(~self.identified.cpu()).flatten().tolist()}
+
+    def decided_fraction(self) -> float:
+        """The fraction of the labelled voxels whose margin is decided."""
+        m = self.margin[torch.isfinite(self.margin) | (self.margin == float("inf"))]
+        return float((m >= self.decided_margin).float().mean()) if m.numel() else 0.0
+
+    def summary(self) -> str:
+        """One line: decided voxels, and the parts that cannot be told apart."""
+        lost = self.unidentified()
+        text = f"{self.decided_fraction():.0%} of the labelled voxels decided by the motion (margin >= " \
+               f"{self.decided_margin:g} voxel^2); "  # fmt: skip
+        if not lost:
+            return text + f"all {len(self.identified)} parts told apart"
+        told = ", ".join(f"{p} from {q}" if q else f"{p} (empty)" for p, q in lost.items())
+        return text + f"not told apart: part {told}"
+
+
+@dataclasses.dataclass(frozen=True)
+class PartCount:
+    """How ``fit(parts="auto")`` chose the part count.
+
+    Attributes:
+        chosen: the count of the result.
+        tried: ``(parts, identified parts)`` of every fit it ran, in order (the first over-segments).
+        max_parts: the count it started from.
+    """
+
+    chosen: int
+    tried: tuple[tuple[int, int], ...]
+    max_parts: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"chosen": self.chosen, "tried": [list(t) for t in self.tried], "max_parts": self.max_parts}
+
+
 @dataclasses.dataclass(eq=False, repr=False)
 class FitResult:
     """A segmentation of frame 0 into parts and the motion of every part.
@@ -73,6 +140,8 @@ class FitResult:
         config: the options of the fit (None where unknown: a file from before they were recorded).
         carve: the carving options (``CarveOptions`` fields, enums as their values) where the fit's volumes were
             carved from silhouettes by ``artiseg fit``; None otherwise or where unknown.
+        confidence: how clearly the data decide the labels (:class:`Confidence`); None for files from before.
+        part_count: how ``parts="auto"`` chose the count (:class:`PartCount`); None for a given count.
     """
 
     labels: Tensor
@@ -88,6 +157,8 @@ class FitResult:
     timings: dict[str, float]
     config: FitConfig | None = None
     carve: dict[str, Any] | None = None
+    confidence: Confidence | None = None
+    part_count: PartCount | None = None
 
     @property
     def parts(self) -> int:
@@ -124,9 +195,15 @@ class FitResult:
 
         d = self.diagnostics
         diagnostics = FrameDiagnostics(move(d.loglik), move(d.sigma), move(d.iterations), move(d.converged))
+        c = self.confidence
+        confidence = None if c is None else dataclasses.replace(
+            c, margin=move(c.margin), decided=move(c.decided), merge_cost=move(c.merge_cost), separation=move(c.separation),
+            closest=move(c.closest),
+            identified=move(c.identified),
+        )  # fmt: skip
         return dataclasses.replace(
             self, labels=move(self.labels), posterior=move(self.posterior), poses=move(self.poses),
-            diagnostics=diagnostics, alpha=move(self.alpha),
+            diagnostics=diagnostics, alpha=move(self.alpha), confidence=confidence,
         )  # fmt: skip
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -150,6 +227,12 @@ class FitResult:
             "history_json": np.asarray(json.dumps([record.as_dict() for record in self.history])),
             **({} if self.config is None else {"config_json": np.asarray(json.dumps(config_to_dict(self.config)))}),
             **({} if self.carve is None else {"carve_json": np.asarray(json.dumps(self.carve))}),
+            **({} if self.confidence is None else _confidence_arrays(self.confidence)),
+            **(
+                {}
+                if self.part_count is None
+                else {"part_count_json": np.asarray(json.dumps(self.part_count.as_dict()))}
+            ),
         }
 
     def save(self, path: str | Path) -> Path:
@@ -249,6 +332,8 @@ class FitResult:
             timings=text("timings_json", {}),
             config=_config(text("config_json", None), path),
             carve=_carve(text("carve_json", None), path),
+            confidence=_confidence(arrays, labels.shape, r, path),
+            part_count=_part_count(text("part_count_json", None), path),
         )
 
 
@@ -288,3 +373,64 @@ def _carve(data: Any, path: str | Path) -> dict[str, Any] | None:
     if data is not None and not _is_carve_record(data):
         raise ResultFileError(f"{path}: carve_json is not a set of carving options; the file is damaged")
     return data
+
+
+_CONFIDENCE = ("margin", "part_decided", "part_merge_cost", "part_separation", "part_closest", "part_identified")
+
+
+def _confidence_arrays(c: Confidence) -> dict[str, np.ndarray]:
+    return {
+        "margin": c.margin.cpu().numpy().astype(np.float32),
+        "part_decided": c.decided.cpu().numpy().astype(np.float64),
+        "part_merge_cost": c.merge_cost.cpu().numpy().astype(np.float64),
+        "part_separation": c.separation.cpu().numpy().astype(np.float64),
+        "part_closest": c.closest.cpu().numpy().astype(np.int64),
+        "part_identified": c.identified.cpu().numpy().astype(bool),
+        "decided_margin": np.asarray(float(c.decided_margin)),
+    }
+
+
+def _confidence(
+    arrays: dict[str, np.ndarray], shape: tuple[int, ...], parts: int, path: str | Path
+) -> Confidence | None:
+    """The :class:`Confidence` of a result file (None where it has none: files from before)."""
+    have = [k for k in _CONFIDENCE if k in arrays]
+    if not have:
+        return None
+    if len(have) != len(_CONFIDENCE):
+        missing = ", ".join(k for k in _CONFIDENCE if k not in arrays)
+        raise ResultFileError(f"{path}: the confidence arrays are incomplete (missing {missing}); the file is damaged")
+    margin = arrays["margin"]
+    if margin.shape != tuple(shape) or margin.dtype.kind != "f":
+        raise ResultFileError(f"{path}: margin must be floats on the labels' grid {tuple(shape)}, got "
+                              f"{margin.dtype} {margin.shape}; the file is damaged")  # fmt: skip
+    per_part = {}
+    kinds_of = {"part_decided": "f", "part_merge_cost": "f", "part_separation": "f", "part_closest": "iu",
+                "part_identified": "b"}  # fmt: skip
+    for key, kinds in kinds_of.items():
+        a = arrays[key]
+        if a.shape != (parts,) or a.dtype.kind not in kinds:
+            raise ResultFileError(f"{path}: {key} must be ({parts},) {'floats' if kinds == 'f' else kinds}, got "
+                                  f"{a.dtype} {a.shape}; the file is damaged")  # fmt: skip
+        per_part[key] = torch.from_numpy(np.ascontiguousarray(a))
+    closest = per_part["part_closest"].long()
+    if parts and (int(closest.min()) < 0 or int(closest.max()) > parts):
+        raise ResultFileError(f"{path}: part_closest must lie in 0..{parts}; the file is damaged")
+    threshold = np.asarray(arrays.get("decided_margin", 1.0))
+    if threshold.shape != () or threshold.dtype.kind not in "fiu" or not np.isfinite(threshold):
+        raise ResultFileError(f"{path}: decided_margin must be a number; the file is damaged")
+    return Confidence(
+        margin=torch.from_numpy(np.ascontiguousarray(margin)).float(), decided=per_part["part_decided"].double(),
+        merge_cost=per_part["part_merge_cost"].double(), separation=per_part["part_separation"].double(), closest=closest, identified=per_part["part_identified"].bool(),
+        decided_margin=float(threshold),
+    )  # fmt: skip
+
+
+def _part_count(data: Any, path: str | Path) -> PartCount | None:
+    if data is None:
+        return None
+    try:
+        tried = tuple((int(a), int(b)) for a, b in data["tried"])
+        return PartCount(chosen=int(data["chosen"]), tried=tried, max_parts=int(data["max_parts"]))
+    except (TypeError, KeyError, ValueError):
+        raise ResultFileError(f"{path}: part_count_json is not a record of part counts; the file is damaged") from None

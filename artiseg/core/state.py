@@ -96,6 +96,8 @@ class EMState:
         loglik: ``(T,)`` expected log-likelihood of each frame's evidence under the final posterior.
         converged: EM stopped because labels stopped changing.
         inlier: ``(F, R, P)`` inlier responsibilities of the EM frames (robust likelihood), or None.
+        squares: ``(R, P)`` float64, every part's squared residuals (voxels) summed over all frames under the final
+            motions (:mod:`artiseg.core.confidence`), set by the final stage.
     """
 
     rotation: Tensor
@@ -109,6 +111,7 @@ class EMState:
     loglik: Tensor | None = None
     converged: bool = False
     inlier: Tensor | None = None
+    squares: Tensor | None = None
 
 
 def select_frames(frames: int, stride: int, *, device: torch.device | None = None) -> Tensor:

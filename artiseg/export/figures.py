@@ -20,7 +20,10 @@ from ..checks import check_number
 from ..core.warp import move_labels
 from ..io.atomic import atomic_write
 
-__all__ = ["PALETTE", "part_colours", "projection", "segmentation_figure", "joint_plot", "motion_gif", "save_png"]
+__all__ = [
+    "PALETTE", "part_colours", "projection", "decided_projection", "segmentation_figure", "confidence_figure",
+    "joint_plot", "motion_gif", "save_png",
+]  # fmt: skip
 
 PALETTE = np.array(
     [
@@ -63,10 +66,30 @@ def projection(labels: np.ndarray, axis: int) -> np.ndarray:
     return rgb.astype(np.uint8)
 
 
-def _tile(labels: np.ndarray, axis: int, spacing: np.ndarray, scale: int) -> Image.Image:
-    """The view along ``axis`` (:func:`projection`) drawn to the world's proportions: a voxel is ``scale`` pixels
-    along the grid's finest spacing and proportionally more along coarser ones."""
-    tile = projection(labels, axis)
+def decided_projection(margin: np.ndarray, decided_margin: float, axis: int) -> np.ndarray:
+    """RGB ``(h, w, 3)`` uint8 view along ``axis`` of a margin grid ``(D, H, W)`` (NaN off the object): the fraction
+    of the object's voxels on each line of sight whose margin is decided, red (none) through yellow to green
+    (all); white off the object."""
+    m = np.moveaxis(margin, axis, 0)
+    inside = ~np.isnan(m)
+    n = inside.sum(0)
+    frac = np.where(n > 0, (np.nan_to_num(m, nan=-np.inf) >= decided_margin).sum(0) / np.maximum(n, 1), 0.0)
+    red = np.array([215, 48, 39], float)
+    yellow = np.array([254, 224, 100], float)
+    green = np.array([26, 152, 80], float)
+    low = frac[..., None] < 0.5
+    t = np.where(low, frac[..., None] * 2, frac[..., None] * 2 - 1)
+    rgb = np.where(low, red + t * (yellow - red), yellow + t * (green - yellow))
+    rgb[n == 0] = 255
+    return rgb.astype(np.uint8)
+
+
+def _tile(
+    labels: np.ndarray, axis: int, spacing: np.ndarray, scale: int, tile: np.ndarray | None = None
+) -> Image.Image:
+    """The view along ``axis`` (:func:`projection`, or the RGB ``tile`` given) drawn to the world's proportions: a
+    voxel is ``scale`` pixels along the grid's finest spacing and proportionally more along coarser ones."""
+    tile = projection(labels, axis) if tile is None else tile
     down, across = (a for a in range(3) if a != axis)
     fine = float(spacing.min())
     size = (max(1, round(tile.shape[1] * scale * spacing[across] / fine)),
@@ -129,6 +152,60 @@ def segmentation_figure(
 
 
 _KEY_WIDTH = 64  # pixels per entry of a figure's colour key
+
+
+def confidence_figure(
+    labels: Tensor,
+    margin: Tensor,
+    decided_margin: float,
+    spacing: Tensor,
+    *,
+    identified: Tensor | None = None,
+    scale: int = 4,
+) -> Image.Image:
+    """Which labels the data decide, without ground truth: frame 0's labels (top row) and, below, the fraction of
+    decided voxels along each line of sight (:func:`decided_projection`), in the three axis views; a key of the
+    colours and of the parts that cannot be told apart.
+
+    Args:
+        labels: ``(D, H, W)``; margin: ``(D, H, W)`` voxel^2, NaN off the object (``FitResult.confidence.margin``).
+        decided_margin: the threshold of a decided voxel; spacing: ``(3,)``.
+        identified: ``(R,)`` bool, which parts are told apart (named in the key when some are not).
+    """
+    lab = labels.cpu().numpy()
+    marg = margin.detach().cpu().double().numpy()
+    sp = spacing.detach().cpu().double().numpy()
+    rows = [
+        ("labels, frame 0", [_tile(lab, a, sp, scale) for a in range(3)]),
+        ("decided along the view", [_tile(lab, a, sp, scale, decided_projection(marg, decided_margin, a))
+                                    for a in range(3)]),
+    ]  # fmt: skip
+    th = max(t.height for _, row in rows for t in row)
+    tw = max(max(t.width for _, row in rows for t in row), 190)
+    pad, top = 8, 16
+    parts = int(lab.max(initial=0)) if identified is None else len(identified)
+    _, key_lines = _key_lines(parts, 3 * tw + 2 * pad)
+    obj = ~np.isnan(marg)
+    share = float((marg[obj] >= decided_margin).mean()) if obj.any() else 0.0
+    lost = [] if identified is None else [i + 1 for i, ok in enumerate(identified.tolist()) if not ok]
+    notes = [f"{share:.0%} of the object's voxels decided (margin >= {decided_margin:g} voxel^2); red: none on the "
+             "line of sight, green: all",
+             "not told apart: part " + ", ".join(map(str, lost)) if lost else "every part told apart"]  # fmt: skip
+    height = 2 * (th + top) + 4 * pad + 14 * key_lines + 14 * len(notes)
+    image = Image.new("RGB", (3 * tw + 4 * pad, height), "white")
+    draw = ImageDraw.Draw(image)
+    for r, (name, row) in enumerate(rows):
+        y = pad + r * (th + top + pad)
+        for c, img in enumerate(row):
+            x = pad + c * (tw + pad)
+            image.paste(img, (x, y + top))
+            draw.rectangle([x, y + top, x + img.width - 1, y + top + img.height - 1], outline=(200, 200, 200))
+            draw.text((x, y + 2), f"{name}, axis {c}", fill=(0, 0, 0))
+    y = 2 * (th + top) + 3 * pad
+    _draw_key(draw, pad, y, parts, 3 * tw + 2 * pad)
+    for k, line in enumerate(notes):
+        draw.text((pad, y + 14 * key_lines + 14 * k + 2), line, fill=(0, 0, 0))
+    return image
 
 
 def save_png(image: Image.Image, path: str | Path) -> Path:

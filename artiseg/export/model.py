@@ -23,7 +23,7 @@ from ..io.atomic import atomic_write, check_output_file
 from ..io.staging import staged_folder
 from ..kinematics import KinematicTree, check_tree_options, default_root, kinematic_tree
 from ..kinematics.articulate import fit_articulated
-from .figures import joint_plot, motion_gif, save_png, segmentation_figure
+from .figures import confidence_figure, joint_plot, motion_gif, save_png, segmentation_figure
 from .gltf import write_glb
 from .meshes import part_meshes, save_meshes
 from .motion import joint_range, joint_units, joint_values, write_motion_csv, write_motion_npz
@@ -113,7 +113,7 @@ def export_model(
     """Write a fit's whole export into the folder ``out``, whole or not at all (:mod:`artiseg.io.staging`).
 
     Files: ``part_<i>.<format>`` meshes, ``robot.urdf`` (with ``joint_values.csv`` and ``root_poses.csv``),
-    ``motion.glb``, ``motion.csv``, ``motion.npz``, ``kinematics.json``, ``segmentation.png``, ``joints.png``,
+    ``motion.glb``, ``motion.csv``, ``motion.npz``, ``kinematics.json``, ``segmentation.png``, ``confidence.png`` (where the result has its confidence), ``joints.png``,
     ``motion.gif``.
 
     Args:
@@ -149,6 +149,12 @@ def export_model(
         with atomic_write(stage / "kinematics.json", "w") as fh:
             json.dump(kinematics_summary(tree, refit), fh, indent=2)
         save_png(segmentation_figure(result.labels, poses, result.spacing, result.origin), stage / "segmentation.png")
+        c = result.confidence
+        if c is not None:  # results from before artiseg measured it have none
+            figure = confidence_figure(
+                result.labels, c.margin, c.decided_margin, result.spacing, identified=c.identified
+            )
+            save_png(figure, stage / "confidence.png")
         save_png(joint_plot(joint_values(tree), units=joint_units(tree)), stage / "joints.png")
         motion_gif(result.labels, poses, result.spacing, result.origin, stage / "motion.gif", fps=options.fps)
         names = sorted(p.name for p in stage.iterdir())

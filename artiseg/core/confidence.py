@@ -1,0 +1,300 @@
+r"""How clearly the data decide a fit's labels, from the fit itself (no ground truth).
+
+Two measures, in the units a user can read:
+
+- **The voxel margin** (voxel\ :sup:`2`): under the fitted motions, the residual of part :math:`j` at a frame-0 voxel
+  :math:`y` is :math:`r_{tj}(y) = S_t(F_{tj} y) - S_0(y)` (the data term of :mod:`artiseg.core.likelihood`, in
+  voxels). The margin of a voxel labelled :math:`i` is
+
+  .. math:: m(y) = \min_{j \ne i} \sum_t r_{tj}(y)^2 - \sum_t r_{ti}(y)^2,
+
+  how much worse the best other part's motion explains it over the sequence -- the quantity
+  :func:`artiseg.metrics.evidence_margin` computes with the true motions. A voxel is *decided* when
+  :math:`m \ge` ``parts.decided_margin`` (1 voxel\ :sup:`2` by default, the benchmark's threshold).
+- **The separation of a part** (voxels): how far the motion of part :math:`i` and that of a neighbour :math:`j`
+  (a part it touches in frame 0) carry the voxels of the smaller of the two apart,
+
+  .. math:: s_{ij} = \operatorname{q}_{0.95,\,t}\ \max_{y} \lVert F_{ti}\,y - F_{tj}\,y \rVert / \text{voxel},
+
+  the 95th percentile over frames (one bad frame does not make two parts) of the largest displacement. Two pieces
+  of one rigid link, each fitted on its own, move the same way up to the fit's pose error: their separation is a
+  fraction of a voxel, however many frames there are (the summed margin, by contrast, grows with the frames).
+
+The separation alone does not decide: a small piece of a long link has directions its own voxels cannot see (a
+piece of a cylinder slides along its axis unseen), so pieces fitted on their own drift apart in those directions
+by voxels. What decides is the **merge test**: one rigid motion is fitted to the voxels of both parts (Gauss-Newton
+from the larger part's motion, all frames), and its cost is what that adds to the two parts' own sums of squares,
+
+.. math:: c_{ij} = \frac{\sum_t \sum_{y \in i \cup j} r_t(y)^2 - \sum_{y \in i} \sum_t r_{ti}(y)^2
+          - \sum_{y \in j} \sum_t r_{tj}(y)^2}{(T - 1)\,\min(|i|, |j|)},
+
+per voxel of the smaller part and per frame, in voxel\ :sup:`2`. Two pieces of one link cost what the
+rigid fit of the union loses against two free fits, a few hundredths of a voxel\ :sup:`2`; a link that turns on a
+joint costs its relative motion squared. A part is *identified* when every neighbour's merge cost is at least
+``parts.merge_cost``; otherwise it is reported with the neighbour it cannot be told from (the cheapest merge).
+
+Shape:
+    T frames, R parts, P frame-0 object voxels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+from torch import Tensor
+
+from .mstep import PoseProblem, optimize_poses, pack_points
+from .poses import to_matrix
+
+__all__ = [
+    "PartEvidence",
+    "accumulate_squares",
+    "voxel_margins",
+    "neighbour_parts",
+    "relative_motion",
+    "merge_costs",
+    "part_evidence",
+    "merge_targets",
+]
+
+_QUANTILE = 0.95  # of the frames: the separation of two parts
+
+
+def accumulate_squares(res: Tensor, voxel: float) -> Tensor:
+    """``(R, P)`` float64: the sum over frames of the squared residuals ``res`` ``(T', R, P)`` in voxels."""
+    return (res.double() / voxel).square().sum(0)
+
+
+def voxel_margins(squares: Tensor, own: Tensor) -> Tensor:
+    """The margin of every voxel (module docstring).
+
+    Args:
+        squares: ``(R, P)`` summed squared residuals (voxel\\ :sup:`2`) of every part's motion at every voxel.
+        own: ``(P,)`` labels 0..R (0: no part).
+
+    Returns:
+        ``(P,)`` float64: the best other part's sum minus the own part's; NaN at label 0, ``inf`` with one part.
+    """
+    parts = squares.shape[0]
+    out = torch.full(own.shape, float("nan"), dtype=torch.float64, device=squares.device)
+    inside = own > 0
+    if parts == 1:
+        return out.masked_fill(inside, float("inf"))
+    idx = (own.clamp(min=1) - 1)[None]
+    mine = squares.gather(0, idx)[0]
+    others = squares.scatter(0, idx, float("inf")).amin(0)
+    return torch.where(inside, others - mine, out)
+
+
+def neighbour_parts(labels: Tensor, parts: int) -> Tensor:
+    """``(R, R)`` bool: the parts that touch across a voxel face in the label grid ``(D, H, W)`` (0..R)."""
+    touch = torch.zeros(parts + 1, parts + 1, dtype=torch.bool, device=labels.device)
+    for axis in range(3):
+        a = labels.narrow(axis, 0, labels.shape[axis] - 1).flatten()
+        b = labels.narrow(axis, 1, labels.shape[axis] - 1).flatten()
+        edge = (a > 0) & (b > 0) & (a != b)
+        touch[a[edge], b[edge]] = True
+    touch = touch | touch.T
+    return touch[1:, 1:]
+
+
+def relative_motion(poses: Tensor, points: Tensor, own: Tensor, pairs: Tensor, voxel: float) -> Tensor:
+    """The separation ``s_ij`` (module docstring) of each pair of parts, in voxels.
+
+    Args:
+        poses: ``(T, R, 4, 4)`` ``frame_from_ref`` in the points' frame.
+        points: ``(P, 3)`` frame-0 object voxels; own: ``(P,)`` their labels 0..R.
+        pairs: ``(K, 2)`` 0-based part indices ``(i, j)``; the voxels of the smaller of the two are moved.
+        voxel: the voxel size in the points' units.
+
+    Returns:
+        ``(K,)`` float64 (``inf`` for a pair with an empty part).
+    """
+    poses = poses.double()
+    pts = points.double()
+    sizes = torch.bincount(own, minlength=poses.shape[1] + 1)[1:]
+    out = torch.full((pairs.shape[0],), float("inf"), dtype=torch.float64, device=points.device)
+    for k, (i, j) in enumerate(pairs.tolist()):
+        if int(sizes[i]) == 0 or int(sizes[j]) == 0:
+            continue
+        small = i if int(sizes[i]) <= int(sizes[j]) else j
+        p = pts[own == small + 1]  # (P_small, 3)
+        diff = poses[:, i] - poses[:, j]  # (T, 4, 4): (F_i - F_j) y = dR y + dt
+        moved = p @ diff[:, :3, :3].transpose(1, 2) + diff[:, None, :3, 3]  # (T, P_small, 3)
+        largest = moved.norm(dim=-1).amax(1)  # (T,)
+        out[k] = torch.quantile(largest, _QUANTILE) / voxel
+    return out
+
+
+def merge_costs(
+    problem: PoseProblem, rotation: Tensor, translation: Tensor, own: Tensor, squares: Tensor, pairs: Tensor,
+    voxel: float, *, iterations: int = 8, damping: float = 1e-3, tol: float = 1e-3,
+) -> Tensor:  # fmt: skip
+    """The merge cost ``c_ij`` (module docstring) of each pair of parts.
+
+    Args:
+        problem: the fields of frames ``1..T-1`` and the frame-0 object voxels (as EM's final refinement reads them).
+        rotation: ``(T - 1, R, 3, 3)`` and translation ``(T - 1, R, 3)``: the parts' fitted ``frame_from_ref`` on
+            those frames, in the problem's frame.
+        own: ``(P,)`` labels 0..R; squares: ``(R, P)`` the parts' summed squared residuals (voxel^2).
+        pairs: ``(K, 2)`` 0-based part indices; voxel: the voxel size.
+        iterations, damping, tol: of the Gauss-Newton fit of each union.
+
+    Returns:
+        ``(K,)`` float64 voxel^2 (``inf`` for a pair with an empty part).
+    """
+    sizes = torch.bincount(own, minlength=squares.shape[0] + 1)[1:]
+    out = torch.full((pairs.shape[0],), float("inf"), dtype=torch.float64, device=own.device)
+    if pairs.shape[0] == 0:
+        return out
+    i, j = pairs[:, 0], pairs[:, 1]
+    ok = (sizes[i] > 0) & (sizes[j] > 0)
+    if not bool(ok.any()):
+        return out
+    i, j = i[ok], j[ok]
+    big = torch.where(sizes[i] >= sizes[j], i, j)
+    weights = ((own[None] == (i + 1)[:, None]) | (own[None] == (j + 1)[:, None])).to(problem.points.dtype)  # (K, P)
+    rot, trans, _ = optimize_poses(
+        problem, rotation[:, big], translation[:, big], weights, iterations=iterations, damping=damping,
+        tol=tol * voxel,
+    )  # fmt: skip
+    index, w = pack_points(weights, 0.5)
+    joint = torch.zeros(len(big), dtype=torch.float64, device=own.device)
+    for span in _frame_chunks(problem.fields.shape[0], index.numel()):
+        res = problem.frames(span).residuals(rot[span], trans[span], index)  # (F, K, P')
+        joint += ((res.double() / voxel).square() * w.double()).sum((0, 2))
+    own_i = (squares[i] * (own[None] == (i + 1)[:, None])).sum(1)
+    own_j = (squares[j] * (own[None] == (j + 1)[:, None])).sum(1)
+    frames = max(problem.fields.shape[0], 1)
+    small = torch.minimum(sizes[i], sizes[j]).double()
+    out[ok] = ((joint - own_i - own_j) / (frames * small)).clamp(min=0.0)
+    return out
+
+
+def _frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22) -> list[slice]:
+    """Frames a chunk at a time, at most ``budget`` residuals per chunk."""
+    step = max(1, budget // max(per_frame, 1))
+    return [slice(a, min(a + step, frames)) for a in range(0, frames, step)]
+
+
+@dataclasses.dataclass(frozen=True)
+class PartEvidence:
+    """How clearly a fit's parts are told apart (module docstring).
+
+    Attributes:
+        margin: ``(P,)`` float64 voxel margins.
+        decided: ``(R,)`` the fraction of each part's voxels whose margin is decided (0 for an empty part).
+        merge_cost: ``(R,)`` voxel^2: the cheapest merge with a neighbour (``inf`` without neighbours, 0 for an
+            empty part).
+        separation: ``(R,)`` voxels: the separation from that neighbour.
+        closest: ``(R,)`` long: that neighbour, 1..R (0: none).
+        identified: ``(R,)`` bool.
+        pairs: ``(K, 2)`` long, the touching parts (0-based), and costs: ``(K,)`` their merge costs.
+    """
+
+    margin: Tensor
+    decided: Tensor
+    merge_cost: Tensor
+    separation: Tensor
+    closest: Tensor
+    identified: Tensor
+    pairs: Tensor | None = None
+    costs: Tensor | None = None
+
+    def unidentified(self) -> dict[int, int]:
+        """``{part: the part it cannot be told from}``, labels 1..R (0: an empty part)."""
+        return {i + 1: int(self.closest[i]) for i in torch.nonzero(~self.identified.cpu()).flatten().tolist()}
+
+
+def part_evidence(
+    problem: PoseProblem, rotation: Tensor, translation: Tensor, squares: Tensor, own: Tensor, labels: Tensor,
+    voxel: float, *, decided_margin: float = 1.0, merge_cost: float = 0.1, iterations: int = 8,
+) -> PartEvidence:  # fmt: skip
+    """The margins and the identifiability of every part.
+
+    Args:
+        problem: frames ``1..T-1`` and the object voxels; rotation ``(T - 1, R, 3, 3)``, translation
+            ``(T - 1, R, 3)``: the fitted motions on those frames (:func:`merge_costs`).
+        squares: ``(R, P)`` summed squared residuals (voxel^2), :func:`accumulate_squares`.
+        own: ``(P,)`` labels 0..R of the object voxels; labels: ``(D, H, W)`` the same on the grid (for the
+            neighbours).
+        voxel: the voxel size; decided_margin, merge_cost: the thresholds of the module docstring.
+        iterations: Gauss-Newton iterations of each merge test.
+
+    Returns:
+        A :class:`PartEvidence` (per-part tensors on the CPU).
+    """
+    parts = squares.shape[0]
+    margin = voxel_margins(squares, own)
+    sizes = torch.bincount(own, minlength=parts + 1)[1:].cpu()
+    touch = neighbour_parts(labels, parts).cpu()
+    pairs = torch.nonzero(torch.triu(touch, diagonal=1))  # (K, 2)
+    cost = torch.full((parts, parts), float("inf"), dtype=torch.float64)
+    sep = torch.full((parts, parts), float("inf"), dtype=torch.float64)
+    c = torch.zeros(0, dtype=torch.float64)
+    if len(pairs):
+        dev = own.device
+        c = merge_costs(problem, rotation, translation, own, squares, pairs.to(dev), voxel, iterations=iterations)
+        poses = torch.cat([_eye_like(rotation, translation), to_matrix(rotation, translation)])
+        s = relative_motion(poses, problem.points, own, pairs.to(dev), voxel)
+        for table, values in ((cost, c.cpu()), (sep, s.cpu())):
+            table[pairs[:, 0], pairs[:, 1]] = values
+            table[pairs[:, 1], pairs[:, 0]] = values
+    best, closest = cost.min(1)
+    has = torch.isfinite(best)
+    separation = torch.where(has, sep.gather(1, closest[:, None])[:, 0], torch.full_like(best, float("inf")))
+    identified = ~has | (best >= merge_cost)
+    m = margin.cpu()
+    label = own.cpu()
+    decided = torch.stack([((m[label == p + 1] >= decided_margin).double().mean() if int(sizes[p]) else
+                            torch.zeros((), dtype=torch.float64)) for p in range(parts)])  # fmt: skip
+    empty = sizes == 0
+    return PartEvidence(
+        margin=margin,
+        decided=decided,
+        merge_cost=best.masked_fill(empty, 0.0),
+        separation=separation.masked_fill(empty, 0.0),
+        closest=torch.where(has & ~empty, closest + 1, torch.zeros_like(closest)),
+        identified=identified & ~empty,
+        pairs=pairs,
+        costs=c.cpu(),
+    )
+
+
+def _eye_like(rotation: Tensor, translation: Tensor) -> Tensor:
+    """``(1, R, 4, 4)`` identities: frame 0's poses."""
+    eye = torch.eye(4, dtype=rotation.dtype, device=rotation.device)
+    return eye.expand(1, rotation.shape[1], 4, 4)
+
+
+def merge_targets(evidence: PartEvidence, sizes: Tensor, merge_cost: float) -> dict[int, int]:
+    """Which parts to fold into which in one round: the pairs that cannot be told apart, cheapest first, each part
+    in at most one merge (a matching), the smaller folded into the larger.
+
+    One merge per part and round, because costs are of pairs: a piece across a joint merges cheaply with either
+    side, and folding every cheap pair at once would join the two links through it. The next round's EM
+    reassigns the voxels and tests the new pairs. Empty parts go to 0.
+
+    Args:
+        evidence: the parts' :class:`PartEvidence` (with ``pairs`` and ``costs``); sizes: ``(R,)`` voxels of each
+            part; merge_cost: the threshold.
+
+    Returns:
+        ``{part: the part it joins}``, labels 1..R (0: none), for every part that goes.
+    """
+    count = sizes.tolist()
+    out = {p: 0 for p in range(1, len(count) + 1) if count[p - 1] == 0}
+    if evidence.pairs is None or evidence.costs is None:
+        return out
+    used: set[int] = set(out)
+    for k in torch.argsort(evidence.costs, stable=True).tolist():
+        if not float(evidence.costs[k]) < merge_cost:
+            break
+        a, b = (int(x) + 1 for x in evidence.pairs[k])
+        if a in used or b in used:
+            continue
+        big, small = (a, b) if count[a - 1] >= count[b - 1] else (b, a)
+        out[small] = big
+        used.update((a, b))
+    return out

@@ -1,0 +1,225 @@
+r"""The parts the motion shows: merge what cannot be told apart, refit, and the automatic part count.
+
+``fit(parts="auto", max_parts=N)`` over-segments -- EM with N parts, which cuts large links into pieces that move
+as one -- then repeatedly folds every part that is not *identified* (:mod:`artiseg.core.confidence`: one rigid motion explains it and some
+neighbour within ``parts.merge_cost`` voxel^2 per voxel and frame of what their own motions do) into the
+neighbour it cannot be told from, and reruns EM from the merged labels and poses, until every part is identified
+(at most ``parts.rounds`` rounds). The criterion is the anchors' (over-segment, then merge parts whose relative
+motion is near-rigid), measured as the cost of the merge per voxel and frame, so that it does not grow with the
+number of frames as a summed likelihood test would.
+
+With a given count R the same test names the parts the data cannot fill; with ``parts.unidentified="merge"``
+(``"keep"``, only naming them, is the default) they are folded into the part they follow, EM reruns with the others, and the result keeps R parts, the
+folded ones empty (no voxels, the poses of the part they joined) and flagged (``FitResult.confidence``).
+
+Shape:
+    T frames, R parts, P frame-0 object voxels.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+
+import torch
+from torch import Tensor
+
+from ..config.fit import FitConfig
+from .confidence import PartEvidence, merge_targets, part_evidence
+from .em import run_em
+from .mstep import PoseProblem
+from .state import EMState, InitialGuess, PoseStepInfo
+
+__all__ = ["Settled", "evidence_of", "settle_parts"]
+
+log = logging.getLogger("artiseg")
+
+
+@dataclasses.dataclass(frozen=True)
+class Settled:
+    """The outcome of :func:`settle_parts`.
+
+    Attributes:
+        state: the final EM state (R parts: the given count, or the chosen one for ``auto``).
+        evidence: its parts' :class:`~artiseg.core.confidence.PartEvidence`.
+        tried: ``(parts, identified parts)`` of every EM run, in order.
+        folded: ``{part: the part it joined}`` (labels of ``state``) for the parts left empty by a merge with a
+            given count; empty for ``auto``.
+    """
+
+    state: EMState
+    evidence: PartEvidence
+    tried: tuple[tuple[int, int], ...]
+    folded: dict[int, int]
+
+
+def _own(state: EMState) -> Tensor:
+    """``(P,)`` the most probable label 0..R of every object voxel."""
+    return state.posterior.argmax(0)
+
+
+def evidence_of(
+    state: EMState, problem: PoseProblem, flat: Tensor, shape: tuple[int, int, int], voxel: float, config: FitConfig
+) -> PartEvidence:
+    """The :class:`~artiseg.core.confidence.PartEvidence` of a finished state (``state.squares`` set)."""
+    assert state.squares is not None  # set by EMEngine.finish
+    own = _own(state)
+    grid = own.new_zeros(shape[0] * shape[1] * shape[2])
+    grid[flat] = own
+    opts = config.parts
+    later = problem.frames(slice(1, None))
+    return part_evidence(
+        later, state.rotation[1:], state.translation[1:], state.squares, own, grid.reshape(shape), voxel,
+        decided_margin=opts.decided_margin, merge_cost=opts.merge_cost, iterations=config.pose.final_iterations,
+    )  # fmt: skip
+
+
+def settle_parts(
+    state: EMState, problem: PoseProblem, final: PoseProblem, flat: Tensor, shape: tuple[int, int, int],
+    config: FitConfig, *, voxel: float, auto: bool, timings: dict[str, float],
+) -> Settled:  # fmt: skip
+    """Merge the parts of a finished state that the motion does not tell apart, and rerun EM (module docstring).
+
+    Args:
+        state: EM's finished state with R parts; problem, final: EM's pose problems; flat ``(P,)``, shape: the
+            object voxels on the ``(D, H, W)`` grid; voxel: the smallest spacing.
+        auto: the part count is the fit's to choose (the result has the merged count); else the result keeps R
+            parts, the folded ones empty (``parts.unidentified="merge"``) or as they are (``"keep"``).
+        timings: ``merge`` is set to the seconds spent here.
+
+    Returns:
+        A :class:`Settled`.
+    """
+    tic = time.perf_counter()
+    parts = state.posterior.shape[0] - 1
+    evidence = evidence_of(state, final, flat, shape, voxel, config)
+    tried = [(parts, int(evidence.identified.sum()))]
+    origin = list(range(1, parts + 1))  # the given count's label of each current part
+    joined: dict[int, int] = {}  # given label -> the given label it was folded into
+    merging = auto or config.parts.unidentified.value == "merge"
+    for _ in range(config.parts.rounds if merging else 0):
+        own = _own(state)
+        sizes = torch.bincount(own, minlength=state.posterior.shape[0])[1:].cpu()
+        targets = merge_targets(evidence, sizes, config.parts.merge_cost)
+        if not any(targets.values()):  # nothing to merge (an empty part alone is named by the fit's warning)
+            break
+        keep = [p for p in range(1, len(sizes) + 1) if p not in targets]
+        if not keep:
+            break
+        for p, q in targets.items():
+            joined[origin[p - 1]] = origin[q - 1] if q else 0
+        log.info("parts %s cannot be told apart from %s: merged, EM again with %d parts",
+                 list(targets), list(targets.values()), len(keep))  # fmt: skip
+        new_of = torch.zeros(len(sizes) + 1, dtype=torch.long)
+        for k, p in enumerate(keep):
+            new_of[p] = k + 1
+        for p, q in targets.items():
+            new_of[p] = new_of[q] if q else 0
+        idx = torch.tensor([p - 1 for p in keep], device=state.rotation.device)
+        initial = InitialGuess(new_of.to(own.device)[own], state.rotation[:, idx], state.translation[:, idx])
+        origin = [origin[p - 1] for p in keep]
+        sub: dict[str, float] = {}
+        state = run_em(problem, flat, shape, len(keep), config, voxel=voxel, final_problem=final, initial=initial,
+                       timings=sub)  # fmt: skip
+        evidence = evidence_of(state, final, flat, shape, voxel, config)
+        tried.append((len(keep), int(evidence.identified.sum())))
+    if auto and len(tried) > 1:
+        state, evidence = _fresh_start(state, evidence, problem, final, flat, shape, config, voxel, tried)
+    folded: dict[int, int] = {}
+    if not auto and len(origin) < parts:
+        state, evidence, folded = _expand(state, evidence, origin, joined, parts)
+    timings["merge"] = time.perf_counter() - tic
+    return Settled(state, evidence, tuple(tried), folded)
+
+
+def _fresh_start(
+    state: EMState, evidence: PartEvidence, problem: PoseProblem, final: PoseProblem, flat: Tensor,
+    shape: tuple[int, int, int], config: FitConfig, voxel: float, tried: list[tuple[int, int]],
+) -> tuple[EMState, PartEvidence]:  # fmt: skip
+    """The merged state, or EM with the chosen count from the automatic start where that explains the data
+    better (the higher expected log-likelihood of EM's last iteration) with every part identified: merged pieces
+    can leave EM in a poorer optimum than a start that knows the count."""
+    count = state.posterior.shape[0] - 1
+    other = run_em(problem, flat, shape, count, config, voxel=voxel, final_problem=final, timings={})
+    other_evidence = evidence_of(other, final, flat, shape, voxel, config)
+    tried.append((count, int(other_evidence.identified.sum())))
+    score = state.history[-1].expected_loglik if state.history else float("-inf")
+    other_score = other.history[-1].expected_loglik if other.history else float("-inf")
+    log.info("parts=auto, %d parts: merged start %.1f, automatic start %.1f (expected log-likelihood)",
+             count, score, other_score)  # fmt: skip
+    if bool(other_evidence.identified.all()) and other_score > score:
+        return other, other_evidence
+    return state, evidence
+
+
+def _final_part(joined: dict[int, int], p: int) -> int:
+    """Where the given label ``p`` ended after all the merges (0: nowhere, an empty part)."""
+    while p in joined:
+        p = joined[p]
+        if p == 0:
+            return 0
+    return p
+
+
+def _expand(
+    state: EMState, evidence: PartEvidence, origin: list[int], joined: dict[int, int], parts: int
+) -> tuple[EMState, PartEvidence, dict[int, int]]:
+    """The state of the kept parts (given labels ``origin``) back on all R given parts: every folded part empty,
+    with the poses, noise levels and squares of the part it joined (identity poses if it joined none)."""
+    slot = {g: k for k, g in enumerate(origin)}  # given label -> index among the kept parts
+    source = []  # for each given part 1..R: the kept part whose values it takes, or -1
+    folded = {}
+    for g in range(1, parts + 1):
+        if g in slot:
+            source.append(slot[g])
+            continue
+        end = _final_part(joined, g)
+        folded[g] = end
+        source.append(slot[end] if end in slot else -1)
+    src = torch.tensor(source, device=state.rotation.device)
+    take = src.clamp(min=0)
+    have = (src >= 0).to(state.rotation.dtype)
+
+    def parts_axis(x: Tensor, dim: int, fill: Tensor | float) -> Tensor:
+        out = x.index_select(dim, take)
+        mask = (src < 0).view([-1 if d == dim else 1 for d in range(out.ndim)])
+        return torch.where(mask, torch.as_tensor(fill, dtype=x.dtype, device=x.device), out)
+
+    eye = torch.eye(3, dtype=state.rotation.dtype, device=state.rotation.device)
+    rotation = parts_axis(state.rotation, 1, 0.0) + (1 - have).view(1, -1, 1, 1) * eye
+    translation = parts_axis(state.translation, 1, 0.0)
+    posterior = torch.cat([state.posterior[:1], parts_axis(state.posterior[1:], 0, 0.0)])
+    is_kept = torch.tensor([g in slot for g in range(1, parts + 1)], device=posterior.device)
+    posterior[1:][~is_kept] = 0.0
+    alpha = torch.cat([state.alpha[:1], parts_axis(state.alpha[1:], 0, float(state.alpha[1:].min()))])
+    info = state.frame_info
+    frame_info = None if info is None else PoseStepInfo(
+        parts_axis(info.iterations, 1, 0), parts_axis(info.converged, 1, True), parts_axis(info.cost, 1, 0.0)
+    )  # fmt: skip
+    squares = None if state.squares is None else parts_axis(state.squares, 0, float("inf"))
+    expanded = dataclasses.replace(
+        state, rotation=rotation, translation=translation, sigma=parts_axis(state.sigma, 1, float(state.sigma.min())),
+        alpha=alpha, posterior=posterior, frame_info=frame_info, squares=squares,
+        inlier=None,
+    )  # fmt: skip
+    k = evidence.closest.cpu()
+    per = dict(
+        decided=parts_axis(evidence.decided.cpu(), 0, 0.0),
+        merge_cost=parts_axis(evidence.merge_cost.cpu(), 0, 0.0),
+        separation=parts_axis(evidence.separation.cpu(), 0, 0.0),
+        identified=parts_axis(evidence.identified.cpu(), 0, False),
+    )
+    # the kept parts' neighbours, renamed to the given labels; a folded part names the part it joined
+    names = torch.tensor([0, *origin])
+    closest = names[parts_axis(k, 0, 0)]
+    for g, end in folded.items():
+        per["decided"][g - 1] = 0.0
+        per["merge_cost"][g - 1] = 0.0
+        per["separation"][g - 1] = 0.0
+        per["identified"][g - 1] = False
+        closest[g - 1] = end
+    out = PartEvidence(
+        evidence.margin, per["decided"], per["merge_cost"], per["separation"], closest, per["identified"]
+    )
+    return expanded, out, folded

@@ -1,0 +1,176 @@
+"""The confidence of a fit without ground truth (artiseg.core.confidence), the parts the motion cannot tell apart,
+and the automatic part count (artiseg.core.partcount)."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+import artiseg
+from artiseg.core.confidence import (
+    PartEvidence,
+    merge_targets,
+    neighbour_parts,
+    voxel_margins,
+)
+from artiseg.errors import InputError, ResultFileError
+
+
+def test_voxel_margins_are_the_best_other_part_minus_the_own():
+    squares = torch.tensor([[1.0, 5.0, 2.0, 0.0], [3.0, 1.0, 9.0, 0.0], [4.0, 2.0, 1.5, 0.0]], dtype=torch.float64)
+    own = torch.tensor([1, 2, 3, 0])
+    m = voxel_margins(squares, own)
+    assert m[:3].tolist() == [2.0, 1.0, 0.5] and torch.isnan(m[3])
+    one = voxel_margins(squares[:1], torch.tensor([1, 1, 0, 1]))
+    assert torch.isinf(one[0]) and torch.isnan(one[2])
+
+
+def test_neighbours_are_parts_that_share_a_face():
+    labels = torch.zeros(4, 4, 4, dtype=torch.long)
+    labels[0, 0, 0:2] = 1
+    labels[0, 0, 2] = 2  # touches 1 along the last axis
+    labels[3, 3, 3] = 3  # touches nothing
+    labels[1, 0, 2] = 4  # touches 2 along the first axis
+    touch = neighbour_parts(labels, 4)
+    assert touch.tolist() == [
+        [False, True, False, False],
+        [True, False, False, True],
+        [False, False, False, False],
+        [False, True, False, False],
+    ]
+
+
+def _evidence(pairs, costs, parts):
+    z = torch.zeros(parts, dtype=torch.float64)
+    return PartEvidence(z, z, z, z, torch.zeros(parts, dtype=torch.long), torch.ones(parts, dtype=torch.bool),
+                        torch.tensor(pairs), torch.tensor(costs, dtype=torch.float64))  # fmt: skip
+
+
+def test_merges_take_the_cheapest_pairs_one_per_part_and_keep_the_larger_label():
+    # a chain of pieces 1-2-3-4, all cheap: one round merges the cheapest pair 2-3 (3 into the larger 2), and
+    # neither 1 nor 4 joins through it; they wait for the next round's EM
+    ev = _evidence([[0, 1], [1, 2], [2, 3]], [0.01, 0.005, 0.02], 5)
+    sizes = torch.tensor([10, 30, 20, 5, 0])
+    assert merge_targets(ev, sizes, 0.1) == {3: 2, 5: 0}
+    ev = _evidence([[0, 1], [1, 2], [2, 3]], [0.01, 0.05, 0.02], 5)
+    assert merge_targets(ev, sizes, 0.1) == {1: 2, 4: 3, 5: 0}  # two disjoint pairs merge in one round
+    assert merge_targets(ev, sizes, 0.004) == {5: 0}  # none below the threshold; the empty part goes
+    assert merge_targets(_evidence([[0, 1]], [0.05], 2), torch.tensor([3, 8]), 0.1) == {1: 2}
+
+
+def test_merge_targets_cheapest_first():
+    ev = _evidence([[0, 1], [1, 2]], [0.03, 0.01], 3)
+    assert merge_targets(ev, torch.tensor([5, 9, 7]), 0.1) == {3: 2}  # 2-3 first; 1 waits for the next round
+
+
+@pytest.fixture(scope="module")
+def chain3():
+    """The paper's arm, 31 frames of 32^3: (volumes, labels, poses, spacing). Its motion decides most voxels (a
+    short or small motion does not: a 3-link chain turning 40 degrees over 9 frames of 24^3 leaves two thirds of
+    every link's voxels undecided, and the merge test rightly calls its links inseparable)."""
+    arm = artiseg.make_arm(frames=31, grid=32)
+    return arm.volumes, arm.labels, arm.poses, arm.spacing
+
+
+def _fit(vols, parts, sp, **kw):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        r = artiseg.fit(vols, parts, spacing=sp, **kw)
+    return r, [str(w.message) for w in caught]
+
+
+@pytest.mark.slow
+def test_a_true_part_cut_in_two_is_flagged_and_merged_back(chain3):
+    vols, labels, poses, sp = chain3
+    split = labels.clone()
+    moving = labels == 2  # the forearm: its far half as part 4
+    far = torch.nonzero(moving).double()
+    axis = int(far.std(0).argmax())  # along its length
+    cut = far[:, axis].median()
+    index = torch.arange(labels.shape[axis]).view([-1 if a == axis else 1 for a in range(3)])
+    split[moving & (index > cut)] = 4
+    start = torch.cat([poses, poses[:, 1:2]], 1)
+    r, warned = _fit(vols, 4, sp, init_labels=split, init_poses=start)
+    c = r.confidence
+    assert c.identified.tolist()[0] and c.identified.tolist()[2], c  # the upper arm and the hand
+    lost = c.unidentified()
+    assert lost and set(lost) <= {2, 4} and all(q in (2, 4) for q in lost.values()), lost
+    assert any("does not tell apart" in w for w in warned)
+    assert float(c.merge_cost[0]) >= 0.1 and float(c.merge_cost[lost.popitem()[0] - 1]) < 0.1
+    # parts.unidentified=merge: the result keeps 4 parts, the folded one empty, with its partner's poses
+    cfg = artiseg.config_from_dict({"parts": {"unidentified": "merge"}})
+    m, warned = _fit(vols, 4, sp, init_labels=split, init_poses=start, config=cfg)
+    sizes = [int((m.labels == k).sum()) for k in range(1, 5)]
+    gone = [k + 1 for k, n in enumerate(sizes) if n == 0]
+    assert len(gone) == 1 and gone[0] in (2, 4) and m.parts == 4
+    kept = 6 - gone[0]
+    assert torch.equal(m.poses[:, gone[0] - 1], m.poses[:, kept - 1])
+    assert not bool(m.confidence.identified[gone[0] - 1]) and int(m.confidence.closest[gone[0] - 1]) == kept
+    assert any("folded" in w and f"part {gone[0]} from {kept}" in w for w in warned)
+    acc = artiseg.evaluate(m.labels, labels).accuracy
+    assert acc >= 0.9, acc
+
+
+@pytest.mark.slow
+def test_auto_chooses_the_parts_the_motion_shows(chain3, tmp_path):
+    vols, labels, _, sp = chain3
+    r, _ = _fit(vols, "auto", sp, max_parts=6)
+    assert r.parts == 3, r.part_count
+    pc = r.part_count
+    assert pc.chosen == 3 and pc.max_parts == 6 and pc.tried[0][0] == 6 and pc.tried[-1][0] == 3
+    assert bool(r.confidence.identified.all())
+    assert artiseg.evaluate(r.labels, labels).accuracy >= 0.9
+    back = artiseg.FitResult.load(r.save(tmp_path / "r.npz"))
+    assert back.part_count == pc
+    for name in ("margin", "decided", "merge_cost", "separation", "closest", "identified"):
+        a, b = getattr(back.confidence, name), getattr(r.confidence, name)
+        assert torch.equal(a.to(b.dtype), b) or torch.allclose(a.double(), b.double(), equal_nan=True), name
+
+
+def test_the_part_count_arguments_are_checked(chain3):
+    vols, labels, _, sp = chain3
+    with pytest.raises(InputError, match="whole number >= 1 or 'auto'"):
+        artiseg.fit(vols, "many", spacing=sp)
+    with pytest.raises(InputError, match="max_parts is the ceiling"):
+        artiseg.fit(vols, 3, spacing=sp, max_parts=5)
+    with pytest.raises(InputError, match="chooses its own start"):
+        artiseg.fit(vols, "auto", spacing=sp, init_labels=labels)
+    with pytest.raises(artiseg.ConfigError, match="parts.max_parts"):
+        artiseg.config_from_dict({"parts": {"max_parts": 0}})
+    with pytest.raises(artiseg.ConfigError, match="parts.unidentified"):
+        artiseg.config_from_dict({"parts": {"unidentified": "drop"}})
+
+
+@pytest.fixture(scope="module")
+def small_fit(chain3):
+    vols, _, _, sp = chain3
+    return _fit(vols, 3, sp)[0]
+
+
+def test_confidence_in_the_file_and_damaged_confidence_refused(small_fit, tmp_path):
+    c = small_fit.confidence
+    assert c is not None and c.margin.shape == small_fit.labels.shape
+    assert bool(torch.isnan(c.margin[small_fit.labels == 0]).all())
+    assert bool((~torch.isnan(c.margin[small_fit.labels > 0])).all())
+    assert c.identified.shape == (small_fit.parts,) and 0.0 <= c.decided_fraction() <= 1.0
+    assert "voxels decided by the motion" in c.summary()
+    back = artiseg.FitResult.load(small_fit.save(tmp_path / "r.npz"))
+    assert torch.allclose(back.confidence.margin, c.margin, equal_nan=True)
+    assert torch.equal(back.confidence.identified, c.identified)
+    for key, value in (("part_identified", np.ones(small_fit.parts + 1, bool)), ("margin", np.zeros((2, 2, 2)))):
+        arrays = small_fit.arrays()
+        arrays[key] = value
+        np.savez(tmp_path / "bad.npz", **arrays)
+        with pytest.raises(ResultFileError, match=f"{key}.*the file is damaged"):
+            artiseg.FitResult.load(tmp_path / "bad.npz")
+    arrays = small_fit.arrays()
+    del arrays["part_merge_cost"]
+    np.savez(tmp_path / "part.npz", **arrays)
+    with pytest.raises(ResultFileError, match="incomplete"):
+        artiseg.FitResult.load(tmp_path / "part.npz")
+    for key in ("margin", "part_decided", "part_merge_cost", "part_separation", "part_closest", "part_identified",
+                "decided_margin"):  # fmt: skip
+        arrays.pop(key, None)
+    np.savez(tmp_path / "old.npz", **arrays)  # a file from before the confidence
+    assert artiseg.FitResult.load(tmp_path / "old.npz").confidence is None
