@@ -2,17 +2,20 @@
 
 - :mod:`~artiseg.hull.cameras`: OpenCV cameras and projection;
 - :mod:`~artiseg.hull.carving`: the carve (volume intersection);
-- :mod:`~artiseg.hull.silhouettes`: silhouette files (an ``.npz``, or a folder of masks with ``cameras.json``);
+- :mod:`~artiseg.hull.camera_files`: the camera files of a folder (``cameras.json``, COLMAP text, NeRF
+  ``transforms.json``) and their axis conventions;
+- :mod:`~artiseg.hull.silhouettes`: silhouette files (an ``.npz``, or a folder of masks with a camera file);
 - :mod:`~artiseg.hull.rigs`: synthetic camera rings and silhouettes rendered from volumes (the carved scenes).
 """
 
 from __future__ import annotations
 
 from ..config.carve import CarveOptions, OutsideImage, Unseen
+from .camera_files import CameraFormat, read_camera_file, write_camera_file
 from .cameras import Cameras, grid_box, project
 from .carving import carve
 from .rigs import arm_cameras, camera_ring, carve_synthetic, render_silhouettes
-from .silhouettes import is_silhouettes, load_sequence, load_silhouettes
+from .silhouettes import is_silhouettes, load_sequence, load_silhouettes, save_silhouette_folder
 
 __all__ = [
     "Cameras",
@@ -29,4 +32,8 @@ __all__ = [
     "load_sequence",
     "arm_cameras",
     "carve_synthetic",
+    "CameraFormat",
+    "read_camera_file",
+    "write_camera_file",
+    "save_silhouette_folder",
 ]

@@ -7,7 +7,7 @@ import os
 import re
 import warnings
 import zipfile
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import numpy as np
 import torch
@@ -15,12 +15,14 @@ from torch import Tensor
 
 from ..config.carve import CarveOptions
 from ..errors import InputError, InputTypeError
-from ..io.readers import native, read_json, read_npz, reading
+from ..io.readers import native, read_npz, reading
+from ..io.staging import staged_folder
 from ..io.volumes import VolumeSequence, load_volumes
+from .camera_files import CameraFile, CameraFormat, read_camera_file, write_camera_file
 from .cameras import Cameras
 from .carving import carve as carve_hulls
 
-__all__ = ["is_silhouettes", "load_silhouettes", "load_sequence"]
+__all__ = ["is_silhouettes", "load_silhouettes", "load_sequence", "save_silhouette_folder", "check_output_folder"]
 
 log = logging.getLogger("artiseg")
 
@@ -31,8 +33,11 @@ def load_silhouettes(path: str | Path) -> tuple[Tensor, Cameras, Tensor, Tensor]
     ``.npz``: ``masks`` ``(T, C, H, W)``, ``K`` ``(C, 3, 3)``, ``Rt`` ``(C, 3, 4)``, ``bounds`` ``(2, 3)``,
     ``resolution`` ``(3,)``.
 
-    Folder: ``cameras.json`` and one subfolder per camera (named as in the JSON) holding one binary mask image
-    per frame (PNG, sorted by name; the same names in every folder)::
+    Folder: one camera file (:mod:`~artiseg.hull.camera_files`: ``cameras.json``, COLMAP's ``cameras.txt`` +
+    ``images.txt``, or NeRF's ``transforms.json``) and the masks, either one subfolder per camera (named as its
+    image, extension dropped) holding one binary mask image per frame (sorted by the numbers in their names; the
+    same names in every folder), or one subfolder per frame holding every camera's mask under its image name.
+    ``cameras.json``::
 
         {"bounds": [[x0, y0, z0], [x1, y1, z1]], "resolution": [D, H, W],
          "cameras": [{"name": "cam0", "K": [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
@@ -117,64 +122,75 @@ def _camera_masks(paths: list[Path]) -> list[np.ndarray]:
 
 
 def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
-    meta_path = folder / "cameras.json"
-    if not meta_path.is_file():
-        raise InputError(f"{folder} has no cameras.json (see the README for its format)")
+    rig = read_camera_file(folder)
+    frames = _mask_paths(folder, rig)
+    masks = _read_masks(folder, frames, rig.names)
+    h, w = masks.shape[-2:]
+    for c, size in enumerate(rig.sizes):
+        if size is not None and size != (h, w):
+            raise InputError(f"{rig.path}: camera {rig.names[c]!r} is {size[1]}x{size[0]} pixels (w x h) but its "
+                             f"masks ({frames[c][0].relative_to(folder)}, ...) are {w}x{h}; save the masks at the "
+                             "calibration's size, or scale the intrinsics with them")  # fmt: skip
+    return masks, rig.cameras((int(h), int(w))), rig.bounds, rig.resolution
 
-    def invalid(err: Exception) -> InputError:
-        return InputError(f"{meta_path} is not a valid camera file ({err.__class__.__name__}: {err}); see the README")
 
-    meta = read_json(meta_path, "a camera file (JSON; see the README)")
-    try:
-        cams = meta["cameras"]
-    except (KeyError, TypeError) as err:
-        raise invalid(err) from None
-    if isinstance(cams, list) and not cams:
-        raise InputError(f"{meta_path} lists no cameras; carving needs at least one (see the README)")
-    if not isinstance(cams, list):
-        raise invalid(TypeError("'cameras' must be a list"))
-    k_list, rt_list, names = [], [], []
-    for n, cam in enumerate(cams):
-        name = str(cam.get("name", f"#{n}")) if isinstance(cam, dict) else f"#{n}"
-        parts = {}
-        for key, shape in (("K", (3, 3)), ("R", (3, 3)), ("t", (3,))):
-            try:
-                value = np.asarray(cam[key], dtype=np.float64)
-            except (ValueError, KeyError, TypeError) as err:
-                raise InputError(f"{meta_path}: camera {name!r} has no valid {key!r} ({err.__class__.__name__}: "
-                                 f"{err}); see the README") from None  # fmt: skip
-            if value.size != int(np.prod(shape)):  # nested or flat, any layout of the right count (t as 3x1 too)
-                want = "x".join(map(str, shape))
-                raise InputError(f"{meta_path}: camera {name!r} has a {key!r} of shape {value.shape}; it must "
-                                 f"be {want} (see the README)")  # fmt: skip
-            parts[key] = value.reshape(shape)
-        if "name" not in cam:
-            raise InputError(f"{meta_path}: camera {name} has no 'name' (the folder of its masks)")
-        if not isinstance(cam["name"], str) or name in ("", ".", "..") or "/" in name or "\\" in name:
-            raise InputError(f"{meta_path}: camera name {cam['name']!r} is not the name of a folder beside "
-                             "cameras.json (one name, no path)")  # fmt: skip
-        if name in names:
-            raise InputError(
-                f"{meta_path}: two cameras are named {name!r}; each camera needs its own name (and folder)"
-            )
-        k_list.append(parts["K"])
-        rt_list.append(np.concatenate([parts["R"], parts["t"][:, None]], axis=1))
-        names.append(name)
-    k, rt = torch.from_numpy(np.stack(k_list)), torch.from_numpy(np.stack(rt_list))
-    box = {}
-    for key, form in (("bounds", "[[x0, y0, z0], [x1, y1, z1]]"), ("resolution", "[D, H, W]")):
-        try:
-            box[key] = torch.from_numpy(np.asarray(meta[key], dtype=np.float64))
-        except KeyError:
-            raise InputError(f"{meta_path} has no {key!r} ({form}); see the README") from None
-        except (ValueError, TypeError, OverflowError):
-            raise InputError(f"{meta_path}: {key!r} must be numbers, {form}, got {meta[key]!r:.80}") from None
-    bounds, resolution = box["bounds"], box["resolution"]
+def _mask_files(directory: Path, cache: dict[Path, dict[str, list[Path]]]) -> dict[str, list[Path]]:
+    """The mask images of ``directory`` by their names without extension (hidden files skipped)."""
+    if directory not in cache:
+        found: dict[str, list[Path]] = {}
+        if directory.is_dir():
+            for p in directory.iterdir():
+                if p.suffix.lower() in _MASK_SUFFIXES and not p.name.startswith(".") and p.is_file():
+                    found.setdefault(p.stem, []).append(p)
+        cache[directory] = found
+    return cache[directory]
+
+
+def _mask_paths(folder: Path, rig: CameraFile) -> list[list[Path]]:
+    """The mask files ``[camera][frame]`` of a folder, in one of two layouts:
+
+    - one folder per camera, named as its image (``cam0/`` for ``cam0`` or ``cam0.png``), holding one mask per
+      frame under the same names in every camera's folder, in the order of the numbers in them;
+    - one folder per frame (in the order of the numbers in their names), each holding every camera's mask under its
+      image name (``0007/cam0.png``; a COLMAP or NeRF model names the images of one frame).
+    """
+    names, source = rig.names, rig.path.name
+    if all((folder / n).is_dir() for n in names):
+        return _per_camera(folder, names, source)
+    cache: dict[Path, dict[str, list[Path]]] = {}
+
+    def mask(frame: Path, name: str) -> list[Path]:
+        return _mask_files((frame / name).parent, cache).get(PurePosixPath(name).name, [])
+
+    candidates = [d for d in folder.iterdir() if d.is_dir() and not d.name.startswith(".")]
+    frame_dirs = sorted((d for d in candidates if any(mask(d, n) for n in names)), key=lambda d: (_natural(d), d.name))
+    if not frame_dirs and any(mask(folder, n) for n in names):
+        frame_dirs = [folder]  # one frame: the masks beside the camera file
+    missing = [n for n in names if not (folder / n).is_dir()]
+    if not frame_dirs or len(missing) < len(names):
+        shown = ", ".join(repr(n) for n in missing[:5]) + (", ..." if len(missing) > 5 else "")
+        raise InputError(f"camera(s) {shown} of {source} match no masks: there is no folder {folder / missing[0]} (one "
+                         f"mask per frame) and no frame folder holds {missing[0]}.png; give every camera a folder "
+                         "named as its image (extension dropped), or every frame a folder of its own holding the "
+                         "masks under the images' names")  # fmt: skip
+    out: list[list[Path]] = [[] for _ in names]
+    for d in frame_dirs:
+        for c, n in enumerate(names):
+            found = mask(d, n)
+            if len(found) > 1:
+                raise InputError(f"{d}: camera {n!r} has {len(found)} masks ({', '.join(p.name for p in found)}); "
+                                 "keep one")  # fmt: skip
+            if not found:
+                raise InputError(f"frame folder {d} lacks the mask of camera {n!r} ({n}.png); every frame needs one "
+                                 "mask per camera")  # fmt: skip
+            out[c].append(found[0])
+    return out
+
+
+def _per_camera(folder: Path, names: tuple[str, ...], source: str) -> list[list[Path]]:
     frames: list[list[Path]] = []
     for name in names:
         sub = folder / name
-        if not sub.is_dir():
-            raise InputError(f"camera {name!r} of cameras.json has no folder {sub}")
         frames.append(
             sorted(
                 (p for p in sub.iterdir() if p.suffix.lower() in _MASK_SUFFIXES and not p.name.startswith(".")),
@@ -194,16 +210,22 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
             raise InputError(
                 f"camera {name!r} and camera {names[0]!r} differ in frames: {', '.join(lacking[:5])}; every camera needs one mask per frame"
             )
-    # a folder beside the cameras that holds the same frames is a camera that cameras.json forgot; other folders
+    # a folder beside the cameras that holds the same frames is a camera that the camera file forgot; other folders
     # (previews, exports, hidden ones) are not cameras
+    listed = {PurePosixPath(n).parts[0] for n in names}
     unlisted = sorted(
         d.name for d in folder.iterdir()
-        if d.is_dir() and not d.name.startswith(".") and d.name not in names and stems[0]
+        if d.is_dir() and not d.name.startswith(".") and d.name not in listed and stems[0]
         and sorted(p.name for p in d.iterdir() if p.suffix.lower() in _MASK_SUFFIXES) == sorted(stems[0])
     )  # fmt: skip
     if unlisted:
         raise InputError(f"{folder}: folder(s) {', '.join(unlisted)} hold the same frames as the cameras but "
-                         "cameras.json has no camera of that name; add their calibration or move them out")  # fmt: skip
+                         f"{source} has no camera of that name; add their calibration or move them out")  # fmt: skip
+    return frames
+
+
+def _read_masks(folder: Path, frames: list[list[Path]], names: tuple[str, ...]) -> Tensor:
+    """The masks ``(T, C, H, W)`` bool of the files ``[camera][frame]``, each checked to be binary."""
     images = []
     for f in frames:
         row = []
@@ -216,7 +238,8 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
                     "or 65535); threshold it first, e.g. (image > 127) * 255"
                 )
             if row and a.shape != row[0].shape:
-                raise InputError(f"{p} is {a.shape[1]}x{a.shape[0]} pixels but {f[0].name} of the same camera is "
+                first = f[0].name if f[0].parent == p.parent else f[0].relative_to(folder).as_posix()
+                raise InputError(f"{p} is {a.shape[1]}x{a.shape[0]} pixels but {first} of the same camera is "
                                  f"{row[0].shape[1]}x{row[0].shape[0]}; every mask of a camera needs one size")  # fmt: skip
             row.append(a > 0)
         images.append(np.stack(row))
@@ -226,8 +249,63 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
         raise InputError(f"mask images differ in size between cameras: {names[0]!r} has {shapes[0][1]}x{shapes[0][0]} "
                          f"pixels but {names[other]!r} {shapes[other][1]}x{shapes[other][0]}; every camera's images "
                          "need one size (the calibration's)")  # fmt: skip
-    masks = torch.from_numpy(np.stack(images, axis=1))
-    return masks, Cameras(k, rt, tuple(masks.shape[-2:]), names=tuple(names)), bounds, resolution
+    return torch.from_numpy(np.stack(images, axis=1))
+
+
+def save_silhouette_folder(
+    folder: str | Path, masks: Tensor, cameras: Cameras, bounds: Tensor, resolution: Tensor, *,
+    camera_format: str | CameraFormat = CameraFormat.JSON,
+) -> Path:  # fmt: skip
+    """Write silhouettes as a folder that :func:`load_silhouettes` reads: one folder of PNG masks (0/255) per camera
+    (``cam0/0000.png``, ...; the cameras' names where they have them) and the camera file in ``camera_format``
+    (:func:`~artiseg.hull.camera_files.write_camera_file`).
+
+    The folder is built in a hidden folder beside it and renamed into place, so an interrupted write leaves nothing;
+    ``folder`` must not exist or be empty.
+
+    Args:
+        folder: the output folder.
+        masks: ``(T, C, H, W)`` bool.
+        cameras: C cameras of ``(H, W)`` images.
+        bounds: ``(2, 3)`` world box; resolution: ``(3,)`` voxels.
+        camera_format: ``"json"``, ``"colmap"`` or ``"nerf"``.
+
+    Returns:
+        The folder.
+    """
+    from PIL import Image
+
+    fmt = CameraFormat.parse(camera_format)
+    masks = torch.as_tensor(masks)
+    if masks.ndim != 4 or masks.shape[1] != cameras.count or tuple(masks.shape[-2:]) != cameras.image_size:
+        raise InputError(f"masks must be (T, C, H, W) = (T, {cameras.count}, {cameras.image_size[0]}, "
+                         f"{cameras.image_size[1]}) for these cameras, got {tuple(masks.shape)}")  # fmt: skip
+    folder = Path(folder)
+    check_output_folder(folder)
+    names = list(cameras.names or [f"cam{c}" for c in range(cameras.count)])
+    digits = max(4, len(str(masks.shape[0] - 1)))
+    with staged_folder(folder, replace="all", label="silhouettes") as stage:
+        write_camera_file(stage, cameras, bounds, resolution, camera_format=fmt, names=names)
+        for c, name in enumerate(names):
+            (stage / name).mkdir(parents=True)
+            for t in range(masks.shape[0]):
+                # the staging folder is published whole or not at all, so each image needs no atomic write
+                Image.fromarray(masks[t, c].cpu().numpy().astype(np.uint8) * 255).save(
+                    stage / name / f"{t:0{digits}d}.png"
+                )
+    return folder
+
+
+def check_output_folder(folder: str | Path) -> Path:
+    """Before the work: ``folder`` is new or an empty folder (a silhouette folder is written whole, never mixed
+    with other files)."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{folder} is a file; the silhouettes are a folder: choose another name")
+    if folder.is_dir() and any(folder.iterdir()):
+        raise InputError(f"{folder} is not empty; the silhouettes go into a new or empty folder: choose another or "
+                         "empty it")  # fmt: skip
+    return folder
 
 
 def is_silhouettes(path: str | Path) -> bool:
