@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from ..errors import InputError
 from ..io.atomic import save_npz_atomic
-from .common import check_out, npz_path
+from .common import check_out, folder_path, npz_path
 
 MAX_CAMERAS = 256
+CAMERA_FORMATS = ("json", "colmap", "nerf")  # artiseg.hull.CameraFormat's values, here so that --help needs no torch
 
 
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -34,11 +36,18 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument(
         "--image-size", type=int, help="with --cameras: images of this many pixels square, 8 to 8192 (default 256)"
     )
+    p.add_argument("--silhouettes", type=folder_path, metavar="FOLDER", help="with --cameras: also write the "
+                   "silhouettes as a folder of PNG masks, one subfolder per camera, and a camera file (a new or empty "
+                   "folder)")  # fmt: skip
+    p.add_argument("--camera-format", choices=CAMERA_FORMATS, help="the camera file of --silhouettes: "
+                   "json (cameras.json, default), colmap (sparse/0/cameras.txt + images.txt, grid.json) or nerf "
+                   "(transforms.json)")  # fmt: skip
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..hull import arm_cameras, grid_box, render_silhouettes
+    from ..hull import arm_cameras, grid_box, render_silhouettes, save_silhouette_folder
+    from ..hull.silhouettes import check_output_folder
     from ..scenes.arm import make_arm
 
     check_out(args.out)
@@ -48,6 +57,16 @@ def run(args: argparse.Namespace) -> int:
     if args.image_size is not None and not args.cameras:
         raise InputError("--image-size: the size of the cameras' images, but no --cameras were asked for; add "
                          "--cameras N or drop it")  # fmt: skip
+    if args.silhouettes is not None and not args.cameras:
+        raise InputError("--silhouettes: a folder of the cameras' silhouettes, but no --cameras were asked for; add "
+                         "--cameras N or drop it")  # fmt: skip
+    if args.camera_format is not None and args.silhouettes is None:
+        raise InputError("--camera-format: the camera file of the --silhouettes folder, but no --silhouettes folder "
+                         "was given; add --silhouettes FOLDER or drop it")  # fmt: skip
+    if args.silhouettes is not None:
+        if Path(args.silhouettes).resolve() == Path(args.out).resolve():
+            raise InputError(f"--silhouettes {args.silhouettes} is --out too; give the folder another name")
+        check_output_folder(args.silhouettes)
     image_size = 256 if args.image_size is None else args.image_size
     if not 8 <= image_size <= 8192:  # before the scene is made: 8192 pixels square is 64 MiB a mask already
         raise InputError(f"--image-size must be 8 to 8192 pixels, got {image_size}")
@@ -82,6 +101,10 @@ def run(args: argparse.Namespace) -> int:
         arrays.update(masks=masks.numpy(), K=cams.K.numpy(), Rt=cams.Rt.numpy(), bounds=bounds.numpy(),
                       resolution=resolution.numpy())  # fmt: skip
         what = f"volumes and silhouettes from {args.cameras} cameras"
+    if args.silhouettes is not None:
+        fmt = args.camera_format or "json"
+        save_silhouette_folder(args.silhouettes, masks, cams, bounds, resolution, camera_format=fmt)
+        print(f"wrote {args.silhouettes}: the silhouettes of {args.cameras} cameras, camera file {fmt}")
     out = save_npz_atomic(args.out, arrays)
     print(f"wrote {out}: {args.name or 'arm'} {what}, {args.frames} frames of {args.grid}^3, "
           f"{len(scene.part_names)} parts: {', '.join(scene.part_names)}")  # fmt: skip
