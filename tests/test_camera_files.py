@@ -16,6 +16,7 @@ import torch
 from PIL import Image
 
 from artiseg.cli import main
+from artiseg.core.grid import voxel_centres
 from artiseg.errors import InputError
 from artiseg.hull import (
     CameraFormat,
@@ -178,6 +179,17 @@ def _carve(folder):
     return masks, cams, carve(masks, cams, bounds, resolution).volumes
 
 
+def ties(seq, cams):
+    """``(D, H, W)`` the voxels whose centre projects within float64 rounding (1e-9 pixel: 1e5 ulps of a
+    100-pixel coordinate) of a pixel's edge in some camera: there a camera converted through a quaternion or an
+    inverted camera-to-world matrix (a few ulps off) may round the centre into the neighbouring pixel, so the carves
+    of two formats may differ there and only there."""
+    centres, _ = voxel_centres(torch.ones(seq.shape, dtype=torch.bool), seq.spacing, seq.origin)
+    uv, depth = pixels(centres, cams.K, cams.Rt)
+    edge = ((uv - 0.5) - torch.round(uv - 0.5)).abs().amin(-1)  # pixel (row, col) covers [x - 0.5, x + 0.5)
+    return ((edge < 1e-9) & (depth > 0)).any(0).reshape(seq.shape)
+
+
 def test_a_carve_from_a_colmap_or_nerf_folder_equals_the_carve_from_cameras_json(tmp_path):
     occ = scene()
     cams = rig()
@@ -188,10 +200,14 @@ def test_a_carve_from_a_colmap_or_nerf_folder_equals_the_carve_from_cameras_json
         save_silhouette_folder(tmp_path / fmt, masks, cams, bounds, resolution, camera_format=fmt)
         got_masks, got_cams, hulls[fmt] = _carve(tmp_path / fmt)
         assert torch.equal(got_masks, masks) and got_cams.names == ("cam0", "cam1", "cam2", "cam3")
-    direct = carve(masks, cams, bounds, resolution).volumes
+    seq = carve(masks, cams, bounds, resolution)
+    direct, tie = seq.volumes, ties(seq, cams)
     assert bool((direct >= occ).all()) and int(direct.sum()) < 2 * int(occ.sum())  # a real hull, not the box
     for fmt in FORMATS:
-        assert torch.equal(hulls[fmt], direct), fmt
+        differ = (hulls[fmt] != direct).any(0)
+        assert not bool((differ & ~tie).any()), (fmt, int(differ.sum()), int((differ & ~tie).sum()))
+    assert torch.equal(hulls["json"], direct)  # cameras.json holds the float64 numbers themselves
+    assert int(tie.sum()) < 0.01 * tie.numel()  # the comparison above is not vacuous
     # the same COLMAP folder laid out one folder per frame (frame/cam0.png) carves the same
     per_frame = tmp_path / "per_frame"
     shutil.copytree(tmp_path / "colmap", per_frame)
@@ -200,7 +216,7 @@ def test_a_carve_from_a_colmap_or_nerf_folder_equals_the_carve_from_cameras_json
             (per_frame / f"{f:04d}").mkdir(exist_ok=True)
             (per_frame / f"cam{c}" / f"{f:04d}.png").rename(per_frame / f"{f:04d}" / f"cam{c}.png")
         (per_frame / f"cam{c}").rmdir()
-    assert torch.equal(_carve(per_frame)[2], direct)
+    assert torch.equal(_carve(per_frame)[2], hulls["colmap"])
 
 
 @pytest.fixture

@@ -133,6 +133,7 @@ class CameraFile:
         Rt: ``(C, 3, 4)`` float64 world-to-camera, OpenCV axes.
         sizes: ``(H, W)`` of every camera, or None where the file gives none (the masks decide).
         bounds: ``(2, 3)`` float64 world box; resolution: ``(3,)`` voxels.
+        intrinsics: every camera's pinhole as the file gives it; :meth:`cameras` completes it with the image size.
     """
 
     format: CameraFormat
@@ -203,8 +204,10 @@ def opencv_from_nerf(world_from_gl: np.ndarray) -> np.ndarray:
     """A NeRF ``transform_matrix`` (camera-to-world, OpenGL camera axes; ``(4, 4)`` or ``(3, 4)``) as the
     world-to-camera ``[R | t]`` ``(3, 4)`` in OpenCV axes.
 
-    >>> opencv_from_nerf(np.eye(4)).tolist()  # a camera at the origin looking down the world's -z, y up
-    [[1.0, 0.0, 0.0, -0.0], [0.0, -1.0, 0.0, -0.0], [0.0, 0.0, -1.0, -0.0]]
+    >>> world_from_gl = np.eye(4)
+    >>> world_from_gl[:3, 3] = [0, 0, 5]  # at z = 5, looking down the world's -z, y up
+    >>> (opencv_from_nerf(world_from_gl) + 0.0).tolist()  # + 0.0: no signed zeros
+    [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 5.0]]
     """
     m = np.asarray(world_from_gl, dtype=np.float64)
     world_from_cv = m[:3, :3] @ _GL_FROM_CV
@@ -232,9 +235,10 @@ def _colmap_dirs(folder: Path) -> list[Path]:
     return [folder, folder / "sparse" / "0"]
 
 
-def find_camera_file(folder: Path) -> tuple[CameraFormat, Path]:
+def find_camera_file(folder: str | Path) -> tuple[CameraFormat, Path]:
     """The one camera file of ``folder``: its format and path (COLMAP: the folder holding the model). Refuses a
     folder with none, with two (ambiguous: which calibration is meant?), and a binary COLMAP model."""
+    folder = Path(folder)
     found: list[tuple[CameraFormat, Path, str]] = []
     if (folder / "cameras.json").is_file():
         found.append((CameraFormat.JSON, folder / "cameras.json", "cameras.json"))
@@ -268,9 +272,10 @@ def find_camera_file(folder: Path) -> tuple[CameraFormat, Path]:
     return fmt, path
 
 
-def read_camera_file(folder: Path) -> CameraFile:
+def read_camera_file(folder: str | Path) -> CameraFile:
     """The camera file of a silhouette folder (:func:`find_camera_file`), read and converted to OpenCV, with the
     carve box."""
+    folder = Path(folder)
     fmt, path = find_camera_file(folder)
     if fmt is CameraFormat.JSON:
         return _read_cameras_json(path)
@@ -683,6 +688,13 @@ def write_camera_file(
     names = list(names if names is not None else cameras.names or [f"cam{c}" for c in range(cameras.count)])
     if len(names) != cameras.count:
         raise InputError(f"{len(names)} names for {cameras.count} cameras")
+    for n in names:  # each names a folder inside ``folder``, as the readers take it
+        plain = "/" not in n and "\\" not in n
+        if _image_name(n, folder, "names") != n or (fmt is CameraFormat.JSON and not plain) or n in ("sparse",):
+            raise InputError(f"camera name {n!r} cannot name its mask folder in {fmt.value} (a path inside the "
+                             "folder without an image extension; cameras.json: one name, no path; not 'sparse')")  # fmt: skip
+    if len(set(names)) != len(names):
+        raise InputError(f"camera names repeat ({', '.join(names)}); each camera needs its own folder")
     k, rt = cameras.K.numpy(), cameras.Rt.numpy()
     h, w = cameras.image_size
     box = {"bounds": bounds.double().tolist(), "resolution": [int(v) for v in resolution.tolist()]}
