@@ -217,6 +217,9 @@ def test_a_carve_from_a_colmap_or_nerf_folder_equals_the_carve_from_cameras_json
             (per_frame / f"cam{c}" / f"{f:04d}.png").rename(per_frame / f"{f:04d}" / f"cam{c}.png")
         (per_frame / f"cam{c}").rmdir()
     assert torch.equal(_carve(per_frame)[2], hulls["colmap"])
+    (per_frame / "0001" / "cam3.png").unlink()
+    with pytest.raises(InputError, match="frame folder .*0001 lacks the mask of camera 'cam3' .cam3.png."):
+        load_silhouettes(per_frame)
 
 
 @pytest.fixture
