@@ -346,6 +346,9 @@ def test_bad_nerf_input_is_one_line_and_exit_2(tmp_path, capsys):
 
 
 def test_the_camera_format_is_one_of_three():
+    from artiseg.cli.synth import CAMERA_FORMATS  # the command line's copy, kept there so that --help needs no torch
+
+    assert CAMERA_FORMATS == tuple(m.value for m in CameraFormat)
     assert CameraFormat.parse("colmap") is CameraFormat.COLMAP
     with pytest.raises(InputError, match="unknown camera format 'blender'; choose one of json, colmap, nerf"):
         CameraFormat.parse("blender")
