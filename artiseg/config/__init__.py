@@ -6,8 +6,9 @@ from here.
 
 from __future__ import annotations
 
-from . import carve, fit
+from . import carve, fit, voxelize
 from .carve import *  # noqa: F403
 from .fit import *  # noqa: F403
+from .voxelize import *  # noqa: F403
 
-__all__ = [*fit.__all__, *carve.__all__]
+__all__ = [*fit.__all__, *carve.__all__, *voxelize.__all__]

@@ -3,16 +3,19 @@
 - :mod:`~artiseg.hull.cameras`: OpenCV cameras and projection;
 - :mod:`~artiseg.hull.carving`: the carve (volume intersection);
 - :mod:`~artiseg.hull.silhouettes`: silhouette files (an ``.npz``, or a folder of masks with ``cameras.json``);
+- :mod:`~artiseg.hull.voxelize`: occupancy volumes from mesh and point-cloud sequences;
 - :mod:`~artiseg.hull.rigs`: synthetic camera rings and silhouettes rendered from volumes (the carved scenes).
 """
 
 from __future__ import annotations
 
 from ..config.carve import CarveOptions, OutsideImage, Unseen
+from ..config.voxelize import VoxelizeOptions
 from .cameras import Cameras, grid_box, project
 from .carving import carve
 from .rigs import arm_cameras, camera_ring, carve_synthetic, render_silhouettes
 from .silhouettes import is_silhouettes, load_sequence, load_silhouettes
+from .voxelize import voxelize, voxelize_files
 
 __all__ = [
     "Cameras",
@@ -29,4 +32,7 @@ __all__ = [
     "load_sequence",
     "arm_cameras",
     "carve_synthetic",
+    "VoxelizeOptions",
+    "voxelize",
+    "voxelize_files",
 ]
