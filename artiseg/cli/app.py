@@ -1,6 +1,6 @@
 """The ``artiseg`` command line: it parses, calls one library function per command, and prints.
 
-Each command lives in a module of its own (:mod:`~artiseg.cli.fit`, ``synth``, ``carve``, ``evaluate``, ``export``,
+Each command lives in a module of its own (:mod:`~artiseg.cli.fit`, ``synth``, ``carve``, ``voxelize``, ``evaluate``, ``export``,
 ``demo``) with ``register`` (its flags) and ``run`` (the call). :func:`main` maps what goes wrong to one line on
 stderr: exit 2 for bad input, a file that cannot be read or written and running out of memory, 130 / 143 for an
 interrupt or a SIGTERM (which unwinds like Ctrl-C, so that no half-written file is left).
@@ -21,12 +21,12 @@ import torch
 
 from .. import __version__
 from ..errors import ArtisegError
-from . import carve, demo, evaluate, export, fit, synth
+from . import carve, demo, evaluate, export, fit, synth, voxelize
 from .common import Parser
 
 __all__ = ["main", "build_parser"]
 
-COMMANDS = (fit, synth, carve, evaluate, export, demo)
+COMMANDS = (fit, synth, carve, voxelize, evaluate, export, demo)
 
 
 def build_parser() -> argparse.ArgumentParser:

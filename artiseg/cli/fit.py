@@ -24,7 +24,8 @@ from .common import (
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("fit", parents=[common], help="segment frame 0 into parts and recover their motions")
     p.add_argument("input", help="volumes: .npz (key 'volumes', optional 'spacing', 'origin') or .npy (T, D, H, W); "
-                   "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first")  # fmt: skip
+                   "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first; or a folder of "
+                   "meshes or point clouds, one a frame, voxelised first (grid 96; other grids: artiseg voxelize)")  # fmt: skip
     p.add_argument("--parts", "-R", type=int, required=True, help="number of rigid parts R")
     p.add_argument("--out", "-o", required=True, type=npz_path, help="result .npz")
     p.add_argument("--start", metavar="RESULT.npz", help="start EM from a previous result's labels (and poses, "

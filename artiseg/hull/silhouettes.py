@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import os
-import re
 import warnings
 import zipfile
 from pathlib import Path
@@ -14,11 +13,15 @@ import torch
 from torch import Tensor
 
 from ..config.carve import CarveOptions
+from ..config.voxelize import VoxelizeOptions
 from ..errors import InputError, InputTypeError
 from ..io.readers import native, read_json, read_npz, reading
+from ..io.surfaces import is_surface_folder
+from ..io.surfaces import natural_key as _natural  # frame 2 before frame 10, as for mesh folders
 from ..io.volumes import VolumeSequence, load_volumes
 from .cameras import Cameras
 from .carving import carve as carve_hulls
+from .voxelize import voxelize_files
 
 __all__ = ["is_silhouettes", "load_silhouettes", "load_sequence"]
 
@@ -65,12 +68,6 @@ def load_silhouettes(path: str | Path) -> tuple[Tensor, Cameras, Tensor, Tensor]
 
 
 _MASK_SUFFIXES = (".png", ".bmp", ".tif", ".tiff", ".pgm")
-
-
-def _natural(path: Path) -> list[object]:
-    """Sort key of a file name that orders its whole numbers by value: frame 2 before frame 10 (``02`` and ``2``
-    tie, then the name decides)."""
-    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
 
 
 def _mask_channels(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
@@ -231,11 +228,12 @@ def _load_folder(folder: Path) -> tuple[Tensor, Cameras, Tensor, Tensor]:
 
 
 def is_silhouettes(path: str | Path) -> bool:
-    """Whether ``path`` holds silhouettes (a folder, or an ``.npz`` with ``masks``) rather than volumes; an ``.npz``
-    whose zip directory cannot be read is refused (:class:`~artiseg.errors.ResultFileError`)."""
+    """Whether ``path`` holds silhouettes (a folder, or an ``.npz`` with ``masks``) rather than volumes or surfaces (a
+    folder of meshes or point clouds without ``cameras.json``); an ``.npz`` whose zip directory cannot be read is
+    refused (:class:`~artiseg.errors.ResultFileError`)."""
     p = Path(path)
     if p.is_dir():
-        return True
+        return not is_surface_folder(p)
     if p.suffix.lower() == ".npz" and p.is_file() and zipfile.is_zipfile(p):
         with reading(p, "an .npz archive"), zipfile.ZipFile(p) as z:  # a damaged directory: refused in one line
             return "masks.npy" in z.namelist()
@@ -244,20 +242,29 @@ def is_silhouettes(path: str | Path) -> bool:
 
 def load_sequence(
     path: str | Path, *, carve: CarveOptions | None = None, device: torch.device | str | None = None,
-    progress: bool = False,
+    progress: bool = False, voxelize: VoxelizeOptions | None = None,
 ) -> tuple[VolumeSequence, bool]:  # fmt: skip
-    """The volume sequence of a file: volumes (:func:`~artiseg.io.volumes.load_volumes`), or silhouettes
-    (:func:`is_silhouettes`) carved into visual hulls with ``carve`` options (default: the defaults).
+    """The volume sequence of a file: volumes (:func:`~artiseg.io.volumes.load_volumes`), silhouettes
+    (:func:`is_silhouettes`) carved into visual hulls with ``carve`` options (default: the defaults), or a folder
+    of meshes or point clouds (:func:`~artiseg.io.surfaces.is_surface_folder`) voxelised with ``voxelize``
+    options (default: the defaults; :func:`~artiseg.hull.voxelize.voxelize_files`).
 
     Args:
-        path: volumes ``.npz`` / ``.npy``, or silhouettes (``.npz`` with ``masks``, or a folder with ``cameras.json``).
+        path: volumes ``.npz`` / ``.npy``, silhouettes (``.npz`` with ``masks``, or a folder with ``cameras.json``),
+            or a folder of one mesh or point cloud a frame.
         carve: options of the carve, for silhouettes.
         device: where the volumes go (and the carve runs); default: the CPU.
-        progress: a progress bar while carving.
+        progress: a progress bar while carving or voxelising.
+        voxelize: options of the voxelisation, for meshes and point clouds.
 
     Returns:
         The sequence, and whether it was carved from silhouettes.
     """
+    if is_surface_folder(path):
+        seq = voxelize_files(path, options=voxelize, progress=progress)
+        if device is not None:
+            seq.volumes = seq.volumes.to(device)
+        return seq, False
     if is_silhouettes(path):
         masks, cameras, bounds, resolution = load_silhouettes(path)
         if device is not None:

@@ -3,7 +3,8 @@ r"""Occupancy volumes from mesh and point-cloud sequences, on one common grid.
 The grid
     One grid holds every frame: its box is the union of the frames' bounds, ``padding`` empty voxels wider on each
     side; the voxels are cubes, ``grid`` of them along the box's longest axis (padding included) or of edge
-    ``voxel_size``; the other axes get as many as they need, centred on the box. Or the grid of a given volume
+    ``voxel_size``; the other axes get as many as they need, centred on the box. As cells, the voxels cover the
+    box: its faces fall between voxel centres. Or the grid of a given volume
     sequence (``grid_like``), spacing and origin included. As everywhere in artiseg, voxel ``(i, j, k)``'s centre
     is the world point ``origin + spacing * (i, j, k)`` (:mod:`artiseg.core.grid`).
 
@@ -158,13 +159,14 @@ def surface_grid(frames: Sequence[SurfaceFrame], options: VoxelizeOptions) -> tu
     if options.voxel_size is not None:
         pitch = float(options.voxel_size)
     else:
-        inner = options.grid - 1 - 2 * pad
+        inner = options.grid - 2 * pad
         if inner < 1:
             raise InputError(f"grid {options.grid} leaves no voxel inside {pad} voxels of padding on each side; use a "
                              "larger grid or less padding")  # fmt: skip
         pitch = float(extent.max()) / inner
-    counts = np.ceil(extent / pitch - 1e-9).astype(np.int64) + 1 + 2 * pad
-    if (counts > 2**31).any() or int(np.prod(counts.astype(np.float64))) >= 2**62:
+    # cells of edge pitch cover the box (its faces fall between voxel centres, never on them), padding beyond
+    counts = np.maximum(np.ceil(extent / pitch - 1e-9), 1).astype(np.int64) + 2 * pad
+    if (counts > 2**31).any() or float(np.prod(counts.astype(np.float64))) >= 2**62:
         raise InputError(f"voxel size {pitch:.4g} makes a grid of {counts.tolist()} voxels, far more than any "
                          "machine's memory; use a larger --voxel-size or --grid")  # fmt: skip
     shape = (int(counts[0]), int(counts[1]), int(counts[2]))

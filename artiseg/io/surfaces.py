@@ -82,11 +82,17 @@ def _listed(folder: Path) -> list[Path]:
     )
 
 
+_IMAGES = (".png", ".bmp", ".tif", ".tiff", ".pgm", ".jpg", ".jpeg")
+
+
 def is_surface_folder(path: str | Path) -> bool:
-    """Whether ``path`` is a folder of mesh or point-cloud files (and not a silhouette folder, which holds
-    ``cameras.json``)."""
+    """Whether ``path`` is a folder of mesh or point-cloud files, and not a silhouette folder: one without
+    ``cameras.json`` and without subfolders of images (a silhouette folder's cameras; a point cloud beside them,
+    such as a reconstruction's ``points3D.ply``, does not make it a surface sequence)."""
     p = Path(path)
-    return p.is_dir() and not (p / "cameras.json").exists() and bool(_listed(p))
+    if not p.is_dir() or (p / "cameras.json").exists() or not _listed(p):
+        return False
+    return not any(sub.is_dir() and any(f.suffix.lower() in _IMAGES for f in sub.iterdir()) for sub in p.iterdir())
 
 
 def surface_files(source: str | Path | Sequence[str | Path]) -> list[Path]:

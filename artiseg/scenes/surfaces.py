@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import torch
 import trimesh
 from skimage.measure import marching_cubes
 from torch import Tensor
@@ -26,8 +27,9 @@ from torch import Tensor
 from ..checks import check_number, check_seed, whole_number
 from ..errors import InputError
 from ..io.atomic import atomic_write
+from ..io.volumes import VolumeSequence
 
-__all__ = ["PointClouds", "scene_meshes", "scene_points", "save_surfaces"]
+__all__ = ["PointClouds", "scene_meshes", "scene_points", "save_surfaces", "labels_on_grid"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,3 +144,19 @@ def _cloud_bytes(points: np.ndarray, normals: np.ndarray | None, suffix: str) ->
     head = ["ply", "format binary_little_endian 1.0", f"element vertex {len(table)}"]
     head += [f"property double {k}" for k in names] + ["end_header", ""]
     return "\n".join(head).encode() + table.astype("<f8").tobytes()
+
+
+def labels_on_grid(labels: Tensor, spacing: Tensor, origin: Tensor, grid: VolumeSequence) -> Tensor:
+    """Ground-truth labels ``(D, H, W)`` (on the grid of ``spacing``, ``origin``) read at the voxel centres of another
+    grid (``grid``'s shape, spacing and origin), by the nearest voxel; 0 outside the labels' grid. Returns
+    ``(D', H', W')`` int64: the truth to score a fit on ``grid`` against."""
+    shape = grid.shape
+    index = torch.stack(torch.meshgrid(*[torch.arange(n, dtype=torch.float64) for n in shape], indexing="ij"), -1)
+    world = grid.origin + index * grid.spacing
+    near = torch.round((world - origin.double()) / spacing.double()).long()
+    size = torch.tensor(labels.shape)
+    inside = ((near >= 0) & (near < size)).all(-1)
+    out = torch.zeros(shape, dtype=torch.long)
+    n = near[inside]
+    out[inside] = labels.long()[n[:, 0], n[:, 1], n[:, 2]]
+    return out
