@@ -259,7 +259,7 @@ def test_a_surface_folder_is_no_silhouette_folder(tmp_path):
 
 
 @pytest.mark.slow
-def test_fit_from_a_mesh_folder(tmp_path, capsys):
+def test_fit_from_a_mesh_folder(tmp_path):
     arm = artiseg.make_arm(frames=9, grid=32)
     save_surfaces(tmp_path / "arm", scene_meshes(arm.volumes, arm.spacing, arm.origin), suffix=".stl")
     seq, carved = load_sequence(tmp_path / "arm", voxelize=VoxelizeOptions(grid=32))
@@ -268,8 +268,5 @@ def test_fit_from_a_mesh_folder(tmp_path, capsys):
     truth = labels_on_grid(arm.labels, arm.spacing, arm.origin, seq)
     # measured 0.95 on this grid; the arm's own 32^3 volumes fit to 0.95 as well (README, Limits)
     assert artiseg.evaluate(result.labels, truth).accuracy > 0.85
-    # and the command line takes the folder as it is (default grid)
-    out = tmp_path / "r.npz"
-    assert main(["fit", str(tmp_path / "arm"), "--parts", "3", "--out", str(out), "--quiet",
-                 "--set", "em.iterations=2"]) == 0  # fmt: skip
-    assert artiseg.FitResult.load(out).labels.shape[0] == 96
+    # (artiseg fit FOLDER reads the folder through the same load_sequence, at the default grid 96: 2 minutes here,
+    # too long for the suite; test_a_surface_folder_is_no_silhouette_folder holds its dispatch)
