@@ -266,7 +266,8 @@ def test_fit_from_a_mesh_folder(tmp_path):
     assert not carved and seq.frames == 9
     result = artiseg.fit(seq, 3, progress=False)
     truth = labels_on_grid(arm.labels, arm.spacing, arm.origin, seq)
-    # measured 0.95 on this grid; the arm's own 32^3 volumes fit to 0.95 as well (README, Limits)
+    # the arm's own 32^3 volumes fit to 0.95 (README, Limits); the margin allows for the truth read by nearest
+    # voxel on another grid, whose part boundaries alias by up to half a voxel
     assert artiseg.evaluate(result.labels, truth).accuracy > 0.85
     # (artiseg fit FOLDER reads the folder through the same load_sequence, at the default grid 96: 2 minutes here,
     # too long for the suite; test_a_surface_folder_is_no_silhouette_folder holds its dispatch)
