@@ -84,8 +84,12 @@ def main() -> None:
             for kind in ("meshes", "points"):
                 for grid_like, where in ((exact, "scene's grid"), (None, f"own grid {args.grid}")):
                     tic = time.perf_counter()
-                    seq = voxelize_files(Path(tmp) / kind, grid_like=grid_like,
-                                         options=VoxelizeOptions(grid=args.grid))  # fmt: skip
+                    try:
+                        seq = voxelize_files(Path(tmp) / kind, grid_like=grid_like,
+                                             options=VoxelizeOptions(grid=args.grid))  # fmt: skip
+                    except artiseg.errors.InputError as err:  # a refused frame is a result too
+                        print(f"| {name}, {kind}, {where} | refused: {err} |", flush=True)
+                        continue
                     score(seq, truth, f"{name}, {kind}, {where}", parts, time.perf_counter() - tic)
 
 
