@@ -20,7 +20,8 @@ from .common import (
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("fit", parents=[common], help="segment frame 0 into parts and recover their motions")
     p.add_argument("input", help="volumes: .npz (key 'volumes', optional 'spacing', 'origin') or .npy (T, D, H, W); "
-                   "or silhouettes (.npz with 'masks', or a folder with cameras.json), carved first")  # fmt: skip
+                   "or silhouettes (.npz with 'masks', or a folder with a camera file), carved first; or a folder of "
+                   "meshes or point clouds, one a frame, voxelised first (grid 96; other grids: artiseg voxelize)")  # fmt: skip
     p.add_argument("--parts", "-R", type=_part_count, required=True, metavar="R|auto",
                    help="number of rigid parts R, or auto: as many as the motion tells apart (at most --max-parts)")  # fmt: skip
     p.add_argument("--max-parts", type=int, metavar="N", help="with --parts auto: start from N parts and merge what "

@@ -6,9 +6,10 @@ from here.
 
 from __future__ import annotations
 
-from . import carve, export, fit
+from . import carve, export, fit, voxelize
 from .carve import *  # noqa: F403
 from .export import *  # noqa: F403
 from .fit import *  # noqa: F403
+from .voxelize import *  # noqa: F403
 
-__all__ = [*fit.__all__, *carve.__all__, *export.__all__]
+__all__ = [*fit.__all__, *carve.__all__, *export.__all__, *voxelize.__all__]

@@ -5,17 +5,20 @@
 - :mod:`~artiseg.hull.camera_files`: the camera files of a folder (``cameras.json``, COLMAP text, NeRF
   ``transforms.json``) and their axis conventions;
 - :mod:`~artiseg.hull.silhouettes`: silhouette files (an ``.npz``, or a folder of masks with a camera file);
+- :mod:`~artiseg.hull.voxelize`: occupancy volumes from mesh and point-cloud sequences;
 - :mod:`~artiseg.hull.rigs`: synthetic camera rings and silhouettes rendered from volumes (the carved scenes).
 """
 
 from __future__ import annotations
 
 from ..config.carve import CarveOptions, OutsideImage, Unseen
+from ..config.voxelize import VoxelizeOptions
 from .camera_files import CameraFormat, read_camera_file, write_camera_file
 from .cameras import Cameras, grid_box, project
 from .carving import carve
 from .rigs import arm_cameras, camera_ring, carve_synthetic, render_silhouettes
 from .silhouettes import is_silhouettes, load_sequence, load_silhouettes, save_silhouette_folder
+from .voxelize import voxelize, voxelize_files
 
 __all__ = [
     "Cameras",
@@ -36,4 +39,7 @@ __all__ = [
     "read_camera_file",
     "write_camera_file",
     "save_silhouette_folder",
+    "VoxelizeOptions",
+    "voxelize",
+    "voxelize_files",
 ]
