@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from ..scalars import check_number, whole_number
 from ..errors import InputError
+from ..scalars import check_number, whole_number
 
 __all__ = ["VoxelizeOptions", "MAX_VOXEL_GRID"]
 
