@@ -1,10 +1,12 @@
-"""Test scenes with ground truth: the paper's arm (:mod:`~artiseg.scenes.arm`) and robots from URDF files
-(:mod:`~artiseg.scenes.robots`, optional extra ``artiseg[scenes]``)."""
+"""Test scenes with ground truth: the paper's arm (:mod:`~artiseg.scenes.arm`), robots from URDF files
+(:mod:`~artiseg.scenes.robots`, optional extra ``artiseg[scenes]``) and procedural trees of many links
+(:mod:`~artiseg.scenes.trees`)."""
 
 from __future__ import annotations
 
-from . import arm, robots
+from . import arm, robots, trees
 from .arm import *  # noqa: F403
 from .robots import *  # noqa: F403
+from .trees import *  # noqa: F403
 
-__all__ = [*arm.__all__, *robots.__all__]
+__all__ = [*arm.__all__, *robots.__all__, *trees.__all__]

@@ -46,9 +46,10 @@ class TrueJoint:
 
     Attributes:
         parent, child: parts 1..R.
-        type: ``"hinge"`` or ``"slider"``.
-        point: ``(3,)`` a point on a hinge's axis (the joint frame's origin).
-        axis: ``(3,)`` unit axis of the rotation or translation.
+        type: ``"hinge"``, ``"slider"`` or ``"ball"`` (the trees of :mod:`~artiseg.scenes.trees`).
+        point: ``(3,)`` a point on a hinge's axis (the joint frame's origin); a ball joint's centre.
+        axis: ``(3,)`` unit axis of the rotation or translation; for a ball joint, which has none, the child
+            link's length direction.
     """
 
     parent: int
