@@ -1,4 +1,5 @@
-"""``artiseg synth``: a synthetic sequence with ground truth (the paper's arm, or a robot from a URDF)."""
+"""``artiseg synth``: a synthetic sequence with ground truth (the paper's arm, a robot from a URDF, or a procedural
+tree of many links)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ from ..errors import InputError
 from ..hull import arm_cameras, grid_box, render_silhouettes
 from ..io.atomic import save_npz_atomic
 from ..scenes.arm import make_arm
+from ..scenes.trees import TREE_KINDS, make_tree
 from .common import check_out, npz_path
 
 MAX_CAMERAS = 256
@@ -16,12 +18,17 @@ MAX_CAMERAS = 256
 def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     p = sub.add_parser("synth", parents=[common], help="generate a synthetic sequence with ground truth")
     p.add_argument(
-        "kind", choices=["arm", "robot"], help="the paper's arm, or a robot from a URDF (needs artiseg[scenes])"
+        "kind",
+        choices=["arm", "robot", "tree"],
+        help="the paper's arm, a robot from a URDF (needs artiseg[scenes]), or a procedural tree of 2 to 60 links",
     )
     p.add_argument("name", nargs="?", help="robot: panda, xarm6, a1, mini_cheetah, or a .urdf file (its path, or one in "
-                   "pybullet_data)")  # fmt: skip
+                   f"pybullet_data); tree: {', '.join(TREE_KINDS)}")  # fmt: skip
     p.add_argument("--out", "-o", required=True, type=npz_path, help="sequence .npz")
-    p.add_argument("--frames", type=int, default=201, help="frames T (default 201)")
+    p.add_argument("--frames", type=int, help="frames T (default 201; a tree 60)")
+    p.add_argument("--links", type=int, help="tree: the link count where the kind allows it (chain, creature: 2 to 60; "
+                   "hexapod 1+6k, insect 27+2a, quadruped 3+4k; hand 16)")  # fmt: skip
+    p.add_argument("--fixed-root", action="store_true", help="tree: the root link stays still")
     p.add_argument("--grid", type=int, default=64, help="voxels along each axis of the cubic grid (default 64)")
     p.add_argument("--amplitude", type=float, default=1.0, help="scale of the joint angles (default 1)")
     p.add_argument("--noise", type=float, help="arm: surface noise, voxels (default 0)")
@@ -29,7 +36,10 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--staggered", action="store_true", help="robot: each joint sweeps over its own stretch of the "
                    "sequence instead of all in step")  # fmt: skip
     p.add_argument(
-        "--seed", type=int, default=0, help="random seed: the arm's noise, a robot's joint directions (default 0)"
+        "--seed",
+        type=int,
+        default=0,
+        help="random seed: the arm's noise, a robot's joint directions, a tree's shapes and motion (default 0)",
     )
     p.add_argument("--cameras", type=int, help=f"also render silhouettes from a ring of this many cameras, 1 to "
                    f"{MAX_CAMERAS}")  # fmt: skip
@@ -50,7 +60,23 @@ def run(args: argparse.Namespace) -> int:
     image_size = 256 if args.image_size is None else args.image_size
     if not 8 <= image_size <= 8192:  # before the scene is made: 8192 pixels square is 64 MiB a mask already
         raise InputError(f"--image-size must be 8 to 8192 pixels, got {image_size}")
-    if args.kind == "robot":
+    if args.frames is None:
+        args.frames = 60 if args.kind == "tree" else 201
+    if args.kind != "tree" and args.links is not None:
+        raise InputError("--links: synth tree only; the arm has 3 parts, and a robot the parts of its URDF")
+    if args.kind != "tree" and args.fixed_root:
+        raise InputError("--fixed-root: synth tree only (a robot's base moves unless make_robot(moving_base=False))")
+    if args.kind == "tree":
+        if not args.name:
+            raise InputError(f"synth tree needs a kind: one of {', '.join(TREE_KINDS)}")
+        unused = [flag for flag, value in (("--noise", args.noise), ("--spacing", args.spacing),
+                                           ("--staggered", args.staggered or None)) if value is not None]  # fmt: skip
+        if unused:
+            raise InputError(f"{' and '.join(unused)}: not for a tree, whose volumes are exact, whose grid is fitted "
+                             "around its motion and whose joints each move on a swing of their own")  # fmt: skip
+        scene = make_tree(args.name, links=args.links, frames=args.frames, grid=args.grid, seed=args.seed,
+                          amplitude=args.amplitude, moving_root=not args.fixed_root)  # fmt: skip
+    elif args.kind == "robot":
         from ..scenes.robots import ROBOTS, make_robot  # the optional extra artiseg[scenes]
 
         if not args.name:
@@ -82,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
                       resolution=resolution.numpy())  # fmt: skip
         what = f"volumes and silhouettes from {args.cameras} cameras"
     out = save_npz_atomic(args.out, arrays)
-    print(f"wrote {out}: {args.name or 'arm'} {what}, {args.frames} frames of {args.grid}^3, "
+    name = f"{args.name} tree" if args.kind == "tree" else args.name or "arm"
+    print(f"wrote {out}: {name} {what}, {args.frames} frames of {args.grid}^3, "
           f"{len(scene.part_names)} parts: {', '.join(scene.part_names)}")  # fmt: skip
     return 0

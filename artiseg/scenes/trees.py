@@ -79,7 +79,8 @@ HINGE_LIMIT = 1.3  # rad either side of the rest pose
 BALL_LIMIT = 0.9  # rad, each component of a ball joint's rotation vector
 _DEFAULT_LINKS = {"chain": 8, "hand": 16, "hexapod": 19, "insect": 31, "quadruped": 15, "creature": 12}
 _PAD = 2  # voxels kept free on every side of the grid
-_CHUNK = 1 << 22  # voxels of one link's boxes evaluated at once (about 16 MiB a float32 array)
+_FAR_END_SWING = 0.24  # world units: the least swing of a link's far end (about 3.5 voxels of a default tree)
+_CHUNK = 1 << 18  # voxels of one link's boxes evaluated at once (1 MiB a float32 array: allocator-friendly)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -192,7 +193,8 @@ def _check_links(kind: str, links: object) -> int:
         else:
             form = {"hexapod": "1 + 6k (legs of k links)", "insect": "27 + 2a (antennae of a links)",
                     "quadruped": "3 + 4k (legs of k links)"}[kind]  # fmt: skip
-            rule = f"a {kind} has {form} links: {', '.join(map(str, allowed))}"
+            article = "an" if kind == "insect" else "a"
+            rule = f"{article} {kind} has {form} links: {', '.join(map(str, allowed))}"
         raise InputError(f"links must be a whole number that the kind allows; {rule}; got {links!r}")
     return count
 
@@ -256,6 +258,7 @@ class _Builder:
         rng = self.rng
         if not exact:
             length, r0, r1, swing = (self.jitter(length), self.jitter(r0), self.jitter(r1), self.jitter(swing, 0.2))
+        swing = max(swing, min(1.0, _FAR_END_SWING / length))  # a short link swings wider: its far end moves visibly
         r0, r1 = min(r0, 0.45 * length), min(r1, 0.45 * length)
         squash = float(rng.uniform(0.62, 0.85)) if squash is None else squash
         # the bump: on one side of the link, somewhere along it, sticking out by about 40 % of the local radius
@@ -399,8 +402,8 @@ def _hexapod(b: _Builder, count: int) -> None:
     sides = []
     for i, frac in enumerate((0.1, 0.5, 0.9)):
         for sgn, tag, angle in ((1, "l", 0.0), (-1, "r", math.pi)):
-            sides.append((f"leg_{tag}{i + 1}", b.side(body, frac, angle, 0.08), np.array([0.0, float(sgn), 0.0])))
-    plan = [("coxa", "hinge", (1.0, 0.3, 0.0), 0.3, 0.12), ("femur", "hinge", (0.8, 0.2, 0.6), 0.7, 0.11),
+            sides.append((f"leg_{tag}{i + 1}", b.side(body, frac, angle, 0.03), np.array([0.0, float(sgn), 0.0])))
+    plan = [("coxa", "hinge", (1.0, 0.3, 0.0), 0.36, 0.12), ("femur", "hinge", (0.8, 0.2, 0.6), 0.7, 0.11),
             ("tibia", "hinge", (0.35, 0.1, -0.95), 0.85, 0.1)]  # fmt: skip
     extra = [(f"tarsus{j + 1}", "ball" if j % 2 else "hinge", (0.8, 0.1, -0.6 if j % 2 else 0.2),
               0.35 * 0.85**j, 0.08 * 0.9**j) for j in range(max(0, k - 3))]  # fmt: skip
@@ -420,10 +423,10 @@ def _insect(b: _Builder, count: int) -> None:
         for sgn, tag, angle in ((1, "l", -0.4), (-1, "r", math.pi + 0.4)):
             sides.append((f"leg_{tag}{i + 1}", b.side(thorax, frac, angle, 0.06), np.array([0.0, float(sgn), 0.0])))
     plan = [
-        ("coxa", "ball", (1.0, 0.35, -0.3), 0.22, 0.1),
-        ("femur", "hinge", (0.8, 0.35, 0.55), 0.5, 0.09),
-        ("tibia", "hinge", (0.45, 0.4, -0.9), 0.55, 0.075),
-        ("tarsus", "hinge", (0.8, 0.5, -0.35), 0.3, 0.065),
+        ("coxa", "ball", (1.0, 0.35, -0.3), 0.28, 0.11),
+        ("femur", "hinge", (0.8, 0.35, 0.55), 0.5, 0.1),
+        ("tibia", "hinge", (0.45, 0.4, -0.9), 0.55, 0.09),
+        ("tarsus", "hinge", (0.8, 0.5, -0.35), 0.34, 0.08),
     ]
     _legs(b, thorax, sides, plan)
     for sgn, tag in ((1, "l"), (-1, "r")):
@@ -431,7 +434,7 @@ def _insect(b: _Builder, count: int) -> None:
         direction = np.array([1.0, 0.55 * sgn, 0.6])
         for j in range(a):
             prev = b.add(f"antenna_{tag}{j + 1}", prev, "ball" if j == 0 else "hinge", at, direction, (0, 0, 1),
-                         length=0.42 * 0.9**j, r0=0.07 * 0.9**j, r1=0.06 * 0.9**j, swing=0.4 if j == 0 else 0.6)  # fmt: skip
+                         length=0.42 * 0.9**j, r0=0.08 * 0.93**j, r1=0.07 * 0.93**j, swing=0.4 if j == 0 else 0.6)  # fmt: skip
             at = b.far(prev)
             direction = direction + np.array([0.3, 0.25 * sgn, -0.15 * (j + 1)])
 
@@ -463,8 +466,8 @@ def _creature(b: _Builder, count: int) -> None:
         tips = [j for j in open_ if b.children[j] == 0 and j != 0]
         parent = tips[-1] if tips and rng.uniform() < 0.45 else int(rng.choice(open_))
         pl, pw = b.links[parent], b.world[parent]
-        length = max(0.4, pl.length * float(rng.uniform(0.7, 0.95)))
-        radius = max(0.075, min(pl.r1, pl.r0) * float(rng.uniform(0.7, 0.95)))
+        length = max(0.45, pl.length * float(rng.uniform(0.7, 0.95)))
+        radius = max(0.11, 0.2 * length, min(pl.r1, pl.r0) * float(rng.uniform(0.7, 0.95)))
         best, choice = -math.inf, None
         for _ in range(24):
             if b.children[parent] == 0 and parent != 0 and rng.uniform() < 0.8:  # from the far end, in a cone
