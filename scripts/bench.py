@@ -147,6 +147,9 @@ def main() -> int:
     parser.add_argument("--amplitude", type=float, default=1.0)
     parser.add_argument("--cameras", type=int, default=0, help="fit hulls carved from this many cameras' silhouettes")
     parser.add_argument("--robot", help="a robot scene instead of the arm: panda, xarm6, a1, mini_cheetah")
+    parser.add_argument("--tree", help="a procedural tree instead of the arm: chain, hand, hexapod, insect, quadruped, "
+                        "creature (artiseg.scenes.trees)")  # fmt: skip
+    parser.add_argument("--links", type=int, help="tree: its link count (default: the kind's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--staggered", action="store_true", help="robot: each joint sweeps over its own stretch")
     parser.add_argument("--device", default="cpu")
@@ -168,10 +171,19 @@ def main() -> int:
 
     from artiseg.scenes.arm import make_arm
 
+    if args.robot and args.tree:
+        parser.error("--robot and --tree: one scene at a time")
+    if args.links is not None and not args.tree:
+        parser.error("--links: with --tree only")
     if args.robot:
         from artiseg.scenes.robots import make_robot
 
         arm = make_robot(args.robot, frames=args.frames, grid=args.grid, seed=args.seed, staggered=args.staggered)
+    elif args.tree:
+        from artiseg.scenes.trees import make_tree
+
+        arm = make_tree(args.tree, links=args.links, frames=args.frames, grid=args.grid, seed=args.seed,
+                        amplitude=args.amplitude)  # fmt: skip
     else:
         arm = make_arm(frames=args.frames, grid=args.grid, noise=args.noise, seed=args.seed, amplitude=args.amplitude)
     if args.cameras:
@@ -183,7 +195,8 @@ def main() -> int:
               f"({phantom / int(arm.volumes[0].sum()):.0%} of the object)")  # fmt: skip
         arm.volumes = hull
     print(f"machine: {machine()}")
-    print(f"case: {args.robot or 'arm'} ({len(arm.part_names)} parts), {args.frames} frames of {args.grid}^3, noise {args.noise}, amplitude {args.amplitude}, "
+    scene = args.robot or (f"{args.tree} tree" if args.tree else "arm")
+    print(f"case: {scene} ({len(arm.part_names)} parts), {args.frames} frames of {args.grid}^3, noise {args.noise}, amplitude {args.amplitude}, "
           f"{int(arm.volumes[0].sum())} object voxels in frame 0, device {args.device}")  # fmt: skip
     variants = VARIANTS if args.compare else {"default": []}
     rows = {}
@@ -216,7 +229,7 @@ def main() -> int:
     print(f"raw work: one grid_sample pass over {d['samples']:,} samples (T x R x P) takes {d['grid_sample_s']:.3f} s "
           f"({d['grid_sample_fwd_bwd_s']:.3f} s with its backward); the fit costs {d['wall_s'] / d['grid_sample_s']:.0f} "
           f"such passes. Warping the whole grid instead would take {d['whole_grid_warp_s']:.2f} s a pass.")  # fmt: skip
-    if not args.robot and not args.cameras:  # issue 2's targets are about the arm's exact volumes
+    if not args.robot and not args.tree and not args.cameras:  # issue 2's targets are about the arm's exact volumes
         targets = {"accuracy >= 0.98": d["accuracy"] >= 0.98, "EPE <= 0.5 voxel": d["epe"] <= 0.5,
                    "fit <= 30 s": d["wall_s"] <= 30, "peak memory <= 2 GB": d["peak_rss_mb"] <= 2048}  # fmt: skip
         print(

@@ -5,6 +5,7 @@
     python scripts/bench_suite.py --cases arm xarm6   # some of them
     python scripts/bench_suite.py --json suite.json --markdown suite.md
     python scripts/bench_suite.py --seeds 3            # also each robot scene with motion seeds 1, 2: the spread
+    python scripts/bench_suite.py --cases creature20 insect31 creature50   # trees of many links (not by default)
 
 Per case: parts, frames, grid, accuracy, mean IoU, Rand index, EPE (voxels), fit time and peak memory (each fit in
 its own process, through scripts/bench.py), and what limits the case: the accuracy of the same EM started from the
@@ -35,7 +36,12 @@ CASES = {  # name: (bench.py arguments, frames)
     "panda": (["--robot", "panda"], 41),
     "a1": (["--robot", "a1"], 41),
     "mini_cheetah": (["--robot", "mini_cheetah"], 41),
+    # procedural trees of many links (artiseg.scenes.trees); --seed varies their shapes and motion too
+    "creature20": (["--tree", "creature", "--links", "20"], 41),
+    "insect31": (["--tree", "insect", "--links", "31"], 41),
+    "creature50": (["--tree", "creature", "--links", "50"], 41),
 }
+TREES = ("creature20", "insect31", "creature50")  # 20 to 50 parts: long fits, so asked for by name only
 
 
 def run(args: list[str], from_truth: bool = True) -> dict:
@@ -79,7 +85,8 @@ def _line(row: dict) -> str:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--cases", nargs="*", default=list(CASES), choices=list(CASES))
+    parser.add_argument("--cases", nargs="*", default=[c for c in CASES if c not in TREES], choices=list(CASES),
+                        help="default: the arm and the robots; the trees of many links by name")  # fmt: skip
     parser.add_argument("--grid", type=int, default=64)
     parser.add_argument("--frames", type=int, help="every case with this many frames (default: the case's own)")
     parser.add_argument("--cameras", type=int, default=8)

@@ -79,7 +79,7 @@ HINGE_LIMIT = 1.3  # rad either side of the rest pose
 BALL_LIMIT = 0.9  # rad, each component of a ball joint's rotation vector
 _DEFAULT_LINKS = {"chain": 8, "hand": 16, "hexapod": 19, "insect": 31, "quadruped": 15, "creature": 12}
 _PAD = 2  # voxels kept free on every side of the grid
-_FAR_END_SWING = 0.24  # world units: the least swing of a link's far end (about 3.5 voxels of a default tree)
+_FAR_END_SWING = 0.24  # world units: the least arc of a link's far end (3.5 voxels of a default insect at 64^3)
 _CHUNK = 1 << 18  # voxels of one link's boxes evaluated at once (1 MiB a float32 array: allocator-friendly)
 
 
@@ -245,6 +245,7 @@ class _Builder:
         self.links: list[TreeLink] = []
         self.world: list[np.ndarray] = []  # rest world_from_link (4, 4)
         self.children: list[int] = []
+        self.reach = _FAR_END_SWING  # the least arc of a link's far end, world units
 
     def jitter(self, value: float, spread: float = 0.12) -> float:
         return float(value * self.rng.uniform(1.0 - spread, 1.0 + spread))
@@ -258,7 +259,7 @@ class _Builder:
         rng = self.rng
         if not exact:
             length, r0, r1, swing = (self.jitter(length), self.jitter(r0), self.jitter(r1), self.jitter(swing, 0.2))
-        swing = max(swing, min(1.0, _FAR_END_SWING / length))  # a short link swings wider: its far end moves visibly
+        swing = max(swing, min(1.0, self.reach / length))  # a short link swings wider: its far end moves visibly
         r0, r1 = min(r0, 0.45 * length), min(r1, 0.45 * length)
         squash = float(rng.uniform(0.62, 0.85)) if squash is None else squash
         # the bump: on one side of the link, somewhere along it, sticking out by about 40 % of the local radius
@@ -458,16 +459,19 @@ def _quadruped(b: _Builder, count: int) -> None:
 
 def _creature(b: _Builder, count: int) -> None:
     rng = b.rng
+    b.reach = 0.32  # a creature spreads wider, so its voxels are coarser
     b.add("body", -1, "root", (0, 0, 0), (1, 0, 0.1), (0, 1, 0), length=1.2, r0=0.36, r1=0.3)
     depth = [0]
     for i in range(1, count):
-        # continue the newest limb tip most of the time, else branch from any link with room for a child
-        open_ = [j for j in range(len(b.links)) if b.children[j] < (5 if j == 0 else 2)]
-        tips = [j for j in open_ if b.children[j] == 0 and j != 0]
-        parent = tips[-1] if tips and rng.uniform() < 0.45 else int(rng.choice(open_))
+        # continue the newest limb tip at times, else branch from a link with room for a child, shallow ones
+        # first (a many-linked creature grows bushy rather than long, and stays thick on its grid)
+        open_ = [j for j in range(len(b.links)) if b.children[j] < (8 if j == 0 else 3)]
+        tips = [j for j in open_ if b.children[j] == 0 and j != 0 and depth[j] < 5]
+        weight = np.array([0.55 ** depth[j] for j in open_])
+        parent = tips[-1] if tips and rng.uniform() < 0.35 else int(rng.choice(open_, p=weight / weight.sum()))
         pl, pw = b.links[parent], b.world[parent]
         length = max(0.45, pl.length * float(rng.uniform(0.7, 0.95)))
-        radius = max(0.11, 0.2 * length, min(pl.r1, pl.r0) * float(rng.uniform(0.7, 0.95)))
+        radius = max(0.13, 0.24 * length, min(pl.r1, pl.r0) * float(rng.uniform(0.7, 0.95)))
         best, choice = -math.inf, None
         for _ in range(24):
             if b.children[parent] == 0 and parent != 0 and rng.uniform() < 0.8:  # from the far end, in a cone
