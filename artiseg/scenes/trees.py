@@ -398,13 +398,14 @@ def _legs(b: _Builder, body: int, sides: list[tuple[str, np.ndarray, np.ndarray]
 
 def _hexapod(b: _Builder, count: int) -> None:
     k = (count - 1) // 6
+    b.reach = 0.28
     body = b.add("body", -1, "root", (0, 0, 0), (1, 0, 0), (0, 1, 0), length=1.3, r0=0.5, r1=0.46, squash=0.45,
                  exact=True)  # fmt: skip
     sides = []
     for i, frac in enumerate((0.1, 0.5, 0.9)):
         for sgn, tag, angle in ((1, "l", 0.0), (-1, "r", math.pi)):
             sides.append((f"leg_{tag}{i + 1}", b.side(body, frac, angle, 0.03), np.array([0.0, float(sgn), 0.0])))
-    plan = [("coxa", "hinge", (1.0, 0.3, 0.0), 0.36, 0.12), ("femur", "hinge", (0.8, 0.2, 0.6), 0.7, 0.11),
+    plan = [("coxa", "hinge", (1.0, 0.3, 0.0), 0.42, 0.12), ("femur", "hinge", (0.8, 0.2, 0.6), 0.7, 0.11),
             ("tibia", "hinge", (0.35, 0.1, -0.95), 0.85, 0.1)]  # fmt: skip
     extra = [(f"tarsus{j + 1}", "ball" if j % 2 else "hinge", (0.8, 0.1, -0.6 if j % 2 else 0.2),
               0.35 * 0.85**j, 0.08 * 0.9**j) for j in range(max(0, k - 3))]  # fmt: skip
