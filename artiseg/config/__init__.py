@@ -6,8 +6,9 @@ from here.
 
 from __future__ import annotations
 
-from . import carve, fit
+from . import carve, fit, refine
 from .carve import *  # noqa: F403
 from .fit import *  # noqa: F403
+from .refine import *  # noqa: F403
 
-__all__ = [*fit.__all__, *carve.__all__]
+__all__ = [*fit.__all__, *carve.__all__, *refine.__all__]

@@ -6,8 +6,9 @@ float32; ``poses`` (T, R, 4, 4) float64 ``frame_from_ref`` in world units (``pos
 ``iterations`` (T,), ``converged`` (T,), ``alpha`` (R+1,), ``beta`` (), ``format_version`` () and
 ``timings_json`` / ``history_json`` (JSON text); where known, how the result was made: ``config_json`` (the fit's
 :class:`~artiseg.config.fit.FitConfig`, as :func:`~artiseg.config.fit.config_to_dict` writes it) and ``carve_json`` (the
-:class:`~artiseg.config.carve.CarveOptions` of volumes that ``artiseg fit`` carved from silhouettes). Files without them
-(older versions) still load.
+:class:`~artiseg.config.carve.CarveOptions` of volumes that ``artiseg fit`` carved from silhouettes). Where the shape was
+refined against the silhouettes (:class:`ShapeRefinement`): ``refined_labels`` (D, H, W) int64, ``phantom_score``
+(D, H, W) float32 and ``refine_json`` (its options). Files without them (older versions) still load.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from ..io.readers import read_npz
 from ..io.volumes import VolumeSequence
 from .state import IterationRecord
 
-__all__ = ["FrameDiagnostics", "FitResult", "FORMAT_VERSION"]
+__all__ = ["FrameDiagnostics", "ShapeRefinement", "FitResult", "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 _REQUIRED = ("labels", "posterior", "poses", "spacing", "origin")
@@ -55,6 +56,38 @@ class FrameDiagnostics:
     converged: Tensor
 
 
+@dataclasses.dataclass(eq=False)
+class ShapeRefinement:
+    """Frame 0's shape refined against every frame's silhouettes (:func:`artiseg.hull.refine_shape`).
+
+    Attributes:
+        labels: ``(D, H, W)`` int64, the fit's labels with the phantom voxels set to 0 (the fitted label elsewhere).
+        score: ``(D, H, W)`` float, the phantom score of every labelled voxel (voxels, in ``[-inside_clip, clip]``: the
+            mean over frames of how far its moved centre lies outside the silhouettes; above the threshold:
+            phantom); NaN on voxels of label 0 and on voxels that no camera of any frame sees.
+        options: the :class:`~artiseg.config.refine.RefineOptions` fields it was made with.
+    """
+
+    labels: Tensor
+    score: Tensor
+    options: dict[str, float]
+
+    @property
+    def shape(self) -> Tensor:
+        """``(D, H, W)`` bool, the refined frame-0 shape."""
+        return self.labels > 0
+
+    def posterior(self, posterior: Tensor) -> Tensor:
+        """A posterior ``(R + 1, D, H, W)`` with the parts' probability of every phantom voxel given to label 0."""
+        phantom = (self.labels == 0).to(posterior.device)
+        parts = posterior[1:] * ~phantom
+        return torch.cat([1.0 - parts.sum(0, keepdim=True), parts]).clamp(0.0, 1.0)
+
+    def to(self, device: torch.device | str) -> ShapeRefinement:
+        """This refinement with its tensors on ``device``."""
+        return dataclasses.replace(self, labels=self.labels.to(device), score=self.score.to(device))
+
+
 @dataclasses.dataclass(eq=False, repr=False)
 class FitResult:
     """A segmentation of frame 0 into parts and the motion of every part.
@@ -73,6 +106,8 @@ class FitResult:
         config: the options of the fit (None where unknown: a file from before they were recorded).
         carve: the carving options (``CarveOptions`` fields, enums as their values) where the fit's volumes were
             carved from silhouettes by ``artiseg fit``; None otherwise or where unknown.
+        refinement: frame 0's shape refined against the silhouettes of every frame (:class:`ShapeRefinement`,
+            ``artiseg fit`` on silhouettes makes it), which the exports use; None where it was not refined.
     """
 
     labels: Tensor
@@ -88,6 +123,7 @@ class FitResult:
     timings: dict[str, float]
     config: FitConfig | None = None
     carve: dict[str, Any] | None = None
+    refinement: ShapeRefinement | None = None
 
     @property
     def parts(self) -> int:
@@ -127,6 +163,7 @@ class FitResult:
         return dataclasses.replace(
             self, labels=move(self.labels), posterior=move(self.posterior), poses=move(self.poses),
             diagnostics=diagnostics, alpha=move(self.alpha),
+            refinement=None if self.refinement is None else self.refinement.to(device),
         )  # fmt: skip
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -150,6 +187,7 @@ class FitResult:
             "history_json": np.asarray(json.dumps([record.as_dict() for record in self.history])),
             **({} if self.config is None else {"config_json": np.asarray(json.dumps(config_to_dict(self.config)))}),
             **({} if self.carve is None else {"carve_json": np.asarray(json.dumps(self.carve))}),
+            **({} if self.refinement is None else _refinement_arrays(self.refinement)),
         }
 
     def save(self, path: str | Path) -> Path:
@@ -249,6 +287,7 @@ class FitResult:
             timings=text("timings_json", {}),
             config=_config(text("config_json", None), path),
             carve=_carve(text("carve_json", None), path),
+            refinement=_refinement(arrays, labels, text("refine_json", None), path),
         )
 
 
@@ -288,3 +327,39 @@ def _carve(data: Any, path: str | Path) -> dict[str, Any] | None:
     if data is not None and not _is_carve_record(data):
         raise ResultFileError(f"{path}: carve_json is not a set of carving options; the file is damaged")
     return data
+
+
+def _refinement_arrays(refinement: ShapeRefinement) -> dict[str, np.ndarray]:
+    return {
+        "refined_labels": refinement.labels.cpu().numpy().astype(np.int64),
+        "phantom_score": refinement.score.detach().cpu().numpy().astype(np.float32),
+        "refine_json": np.asarray(json.dumps(refinement.options)),
+    }
+
+
+def _refinement(
+    arrays: dict[str, np.ndarray], labels: Tensor, options: Any, path: str | Path
+) -> ShapeRefinement | None:
+    """The refinement's keys (all three or none), checked against the fitted ``labels``: it only sets labels to 0."""
+    keys = ("refined_labels", "phantom_score", "refine_json")
+    present = [k for k in keys if k in arrays]
+    if not present:
+        return None
+    if len(present) < len(keys):
+        missing = ", ".join(k for k in keys if k not in arrays)
+        raise ResultFileError(f"{path}: a refined shape lacks {missing}; the file is damaged")
+    raw, score = arrays["refined_labels"], arrays["phantom_score"]
+    if raw.dtype.kind not in "iu" or score.dtype.kind != "f":
+        raise ResultFileError(f"{path}: refined_labels must hold integers and phantom_score floats, got dtypes "
+                              f"{raw.dtype} and {score.dtype}; the file is damaged")  # fmt: skip
+    if raw.shape != tuple(labels.shape) or score.shape != tuple(labels.shape):
+        raise ResultFileError(f"{path}: refined_labels {raw.shape} and phantom_score {score.shape} must lie on the "
+                              f"labels' grid {tuple(labels.shape)}; the file is damaged")  # fmt: skip
+    refined = torch.from_numpy(raw).long()
+    if bool(((refined != labels) & (refined != 0)).any()):
+        raise ResultFileError(
+            f"{path}: refined_labels must be the labels with some voxels set to 0; the file is damaged"
+        )
+    if not isinstance(options, dict) or not all(isinstance(v, (int, float)) for v in options.values()):
+        raise ResultFileError(f"{path}: refine_json must be a table of refine options; the file is damaged")
+    return ShapeRefinement(labels=refined, score=torch.from_numpy(score).float(), options=options)

@@ -20,7 +20,7 @@ from ..errors import InputError
 
 log = logging.getLogger("artiseg")
 
-__all__ = ["Cameras", "as_numbers", "project", "grid_box"]
+__all__ = ["Cameras", "as_numbers", "project", "project_points", "grid_box"]
 
 
 def as_numbers(value: object, name: str) -> Tensor:
@@ -122,12 +122,14 @@ class Cameras:
         return f"camera(s) {shown}{more}" + ("" if self.names else " (0-based, in the calibration's order)")
 
 
-def project(points: Tensor, cameras: Cameras) -> tuple[Tensor, Tensor, Tensor]:
-    """Project world points ``(N, 3)`` into every camera.
+def project_points(points: Tensor, cameras: Cameras) -> tuple[Tensor, Tensor, Tensor]:
+    """Project world points ``(N, 3)`` into every camera, without rounding to pixels (float64, on the points'
+    device).
 
     Returns:
-        ``row`` and ``col`` ``(C, N)`` long pixel indices, and ``visible`` ``(C, N)`` bool (in front of the camera
-        and inside its image).
+        ``row`` and ``col`` ``(C, N)`` continuous pixel coordinates (integers at pixel centres), and ``depth``
+        ``(C, N)``: the third camera coordinate (> 0 in front of the camera; where it is not, row and col are
+        meaningless).
     """
     k = cameras.K.to(points.device)
     rt = cameras.Rt.to(points.device)
@@ -135,8 +137,19 @@ def project(points: Tensor, cameras: Cameras) -> tuple[Tensor, Tensor, Tensor]:
     pix = torch.einsum("cij,cnj->cni", k, cam)
     z = pix[..., 2]
     safe = torch.where(z.abs() > 1e-12, z, torch.ones_like(z))
-    col = torch.round(pix[..., 0] / safe)
-    row = torch.round(pix[..., 1] / safe)
+    return pix[..., 1] / safe, pix[..., 0] / safe, z
+
+
+def project(points: Tensor, cameras: Cameras) -> tuple[Tensor, Tensor, Tensor]:
+    """Project world points ``(N, 3)`` into every camera.
+
+    Returns:
+        ``row`` and ``col`` ``(C, N)`` long pixel indices, and ``visible`` ``(C, N)`` bool (in front of the camera
+        and inside its image).
+    """
+    row, col, z = project_points(points, cameras)
+    col = torch.round(col)
+    row = torch.round(row)
     h, w = cameras.image_size
     visible = (z > 1e-9) & (row >= 0) & (row < h) & (col >= 0) & (col < w)
     return row.clamp(0, h - 1).long(), col.clamp(0, w - 1).long(), visible
