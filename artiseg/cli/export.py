@@ -37,6 +37,8 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
                    "volumes or silhouettes the result was fitted on (carved, and turned into distance fields, with the "
                    "options the result records; the defaults for results written before artiseg recorded them); "
                    "the motion written is then the tree's forward kinematics (artiseg.kinematics.fit_articulated)")  # fmt: skip
+    p.add_argument("--fitted-shape", action="store_true", help="draw the parts from the fitted labels even where the "
+                   "result holds a shape refined against the silhouettes (artiseg fit on silhouettes makes one)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true",
                    help="replace the content of a non-empty --out folder: every file in it is deleted")  # fmt: skip
     p.add_argument("--tolerance", type=float, default=d.tolerance,
@@ -82,7 +84,7 @@ def _options(args: argparse.Namespace) -> ExportOptions:
         joints[int(part)] = kind
     values = {"mesh_formats": tuple(f for f in args.mesh_format.split(",") if f.strip()), "smooth": args.smooth,
               "decimate": args.decimate, "fps": args.fps, "tolerance": args.tolerance, "root": args.root,
-              "joints": joints, "overwrite": args.overwrite}  # fmt: skip
+              "joints": joints, "overwrite": args.overwrite, "refined_shape": not args.fitted_shape}  # fmt: skip
     try:
         return ExportOptions(**values)
     except InputError as err:

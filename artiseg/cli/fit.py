@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import argparse
+import time
 
 from ..checks import check_device
-from ..config.fit import overrides_option
+from ..config.fit import overrides_option, parse_value
+from ..config.refine import RefineOptions, refine_options
 from ..core.fit import fit
 from ..core.result import FitResult
 from ..errors import InputError
-from ..hull.silhouettes import is_silhouettes, load_sequence
+from ..hull.carving import carve as carve_hulls
+from ..hull.refine import refine_result
+from ..hull.silhouettes import is_silhouettes, load_sequence, load_silhouettes
 from .common import (
     add_carve_options,
     add_fit_options,
@@ -32,6 +36,11 @@ def register(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -
     p.add_argument("--hulls", action="store_true", help="the volumes are visual hulls carved elsewhere: turn on the "
                    "hull-consistency term (model.hull_penalty=1; implied for silhouettes; only --set model.hull_penalty=... "
                    "overrides it)")  # fmt: skip
+    p.add_argument("--no-refine-shape", action="store_true", help="silhouette input: keep frame 0's labelled hull "
+                   "as the parts' shape (default: after the fit, every frame's silhouettes carve frame 0's voxels "
+                   "through the parts' motions, artiseg.hull.refine_shape; the result stores the refined shape)")  # fmt: skip
+    p.add_argument("--refine-set", action="append", metavar="OPTION=VALUE", help="one option of the shape "
+                   "refinement (RefineOptions: threshold, clip, footprint, pose_margin, sigma_margin); repeatable")  # fmt: skip
     add_fit_options(p)
     add_carve_options(p)
     p.set_defaults(run=run)
@@ -53,8 +62,15 @@ def run(args: argparse.Namespace) -> int:
     if given and not silhouettes:
         raise InputError(f"{', '.join(given)}: carving options, but {args.input} holds volumes, not silhouettes; "
                          "drop them (carve elsewhere with artiseg carve)")  # fmt: skip
+    refine = _refine_options(args, silhouettes)
     carve = carve_options(args)
-    seq, _ = load_sequence(args.input, carve=carve, device=device, progress=not args.quiet)
+    masks = cameras = None
+    if silhouettes:  # carved here rather than by load_sequence: the refinement needs the masks and cameras too
+        masks, cameras, bounds, resolution = load_silhouettes(args.input)
+        masks = masks.to(device)
+        seq = carve_hulls(masks, cameras, bounds, resolution, options=carve, progress=not args.quiet)
+    else:
+        seq, _ = load_sequence(args.input, carve=carve, device=device, progress=not args.quiet)
     init_labels = init_poses = None
     if start is not None:
         if not start.same_grid(seq):
@@ -71,6 +87,34 @@ def run(args: argparse.Namespace) -> int:
     )
     if silhouettes:  # recorded, so that export --refine carves the same volumes
         result.carve = carve.as_dict()
+    if refine is not None and masks is not None and cameras is not None:
+        tic = time.perf_counter()
+        result.refinement = refine_result(result, masks, cameras, options=refine)
+        result.timings["refine"] = time.perf_counter() - tic
     out = result.save(args.out)
     print(f"wrote {out}: {result.parts} parts, {result.poses.shape[0]} frames, fit in {result.timings['total']:.1f} s")
+    if result.refinement is not None:
+        fitted, kept = int((result.labels > 0).sum()), int(result.refinement.shape.sum())
+        print(f"shape refined against the silhouettes of every frame: {fitted - kept} of {fitted} labelled voxels "
+              f"are phantom (label 0), in {result.timings['refine']:.1f} s")  # fmt: skip
     return 0
+
+
+def _refine_options(args: argparse.Namespace, silhouettes: bool) -> RefineOptions | None:
+    """The shape refinement's options (None: no refinement), checked before the work."""
+    items = args.refine_set or []
+    if not silhouettes or args.no_refine_shape:
+        if items:
+            why = "--no-refine-shape is given" if silhouettes else f"{args.input} holds volumes, not silhouettes"
+            raise InputError(f"--refine-set: the shape refinement does not run ({why}); drop --refine-set")
+        return None
+    values = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise InputError(f"--refine-set expects OPTION=VALUE (e.g. threshold=0.05), got {item!r}")
+        values[key.strip()] = parse_value(text.strip())
+    try:
+        return refine_options(values)
+    except ValueError as err:  # InputError and ConfigError
+        raise InputError(f"--refine-set: {err}") from None

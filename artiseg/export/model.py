@@ -30,7 +30,10 @@ from .meshes import part_meshes, save_meshes
 from .motion import joint_range, joint_units, joint_values, write_motion_csv, write_motion_npz
 from .urdf import write_urdf
 
-__all__ = ["MESH_FORMATS", "ExportOptions", "ExportReport", "export_model", "refine_volumes", "kinematics_summary"]
+__all__ = [
+    "MESH_FORMATS", "ExportOptions", "ExportReport", "export_model", "export_shape", "refine_volumes",
+    "kinematics_summary",
+]  # fmt: skip
 
 MESH_FORMATS = ("ply", "obj", "glb", "stl")
 MAX_SMOOTH = 1000  # Taubin iterations: far past any visible change, and seconds per part on a fine mesh
@@ -50,6 +53,9 @@ class ExportOptions:
         root: the root part of the kinematic tree (None: the largest).
         joints: forced joint types, ``{child part: type}``.
         overwrite: an export into a folder that is not empty replaces its whole content.
+        refined_shape: where the result holds a refined shape (:attr:`~artiseg.FitResult.refinement`), its labels
+            and posterior (phantom voxels given to label 0) make the meshes, the tree, the URDF, the glTF and the
+            pictures; False: the fitted labels and posterior.
     """
 
     mesh_formats: tuple[str, ...] = ("ply",)
@@ -60,6 +66,7 @@ class ExportOptions:
     root: int | None = None
     joints: Mapping[int, JointType] = dataclasses.field(default_factory=dict)
     overwrite: bool = False
+    refined_shape: bool = True
 
     def __post_init__(self) -> None:
         formats = (self.mesh_formats,) if isinstance(self.mesh_formats, str) else tuple(self.mesh_formats)
@@ -106,6 +113,7 @@ class ExportOptions:
                 ) from None
         object.__setattr__(self, "joints", joints)
         object.__setattr__(self, "overwrite", bool(self.overwrite))
+        object.__setattr__(self, "refined_shape", bool(self.refined_shape))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -145,17 +153,27 @@ def refine_volumes(path: str | Path, result: FitResult) -> tuple[Tensor, dict[st
     return seq.volumes, record
 
 
+def export_shape(result: FitResult, options: ExportOptions | None = None) -> tuple[Tensor, Tensor]:
+    """The labels ``(D, H, W)`` and posterior ``(R + 1, D, H, W)`` an export draws the parts from: the refined
+    shape's where the result has one (and ``options.refined_shape``), the fitted ones otherwise."""
+    if result.refinement is not None and (options is None or options.refined_shape):
+        return result.refinement.labels, result.refinement.posterior(result.posterior)
+    return result.labels, result.posterior
+
+
 def _check_export(result: FitResult, out: str | Path, options: ExportOptions) -> int:
     """Everything :func:`export_model` can check before the work: the tree options against the result, parts with
     voxels, and an output folder that can be written (and may be replaced). Returns the tree's root."""
+    labels, _ = export_shape(result, options)
     try:
-        root = options.root if options.root is not None else default_root(result.labels, result.parts)
+        root = options.root if options.root is not None else default_root(labels, result.parts)
         check_tree_options(result.parts, root, dict(options.joints))
     except InputError as err:
         raise InputError(f"{err} (the tree's root and joints)") from None
-    empty = [i for i in range(1, result.parts + 1) if int((result.labels == i).sum()) == 0]
+    empty = [i for i in range(1, result.parts + 1) if int((labels == i).sum()) == 0]
     if empty:
-        raise InputError(f"part(s) {empty} have no voxels in the result; refit with fewer parts")
+        which = "refined shape" if labels is not result.labels else "result"
+        raise InputError(f"part(s) {empty} have no voxels in the {which}; refit with fewer parts")
     folder = Path(out).resolve()
     if folder.exists() and not folder.is_dir():
         raise InputError(f"{out} is a file; the export writes a folder: give a folder name")
@@ -188,7 +206,7 @@ def export_model(
 ) -> ExportReport:
     """Write a fit's whole export into the folder ``out``, whole or not at all (:mod:`artiseg.io.staging`).
 
-    Files: ``part_<i>.<format>`` meshes, ``robot.urdf`` (with ``joint_values.csv`` and ``root_poses.csv``),
+    The parts are the refined shape's where the result has one (:func:`export_shape`). Files: ``part_<i>.<format>`` meshes, ``robot.urdf`` (with ``joint_values.csv`` and ``root_poses.csv``),
     ``motion.glb``, ``motion.csv``, ``motion.npz``, ``kinematics.json``, ``segmentation.png``, ``joints.png``,
     ``motion.gif``.
 
@@ -207,37 +225,43 @@ def export_model(
     if not isinstance(options, ExportOptions):
         raise InputTypeError(f"options must be an ExportOptions, got {type(options).__name__}")
     root = _check_export(result, out, options)
+    labels, posterior = export_shape(result, options)
     with staged_folder(out, replace="all", label="export") as stage:
-        meshes = part_meshes(result.posterior, result.spacing, result.origin, smooth=options.smooth,
+        meshes = part_meshes(posterior, result.spacing, result.origin, smooth=options.smooth,
                              keep=options.decimate)  # fmt: skip
         for fmt in options.mesh_formats:
             save_meshes(meshes, stage, file_type=fmt)
-        tree = kinematic_tree(result.poses, result.labels, result.spacing, result.origin, tolerance=options.tolerance,
+        tree = kinematic_tree(result.poses, labels, result.spacing, result.origin, tolerance=options.tolerance,
                               root=root, prefer=dict(options.joints))  # fmt: skip
         poses, refit = result.poses, None
         if refine is not None:
             volumes, carve_record, name = refine
-            tree, poses, refit = _refit(tree, result, volumes, carve_record, name)
+            tree, poses, refit = _refit(tree, result, posterior, volumes, carve_record, name)
         write_urdf(stage, tree, meshes)
         write_glb(stage / "motion.glb", meshes, poses, fps=options.fps)
         write_motion_csv(stage / "motion.csv", poses)
         write_motion_npz(stage / "motion.npz", poses, tree)
         with atomic_write(stage / "kinematics.json", "w") as fh:
             json.dump(kinematics_summary(tree, refit), fh, indent=2)
-        save_png(segmentation_figure(result.labels, poses, result.spacing, result.origin), stage / "segmentation.png")
+        save_png(segmentation_figure(labels, poses, result.spacing, result.origin), stage / "segmentation.png")
         save_png(joint_plot(joint_values(tree), units=joint_units(tree)), stage / "joints.png")
-        motion_gif(result.labels, poses, result.spacing, result.origin, stage / "motion.gif", fps=options.fps)
+        motion_gif(labels, poses, result.spacing, result.origin, stage / "motion.gif", fps=options.fps)
         names = sorted(p.name for p in stage.iterdir())
     return ExportReport(Path(out).resolve(), names, tree, refit)
 
 
 def _refit(
-    tree: KinematicTree, result: FitResult, volumes: Tensor, carve_record: dict[str, Any] | None, name: str
+    tree: KinematicTree,
+    result: FitResult,
+    posterior: Tensor,
+    volumes: Tensor,
+    carve_record: dict[str, Any] | None,
+    name: str,
 ) -> tuple[KinematicTree, Tensor, dict[str, Any]]:
     """The tree refitted to the volumes, its forward-kinematics poses, and the refit's record."""
     # the distance fields as the fit's final step made them (the defaults for a result that records none)
     distance = (result.config or FitConfig()).distance
-    art = fit_articulated(tree, volumes, result.posterior, result.spacing, result.origin, free_poses=result.poses,
+    art = fit_articulated(tree, volumes, posterior, result.spacing, result.origin, free_poses=result.poses,
                           smooth=distance.final_smooth, band=distance.band)  # fmt: skip
     refit = {"input": str(name), "data_term_voxel2": {
         "free_poses": art.loss_free, "tree_as_fitted": art.loss_start, "refitted": art.loss},
