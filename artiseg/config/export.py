@@ -43,6 +43,9 @@ class ExportOptions:
         root: the root part of the kinematic tree (None: the largest).
         joints: forced joint types, ``{child part: type}``.
         overwrite: an export into a folder that is not empty replaces its whole content.
+        refined_shape: where the result holds a refined shape (:attr:`~artiseg.FitResult.refinement`), its labels
+            and posterior (phantom voxels given to label 0) make the meshes, the tree, the URDF, the glTF and the
+            pictures; False: the fitted labels and posterior.
     """
 
     mesh_formats: tuple[str, ...] = ("ply",)
@@ -53,6 +56,7 @@ class ExportOptions:
     root: int | None = None
     joints: Mapping[int, JointType] = dataclasses.field(default_factory=dict)
     overwrite: bool = False
+    refined_shape: bool = True
 
     def __post_init__(self) -> None:
         formats = (self.mesh_formats,) if isinstance(self.mesh_formats, str) else tuple(self.mesh_formats)
@@ -99,3 +103,4 @@ class ExportOptions:
                 ) from None
         object.__setattr__(self, "joints", joints)
         object.__setattr__(self, "overwrite", bool(self.overwrite))
+        object.__setattr__(self, "refined_shape", bool(self.refined_shape))
