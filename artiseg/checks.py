@@ -7,6 +7,7 @@ and how to fix the call.
 from __future__ import annotations
 
 import operator
+import os
 from collections.abc import Sequence
 
 import numpy as np
@@ -17,7 +18,7 @@ from .errors import InputError, InputTypeError
 from .scalars import SEED_LIMIT, check_number, check_seed, whole_number
 
 __all__ = [
-    "check_device",
+    "check_device", "machine_memory",
     "check_volumes", "check_vector3", "check_number", "check_parts", "check_initial", "check_poses", "check_rigid",
     "check_seed", "is_occupancy", "not_rotations", "whole_number", "SEED_LIMIT",
 ]  # fmt: skip
@@ -133,6 +134,18 @@ def check_vector3(value: object, name: str, *, positive: bool = False) -> Tensor
     if positive and not bool((out > 0).all()):
         raise InputError(f"{name} must be positive along every axis, got {out.tolist()}")
     return out
+
+
+def machine_memory(device: torch.device | str = "cpu") -> int | None:
+    """Bytes of memory a computation on ``device`` can have at most: the CUDA device's total, else this machine's
+    physical memory (None where the system does not say)."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return int(torch.cuda.mem_get_info(dev)[1])
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return None
 
 
 def check_device(device: object, what: str) -> torch.device:

@@ -174,3 +174,16 @@ def test_confidence_in_the_file_and_damaged_confidence_refused(small_fit, tmp_pa
         arrays.pop(key, None)
     np.savez(tmp_path / "old.npz", **arrays)  # a file from before the confidence
     assert artiseg.FitResult.load(tmp_path / "old.npz").confidence is None
+
+
+def test_a_fit_that_cannot_fit_in_memory_is_refused_before_the_work(monkeypatch):
+    import artiseg.core.fit as fit_module
+
+    arm = artiseg.make_arm(frames=5, grid=16)
+    voxels = int(arm.volumes[0].sum())
+    need = fit_module.memory_estimate(5, 16**3, voxels, 3)
+    assert need == 8 * 5 * 16**3 + 48 * 5 * 3 * voxels + 300 * 2**20
+    monkeypatch.setattr(fit_module, "machine_memory", lambda device: need - 1)
+    monkeypatch.setattr(fit_module, "signed_distance", lambda *a, **k: pytest.fail("the work started"))
+    with pytest.raises(InputError, match=r"the fit needs about 0\.3 GiB .* more than the 0\.3 GiB of this machine"):
+        artiseg.fit(arm.volumes, 3)

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..checks import check_initial, check_parts, check_vector3, check_volumes, is_occupancy
+from ..checks import check_initial, check_parts, check_vector3, check_volumes, is_occupancy, machine_memory
 from ..config.fit import FitConfig, config_from_dict, config_to_dict
 from ..errors import InputError, InputTypeError
 from ..io.volumes import VolumeSequence
@@ -38,7 +38,7 @@ from .poses import nearest_rotations, to_matrix
 from .result import Confidence, FitResult, FrameDiagnostics, PartCount
 from .state import EMState, InitialGuess
 
-__all__ = ["fit", "ArticulatedSegmenter"]
+__all__ = ["fit", "ArticulatedSegmenter", "memory_estimate"]
 
 log = logging.getLogger("artiseg")
 
@@ -89,6 +89,7 @@ def fit(
     volumes, spacing64, origin64 = _inputs(volumes, spacing, origin)
     occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
     auto, parts = _part_count(parts, max_parts, int(occupied0.sum()), config, init_labels is not None)
+    _check_memory(volumes, int(occupied0.sum()), parts)
     init_labels, init_poses = check_initial(init_labels, init_poses, occupied0, volumes.shape[0], parts)
     timings: dict[str, float] = {}
     tic = time.perf_counter()
@@ -114,6 +115,36 @@ def fit(
         result.part_count = PartCount(chosen=result.parts, tried=settled.tried, max_parts=parts)
         log.info("parts=auto: %d parts (tried %s)", result.parts, settled.tried)
     return result
+
+
+_FIELD_BYTES = 8  # per voxel and frame: the EM's and the final distance fields, float32 each
+_SAMPLE_BYTES = 48  # per (frame, part, object voxel): the final stage's residuals, log-likelihoods, inlier weights
+# and posterior products, all frames at once (measured: the 26-part 96^3 x 60 animal peaked at 5.6 GB, the 29-part
+# 128^3 x 60 insect at 14.5 GB; this estimate gives 6.4 and 13.5)
+_BASE_BYTES = 300 * 2**20  # torch, the interpreter and the volumes' own copy
+
+
+def memory_estimate(frames: int, grid_voxels: int, object_voxels: int, parts: int) -> int:
+    """Bytes a fit of ``frames`` frames of ``grid_voxels`` voxels, ``object_voxels`` of them in frame 0's object,
+    with ``parts`` parts needs at its peak (the final refinement, which holds every frame's residuals at once):
+    ``8 T V + 48 T R P + 300 MiB``. An estimate, within about 20 % of the peaks measured on 3- to 29-part fits."""
+    return _FIELD_BYTES * frames * grid_voxels + _SAMPLE_BYTES * frames * parts * object_voxels + _BASE_BYTES
+
+
+def _check_memory(volumes: Tensor, object_voxels: int, parts: int) -> None:
+    """Refuse, before any work, a fit that needs more memory than the device has."""
+    frames, grid = volumes.shape[0], volumes[0].numel()
+    need = memory_estimate(frames, grid, object_voxels, parts)
+    have = machine_memory(volumes.device)
+    log.info("the fit needs about %.2f GiB (%d frames, %d voxels, %d of them object, %d parts)",
+             need / 2**30, frames, grid, object_voxels, parts)  # fmt: skip
+    if have is not None and need > have:
+        raise InputError(
+            f"the fit needs about {need / 2**30:.1f} GiB ({frames} frames of {grid:,} voxels, {object_voxels:,} of "
+            f"them object, {parts} parts: artiseg.core.fit.memory_estimate), more than the "
+            f"{have / 2**30:.1f} GiB of {'this GPU' if volumes.device.type == 'cuda' else 'this machine'}; use every "
+            "k-th frame (volumes[::k]), a coarser grid, or fewer parts"
+        )
 
 
 def _part_count(

@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 from collections.abc import Mapping
 
 import numpy as np
 import torch
 from torch import Tensor
 
-from ..checks import whole_number
+from ..checks import machine_memory, whole_number
 from ..config.carve import CarveOptions, OutsideImage, Unseen
 from ..core.grid import world_from_voxel
 from ..errors import InputError, InputTypeError
@@ -255,21 +254,10 @@ def _as_masks(masks: object) -> Tensor:
     return on
 
 
-def _memory() -> int | None:
-    """Bytes of this machine's memory (None where the system does not say)."""
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
-    except (AttributeError, ValueError, OSError):
-        return None
-
-
 def _check_size(voxels: int, frames: int, resolution: Tensor, device: torch.device) -> None:
     """Refuse a grid whose hulls (one byte a voxel and frame) cannot fit in memory, before carving starts."""
     need = voxels * (frames + 1)
-    if device.type == "cuda":
-        have: int | None = int(torch.cuda.mem_get_info(device)[1])
-    else:
-        have = _memory()
+    have = machine_memory(device)
     if voxels >= 2**62 or (have is not None and need > have):
         where = f"this machine's {have / 2**30:.0f} GiB" if have is not None else "any machine's memory"
         count = f"{voxels:,}" if voxels < 10**12 else f"{voxels:.3g}"

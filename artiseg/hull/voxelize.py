@@ -56,11 +56,11 @@ import torch
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
+from ..checks import machine_memory
 from ..config.voxelize import VoxelizeOptions
 from ..errors import InputError, InputTypeError
 from ..io.surfaces import SurfaceFrame, points_frame, read_surfaces
 from ..io.volumes import VolumeSequence
-from .carving import _memory  # the machine's memory, one definition for both checks of a grid's size
 
 __all__ = ["voxelize", "voxelize_files", "surface_grid", "mesh_occupancy", "points_occupancy"]
 
@@ -398,7 +398,7 @@ def _check_memory(shape: tuple[int, int, int], frames: int) -> None:
     """Refuse a grid whose occupancy (a byte a voxel and frame) and one frame's working arrays exceed memory."""
     voxels = math.prod(shape)
     need = voxels * (frames + _WORK_BYTES)
-    have = _memory()
+    have = machine_memory()
     if have is not None and need > have:
         raise InputError(f"a grid of {'x'.join(map(str, shape))} voxels for {frames} frames needs about "
                          f"{need / 2**30:.3g} GiB, more than this machine's {have / 2**30:.0f} GiB; use a coarser grid "
