@@ -15,9 +15,12 @@ STAMP := $(VENV)/.artiseg-installed-torch-$(TORCH_VERSION)
 # The numerical tests, run again under each SIMD kernel set torch can pick on this CPU and on one thread: float32
 # results differ with the kernels, and the suite must hold on any CPU (the tolerances come from the float32 error of
 # what is compared). avx2 and avx512 only where the CPU has them.
+# (tests/test_properties.py, whole fits of random scenes, runs once, in the suite: half the time of these again.)
 NUMERICAL := tests/test_grid.py tests/test_distance.py tests/test_warp.py tests/test_likelihood.py tests/test_mrf.py \
 	tests/test_mstep.py tests/test_start.py tests/test_fit.py tests/test_metrics.py tests/test_kinematics.py \
-	tests/test_articulate.py $(wildcard tests/test_properties.py)
+	tests/test_articulate.py tests/test_confidence.py
+# pytest-xdist: one worker a core (CI has 2), each file on one worker (module fixtures are fitted once)
+PARALLEL ?= -n 2 --dist loadfile
 CAPABILITIES := default $(shell grep -qw avx2 /proc/cpuinfo 2>/dev/null && echo avx2) \
 	$(shell grep -qw avx512f /proc/cpuinfo 2>/dev/null && echo avx512)
 
@@ -37,22 +40,22 @@ demo: setup
 	$(BIN)/artiseg demo --out demo_out
 
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PARALLEL)
 	$(MAKE) --no-print-directory test-cpus SKIP_CAPABILITY=$$($(BIN)/python -c "import torch; \
 		print(torch.backends.cpu.get_cpu_capability().lower())")
 
 test-fast: setup
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q $(PARALLEL) -m "not slow"
 
 # SKIP_CAPABILITY: the kernel set the suite just ran with (make test), not run twice
 test-cpus: setup
 	@set -e; for cap in $(CAPABILITIES); do \
 		if [ "$$cap" = "$(SKIP_CAPABILITY)" ]; then echo "== ATEN_CPU_CAPABILITY=$$cap: the suite above ran with it"; continue; fi; \
 		echo "== numerical tests with ATEN_CPU_CAPABILITY=$$cap"; \
-		ATEN_CPU_CAPABILITY=$$cap $(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" $(NUMERICAL); \
+		ATEN_CPU_CAPABILITY=$$cap $(BIN)/python -m pytest -q -p no:cacheprovider $(PARALLEL) -m "not slow" $(NUMERICAL); \
 	done; \
 	echo "== numerical tests with OMP_NUM_THREADS=1"; \
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" $(NUMERICAL)
+	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -p no:cacheprovider $(PARALLEL) -m "not slow" $(NUMERICAL)
 
 bench: setup
 	$(BIN)/python scripts/bench.py

@@ -89,7 +89,7 @@ def main() -> int:
                         help="default: the arm and the robots; the trees of many links by name")  # fmt: skip
     parser.add_argument("--grid", type=int, default=64)
     parser.add_argument("--frames", type=int, help="every case with this many frames (default: the case's own)")
-    parser.add_argument("--cameras", type=int, default=8)
+    parser.add_argument("--cameras", type=int, default=8, help="the carved rows' camera count (0: exact volumes only)")
     parser.add_argument("--seeds", type=int, default=1, help="robot scenes with motion seeds 0..N-1 (default 1): "
                         "how much the figures move with the scene (the arm's motion has no seed)")  # fmt: skip
     parser.add_argument("--json")
@@ -104,7 +104,7 @@ def main() -> int:
     for name in args.cases:
         extra, frames = CASES[name]
         frames = args.frames or frames
-        for carved in (False, True):
+        for carved in (False, True) if args.cameras else (False,):
             label = f"{name}, {'carved from ' + str(args.cameras) + ' cameras' if carved else 'exact volumes'}"
             r = run(
                 [

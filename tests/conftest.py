@@ -1,9 +1,14 @@
+import os
+
 import pytest
 import torch
 
 from artiseg.scenes.arm import make_arm
 
-torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+# At most 2 threads (CI's cores), shared between pytest-xdist's workers (make test runs 2): threads beyond the cores
+# only wait on each other.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+torch.set_num_threads(max(1, min(2, torch.get_num_threads()) // _WORKERS))
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 

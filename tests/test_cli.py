@@ -1,5 +1,6 @@
 """The command line: a synth -> fit -> eval round trip, and every bad input exits 2 with one line."""
 
+import functools
 import json
 import subprocess
 import sys
@@ -12,6 +13,23 @@ from artiseg.cli import main
 
 def run(*args):
     return subprocess.run([sys.executable, "-m", "artiseg.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+class _Ran:
+    def __init__(self, returncode: int, stdout: str, stderr: str) -> None:
+        self.returncode, self.stdout, self.stderr = returncode, stdout, stderr
+
+
+def run_here(capsys, *args):
+    """``run``'s result from ``main`` in this process: the same exit code and output without a new interpreter's
+    seconds of torch import (the subprocess tests keep the real entry point covered)."""
+    capsys.readouterr()
+    try:
+        code = main(list(args))
+    except SystemExit as exit_:  # argparse's refusals
+        code = exit_.code if isinstance(exit_.code, int) else 1
+    out = capsys.readouterr()
+    return _Ran(code, out.out, out.err)
 
 
 @pytest.fixture(scope="module")
@@ -93,10 +111,11 @@ def _bad_cases(tmp, arm):
     "case", ["missing key", "wrong ndim", "NaN", "negative", "empty", "full", "spacing", "unreadable", "absent"]
 )
 @pytest.mark.slow
-def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, arm_file, tmp_path):
+def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, arm_file, tmp_path, capsys):
     path, pattern = _bad_cases(tmp_path, arm_file)[case]
     out = tmp_path / "out" / "result.npz"
-    p = run("fit", path, "--parts", "3", "--out", str(out), "--quiet")
+    p = (run if case == "NaN" else functools.partial(run_here, capsys))("fit", path, "--parts", "3", "--out", str(out),
+                                                                       "--quiet")  # fmt: skip
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("artiseg: error:"), p.stderr
@@ -115,13 +134,13 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(case, arm_file, tmp_
         (["--parts", "3", "--set", "pose.optimizer=sgd"], "choose one of"),
         (["--parts", "3", "--config", "missing.toml"], "does not exist"),
         (["--parts", "3", "--device", "cuda:99"], "cuda|CUDA"),
-        (["--parts", "x"], "invalid int value"),
+        (["--parts", "x"], "give a whole number of parts, or auto"),
     ],
 )
 @pytest.mark.slow
-def test_bad_options_exit_2(extra, pattern, arm_file, tmp_path):
+def test_bad_options_exit_2(extra, pattern, arm_file, tmp_path, capsys):
     out = tmp_path / "r.npz"
-    p = run("fit", str(arm_file), "--out", str(out), "--quiet", *extra)
+    p = run_here(capsys, "fit", str(arm_file), "--out", str(out), "--quiet", *extra)
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1, p.stderr
@@ -132,8 +151,8 @@ def test_bad_options_exit_2(extra, pattern, arm_file, tmp_path):
 
 
 @pytest.mark.slow
-def test_eval_rejects_a_file_without_ground_truth(arm_file, tmp_path):
-    p = run("eval", str(arm_file), str(arm_file))
+def test_eval_rejects_a_file_without_ground_truth(arm_file, tmp_path, capsys):
+    p = run_here(capsys, "eval", str(arm_file), str(arm_file))
     assert p.returncode == 2 and "not an artiseg result" in p.stderr
 
 
@@ -240,11 +259,11 @@ def test_other_runtime_errors_are_not_taken_for_memory(monkeypatch):
 
 
 @pytest.mark.slow
-def test_an_unwritable_output_is_one_line(tmp_path):
+def test_an_unwritable_output_is_one_line(tmp_path, capsys):
     (tmp_path / "dir.npz").mkdir()
     (tmp_path / "file").write_text("x")
     for out in (tmp_path / "dir.npz", tmp_path / "file" / "x.npz"):  # a folder in the way; a file as the folder
-        p = run("synth", "arm", "--out", str(out), "--frames", "3", "--grid", "16")
+        p = run_here(capsys, "synth", "arm", "--out", str(out), "--frames", "3", "--grid", "16")
         assert p.returncode == 2
         lines = p.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("artiseg: error:"), p.stderr
@@ -281,7 +300,7 @@ def test_eval_refuses_ground_truth_poses_that_are_not_rigid(arm_file, tmp_path, 
 
 
 @pytest.mark.slow
-def test_files_that_are_not_npz_archives_are_named_as_such(arm_file, tmp_path):
+def test_files_that_are_not_npz_archives_are_named_as_such(arm_file, tmp_path, capsys):
     (tmp_path / "junk.npz").write_text("not an archive")
     np.save(tmp_path / "one.npy", np.zeros(3))
     cases = [
@@ -290,12 +309,12 @@ def test_files_that_are_not_npz_archives_are_named_as_such(arm_file, tmp_path):
         (["fit", str(arm_file), "--parts", "3", "--out", str(tmp_path / "r.npy")], "must end in .npz"),
     ]
     for args, message in cases:
-        p = run(*args)
+        p = run_here(capsys, *args)
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and message in p.stderr, p.stderr
     assert not (tmp_path / "r.npy").exists()
     # an .npy whose last bytes look like a zip's end record still reads as a single array, not a traceback
     np.save(tmp_path / "tail.npy", np.frombuffer(b"x" * 10 + b"PK\x05\x06" + b"\0" * 18, np.uint8))
-    p = run("eval", str(tmp_path / "tail.npy"), str(arm_file))
+    p = run_here(capsys, "eval", str(tmp_path / "tail.npy"), str(arm_file))
     assert p.returncode == 2 and "single array" in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
@@ -383,8 +402,10 @@ def test_library_warnings_are_one_line_on_the_command_line(arm_file, tmp_path):
     p = run("fit", str(tmp_path / "f01.npz"), "--parts", "2", "--out", str(tmp_path / "r.npz"), "--quiet",
             "--set", "em.iterations=1")  # fmt: skip
     assert p.returncode == 0, p.stderr
-    lines = p.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("artiseg: warning: float volumes"), p.stderr
+    lines = p.stderr.strip().splitlines()  # one line a warning (5 frames may also leave parts not told apart)
+    assert lines[0].startswith("artiseg: warning: float volumes"), p.stderr
+    assert all(line.startswith("artiseg: warning: ") for line in lines), p.stderr
+    assert len(lines) == 1 or "does not tell apart" in lines[1] and len(lines) == 2, p.stderr
 
 
 def test_verbose_goes_before_or_after_the_command():

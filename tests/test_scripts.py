@@ -45,10 +45,25 @@ def test_bench_suite_writes_json_and_markdown(tmp_path):
 def test_bench_suite_spread_over_motion_seeds(tmp_path):
     pytest.importorskip("yourdfpy")
     js, md = tmp_path / "suite.json", tmp_path / "suite.md"
-    run("bench_suite.py", "--cases", "xarm6", "--grid", "24", "--frames", "5", "--cameras", "6", "--seeds", "2",
-        "--json", str(js), "--markdown", str(md))  # fmt: skip
+    run(
+        "bench_suite.py",
+        "--cases",
+        "xarm6",
+        "--grid",
+        "24",
+        "--frames",
+        "5",
+        "--cameras",
+        "0",
+        "--seeds",
+        "2",
+        "--json",
+        str(js),
+        "--markdown",
+        str(md),
+    )  # fmt: skip  (the carved rows: the test above)
     data = json.loads(js.read_text())
-    assert [r["case"] for r in data["seeds"]] == ["xarm6, exact volumes", "xarm6, carved from 6 cameras"]
+    assert [r["case"] for r in data["seeds"]] == ["xarm6, exact volumes"]
     for row, spread in zip(data["rows"], data["seeds"], strict=True):
         acc = spread["accuracy"]
         assert spread["seeds"] == 2 and len(acc["all"]) == 2 and acc["all"][0] == row["accuracy"]

@@ -81,8 +81,26 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
         if not isinstance(data, np.lib.npyio.NpzFile):  # an .npy whose last bytes happen to look like a zip's
             raise ResultFileError(f"{path} holds a single array (.npy); artiseg reads the named arrays of an .npz file")
         with data:
+            _check_directory(path, len(data.zip.infolist()))
             arrays = {k: data[k] for k in data.files}
     return {k: native(v, path, k) for k, v in arrays.items()}
+
+
+def _check_directory(path: Path, listed: int) -> None:
+    """Refuse a zip whose central directory lists fewer members than its end record counts: a damaged member
+    header (a name length, say) makes Python's zipfile stop early and silently drop the members after it."""
+    with open(path, "rb") as fh:
+        fh.seek(0, 2)
+        size = fh.tell()
+        fh.seek(max(size - (65535 + 22), 0))
+        tail = fh.read()
+    at = tail.rfind(b"PK\x05\x06")
+    if at < 0 or len(tail) < at + 22:
+        return  # zipfile found a directory where this does not: leave the archive to it (zip64 and the like)
+    total = int.from_bytes(tail[at + 10 : at + 12], "little")
+    if total != 0xFFFF and total != listed:  # 0xffff: a zip64 archive counts its members elsewhere
+        raise ResultFileError(f"{path}: its zip directory lists {listed} members but its end record counts {total}; "
+                              "the file is damaged")  # fmt: skip
 
 
 def read_npy(path: str | Path) -> np.ndarray:
