@@ -18,7 +18,7 @@ STAMP := $(VENV)/.artiseg-installed-torch-$(TORCH_VERSION)
 # (tests/test_properties.py, whole fits of random scenes, runs once, in the suite: half the time of these again.)
 NUMERICAL := tests/test_grid.py tests/test_distance.py tests/test_warp.py tests/test_likelihood.py tests/test_mrf.py \
 	tests/test_mstep.py tests/test_start.py tests/test_fit.py tests/test_metrics.py tests/test_kinematics.py \
-	tests/test_articulate.py tests/test_confidence.py
+	tests/test_articulate.py tests/test_confidence.py tests/test_refine.py
 # pytest-xdist: one worker a core (CI has 2), each file on one worker (module fixtures are fitted once)
 PARALLEL ?= -n 2 --dist loadfile
 CAPABILITIES := default $(shell grep -qw avx2 /proc/cpuinfo 2>/dev/null && echo avx2) \
@@ -47,15 +47,16 @@ test: setup
 test-fast: setup
 	$(BIN)/python -m pytest -q $(PARALLEL) -m "not slow"
 
-# SKIP_CAPABILITY: the kernel set the suite just ran with (make test), not run twice
+# SKIP_CAPABILITY: the kernel set the suite just ran with (make test), not run twice. The suite runs on one torch
+# thread a worker (PARALLEL); so the other kernel sets run on 2 threads, the reductions' other order, except
+# default, which runs on one thread a worker like the suite (each kernel set and both thread counts run at least once).
 test-cpus: setup
 	@set -e; for cap in $(CAPABILITIES); do \
 		if [ "$$cap" = "$(SKIP_CAPABILITY)" ]; then echo "== ATEN_CPU_CAPABILITY=$$cap: the suite above ran with it"; continue; fi; \
-		echo "== numerical tests with ATEN_CPU_CAPABILITY=$$cap"; \
-		ATEN_CPU_CAPABILITY=$$cap $(BIN)/python -m pytest -q -p no:cacheprovider $(PARALLEL) -m "not slow" $(NUMERICAL); \
-	done; \
-	echo "== numerical tests with OMP_NUM_THREADS=1"; \
-	OMP_NUM_THREADS=1 $(BIN)/python -m pytest -q -p no:cacheprovider $(PARALLEL) -m "not slow" $(NUMERICAL)
+		if [ "$$cap" = default ]; then how="$(PARALLEL)"; what="one thread a worker"; else how=""; what="2 threads"; fi; \
+		echo "== numerical tests with ATEN_CPU_CAPABILITY=$$cap, $$what"; \
+		ATEN_CPU_CAPABILITY=$$cap $(BIN)/python -m pytest -q -p no:cacheprovider $$how -m "not slow" $(NUMERICAL); \
+	done
 
 bench: setup
 	$(BIN)/python scripts/bench.py
