@@ -1,7 +1,7 @@
 #!/usr/bin/env python
 """How a fit's time and peak memory grow: a grid of cases, a table, and a log-log plot with the fitted slopes.
 
-    python scripts/bench_scale.py                         # the default set (about 15 min on 2 cores)
+    python scripts/bench_scale.py                         # the default set (minutes on 2 cores)
     python scripts/bench_scale.py --set-of full           # grids 32-160, frames 20-400, parts 3-40 (hours)
     python scripts/bench_scale.py --device cuda --out docs/scaling_cuda.png
 
@@ -29,8 +29,7 @@ from bench import machine, run_child  # noqa: E402  (the child that fits and mea
 SETS = {  # (scene, grid, frames, links): scene "arm" (3 parts) or a tree kind (artiseg.scenes.trees)
     "default": [
         ("arm", 32, 41, None), ("arm", 48, 41, None), ("arm", 64, 41, None), ("arm", 64, 101, None),
-        ("arm", 64, 201, None), ("arm", 96, 101, None),
-        ("chain", 64, 41, 8), ("creature", 64, 41, 20), ("creature", 96, 41, 30),
+        ("arm", 64, 201, None), ("arm", 96, 101, None), ("chain", 64, 41, 8), ("creature", 64, 41, 20),
     ],
     "full": [
         *[("arm", g, 101, None) for g in (32, 48, 64, 96, 128, 160)],
