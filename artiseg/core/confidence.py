@@ -23,7 +23,7 @@ Two measures, in the units a user can read:
 The separation alone does not decide: a small piece of a long link has directions its own voxels cannot see (a
 piece of a cylinder slides along its axis unseen), so pieces fitted on their own drift apart in those directions
 by voxels. What decides is the **merge test**: one rigid motion is fitted to the voxels of both parts (Gauss-Newton
-from the larger part's motion, all frames), and its cost is what that adds to the two parts' own sums of squares,
+from the larger part's motion, on at most 32 frames spread over the sequence), and its cost is what that adds to the two parts' own sums of squares (on the same frames),
 
 .. math:: c_{ij} = \frac{\sum_t \sum_{y \in i \cup j} r_t(y)^2 - \sum_{y \in i} \sum_t r_{ti}(y)^2
           - \sum_{y \in j} \sum_t r_{tj}(y)^2}{(T - 1)\,\min(|i|, |j|)},
@@ -59,6 +59,14 @@ __all__ = [
 ]
 
 _QUANTILE = 0.95  # of the frames: the separation of two parts
+_MERGE_FRAMES = 32  # the merge test's frames, evenly spread (a cost per frame: a sample measures it)
+
+
+def _frame_sample(frames: int, most: int, device: torch.device) -> Tensor:
+    """At most ``most`` of ``frames`` frames, evenly spread, the last included: ``(F,)`` long."""
+    if frames <= most:
+        return torch.arange(frames, device=device)
+    return torch.linspace(0, frames - 1, most, device=device).round().long().unique()
 
 
 def accumulate_squares(res: Tensor, voxel: float) -> Tensor:
@@ -137,7 +145,8 @@ def merge_costs(
         problem: the fields of frames ``1..T-1`` and the frame-0 object voxels (as EM's final refinement reads them).
         rotation: ``(T - 1, R, 3, 3)`` and translation ``(T - 1, R, 3)``: the parts' fitted ``frame_from_ref`` on
             those frames, in the problem's frame.
-        own: ``(P,)`` labels 0..R; squares: ``(R, P)`` the parts' summed squared residuals (voxel^2).
+        own: ``(P,)`` labels 0..R; squares: ``(R, P)`` (only its part count is read: the parts' own sums are taken
+            again on the problem's frames, which may be a sample of the sequence).
         pairs: ``(K, 2)`` 0-based part indices; voxel: the voxel size.
         iterations, damping, tol: of the Gauss-Newton fit of each union.
 
@@ -154,22 +163,32 @@ def merge_costs(
         return out
     i, j = i[ok], j[ok]
     big = torch.where(sizes[i] >= sizes[j], i, j)
-    weights = ((own[None] == (i + 1)[:, None]) | (own[None] == (j + 1)[:, None])).to(problem.points.dtype)  # (K, P)
+    mask_i, mask_j = own[None] == (i + 1)[:, None], own[None] == (j + 1)[:, None]  # (K, P)
+    dtype = problem.points.dtype
+    weights = (mask_i | mask_j).to(dtype)
     rot, trans, _ = optimize_poses(
         problem, rotation[:, big], translation[:, big], weights, iterations=iterations, damping=damping,
         tol=tol * voxel,
     )  # fmt: skip
-    index, w = pack_points(weights, 0.5)
-    joint = torch.zeros(len(big), dtype=torch.float64, device=own.device)
-    for span in _frame_chunks(problem.fields.shape[0], index.numel()):
-        res = problem.frames(span).residuals(rot[span], trans[span], index)  # (F, K, P')
-        joint += ((res.double() / voxel).square() * w.double()).sum((0, 2))
-    own_i = (squares[i] * (own[None] == (i + 1)[:, None])).sum(1)
-    own_j = (squares[j] * (own[None] == (j + 1)[:, None])).sum(1)
+    joint = _sum_squares(problem, rot, trans, weights, voxel)
+    # each part's own motion on its own voxels, on the same frames
+    own_i = _sum_squares(problem, rotation[:, i], translation[:, i], mask_i.to(dtype), voxel)
+    own_j = _sum_squares(problem, rotation[:, j], translation[:, j], mask_j.to(dtype), voxel)
     frames = max(problem.fields.shape[0], 1)
     small = torch.minimum(sizes[i], sizes[j]).double()
     out[ok] = ((joint - own_i - own_j) / (frames * small)).clamp(min=0.0)
     return out
+
+
+def _sum_squares(problem: PoseProblem, rotation: Tensor, translation: Tensor, weights: Tensor, voxel: float) -> Tensor:
+    """``(K,)`` float64: the squared residuals (voxels) of each motion ``(F, K, ...)`` over its points (``weights``
+    ``(K, P)`` of 0 and 1) and every frame of ``problem``."""
+    index, w = pack_points(weights, 0.5)
+    total = torch.zeros(weights.shape[0], dtype=torch.float64, device=weights.device)
+    for span in _frame_chunks(problem.fields.shape[0], index.numel()):
+        res = problem.frames(span).residuals(rotation[span], translation[span], index)  # (F', K, P')
+        total += ((res.double() / voxel).square() * w.double()).sum((0, 2))
+    return total
 
 
 def _frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22) -> list[slice]:
@@ -235,7 +254,10 @@ def part_evidence(
     c = torch.zeros(0, dtype=torch.float64)
     if len(pairs):
         dev = own.device
-        c = merge_costs(problem, rotation, translation, own, squares, pairs.to(dev), voxel, iterations=iterations)
+        sample = _frame_sample(problem.fields.shape[0], _MERGE_FRAMES, dev)
+        sub = PoseProblem(problem.fields[sample], problem.points, problem.ref_values, problem.spacing, problem.origin)
+        c = merge_costs(sub, rotation[sample], translation[sample], own, squares, pairs.to(dev), voxel,
+                        iterations=iterations)  # fmt: skip
         poses = torch.cat([_eye_like(rotation, translation), to_matrix(rotation, translation)])
         s = relative_motion(poses, problem.points, own, pairs.to(dev), voxel)
         for table, values in ((cost, c.cpu()), (sep, s.cpu())):
