@@ -404,3 +404,11 @@ def test_em_iteration_records_round_trip_and_refuse_what_is_not_one():
                      ({**record.as_dict(), "parts": 2.5}, "whole number")):  # fmt: skip
         with pytest.raises(ValueError, match=why):
             IterationRecord.from_dict(bad)
+
+
+def test_a_fit_is_bit_identical_from_run_to_run():
+    # the README's determinism promise: same input, options, torch build, thread count and kernel set
+    arm = artiseg.make_arm(frames=9, grid=24)
+    a, b = (artiseg.fit(arm.volumes, 3) for _ in range(2))
+    assert torch.equal(a.labels, b.labels) and torch.equal(a.posterior, b.posterior) and torch.equal(a.poses, b.poses)
+    assert torch.equal(a.confidence.margin.nan_to_num(-1), b.confidence.margin.nan_to_num(-1))
