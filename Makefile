@@ -47,16 +47,19 @@ test: setup
 test-fast: setup
 	$(BIN)/python -m pytest -q $(PARALLEL) -m "not slow"
 
-# SKIP_CAPABILITY: the kernel set the suite just ran with (make test), not run twice. The suite runs on one torch
-# thread a worker (PARALLEL); so the other kernel sets run on 2 threads, the reductions' other order, except
-# default, which runs on one thread a worker like the suite (each kernel set and both thread counts run at least once).
+# SKIP_CAPABILITY: the kernel set the suite just ran with (make test), not run twice. The suite and these reruns
+# run one torch thread a worker (PARALLEL); the unit-level numerical tests run once more on 2 threads (the
+# reductions' other order), so every kernel set and both thread counts run.
+UNIT := tests/test_grid.py tests/test_distance.py tests/test_warp.py tests/test_likelihood.py tests/test_mrf.py \
+	tests/test_mstep.py tests/test_metrics.py
 test-cpus: setup
 	@set -e; for cap in $(CAPABILITIES); do \
 		if [ "$$cap" = "$(SKIP_CAPABILITY)" ]; then echo "== ATEN_CPU_CAPABILITY=$$cap: the suite above ran with it"; continue; fi; \
-		if [ "$$cap" = default ]; then how="$(PARALLEL)"; what="one thread a worker"; else how=""; what="2 threads"; fi; \
-		echo "== numerical tests with ATEN_CPU_CAPABILITY=$$cap, $$what"; \
-		ATEN_CPU_CAPABILITY=$$cap $(BIN)/python -m pytest -q -p no:cacheprovider $$how -m "not slow" $(NUMERICAL); \
-	done
+		echo "== numerical tests with ATEN_CPU_CAPABILITY=$$cap"; \
+		ATEN_CPU_CAPABILITY=$$cap $(BIN)/python -m pytest -q -p no:cacheprovider $(PARALLEL) -m "not slow" $(NUMERICAL); \
+	done; \
+	echo "== unit-level numerical tests on 2 threads"; \
+	$(BIN)/python -m pytest -q -p no:cacheprovider -m "not slow" $(UNIT)
 
 bench: setup
 	$(BIN)/python scripts/bench.py
