@@ -312,24 +312,21 @@ def _warn_unidentified(settled: Settled, parts: int) -> None:
     """Name the parts of a given count that the motion does not tell apart (the folded ones, or with
     ``parts.unidentified="keep"`` those EM left), and what was done with them."""
     folded = {p: q for p, q in settled.folded.items() if q}
-    if folded:
-        told = ", ".join(f"{p} from {q}" for p, q in sorted(folded.items()))
-        warnings.warn(
-            f"the motion tells {parts - len(folded)} parts apart, not {parts}: part {told} could not be told "
-            "apart, so each was folded into that part and is left empty (result.confidence names them; fit "
-            "parts='auto' to choose the count)",
-            stacklevel=_outside_stacklevel(),
-        )  # fmt: skip
+    named = folded or {p: q for p, q in settled.evidence.unidentified().items() if q}
+    if not named:
         return
-    lost = {p: q for p, q in settled.evidence.unidentified().items() if q}
-    if lost:
-        told = ", ".join(f"{p} from {q}" for p, q in sorted(lost.items()))
-        warnings.warn(
+    told = ", ".join(f"{p} from {q}" for p, q in sorted(named.items()))
+    if folded:
+        text = (
+            f"the motion tells {parts - len(folded)} parts apart, not {parts}: part {told} could not be told "
+            "apart, so each was folded into that part and is left empty (result.confidence names them"
+        )
+    else:
+        text = (
             f"parts the motion does not tell apart: part {told} (one rigid motion explains each with that part "
-            "nearly as well as their own motions do); result.confidence names them, fit parts='auto' chooses the "
-            "count",
-            stacklevel=_outside_stacklevel(),
-        )  # fmt: skip
+            "nearly as well as their own motions do; result.confidence names them"
+        )
+    warnings.warn(text + "; fit parts='auto' chooses the count)", stacklevel=_outside_stacklevel())  # fmt: skip
 
 
 class ArticulatedSegmenter(nn.Module):
