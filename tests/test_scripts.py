@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 SCRIPTS = Path(__file__).resolve().parents[1] / "scripts"
@@ -42,43 +43,49 @@ def test_bench_suite_writes_json_and_markdown(tmp_path):
     assert table[0].startswith("| case |") and len([line for line in table if line.startswith("| arm")]) == 2
 
 
-def test_bench_suite_spread_over_motion_seeds(tmp_path):
-    pytest.importorskip("yourdfpy")
-    js, md = tmp_path / "suite.json", tmp_path / "suite.md"
-    run(
-        "bench_suite.py",
-        "--cases",
-        "xarm6",
-        "--grid",
-        "24",
-        "--frames",
-        "5",
-        "--cameras",
-        "0",
-        "--seeds",
-        "2",
-        "--json",
-        str(js),
-        "--markdown",
-        str(md),
-    )  # fmt: skip  (the carved rows: the test above)
-    data = json.loads(js.read_text())
-    assert [r["case"] for r in data["seeds"]] == ["xarm6, exact volumes"]
-    for row, spread in zip(data["rows"], data["seeds"], strict=True):
-        acc = spread["accuracy"]
-        assert spread["seeds"] == 2 and len(acc["all"]) == 2 and acc["all"][0] == row["accuracy"]
-        assert acc["min"] <= acc["mean"] <= acc["max"] and 0 < acc["min"]
-    assert "| motion seeds |" in md.read_text()
-    assert all(0 < s["decidable_fraction"]["mean"] <= 1 for s in data["seeds"])
-    assert all(s["errors"] == [] for s in data["seeds"])
-
-
-def test_bench_suite_says_why_a_case_failed():
+def _suite():
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("bench_suite", SCRIPTS / "bench_suite.py")
     suite = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(suite)
+    return suite
+
+
+def test_bench_suite_spread_over_motion_seeds(monkeypatch, capsys):
+    # the spread's bookkeeping, without the fits (the end-to-end run of the suite is the test above): every robot
+    # row again with seeds 1..N-1 and the same options, a failed seed said and left out, NaN scores skipped
+    import argparse
+
+    suite = _suite()
+    calls = []
+
+    def fake_run(args, from_truth):
+        calls.append(args)
+        seed = int(args[args.index("--seed") + 1])
+        if seed == 2:
+            return {"error": "exit 1: boom"}
+        return {"accuracy": 0.5 + 0.1 * seed, "object_accuracy": 0.9, "epe": float("nan"),
+                "decidable_fraction": 0.8, "decidable_accuracy": 0.7 + 0.1 * seed}  # fmt: skip
+
+    monkeypatch.setattr(suite, "run", fake_run)
+    row = {"case": "xarm6, carved from 6 cameras", "frames": 5, "accuracy": 0.6, "object_accuracy": 0.8,
+           "epe": float("nan"), "decidable_fraction": 0.6, "decidable_accuracy": 0.9}  # fmt: skip
+    arm = {"case": "arm, exact volumes", "frames": 5}
+    args = argparse.Namespace(seeds=4, grid=24, cameras=6)
+    (out,) = suite._spread([arm, row, {"case": "panda, exact volumes", "error": "x"}], args)
+    assert [c[c.index("--seed") + 1] for c in calls] == ["1", "2", "3"]  # the arm and the failed row: no seeds
+    assert all(c[:2] == ["--robot", "xarm6"] and "--cameras" in c and "24" in c for c in calls)
+    assert out["seeds"] == 3 and out["errors"] == ["seed 2: exit 1: boom"]
+    assert out["accuracy"]["all"] == [0.6, 0.6, 0.8] and out["accuracy"]["min"] == 0.6
+    assert abs(out["accuracy"]["mean"] - 2.0 / 3) < 1e-12 and out["accuracy"]["max"] == 0.8
+    assert np.isnan(out["epe"]["mean"])  # no case has an EPE: NaN, not an error
+    text = capsys.readouterr().out
+    assert "| motion seeds |" in text and "xarm6, carved from 6 cameras: seed 2: exit 1: boom" in text
+
+
+def test_bench_suite_says_why_a_case_failed():
+    suite = _suite()
     r = suite.run(["--robot", "no_such_robot"], from_truth=False)
     assert r["error"].startswith("exit 1: ") and "unknown robot 'no_such_robot'" in r["error"]
 
