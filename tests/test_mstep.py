@@ -230,3 +230,24 @@ def test_per_frame_weights_select_each_parts_points():
     a_pts = pts[weights[0] > 0]
     epe_a = transform_points(r[0, 0], t[0, 0], a_pts) - a_pts
     assert float(epe_b.norm(dim=-1).mean()) < 0.25 and float(epe_a.norm(dim=-1).mean()) < 0.1
+
+
+@pytest.mark.parametrize("beta_max", [2.0, 0.05, 0.0])
+def test_update_mrf_reaches_the_optimum(beta_max):
+    # the objective is concave: at its optimum the gradient in alpha_1.. is 0, and so is the one in beta unless beta
+    # sits at a bound the objective pushes it against (float64 Newton from a cold start: 1e-6 is far above rounding)
+    torch.manual_seed(1)
+    lam = torch.softmax(torch.randn(4, 500) * 3, 0)
+    counts = lam * 20 + torch.rand(4, 500) * 3
+    alpha, beta = update_mrf(lam, counts, torch.zeros(4), torch.tensor(0.3), beta_max=beta_max, iterations=12)
+    a = alpha[1:].double().clone().requires_grad_(True)
+    b = beta.double().clone().requires_grad_(True)
+    q = (lam.double() * mrf_log_prior(torch.cat([a.new_zeros(1), a]), b, counts.double())).sum() / 500
+    q = q - 1e-6 * (a * a).sum()
+    ga, gb = torch.autograd.grad(q, [a, b])
+    assert float(ga.abs().max()) < 1e-6 and alpha[0] == 0
+    top = float(torch.tensor(beta_max))  # the bound in float32, as beta is returned
+    if 0 < float(beta) < top:
+        assert abs(float(gb)) < 1e-6
+    else:  # at a bound: the objective rises past it
+        assert float(beta) in (0.0, top) and (float(gb) > 0) == (float(beta) == top), float(gb)

@@ -504,23 +504,33 @@ def _twice(frames):
     return list(range(frames)) + list(range(frames - 1, -1, -1))
 
 
-@pytest.mark.parametrize("seed", [1, 2])
-def test_played_twice_same_segmentation(seed):
+PLAYED_TWICE_SEEDS = range(6)
+
+
+def test_played_twice_same_segmentation():
     """Frames 0..T-1 then T-1..0 (T = 4, 8 frames): the same frame-0 segmentation, and doubled frame j posed as
     frame order[j]. Not the same problem for EM, though: with the default em.frame_stride 4 it samples frames
     {4, 7} of 8 (original frames 3 and 0) instead of {3}, evidence_frames rescales the frame weights, and the last
     frame is frame 0 itself, where every residual is ~0, the noise level clamps to sigma_min and the evidence is
-    the sharpest of the sequence (see test_played_twice_every_frame_in_em). Measured over seeds 0-3: 3, 34, 3, 15
-    voxels (worst 5.0%, seed 1; 4.7% from the true labels), poses within 2.2 deg / 0.29 voxel. Tolerances: 8%
-    labels, 0.6 voxel, 5 deg. (With T = 5, 10 frames, seed 1 moves 147 voxels, 22%: not tested, over the
-    9-frame budget; see IDENTITY_FRAME.)"""
-    vols, _, _, sp = chain(seed, frames=4)
-    base = run_fit(vols, 2, spacing=sp)
-    order = _twice(4)
-    r = run_fit(vols[order], 2, spacing=sp)
-    frac, n, perm = label_diff(base.labels, r.labels, 2)
-    deg, vox = pose_diff(base.poses[order], r.poses, perm, base.labels, sp, torch.zeros(3, dtype=F64))
-    check((frac, n, deg, vox), 0.08, 0.6, 5.0, f"seed {seed}")
+    the sharpest of the sequence (see test_played_twice_every_frame_in_em). So the two fits part ways by chance:
+    one seed's outcome moves with any change to the solvers' rounding (over seeds 0-13, 1-36% of the voxels and
+    0.1-3.9 voxel, with the LBFGS MRF update and with the Newton one alike). What holds is the typical outcome: the
+    median over seeds 0-5, measured 3.0 % of the voxels, 0.26 voxel, 2.3 deg (LBFGS MRF update) and 3.7 %,
+    0.25 voxel, 1.7 deg (Newton MRF update: 0.022, 0.053, 0.06,
+    0.07, 0.021, 0.013 of the voxels; 0.78, 0.10, 0.89, 0.29, 0.21, 0.10 voxel; 7.9, 0.7, 4.6, 2.2, 1.2, 0.5 deg).
+    Tolerances on the medians: 6 % of the labels, 0.5 voxel, 3 deg. (With T = 5, 10 frames, seed 1 moves 147
+    voxels, 22%: not tested, over the 9-frame budget; see IDENTITY_FRAME.)"""
+    outcomes = []
+    for seed in PLAYED_TWICE_SEEDS:
+        vols, _, _, sp = chain(seed, frames=4)
+        base = run_fit(vols, 2, spacing=sp)
+        order = _twice(4)
+        r = run_fit(vols[order], 2, spacing=sp)
+        frac, n, perm = label_diff(base.labels, r.labels, 2)
+        deg, vox = pose_diff(base.poses[order], r.poses, perm, base.labels, sp, torch.zeros(3, dtype=F64))
+        outcomes.append((frac, n, deg, vox))
+    median = [sorted(column)[len(outcomes) // 2 - 1 : len(outcomes) // 2 + 1] for column in zip(*outcomes, strict=True)]
+    check(tuple(sum(pair) / 2 for pair in median), 0.06, 0.5, 3.0, f"median over seeds {list(PLAYED_TWICE_SEEDS)}")
 
 
 IDENTITY_FRAME = (

@@ -31,7 +31,7 @@ from .confidence import accumulate_squares
 from .estep import e_step
 from .likelihood import frame_weights, hull_loglik, integrate_frames, outlier_loglik, robust_loglik
 from .mrf import NeighbourCounts
-from .mstep import PoseProblem, cheapest_starts, optimize_poses, update_mrf, update_sigma
+from .mstep import PoseProblem, cheapest_starts, optimize_poses, pack_size, update_mrf, update_sigma
 from .poses import interpolate_poses, neighbour_poses
 from .robust import mad_sigma
 from .state import EMState, IterationRecord, PoseStepInfo, select_frames
@@ -117,21 +117,23 @@ class EMEngine:
                 evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
             )
         alpha, beta = update_mrf(lam, kappa, state.alpha, state.beta, beta_max=cfg.model.beta_max)
+        # The iteration's one read back to the host: its record and the length the pose solver packs points to.
+        with torch.no_grad():
+            change = (lam.argmax(0) != state.posterior.argmax(0)).double().mean()
+            expected = (lam * evidence).sum().double()
+            size = pack_size(lam[1:], cfg.pose.min_weight).double()
+            change_, beta_, expected_, size_ = torch.stack([change, beta.double(), expected, size]).tolist()
         new_rot, new_trans, _ = optimize_poses(
             self.em_problem, rot, trans, lam[1:],
             optimizer=cfg.pose.optimizer, iterations=cfg.pose.iterations,
             min_weight=cfg.pose.min_weight, damping=cfg.pose.damping, lr=cfg.pose.lr,
-            tol=cfg.pose.tol * self.voxel, frame_weights=inlier if eps > 0 else None,
+            tol=cfg.pose.tol * self.voxel, frame_weights=inlier if eps > 0 else None, pack=int(size_),
         )  # fmt: skip
         rotation, translation = state.rotation.clone(), state.translation.clone()
         rotation[fr], translation[fr] = new_rot, new_trans
         full_sigma = state.sigma.clone()
         full_sigma[fr] = sigma
-        change = float((lam.argmax(0) != state.posterior.argmax(0)).float().mean())
-        expected = float((lam * evidence).sum())
-        record = IterationRecord(
-            parts=lam.shape[0] - 1, label_change=change, beta=float(beta), expected_loglik=expected
-        )
+        record = IterationRecord(parts=lam.shape[0] - 1, label_change=change_, beta=beta_, expected_loglik=expected_)
         history = [*state.history, record]
         return dataclasses.replace(
             state, rotation=rotation, translation=translation, sigma=full_sigma, alpha=alpha, beta=beta,

@@ -17,7 +17,8 @@ splits into independent pieces:
   PoseOptimizer`).
 * **noise** -- closed form, :math:`\sigma_{ti}^2 = \sum_y \lambda_i r_{ti}^2 / \sum_y \lambda_i`, floored.
 * **MRF** -- :math:`\alpha, \beta` maximise :math:`\sum_{y,i} \lambda_i \log \pi_i`, a concave multinomial
-  logistic likelihood, solved by LBFGS with :math:`0 \le \beta \le \beta_{max}` and :math:`\alpha_0 = 0`.
+  logistic likelihood, solved by projected Newton with :math:`0 \le \beta \le \beta_{max}` and
+  :math:`\alpha_0 = 0`.
 
 For tracking (no posterior yet) the pose solver takes Cauchy weights
 :math:`1 / (1 + (r / c)^2)` (iteratively reweighted least squares), so it locks onto the dominant motion.
@@ -31,15 +32,16 @@ import torch
 from torch import Tensor
 
 from ..config.fit import PoseOptimizer
-from .mrf import mrf_log_prior
 from .poses import PoseField, apply_twist, reorthonormalize, transform_points
-from .robust import cauchy_rho, cauchy_weight, lbfgs_minimise
+from .robust import cauchy_rho, cauchy_weight
 from .state import PoseStepInfo
 from .warp import distance_residuals, sample_points
 
 __all__ = [
     "PoseProblem",
     "pack_points",
+    "pack_size",
+    "reads_are_free",
     "cheapest_starts",
     "optimize_poses",
     "update_sigma",
@@ -94,23 +96,41 @@ def _frame_spans(frames: int, index: Tensor) -> list[slice]:
     return [slice(s, s + chunk) for s in range(0, frames, chunk)]
 
 
-def pack_points(weights: Tensor, min_weight: float) -> tuple[Tensor, Tensor]:
+def pack_size(weights: Tensor, min_weight: float) -> Tensor:
+    """The number of points :func:`pack_points` keeps for its fullest part (a 0-d long tensor, at least 1): read it
+    with the other values an EM iteration reads back, and the packing itself waits on nothing."""
+    return _kept(weights, min_weight).sum(1).max().clamp(min=1)
+
+
+def _kept(weights: Tensor, min_weight: float) -> Tensor:
+    keep = weights >= min_weight * weights.amax(dim=1, keepdim=True).clamp(min=1e-12)
+    return keep & (weights > 0)
+
+
+def pack_points(weights: Tensor, min_weight: float, size: int | None = None) -> tuple[Tensor, Tensor]:
     """For each part, the points whose weight reaches ``min_weight`` (times the part's largest weight).
 
     Args:
         weights: ``(R, P)`` non-negative.
+        size: the padded length, ``int(pack_size(weights, min_weight))`` (read here when not given: a host read).
 
     Returns:
         ``index`` ``(R, P')`` long and ``w`` ``(R, P')``: each part's points padded to the longest list; the
         padding repeats point 0 with weight 0.
     """
-    keep = weights >= min_weight * weights.amax(dim=1, keepdim=True).clamp(min=1e-12)
-    keep &= weights > 0
-    n = int(keep.sum(1).max().clamp(min=1))
+    keep = _kept(weights, min_weight)
+    n = int(keep.sum(1).max().clamp(min=1)) if size is None else size
     order = torch.argsort(keep.to(torch.int8), dim=1, descending=True, stable=True)[:, :n]
     valid = torch.gather(keep, 1, order)
     w = torch.where(valid, torch.gather(weights, 1, order), torch.zeros((), dtype=weights.dtype, device=weights.device))
     return torch.where(valid, order, torch.zeros_like(order)), w
+
+
+def reads_are_free(device: torch.device) -> bool:
+    """Whether reading a value back to Python costs nothing on ``device``: on the CPU there is no queue to drain, so
+    the pose solver stops as soon as every problem has converged; on an accelerator it runs its iteration count
+    (converged problems take no step, so the result is the same) and never waits on the device."""
+    return device.type == "cpu"
 
 
 def _evaluate(problem: PoseProblem, rot: Tensor, trans: Tensor, pts: Tensor, ref: Tensor) -> tuple[Tensor, ...]:
@@ -136,10 +156,11 @@ def _gauss_newton(
 ) -> tuple[Tensor, Tensor, PoseStepInfo]:
     pts, ref = problem.points[index], problem.ref_values[index]
     w = weights.expand(rot.shape[0], -1, -1) if weights.ndim == 2 else weights
-    max_step = 4.0 * float(problem.spacing.min())
+    max_step = 4.0 * problem.spacing.min()  # tensors, not floats: nothing here is read back to the host
     # float32 rounds a moved point (its world coordinates, then its place in the grid) by about eps * span
-    span = float((problem.origin.abs() + problem.spacing * problem.spacing.new_tensor(problem.fields.shape[-3:])).max())
+    span = (problem.origin.abs() + problem.spacing * problem.spacing.new_tensor(problem.fields.shape[-3:])).max()
     rounding = 4.0 * torch.finfo(problem.fields.dtype).eps * span
+    early_exit = reads_are_free(rot.device)
     r, q, g = _evaluate(problem, rot, trans, pts, ref)
     cost = (w * cauchy_rho(r, robust_scale)).sum(-1)
     mu = torch.full_like(cost, damping)
@@ -159,7 +180,7 @@ def _gauss_newton(
         grad = torch.einsum("tkpa,tkp->tka", wjac, r.double())
         diag = torch.diagonal(hess, dim1=-2, dim2=-1)
         lm = hess + (mu.double().unsqueeze(-1) * diag + 1e-9 * diag.sum(-1, keepdim=True) + 1e-12).diag_embed()
-        step = -torch.linalg.solve(lm, grad.unsqueeze(-1)).squeeze(-1)
+        step = -torch.linalg.solve_ex(lm, grad.unsqueeze(-1))[0].squeeze(-1)  # a failed solve: not finite, no step
         hess, grad, step = hess.to(r.dtype), grad.to(r.dtype), step.to(r.dtype)
         step = torch.where(done.unsqueeze(-1) | ~torch.isfinite(step), torch.zeros_like(step), step)
         # Trust region: no step moves a point by more than `max_step` (a few voxels).
@@ -186,7 +207,7 @@ def _gauss_newton(
         # A refused step is followed by one about half as long at most (mu >= 1), however low mu had fallen.
         mu = torch.where(accept, mu * 0.3, (mu * 10).clamp(min=1.0)).clamp(1e-8, 1e8)
         done = done | flat | (accept & (moved_by < tol)) | (mu >= 1e8)
-        if bool(done.all()):
+        if early_exit and bool(done.all()):
             break
     return rot, trans, PoseStepInfo(its, done, cost)
 
@@ -272,6 +293,7 @@ def optimize_poses(
     tol: float = 1e-3,
     robust_scale: float | None = None,
     frame_weights: Tensor | None = None,
+    pack: int | None = None,
 ) -> tuple[Tensor, Tensor, PoseStepInfo]:
     """Maximise over the motions: ``min sum_y w_i(y) rho(r_ti(y))`` for every frame ``t`` and part ``i``.
 
@@ -288,12 +310,13 @@ def optimize_poses(
             gain of a step is below the rounding of the float32 cost).
         robust_scale: Cauchy scale (world units) of reweighting, or None for plain least squares.
         frame_weights: optional ``(T, R, P)`` per-frame factors of the weights (inlier responsibilities).
+        pack: ``int(pack_size(weights, min_weight))`` when the caller has read it (else it is read here).
 
     Returns:
         The new rotation ``(T, R, 3, 3)``, translation ``(T, R, 3)`` and a :class:`PoseStepInfo`.
     """
     rotation = reorthonormalize(rotation)  # the updates' float32 drift, once per call (not per trial step)
-    index, w = pack_points(weights, min_weight)
+    index, w = pack_points(weights, min_weight, pack)
     if frame_weights is not None:
         w = w * torch.gather(frame_weights, 2, index.expand(frame_weights.shape[0], -1, -1))
     if optimizer is PoseOptimizer.GAUSS_NEWTON:
@@ -376,35 +399,74 @@ def update_sigma(residual: Tensor, weights: Tensor, sigma_min: float) -> Tensor:
     return (num / den).sqrt().clamp(min=sigma_min)
 
 
+_MRF_STEPS = (1.0, 0.5, 0.25, 0.0625, 0.0)  # the step lengths each Newton iteration of update_mrf tries at once
+_MRF_RIDGE = 1e-6  # the objective's ridge on alpha (it keeps alpha finite for a label no voxel takes)
+
+
+def _mrf_objective(lam: Tensor, kappa: Tensor, linear: Tensor, theta: Tensor) -> Tensor:
+    """``-sum_y sum_i lambda_i log pi_i / P + ridge |alpha|^2`` at ``theta = (alpha_1..alpha_{C-1}, beta)``:
+    ``sum_y lambda . z`` is linear in ``theta`` (``linear`` ``(C,)``: ``sum_y lambda_i`` for ``i >= 1``, then
+    ``sum_y lambda . kappa``), and only the log-partition ``sum_y (sum_i lambda_i) logsumexp_i z`` costs a pass."""
+    alpha = torch.cat([theta.new_zeros(1), theta[:-1]])
+    partition = (lam.sum(0) * torch.logsumexp(alpha.unsqueeze(-1) + theta[-1] * kappa, dim=0)).sum()
+    return (partition - linear @ theta) / lam.shape[1] + _MRF_RIDGE * theta[:-1].square().sum()
+
+
+def _mrf_newton_step(lam: Tensor, kappa: Tensor, theta: Tensor, beta_max: float) -> Tensor:
+    """The Newton step of :func:`_mrf_objective` at ``theta`` ``(C,)``; with ``beta`` held where it lies at a bound
+    the objective pushes it past (or always, for ``beta_max <= 0``), the step of the ``alpha`` alone."""
+    c, n = lam.shape
+    alpha, beta = torch.cat([theta.new_zeros(1), theta[:-1]]), theta[-1]
+    pi = torch.softmax(alpha.unsqueeze(-1) + beta * kappa, dim=0)  # (C, P)
+    s = lam.sum(0)  # (P,): 1 for posteriors
+    sp = s * pi
+    err = sp - lam  # d(objective * P)/dz
+    pk = (pi * kappa).sum(0)  # (P,) the expected count under the prior
+    eye = torch.eye(c - 1, dtype=theta.dtype, device=theta.device)
+    grad = torch.cat([err[1:].sum(1) / n + 2 * _MRF_RIDGE * theta[:-1], ((err * kappa).sum() / n).reshape(1)])
+    h_aa = (torch.diag(sp[1:].sum(1)) - sp[1:] @ pi[1:].T) / n + 2 * _MRF_RIDGE * eye
+    h_ab = (sp[1:] * (kappa[1:] - pk)).sum(1) / n
+    h_bb = (s * ((pi * kappa * kappa).sum(0) - pk * pk)).sum() / n + 1e-12
+    hess = torch.cat([torch.cat([h_aa, h_ab[:, None]], 1), torch.cat([h_ab, h_bb.reshape(1)])[None]], 0)
+    full = -torch.linalg.solve_ex(hess, grad)[0]  # solve_ex: no error check, which would wait on the device
+    alone = torch.cat([-torch.linalg.solve_ex(h_aa, grad[:-1])[0], grad.new_zeros(1)])
+    held = (beta <= 0) & (grad[-1] > 0) | (beta >= beta_max) & (grad[-1] < 0) | (beta_max <= 0)
+    step = torch.where(held, alone, full)
+    return torch.where(torch.isfinite(step), step, torch.zeros_like(step))
+
+
 def update_mrf(
-    posterior: Tensor, counts: Tensor, alpha: Tensor, beta: Tensor, *, beta_max: float, iterations: int = 25
+    posterior: Tensor, counts: Tensor, alpha: Tensor, beta: Tensor, *, beta_max: float, iterations: int = 8
 ) -> tuple[Tensor, Tensor]:
     """Maximise ``sum_y sum_i lambda_i log pi_i(alpha, beta)`` with ``alpha_0 = 0`` and ``0 <= beta <= beta_max``.
+
+    The objective is the log-likelihood of a multinomial logistic model, concave in ``(alpha, beta)``: a fixed number
+    of projected Newton iterations (float64), each trying the step lengths :data:`_MRF_STEPS` at once and keeping the
+    best (the length 0 among them, so the objective never falls), from the given start. No value is read back to
+    the host: the step is chosen on the tensors' device, so the E-M loop does not wait on it (a LBFGS line search
+    read its values some 60 times an iteration).
 
     Args:
         posterior: ``(C, P)``; counts: ``(C, P)`` the neighbour counts the prior is computed from.
         alpha: ``(C,)`` start; beta: scalar start.
+        beta_max: ``beta``'s upper bound (``<= 0``: ``beta`` is 0).
+        iterations: Newton iterations (from a warm start of the last EM iteration, 2-4 reach float64 rounding).
 
     Returns:
         The new ``alpha`` ``(C,)`` and ``beta`` (scalar tensor).
     """
-    if beta_max <= 0:
-        b0 = torch.zeros((), dtype=torch.float64)
-    else:
-        frac = (beta.double() / beta_max).clamp(1e-4, 1 - 1e-4)
-        b0 = torch.log(frac / (1 - frac))
     lam, kappa = posterior.detach().double(), counts.detach().double()
-    a = alpha[1:].detach().double().clone().requires_grad_(True)
-    u = b0.detach().clone().to(lam.device).requires_grad_(beta_max > 0)
-    n = lam.shape[1]
-
-    def objective() -> Tensor:
-        full = torch.cat([a.new_zeros(1), a])
-        b = beta_max * torch.sigmoid(u) if beta_max > 0 else u * 0
-        return -(lam * mrf_log_prior(full, b, kappa)).sum() / n + 1e-6 * (a * a).sum()
-
-    lbfgs_minimise([a, u] if beta_max > 0 else [a], objective, iterations=iterations)
-    with torch.no_grad():
-        new_alpha = torch.cat([a.new_zeros(1), a]).to(alpha.dtype)
-        new_beta = (beta_max * torch.sigmoid(u) if beta_max > 0 else u * 0).to(alpha.dtype)
-    return new_alpha.detach(), new_beta.detach()
+    top = max(float(beta_max), 0.0)
+    theta = torch.cat([alpha[1:].detach().double(), beta.detach().double().clamp(0.0, top).reshape(1)])
+    lengths = lam.new_tensor(_MRF_STEPS)
+    linear = torch.cat([lam[1:].sum(1), (lam * kappa).sum().reshape(1)])
+    value = _mrf_objective(lam, kappa, linear, theta)
+    for _ in range(iterations):
+        step = _mrf_newton_step(lam, kappa, theta, top)
+        trials = theta + lengths[:, None] * step
+        trials[:, -1] = trials[:, -1].clamp(0.0, top)
+        values = torch.stack([_mrf_objective(lam, kappa, linear, t) for t in trials[:-1]] + [value])
+        best = torch.nan_to_num(values, nan=float("inf")).argmin().reshape(1)  # picked on the device: no read
+        theta, value = trials.index_select(0, best)[0], values.index_select(0, best)[0]
+    new_alpha = torch.cat([theta.new_zeros(1), theta[:-1]]).to(alpha.dtype)
+    return new_alpha, theta[-1].to(alpha.dtype)
