@@ -368,6 +368,11 @@ class PartsOptions:
         merge_cost: voxel^2 per voxel and frame: two touching parts are told apart when one rigid motion fitted to
             both explains them worse than their own motions by at least this much, per voxel of the smaller part
             and per frame (:mod:`artiseg.core.confidence`); 0.1 is a relative motion of about 0.3 voxel RMS.
+        merge_ratio: 0 (default: off), or the parts must also leave, under one rigid motion, a sum of squared
+            residuals at least ``1 + merge_ratio`` times what their own two motions leave (relative to the
+            voxelisation's artefacts, which pieces of one link fit with motions of their own). Measured by
+            ``scripts/bench_partcount.py --statistics``, 1.5 misjudges as many cut links and true joints as the
+            absolute cost does, and ``parts="auto"`` chose worse counts with it (the README), so it is not on.
         decided_margin: voxel^2: a voxel is decided when its part's motion explains it by at least this much
             better, summed over frames, than another's (the threshold of ``artiseg.metrics.evidence_margin``); it
             only reports (``FitResult.confidence``).
@@ -381,6 +386,7 @@ class PartsOptions:
 
     max_parts: int = 16
     merge_cost: float = 0.1
+    merge_ratio: float = 0.0
     decided_margin: float = 1.0
     unidentified: Unidentified = Unidentified.KEEP
     rounds: int = 12
@@ -391,6 +397,7 @@ class PartsOptions:
         _check(
             "parts", self,
             max_parts=(lambda v: 1 <= v <= MAX_PARTS, f"1..{MAX_PARTS}"), merge_cost=(_non_negative, ">= 0"),
+            merge_ratio=(_non_negative, ">= 0"),
             decided_margin=(_non_negative, ">= 0"), rounds=(_count0, f"0..{MAX_ITERATIONS}"),
         )  # fmt: skip
 

@@ -28,10 +28,24 @@ from the larger part's motion, on at most 32 frames spread over the sequence), a
 .. math:: c_{ij} = \frac{\sum_t \sum_{y \in i \cup j} r_t(y)^2 - \sum_{y \in i} \sum_t r_{ti}(y)^2
           - \sum_{y \in j} \sum_t r_{tj}(y)^2}{(T - 1)\,\min(|i|, |j|)},
 
-per voxel of the smaller part and per frame, in voxel\ :sup:`2`. Two pieces of one link cost what the
-rigid fit of the union loses against two free fits, a few hundredths of a voxel\ :sup:`2`; a link that turns on a
-joint costs its relative motion squared. A part is *identified* when every neighbour's merge cost is at least
-``parts.merge_cost``; otherwise it is reported with the neighbour it cannot be told from (the cheapest merge).
+per voxel of the smaller part and per frame, in voxel\ :sup:`2`, and its **ratio** to what the two parts' own
+motions leave (their own sum of squares on the same frames),
+
+.. math:: \rho_{ij} = \frac{\sum_t \sum_{y \in i \cup j} r_t(y)^2}{\sum_{y \in i} \sum_t r_{ti}(y)^2
+          + \sum_{y \in j} \sum_t r_{tj}(y)^2} - 1,
+
+how much worse, relatively, one motion explains the pair. Two pieces of one link cost what the rigid fit of the union
+loses against two free fits, which fit the voxelisation's artefacts: a cost that scales with the artefacts, not with
+any motion; a link that turns on a joint costs its relative motion squared. The ratio divides the artefacts' level
+out, so that one threshold serves grids, frame counts and motion sizes where an absolute cost does not (measured by
+``scripts/bench_partcount.py --statistics``: on 43 pairs of the arm at 24^3 x 9, 32^3 x 31, 48^3 x 61 and a 4-link
+chain at 40^3 x 21, cut links against true joints, no statistic tried separates them all; the ratio at 1.5
+misjudged 7 of 43 (6 cuts kept apart, 1 joint merged), the absolute cost at 0.1 misjudged 7 (every cut merged, and
+7 of the 20 joints)). The ratio is therefore an option, off by default: in ``parts="auto"`` it chose worse counts
+than the absolute cost (the arm at 32^3 x 31: 2 parts, not 3; at 24^3 x 9: 4, not 2). A part is *identified* when
+every neighbour's cost is at least ``parts.merge_cost`` and, with ``parts.merge_ratio > 0``, its ratio at least
+that; otherwise it is reported with the neighbour it cannot be told from (the cheapest merge; the lowest ratio
+where the ratio test is on).
 
 Shape:
     T frames, R parts, P frame-0 object voxels.
@@ -54,6 +68,7 @@ __all__ = [
     "neighbour_parts",
     "relative_motion",
     "merge_costs",
+    "merge_tests",
     "part_evidence",
     "merge_targets",
 ]
@@ -139,7 +154,16 @@ def merge_costs(
     problem: PoseProblem, rotation: Tensor, translation: Tensor, own: Tensor, squares: Tensor, pairs: Tensor,
     voxel: float, *, iterations: int = 8, damping: float = 1e-3, tol: float = 1e-3,
 ) -> Tensor:  # fmt: skip
-    """The merge cost ``c_ij`` (module docstring) of each pair of parts.
+    """The merge cost ``c_ij`` (module docstring) of each pair of parts: :func:`merge_tests`' first tensor."""
+    return merge_tests(problem, rotation, translation, own, squares, pairs, voxel, iterations=iterations,
+                       damping=damping, tol=tol)[0]  # fmt: skip
+
+
+def merge_tests(
+    problem: PoseProblem, rotation: Tensor, translation: Tensor, own: Tensor, squares: Tensor, pairs: Tensor,
+    voxel: float, *, iterations: int = 8, damping: float = 1e-3, tol: float = 1e-3,
+) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """The merge cost ``c_ij`` and the merge ratio ``rho_ij`` (module docstring) of each pair of parts.
 
     Args:
         problem: the fields of frames ``1..T-1`` and the frame-0 object voxels (as EM's final refinement reads them).
@@ -151,16 +175,17 @@ def merge_costs(
         iterations, damping, tol: of the Gauss-Newton fit of each union.
 
     Returns:
-        ``(K,)`` float64 voxel^2 (``inf`` for a pair with an empty part).
+        ``(K,)`` float64 voxel^2 and ``(K,)`` float64 ratios (both ``inf`` for a pair with an empty part).
     """
     sizes = torch.bincount(own, minlength=squares.shape[0] + 1)[1:]
     out = torch.full((pairs.shape[0],), float("inf"), dtype=torch.float64, device=own.device)
+    ratio = out.clone()
     if pairs.shape[0] == 0:
-        return out
+        return out, ratio
     i, j = pairs[:, 0], pairs[:, 1]
     ok = (sizes[i] > 0) & (sizes[j] > 0)
     if not bool(ok.any()):
-        return out
+        return out, ratio
     i, j = i[ok], j[ok]
     big = torch.where(sizes[i] >= sizes[j], i, j)
     mask_i, mask_j = own[None] == (i + 1)[:, None], own[None] == (j + 1)[:, None]  # (K, P)
@@ -177,7 +202,11 @@ def merge_costs(
     frames = max(problem.fields.shape[0], 1)
     small = torch.minimum(sizes[i], sizes[j]).double()
     out[ok] = ((joint - own_i - own_j) / (frames * small)).clamp(min=0.0)
-    return out
+    # the floor: a pair fitted exactly by its own motions (noise-free data) has a ratio of 0/0
+    apart = own_i + own_j
+    tiny = torch.finfo(torch.float32).eps * joint.abs().clamp(min=1.0)
+    ratio[ok] = (joint - apart).clamp(min=0.0) / torch.maximum(apart, tiny)
+    return out, ratio
 
 
 def _sum_squares(problem: PoseProblem, rotation: Tensor, translation: Tensor, weights: Tensor, voxel: float) -> Tensor:
@@ -209,7 +238,9 @@ class PartEvidence:
         separation: ``(R,)`` voxels: the separation from that neighbour.
         closest: ``(R,)`` long: that neighbour, 1..R (0: none).
         identified: ``(R,)`` bool.
-        pairs: ``(K, 2)`` long, the touching parts (0-based), and costs: ``(K,)`` their merge costs.
+        pairs: ``(K, 2)`` long, the touching parts (0-based), costs: ``(K,)`` their merge costs and ratios:
+            ``(K,)`` their merge ratios.
+        merge_ratio: ``(R,)`` the ratio of the part's closest merge (``inf`` without neighbours, 0 when empty).
     """
 
     margin: Tensor
@@ -220,6 +251,8 @@ class PartEvidence:
     identified: Tensor
     pairs: Tensor | None = None
     costs: Tensor | None = None
+    ratios: Tensor | None = None
+    merge_ratio: Tensor | None = None
 
     def unidentified(self) -> dict[int, int]:
         """``{part: the part it cannot be told from}``, labels 1..R (0: an empty part)."""
@@ -228,7 +261,8 @@ class PartEvidence:
 
 def part_evidence(
     problem: PoseProblem, rotation: Tensor, translation: Tensor, squares: Tensor, own: Tensor, labels: Tensor,
-    voxel: float, *, decided_margin: float = 1.0, merge_cost: float = 0.1, iterations: int = 8,
+    voxel: float, *, decided_margin: float = 1.0, merge_cost: float = 0.1, merge_ratio: float = 0.0,
+    iterations: int = 8,
 ) -> PartEvidence:  # fmt: skip
     """The margins and the identifiability of every part.
 
@@ -238,7 +272,7 @@ def part_evidence(
         squares: ``(R, P)`` summed squared residuals (voxel^2), :func:`accumulate_squares`.
         own: ``(P,)`` labels 0..R of the object voxels; labels: ``(D, H, W)`` the same on the grid (for the
             neighbours).
-        voxel: the voxel size; decided_margin, merge_cost: the thresholds of the module docstring.
+        voxel: the voxel size; decided_margin, merge_cost, merge_ratio: the thresholds of the module docstring.
         iterations: Gauss-Newton iterations of each merge test.
 
     Returns:
@@ -251,22 +285,34 @@ def part_evidence(
     pairs = torch.nonzero(torch.triu(touch, diagonal=1))  # (K, 2)
     cost = torch.full((parts, parts), float("inf"), dtype=torch.float64)
     sep = torch.full((parts, parts), float("inf"), dtype=torch.float64)
+    rho = torch.full((parts, parts), float("inf"), dtype=torch.float64)
     c = torch.zeros(0, dtype=torch.float64)
+    q = c
     if len(pairs):
         dev = own.device
         sample = _frame_sample(problem.fields.shape[0], _MERGE_FRAMES, dev)
         sub = PoseProblem(problem.fields[sample], problem.points, problem.ref_values, problem.spacing, problem.origin)
-        c = merge_costs(sub, rotation[sample], translation[sample], own, squares, pairs.to(dev), voxel,
-                        iterations=iterations)  # fmt: skip
+        c, q = merge_tests(sub, rotation[sample], translation[sample], own, squares, pairs.to(dev), voxel,
+                           iterations=iterations)  # fmt: skip
         poses = torch.cat([_eye_like(rotation, translation), to_matrix(rotation, translation)])
         s = relative_motion(poses, problem.points, own, pairs.to(dev), voxel)
-        for table, values in ((cost, c.cpu()), (sep, s.cpu())):
+        for table, values in ((cost, c.cpu()), (sep, s.cpu()), (rho, q.cpu())):
             table[pairs[:, 0], pairs[:, 1]] = values
             table[pairs[:, 1], pairs[:, 0]] = values
-    best, closest = cost.min(1)
+    fails = torch.isfinite(cost) & ((cost < merge_cost) | (rho < merge_ratio))  # (R, R): not told apart
+    # the closest neighbour: among the pairs that fail, else among all touching ones, the lowest ratio where the
+    # ratio test is on, else the cheapest cost
+    order = rho if merge_ratio > 0 else cost
+    closest = torch.zeros(parts, dtype=torch.long)
+    for p in range(parts):
+        pool = fails[p] if bool(fails[p].any()) else torch.isfinite(cost[p])
+        if bool(pool.any()):
+            closest[p] = int(torch.where(pool, order[p], torch.full_like(order[p], float("inf"))).argmin())
+    best = cost.gather(1, closest[:, None])[:, 0]
+    best_ratio = rho.gather(1, closest[:, None])[:, 0]
     has = torch.isfinite(best)
     separation = torch.where(has, sep.gather(1, closest[:, None])[:, 0], torch.full_like(best, float("inf")))
-    identified = ~has | (best >= merge_cost)
+    identified = ~fails.any(1)
     m = margin.cpu()
     label = own.cpu()
     decided = torch.stack([((m[label == p + 1] >= decided_margin).double().mean() if int(sizes[p]) else
@@ -281,6 +327,8 @@ def part_evidence(
         identified=identified & ~empty,
         pairs=pairs,
         costs=c.cpu(),
+        ratios=q.cpu(),
+        merge_ratio=torch.where(has, best_ratio, torch.full_like(best, float("inf"))).masked_fill(empty, 0.0),
     )
 
 
@@ -290,17 +338,21 @@ def _eye_like(rotation: Tensor, translation: Tensor) -> Tensor:
     return eye.expand(1, rotation.shape[1], 4, 4)
 
 
-def merge_targets(evidence: PartEvidence, sizes: Tensor, merge_cost: float) -> dict[int, int]:
-    """Which parts to fold into which in one round: the pairs that cannot be told apart, cheapest first, each part
-    in at most one merge (a matching), the smaller folded into the larger.
+def merge_targets(
+    evidence: PartEvidence, sizes: Tensor, merge_cost: float, merge_ratio: float | None = None
+) -> dict[int, int]:
+    """Which parts to fold into which in one round: the pairs that cannot be told apart, closest first (the lowest
+    merge ratio; the lowest cost without ratios), each part in at most one merge (a matching), the smaller folded
+    into the larger.
 
     One merge per part and round, because costs are of pairs: a piece across a joint merges cheaply with either
     side, and folding every cheap pair at once would join the two links through it. The next round's EM
     reassigns the voxels and tests the new pairs. Empty parts go to 0.
 
     Args:
-        evidence: the parts' :class:`PartEvidence` (with ``pairs`` and ``costs``); sizes: ``(R,)`` voxels of each
-            part; merge_cost: the threshold.
+        evidence: the parts' :class:`PartEvidence` (with ``pairs``, ``costs`` and, for the ratio test, ``ratios``);
+            sizes: ``(R,)`` voxels of each part; merge_cost: the cost threshold (voxel^2); merge_ratio: the ratio
+            threshold (None or 0: the cost alone decides).
 
     Returns:
         ``{part: the part it joins}``, labels 1..R (0: none), for every part that goes.
@@ -309,10 +361,15 @@ def merge_targets(evidence: PartEvidence, sizes: Tensor, merge_cost: float) -> d
     out = {p: 0 for p in range(1, len(count) + 1) if count[p - 1] == 0}
     if evidence.pairs is None or evidence.costs is None:
         return out
+    costs = evidence.costs
+    if not merge_ratio or evidence.ratios is None:
+        fails, order = costs < merge_cost, costs
+    else:
+        fails, order = (costs < merge_cost) | (evidence.ratios < merge_ratio), evidence.ratios
     used: set[int] = set(out)
-    for k in torch.argsort(evidence.costs, stable=True).tolist():
-        if not float(evidence.costs[k]) < merge_cost:
-            break
+    for k in torch.argsort(order, stable=True).tolist():
+        if not bool(fails[k]):
+            continue
         a, b = (int(x) + 1 for x in evidence.pairs[k])
         if a in used or b in used:
             continue

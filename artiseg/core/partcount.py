@@ -1,9 +1,10 @@
 r"""The parts the motion shows: merge what cannot be told apart, refit, and the automatic part count.
 
 ``fit(parts="auto", max_parts=N)`` over-segments -- EM with N parts, which cuts large links into pieces that move
-as one -- then repeatedly folds every part that is not *identified* (:mod:`artiseg.core.confidence`: one rigid motion explains it and some
-neighbour within ``parts.merge_cost`` voxel^2 per voxel and frame of what their own motions do) into the
-neighbour it cannot be told from, and reruns EM from the merged labels and poses, until every part is identified
+as one -- then repeatedly folds every part that is not *identified* (:mod:`artiseg.core.confidence`: one rigid
+motion explains it and some neighbour within ``parts.merge_cost`` voxel^2 per voxel and frame of what their own
+motions do, or, with ``parts.merge_ratio > 0``, with a sum of squares below ``1 + merge_ratio`` times theirs) into
+the neighbour it cannot be told from, and reruns EM from the merged labels and poses, until every part is identified
 (at most ``parts.rounds`` rounds). The criterion is the anchors' (over-segment, then merge parts whose relative
 motion is near-rigid), measured as the cost of the merge per voxel and frame, so that it does not grow with the
 number of frames as a summed likelihood test would.
@@ -71,7 +72,8 @@ def evidence_of(
     later = problem.frames(slice(1, None))
     return part_evidence(
         later, state.rotation[1:], state.translation[1:], state.squares, own, grid.reshape(shape), voxel,
-        decided_margin=opts.decided_margin, merge_cost=opts.merge_cost, iterations=config.pose.final_iterations,
+        decided_margin=opts.decided_margin, merge_cost=opts.merge_cost, merge_ratio=opts.merge_ratio,
+        iterations=config.pose.final_iterations,
     )  # fmt: skip
 
 
@@ -101,7 +103,7 @@ def settle_parts(
     for _ in range(config.parts.rounds if merging else 0):
         own = _own(state)
         sizes = torch.bincount(own, minlength=state.posterior.shape[0])[1:].cpu()
-        targets = merge_targets(evidence, sizes, config.parts.merge_cost)
+        targets = merge_targets(evidence, sizes, config.parts.merge_cost, config.parts.merge_ratio)
         if not any(targets.values()):  # nothing to merge (an empty part alone is named by the fit's warning)
             break
         keep = [p for p in range(1, len(sizes) + 1) if p not in targets]
