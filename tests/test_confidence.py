@@ -1,6 +1,7 @@
 """The confidence of a fit without ground truth (artiseg.core.confidence), the parts the motion cannot tell apart,
 and the automatic part count (artiseg.core.partcount)."""
 
+import dataclasses
 import warnings
 
 import numpy as np
@@ -11,6 +12,7 @@ import artiseg
 from artiseg.core.confidence import (
     PartEvidence,
     merge_targets,
+    merge_tests,
     neighbour_parts,
     voxel_margins,
 )
@@ -57,6 +59,55 @@ def test_merges_take_the_cheapest_pairs_one_per_part_and_keep_the_larger_label()
     assert merge_targets(ev, sizes, 0.1) == {1: 2, 4: 3, 5: 0}  # two disjoint pairs merge in one round
     assert merge_targets(ev, sizes, 0.004) == {5: 0}  # none below the threshold; the empty part goes
     assert merge_targets(_evidence([[0, 1]], [0.05], 2), torch.tensor([3, 8]), 0.1) == {1: 2}
+
+
+def test_merge_targets_by_ratio_closest_first():
+    # with ratios the lowest ratio goes first and either test failing merges: 1-2 (ratio 0.2) before 2-3 (0.9,
+    # cheaper in cost); 3-4 fails only the absolute floor
+    ev = dataclasses.replace(_evidence([[0, 1], [1, 2], [2, 3]], [0.5, 0.01, 0.02], 4),
+                             ratios=torch.tensor([0.2, 0.9, 3.0], dtype=torch.float64))  # fmt: skip
+    sizes = torch.tensor([10, 30, 20, 5])
+    assert merge_targets(ev, sizes, 0.0, 1.5) == {1: 2}
+    assert merge_targets(ev, sizes, 0.05, 1.5) == {1: 2, 4: 3}
+    assert merge_targets(ev, sizes, 0.0, 0.1) == {}
+    assert merge_targets(ev, sizes, 0.1) == {3: 2}  # no ratio threshold: the cost alone, as before
+
+
+def _cut_along_length(labels, part):
+    """The labels with the far half of ``part`` (along its longest axis) as a new part R + 1."""
+    out = labels.clone()
+    pts = torch.nonzero(labels == part).double()
+    along = (pts - pts.mean(0)) @ torch.linalg.svd(pts - pts.mean(0), full_matrices=False).Vh[0]
+    far = pts[along > along.median()].long()
+    out[far[:, 0], far[:, 1], far[:, 2]] = int(labels.max()) + 1
+    return out
+
+
+def test_the_merge_ratio_tells_a_cut_link_from_a_true_joint(chain3):
+    """The upper arm cut in two, every part's motion fitted freely to its own voxels (so the pieces fit the
+    voxelisation's artefacts): the two pieces' merge ratio is below 1.5, the elbow's above it (1.6 and 2.7 here;
+    the pieces 0.3)."""
+    from artiseg.core.fit import _initial_guess, _inputs, _problems
+    from artiseg.core.mstep import optimize_poses
+
+    vols, labels, poses, sp = chain3
+    cut = _cut_along_length(labels, 1)
+    volumes, spacing64, origin64 = _inputs(vols, sp, None)
+    config = artiseg.FitConfig()
+    _, final, flat = _problems(volumes, volumes[0] != 0, spacing64, config)
+    start = _initial_guess(cut, torch.cat([poses, poses[:, :1]], 1), flat, origin64)
+    own = start.labels
+    later = final.frames(slice(1, None))
+    weights = torch.stack([(own == p).float() for p in range(1, 5)])
+    rot, trans, _ = optimize_poses(later, start.rotation[1:], start.translation[1:], weights, iterations=8)
+    touch = neighbour_parts(cut, 4)
+    assert touch[0, 3] and touch[0, 1]  # the two pieces touch, and the upper arm's piece touches the forearm
+    pairs = torch.tensor([[0, 3], [0, 1], [3, 1]])  # piece-piece, then the elbow from either piece
+    squares = torch.zeros(4, own.numel(), dtype=torch.float64)
+    cost, ratio = merge_tests(later, rot, trans, own, squares, pairs, float(spacing64.min()))
+    elbow = ratio[1:][touch[[0, 3], [1, 1]]]
+    limit = 1.5
+    assert float(ratio[0]) < limit <= float(elbow.min()), (ratio, cost)
 
 
 def test_merge_targets_cheapest_first():
