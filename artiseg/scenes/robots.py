@@ -14,6 +14,7 @@ World units are the URDF's (metres); ``spacing`` is the grid pitch. Ground truth
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import math
 import os
@@ -89,10 +90,12 @@ def _urdf_path(name: str | os.PathLike[str]) -> tuple[str, str | None]:
     raise InputError(f"no URDF file {text!r}: neither {where}")
 
 
-def load_robot(name: str | os.PathLike[str]) -> Any:
+def load_robot(name: str | os.PathLike[str], *, meshes: bool = True) -> Any:
     """The ``yourdfpy.URDF`` of a robot, meshes loaded (``package://`` paths resolved locally).
 
     Args:
+        meshes: load the meshes into the robot's scene (``False``: the kinematics and the scene graph only, as
+            :func:`make_robot` needs, which reads each link's mesh files itself).
         name: a bundled robot (one of :data:`ROBOTS`), the path of a ``.urdf`` file, or a ``.urdf`` path inside
             ``pybullet_data`` (such as ``"kuka_iiwa/model.urdf"``). Mesh paths (``package://``, ``file://`` or
             plain) resolve against the URDF's folder and the four above it (a ROS package's ``urdf/`` beside its
@@ -130,7 +133,7 @@ def load_robot(name: str | os.PathLike[str]) -> Any:
 
     try:
         with _quiet_readers():
-            robot = yourdfpy.URDF.load(path, filename_handler=resolve, load_meshes=True, build_scene_graph=True)
+            robot = yourdfpy.URDF.load(path, filename_handler=resolve, load_meshes=meshes, build_scene_graph=True)
     except Exception as err:  # yourdfpy raises lxml's, ValueError, KeyError... on a file it cannot read
         raise InputError(f"{path} is not a URDF that yourdfpy can read: {err}") from None
     if not robot.robot.links:
@@ -159,6 +162,15 @@ def _has_geometry(link: Any) -> bool:
                for v in link.visuals)  # fmt: skip
 
 
+@functools.lru_cache(maxsize=128)
+def _mesh_file(path: str, mtime_ns: int, size: int) -> Any:
+    """A mesh file read by trimesh, once per file version (the scenes of one robot read the same files: parsing
+    the mini cheetah's OBJ files took 3 s a scene). Callers copy it before they change it."""
+    import trimesh
+
+    return trimesh.load(path, force="mesh")
+
+
 def _link_mesh(robot: Any, link: Any) -> Any:
     import trimesh
 
@@ -174,7 +186,8 @@ def _link_mesh(robot: Any, link: Any) -> Any:
         else:
             key = robot._filename_handler(geom.mesh.filename)  # noqa: SLF001 - yourdfpy's own resolver
             try:
-                mesh = trimesh.load(key, force="mesh")
+                stat = os.stat(key)
+                mesh = _mesh_file(key, stat.st_mtime_ns, stat.st_size).copy()
             except (ValueError, OSError):
                 continue
             if geom.mesh.scale is not None:
@@ -285,7 +298,7 @@ def make_robot(
     check_number(amplitude, "amplitude", low=0.0)
     check_number(max_angle, "max_angle", low=0.0, unit="radians")
     seed = check_seed(seed)
-    robot = load_robot(name)
+    robot = load_robot(name, meshes=False)
     rng = np.random.default_rng(seed)
     joints = [robot.joint_map[n] for n in robot.actuated_joint_names]
     multi = [f"{j.name} ({j.type})" for j in joints if j.type not in ("revolute", "continuous", "prismatic")]
