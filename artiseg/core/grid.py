@@ -45,6 +45,7 @@ __all__ = [
     "world_from_voxel",
     "voxel_from_world",
     "grid_from_world",
+    "unravel",
     "voxel_centres",
     "as_vector3",
     "recentre",
@@ -90,6 +91,13 @@ def grid_from_world(points: Tensor, shape: Sequence[int], spacing: Tensor, origi
     return normalised.flip(-1)
 
 
+def unravel(flat: Tensor, shape: Sequence[int]) -> Tensor:
+    """``(n, 3)`` voxel indices (C order) of flat indices ``(n,)`` into a ``(D, H, W)`` grid (as
+    ``torch.unravel_index``, whose first call imports torch's symbolic shapes: a second in every process)."""
+    _, h, w = shape
+    return torch.stack([flat // (h * w), flat // w % h, flat % w], dim=-1)
+
+
 def voxel_centres(mask: Tensor, spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor]:
     """World points of the voxels set in ``mask``.
 
@@ -103,7 +111,7 @@ def voxel_centres(mask: Tensor, spacing: Tensor, origin: Tensor) -> tuple[Tensor
         both in C order.
     """
     flat = torch.nonzero(mask.flatten(), as_tuple=False).squeeze(1)
-    index = torch.stack(torch.unravel_index(flat, mask.shape), dim=-1).to(spacing.dtype)
+    index = unravel(flat, mask.shape).to(spacing.dtype)
     return world_from_voxel(index, spacing, origin), flat
 
 

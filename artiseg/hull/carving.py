@@ -18,7 +18,7 @@ from torch import Tensor
 
 from ..checks import machine_memory, whole_number
 from ..config.carve import CarveOptions, OutsideImage, Unseen
-from ..core.grid import world_from_voxel
+from ..core.grid import unravel, world_from_voxel
 from ..errors import InputError, InputTypeError
 from ..io.volumes import VolumeSequence
 from .cameras import Cameras, as_numbers, project
@@ -100,7 +100,7 @@ def _intersect(
         batches = tqdm(batches, desc="artiseg carve", unit="batch", leave=False)
     for start in batches:
         flat = torch.arange(start, min(start + step, total), device=dev)
-        index = torch.stack(torch.unravel_index(flat, shape), -1)  # (n, 3) voxel indices, C order
+        index = unravel(flat, shape)  # (n, 3) voxel indices, C order
         centres = world_from_voxel(index.double(), sp_d, org_d)
         sub = subpoints(centres, sp_d, options.subsamples)  # (n, s, 3)
         n, s = sub.shape[:2]

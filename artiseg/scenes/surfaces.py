@@ -17,17 +17,19 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-import trimesh
-from skimage.measure import marching_cubes
 from torch import Tensor
 
 from ..checks import check_number, check_seed, whole_number
 from ..errors import InputError
 from ..io.atomic import atomic_write
 from ..io.volumes import VolumeSequence
+
+if TYPE_CHECKING:
+    import trimesh
 
 __all__ = ["PointClouds", "scene_meshes", "scene_points", "save_surfaces", "labels_on_grid"]
 
@@ -48,6 +50,9 @@ class PointClouds:
 def scene_meshes(volumes: Tensor, spacing: Tensor, origin: Tensor) -> list[trimesh.Trimesh]:
     """The surface of every frame of an occupancy sequence ``(T, D, H, W)``: marching cubes at level 0.5 of the
     zero-padded volume, closed, faces wound outward, world units."""
+    import trimesh  # deferred: trimesh and scikit-image take 2 s to import, and a scene of volumes needs neither
+    from skimage.measure import marching_cubes
+
     sp = spacing.cpu().double().numpy()
     org = origin.cpu().double().numpy()
     meshes = []
@@ -76,6 +81,8 @@ def scene_points(
         hole_radius: radius of each patch, world units.
         seed: the random generator's seed.
     """
+    import trimesh
+
     n = whole_number(count)
     if n is None or n < 16:
         raise InputError(f"count must be a whole number of points >= 16, got {count!r}")
