@@ -30,11 +30,23 @@ def test_neighbour_counts_match_brute_force():
     grid = torch.zeros(3, *shape, dtype=torch.float64)
     grid.reshape(3, -1)[:, flat] = prob
     expected = brute_force_counts(grid, mask).reshape(3, -1)[:, flat]
-    got = neighbour_counts(prob, flat, shape, neighbour_kernel(dtype=torch.float64))
+    got = neighbour_counts(prob, flat, shape, neighbour_kernel(dtype=torch.float64))  # the 3x3x3 convolution
     assert torch.allclose(got, expected)
+    assert torch.allclose(neighbour_counts(prob, flat, shape), expected)  # the box sums
     module = NeighbourCounts(flat, shape)
-    assert "kernel" in dict(module.named_buffers())
+    assert "flat" in dict(module.named_buffers())
     assert torch.allclose(module(prob.float()), expected.float(), atol=1e-5)
+
+
+def test_neighbour_counts_on_the_objects_box_match_the_whole_grid():
+    # the module works on the object's bounding box: an object off in a corner of a larger grid, touching its faces
+    torch.manual_seed(1)
+    shape = (9, 7, 8)
+    mask = torch.zeros(shape, dtype=torch.bool)
+    mask[5:9, 0:4, 3:7] = torch.rand(4, 4, 4) > 0.3
+    flat = torch.nonzero(mask.flatten()).squeeze(1)
+    prob = torch.softmax(torch.randn(4, len(flat), dtype=torch.float64), 0)
+    assert torch.allclose(NeighbourCounts(flat, shape)(prob), neighbour_counts(prob, flat, shape))
 
 
 def test_prior_and_posterior_normalise():

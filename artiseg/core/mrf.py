@@ -3,7 +3,9 @@ r"""The Markov random field prior on labels (the paper's eq. 1).
 .. math:: \pi_i(y) = \frac{\exp(\alpha_i + \beta \kappa_i(y))}{\sum_k \exp(\alpha_k + \beta \kappa_k(y))}
 
 where :math:`\kappa_i(y)` is the expected number of the 26 neighbours of :math:`y` labelled :math:`i`: a
-3x3x3 convolution (centre 0) of the posteriors scattered on the grid. Voxels outside the frame-0 object carry
+3x3x3 convolution (centre 0) of the posteriors scattered on the grid, computed as a box sum along the three axes in
+turn less the centre (the same sum; ``conv3d`` with one channel a label built a 27-fold copy of the grids for its
+matrix product: 0.8 GB for 110 labels at 48^3, several GB for 30 parts at 128^3), on the object's bounding box. Voxels outside the frame-0 object carry
 no posterior and so do not vote: a surface voxel is not pulled towards label 0 by the empty space around it.
 """
 
@@ -13,7 +15,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["neighbour_kernel", "grid_neighbour_counts", "neighbour_counts", "mrf_log_prior", "NeighbourCounts"]
+from .grid import unravel
+
+__all__ = [
+    "neighbour_kernel",
+    "box_sum",
+    "grid_neighbour_counts",
+    "neighbour_counts",
+    "mrf_log_prior",
+    "NeighbourCounts",
+]
 
 
 def neighbour_kernel(*, dtype: torch.dtype = torch.float32, device: torch.device | None = None) -> Tensor:
@@ -23,22 +34,40 @@ def neighbour_kernel(*, dtype: torch.dtype = torch.float32, device: torch.device
     return k
 
 
+def box_sum(grids: Tensor) -> Tensor:
+    """``(C, D, H, W)``: for every voxel, the sum of each grid ``(C, D, H, W)`` over the 3x3x3 box around it, zero
+    beyond the grid: three passes of a 3-tap sum along the axes (a few copies of the grids, no more)."""
+    out = grids
+    for axis in (1, 2, 3):
+        n = out.shape[axis]
+        pad = [0] * 6
+        pad[2 * (3 - axis)] = pad[2 * (3 - axis) + 1] = 1
+        padded = F.pad(out, pad)
+        out = padded.narrow(axis, 0, n) + padded.narrow(axis, 1, n)
+        out += padded.narrow(axis, 2, n)
+        del padded
+    return out
+
+
 def grid_neighbour_counts(grids: Tensor, kernel: Tensor | None = None) -> Tensor:
     """``(C, D, H, W)``: for every voxel, the sum of each grid ``(C, D, H, W)`` (bool or float) over its 26
-    neighbours (a 3x3x3 convolution; float64 for bool input)."""
+    neighbours (float64 for bool input); with a ``kernel`` ``(1, 1, 3, 3, 3)``, that 3x3x3 convolution instead."""
     x = grids.double() if grids.dtype == torch.bool else grids
-    k = neighbour_kernel(dtype=x.dtype, device=x.device) if kernel is None else kernel.to(x.dtype)
-    return F.conv3d(x[:, None], k, padding=1)[:, 0]
+    if kernel is None:
+        return box_sum(x) - x
+    return F.conv3d(x[:, None], kernel.to(x.dtype), padding=1)[:, 0]
 
 
-def neighbour_counts(prob: Tensor, flat: Tensor, shape: tuple[int, int, int], kernel: Tensor) -> Tensor:
+def neighbour_counts(
+    prob: Tensor, flat: Tensor, shape: tuple[int, int, int], kernel: Tensor | None = None
+) -> Tensor:  # fmt: skip
     """Expected 26-neighbour label counts.
 
     Args:
         prob: ``(C, P)`` posteriors of the ``P`` object voxels.
         flat: ``(P,)`` their flat indices in the ``(D, H, W)`` grid.
         shape: ``(D, H, W)``.
-        kernel: ``(1, 1, 3, 3, 3)`` from :func:`neighbour_kernel`.
+        kernel: ``(1, 1, 3, 3, 3)`` (default: the 26 neighbours, :func:`neighbour_kernel`, by box sums).
 
     Returns:
         ``(C, P)``: for each voxel and label, the sum of that label's posterior over its 26 neighbours.
@@ -63,8 +92,8 @@ def mrf_log_prior(alpha: Tensor, beta: Tensor, counts: Tensor) -> Tensor:
 
 
 class NeighbourCounts(nn.Module):
-    """Module form of :func:`neighbour_counts` for one object: the kernel and the voxel indices are buffers,
-    so ``.to(device)`` moves them.
+    """Module form of :func:`neighbour_counts` for one object, on the object's bounding box (the voxels beyond it
+    hold no posterior, so they count 0 either way): the voxel indices are a buffer, so ``.to(device)`` moves them.
 
     Shape:
         - Input: ``(C, P)``. Output: ``(C, P)``.
@@ -72,9 +101,12 @@ class NeighbourCounts(nn.Module):
 
     def __init__(self, flat: Tensor, shape: tuple[int, int, int]) -> None:
         super().__init__()
-        self.shape = tuple(int(s) for s in shape)
-        self.register_buffer("flat", flat.detach().clone())
-        self.register_buffer("kernel", neighbour_kernel(device=flat.device))
+        index = unravel(flat.detach(), shape)
+        lo = index.amin(0) if len(index) else index.new_zeros(3)
+        box = (index.amax(0) - lo + 1) if len(index) else index.new_ones(3)
+        self.shape = tuple(int(s) for s in box)
+        local = index - lo
+        self.register_buffer("flat", (local[:, 0] * self.shape[1] + local[:, 1]) * self.shape[2] + local[:, 2])
 
     def forward(self, prob: Tensor) -> Tensor:
-        return neighbour_counts(prob, self.flat, self.shape, self.kernel)  # type: ignore[arg-type]
+        return neighbour_counts(prob, self.flat, self.shape)  # type: ignore[arg-type]
