@@ -412,3 +412,17 @@ def test_a_fit_is_bit_identical_from_run_to_run():
     a, b = (artiseg.fit(arm.volumes, 3) for _ in range(2))
     assert torch.equal(a.labels, b.labels) and torch.equal(a.posterior, b.posterior) and torch.equal(a.poses, b.poses)
     assert torch.equal(a.confidence.margin.nan_to_num(-1), b.confidence.margin.nan_to_num(-1))
+
+
+def test_the_final_refinement_a_frame_at_a_time_gives_the_fit_of_all_frames_at_once(monkeypatch):
+    # engine.finish streams the frames (no (frames, parts, voxels) tensor of the whole sequence): a frame a chunk
+    # gives the same poses (each (frame, part) is its own problem), and the evidence summed in another order
+    import artiseg.core.engine as engine
+
+    arm = artiseg.make_arm(frames=9, grid=24)
+    whole = artiseg.fit(arm.volumes, 3)
+    monkeypatch.setattr(engine, "_FINISH_SAMPLES", 1)
+    chunked = artiseg.fit(arm.volumes, 3)
+    assert torch.equal(whole.poses, chunked.poses)
+    # posteriors: float32 sums of some 10 nats over 8 frames in another order, through a softmax
+    assert torch.allclose(whole.posterior, chunked.posterior, atol=1e-4)

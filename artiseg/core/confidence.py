@@ -58,7 +58,7 @@ import dataclasses
 import torch
 from torch import Tensor
 
-from .mstep import PoseProblem, optimize_poses, pack_points
+from .mstep import PoseProblem, frame_chunks, optimize_poses, pack_points
 from .poses import to_matrix
 
 __all__ = [
@@ -214,16 +214,10 @@ def _sum_squares(problem: PoseProblem, rotation: Tensor, translation: Tensor, we
     ``(K, P)`` of 0 and 1) and every frame of ``problem``."""
     index, w = pack_points(weights, 0.5)
     total = torch.zeros(weights.shape[0], dtype=torch.float64, device=weights.device)
-    for span in _frame_chunks(problem.fields.shape[0], index.numel()):
+    for span in frame_chunks(problem.fields.shape[0], index.numel()):
         res = problem.frames(span).residuals(rotation[span], translation[span], index)  # (F', K, P')
         total += ((res.double() / voxel).square() * w.double()).sum((0, 2))
     return total
-
-
-def _frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22) -> list[slice]:
-    """Frames a chunk at a time, at most ``budget`` residuals per chunk."""
-    step = max(1, budget // max(per_frame, 1))
-    return [slice(a, min(a + step, frames)) for a in range(0, frames, step)]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,9 +29,9 @@ from torch import Tensor
 from ..config.fit import FitConfig, HullFinal
 from .confidence import accumulate_squares
 from .estep import e_step
-from .likelihood import frame_weights, hull_loglik, integrate_frames, outlier_loglik, robust_loglik
+from .likelihood import EvidenceSum, outlier_loglik, robust_loglik
 from .mrf import NeighbourCounts
-from .mstep import PoseProblem, cheapest_starts, optimize_poses, pack_size, update_mrf, update_sigma
+from .mstep import PoseProblem, cheapest_starts, frame_chunks, optimize_poses, pack_size, update_mrf, update_sigma
 from .poses import interpolate_poses, neighbour_poses
 from .robust import mad_sigma
 from .state import EMState, IterationRecord, PoseStepInfo, select_frames
@@ -149,20 +149,29 @@ class EMEngine:
             out.append(mad_sigma(r, dim=1))
         return torch.stack(out, dim=1).clamp(min=self.sigma_min)
 
+    def _hull_terms(self, final: bool) -> tuple[float, float, float]:
+        """The hull term's ``(margin, penalty, tolerance)``, world units and nats (its ``final`` settings for the
+        final posterior); penalty 0 when it is off."""
+        m = self.config.model
+        margin, penalty, tolerance = m.hull_margin, m.hull_penalty, m.hull_tolerance
+        if penalty > 0 and final and m.hull_final is HullFinal.STRICT:
+            margin, penalty, tolerance = 0.0, 3.0 * m.hull_penalty, 0.02
+        return margin * self.voxel, max(penalty, 0.0), tolerance
+
+    def _evidence(self, total: EvidenceSum, final: bool = False) -> Tensor:
+        """The evidence ``(R + 1, P)`` of the frames added to ``total``: their weighted sum, plus the parts' hull
+        consistency."""
+        _, penalty, tolerance = self._hull_terms(final)
+        return total.total(self.outlier, self.config.model.evidence_frames, penalty=penalty,
+                           stands_for=self.frames - 1, tolerance=tolerance)  # fmt: skip
+
     def _integrate(self, ll: Tensor, res: Tensor, problem: PoseProblem, *, final: bool = False) -> Tensor:
         """The evidence ``(R + 1, P)`` of the frames' log-likelihoods ``ll`` and residuals ``res`` ``(F, R, P)``
-        on ``problem``: the weighted sum over frames, plus the parts' hull consistency (its ``final`` settings
-        for the final posterior)."""
-        m = self.config.model
-        weights = frame_weights(ll.shape[0], m.evidence_frames, like=ll)
-        evidence = integrate_frames(ll, self.outlier, weights)
-        if m.hull_penalty <= 0:
-            return evidence
-        margin, penalty, tolerance = m.hull_margin, m.hull_penalty, m.hull_tolerance
-        if final and m.hull_final is HullFinal.STRICT:
-            margin, penalty, tolerance = 0.0, 3.0 * m.hull_penalty, 0.02
-        hull = hull_loglik(res + problem.ref_values, margin * self.voxel, penalty, self.frames - 1, tolerance)
-        return torch.cat([evidence[:1], evidence[1:] + hull])
+        on ``problem``, all at once."""
+        margin, penalty, _ = self._hull_terms(final)
+        total = EvidenceSum(margin)
+        total.add(ll, res + problem.ref_values if penalty > 0 else None)
+        return self._evidence(total, final)
 
     def _warm_starts(self, state: EMState, sub: PoseProblem) -> tuple[Tensor, Tensor]:
         """Every frame's start for the final refinement from the EM frames' poses: for a frame between two EM
@@ -184,45 +193,76 @@ class EMEngine:
         return torch.cat([kr[:1], r]), torch.cat([kt[:1], t])
 
     def finish(self, state: EMState) -> EMState:
-        """Refine every frame's poses with the final posterior and integrate the evidence of all frames."""
+        """Refine every frame's poses with the final posterior and integrate the evidence of all frames.
+
+        The frames go a chunk at a time (about :data:`_FINISH_SAMPLES` moved voxels a chunk): each chunk's poses
+        are refined and its evidence added up (:class:`~artiseg.core.likelihood.EvidenceSum`), then, with the
+        posterior, a second pass takes each frame's log-likelihood. No ``(frames, parts, voxels)`` tensor of the
+        whole sequence is held; each (frame, part) is its own problem, so the poses are those of all frames at
+        once."""
         cfg = self.config
-        p = self.problem
         rot, trans = state.rotation, state.translation
-        every = select_frames(self.frames, 1, device=p.points.device)
+        every = select_frames(self.frames, 1, device=self.problem.points.device)
         sub = self.subproblem(every, self.final_problem)
         if len(self.em_frames) != self.frames - 1:
             rot, trans = self._warm_starts(state, sub)
         eps = cfg.model.frame_outlier
+        post = state.posterior[1:]
+        margin, penalty, _ = self._hull_terms(final=True)
+        total = EvidenceSum(margin)
+        squares = post.new_zeros(post.shape, dtype=torch.float64)
+        pack = int(pack_size(post, cfg.pose.min_weight))
+        spans = frame_chunks(self.frames - 1, post.numel(), _FINISH_SAMPLES)
+        solved, sigmas = [], []
+        for span in spans:
+            part = sub.frames(span)
+            with torch.no_grad():
+                res = part.residuals(rot[1:][span], trans[1:][span])
+                sigma = update_sigma(res, post, self.sigma_min)
+                _, inlier = robust_loglik(res, sigma, eps, self.outlier)
+            solved.append(optimize_poses(
+                part, rot[1:][span], trans[1:][span], post,
+                optimizer=cfg.pose.optimizer, iterations=cfg.pose.final_iterations, min_weight=cfg.pose.min_weight,
+                damping=cfg.pose.damping, lr=cfg.pose.lr, tol=cfg.pose.tol * self.voxel,
+                frame_weights=inlier if eps > 0 else None, pack=pack,
+            ))  # fmt: skip
+            with torch.no_grad():
+                res = part.residuals(solved[-1][0], solved[-1][1])
+                sigmas.append(update_sigma(res, post * inlier, self.sigma_min))
+                ll, _ = robust_loglik(res, sigmas[-1], eps, self.outlier)
+                total.add(ll, res + part.ref_values if penalty > 0 else None)
+                squares += accumulate_squares(res, self.voxel)
+            del res, inlier, ll
+        r, t = torch.cat([s[0] for s in solved]), torch.cat([s[1] for s in solved])
+        sigma = torch.cat(sigmas)
         with torch.no_grad():
-            res = sub.residuals(rot[1:], trans[1:])
-            sigma = update_sigma(res, state.posterior[1:], self.sigma_min)
-            _, inlier = robust_loglik(res, sigma, eps, self.outlier)
-        r, t, info = optimize_poses(
-            sub, rot[1:], trans[1:], state.posterior[1:],
-            optimizer=cfg.pose.optimizer, iterations=cfg.pose.final_iterations, min_weight=cfg.pose.min_weight,
-            damping=cfg.pose.damping, lr=cfg.pose.lr, tol=cfg.pose.tol * self.voxel,
-            frame_weights=inlier if eps > 0 else None,
-        )  # fmt: skip
+            lam, _ = e_step(
+                self._evidence(total, final=True),
+                state.alpha,
+                state.beta,
+                self.counts,
+                state.posterior,
+                sweeps=cfg.model.mrf_sweeps,
+            )
+            per_frame = []
+            for span in spans:  # the second pass: each frame's log-likelihood under the final posterior
+                ll, _ = robust_loglik(sub.frames(span).residuals(r[span], t[span]), sigma[span], eps, self.outlier)
+                per_frame.append(torch.einsum("rp,trp->t", lam[1:], ll) + lam[0].sum() * self.outlier)
         rot, trans = rot.clone(), trans.clone()
         rot[1:], trans[1:] = r, t
-        with torch.no_grad():
-            res = sub.residuals(r, t)
-            sigma = update_sigma(res, state.posterior[1:] * inlier, self.sigma_min)
-            ll, _ = robust_loglik(res, sigma, eps, self.outlier)
-            evidence = self._integrate(ll, res, sub, final=True)
-            lam, _ = e_step(
-                evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
-            )
-            per_frame = torch.einsum("rp,trp->t", lam[1:], ll) + lam[0].sum() * self.outlier
-            squares = accumulate_squares(res, self.voxel)
         full_sigma = torch.cat([sigma.new_full((1, sigma.shape[1]), self.sigma_min), sigma])
-        zeros = info.iterations.new_zeros(1, info.iterations.shape[1])
+        its = torch.cat([s[2].iterations for s in solved])
+        zeros = its.new_zeros(1, its.shape[1])
         frame_info = PoseStepInfo(
-            torch.cat([zeros, info.iterations]),
-            torch.cat([zeros.bool() | True, info.converged]),
-            torch.cat([info.cost.new_zeros(1, info.cost.shape[1]), info.cost]),
+            torch.cat([zeros, its]),
+            torch.cat([zeros.bool() | True, *[s[2].converged for s in solved]]),
+            torch.cat([torch.zeros_like(solved[0][2].cost[:1]), *[s[2].cost for s in solved]]),
         )
+        loglik = torch.cat([per_frame[0].new_zeros(1), *per_frame])
         return dataclasses.replace(
             state, rotation=rot, translation=trans, sigma=full_sigma, posterior=lam, frame_info=frame_info,
-            loglik=torch.cat([per_frame.new_zeros(1), per_frame]), squares=squares,
+            loglik=loglik, squares=squares,
         )  # fmt: skip
+
+
+_FINISH_SAMPLES = 1 << 22  # (frame, part, voxel) triples the final refinement holds at once (about 16 MB a tensor)

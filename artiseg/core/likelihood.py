@@ -28,12 +28,21 @@ Integration over frames: frames are independent given the labels of frame 0, so 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import torch
 from torch import Tensor
 
-__all__ = ["gaussian_loglik", "robust_loglik", "outlier_loglik", "integrate_frames", "frame_weights", "hull_loglik"]
+__all__ = [
+    "gaussian_loglik",
+    "robust_loglik",
+    "outlier_loglik",
+    "integrate_frames",
+    "frame_weights",
+    "hull_loglik",
+    "EvidenceSum",
+]
 
 
 def gaussian_loglik(residual: Tensor, sigma: Tensor) -> Tensor:
@@ -118,3 +127,45 @@ def hull_loglik(sampled: Tensor, margin: float, penalty: float, frames: int, tol
         return sampled.new_zeros(sampled.shape[1:])
     outside = (sampled < -margin).to(sampled.dtype).mean(0)
     return (outside - tolerance).clamp(min=0) * (-penalty * frames)
+
+
+@dataclasses.dataclass
+class EvidenceSum:
+    """The evidence of a sequence added up a chunk of frames at a time, so that no ``(frames, parts, voxels)``
+    tensor of the whole sequence is held: the sum of the parts' log-likelihoods and each part's count of frames
+    outside the hull (:func:`hull_loglik`), then :meth:`total`. The same evidence as :func:`integrate_frames` and
+    :func:`hull_loglik` on all frames at once, up to the order of the float32 sums.
+
+    Args:
+        margin: world units a moved voxel may lie outside a hull for free (the hull term's ``margin``).
+    """
+
+    margin: float = 0.0
+    loglik: Tensor | None = None  # (R, P): sum over the frames added
+    outside: Tensor | None = None  # (R, P): frames outside by more than `margin`
+    frames: int = 0
+
+    def add(self, loglik: Tensor, sampled: Tensor | None = None) -> None:
+        """Add frames: their log-likelihoods ``(F, R, P)`` and, for the hull term, the distance ``(F, R, P)``
+        sampled at the moved voxels."""
+        ll = loglik.sum(0)
+        self.loglik = ll if self.loglik is None else self.loglik + ll
+        if sampled is not None:
+            out = (sampled < -self.margin).sum(0).to(loglik.dtype)
+            self.outside = out if self.outside is None else self.outside + out
+        self.frames += loglik.shape[0]
+
+    def total(
+        self, outlier: float, evidence_frames: float, *, penalty: float = 0.0, stands_for: int = 0,
+        tolerance: float = 0.0,
+    ) -> Tensor:  # fmt: skip
+        """``(R + 1, P)``: label 0's evidence, then the parts'; the frames weigh ``evidence_frames / frames``
+        each (:func:`frame_weights`), and with ``penalty > 0`` the hull term for frames that stand for
+        ``stands_for`` frames."""
+        assert self.loglik is not None, "no frames added"
+        weight = evidence_frames / self.frames if evidence_frames > 0 else 1.0
+        parts = self.loglik * weight
+        background = parts.new_full((1, parts.shape[-1]), self.frames * weight * outlier)
+        if penalty > 0 and self.outside is not None:
+            parts = parts + (self.outside / self.frames - tolerance).clamp(min=0) * (-penalty * stands_for)
+        return torch.cat([background, parts])

@@ -41,6 +41,7 @@ __all__ = [
     "PoseProblem",
     "pack_points",
     "pack_size",
+    "frame_chunks",
     "reads_are_free",
     "cheapest_starts",
     "optimize_poses",
@@ -89,11 +90,17 @@ class PoseProblem:
 _GAUSS_NEWTON_POINTS = 1 << 21  # (frame, part, point) triples Gauss-Newton solves (or costs are taken) at once
 
 
+def frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22) -> list[slice]:
+    """The frames ``0..frames-1`` a chunk at a time, each at most ``budget`` of ``per_frame`` samples (one frame at
+    least): bounded working memory where each frame is computed alone."""
+    step = max(1, budget // max(per_frame, 1))
+    return [slice(s, min(s + step, frames)) for s in range(0, frames, step)]
+
+
 def _frame_spans(frames: int, index: Tensor) -> list[slice]:
     """The frames a batch at a time, each batch at most :data:`_GAUSS_NEWTON_POINTS` of the ``(R, P')`` points
-    ``index`` over its frames (at least one frame): bounded working memory, the same results."""
-    chunk = max(1, _GAUSS_NEWTON_POINTS // max(int(index.numel()), 1))
-    return [slice(s, s + chunk) for s in range(0, frames, chunk)]
+    ``index`` over its frames: the same results."""
+    return frame_chunks(frames, int(index.numel()), _GAUSS_NEWTON_POINTS)
 
 
 def pack_size(weights: Tensor, min_weight: float) -> Tensor:
