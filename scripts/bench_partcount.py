@@ -4,6 +4,7 @@
     python scripts/bench_partcount.py                      # the table: counts, accuracies, times
     python scripts/bench_partcount.py --json pc.json --cases arm32x31 chain4
     python scripts/bench_partcount.py --statistics         # the merge statistics on cut links vs true joints
+    python scripts/bench_partcount.py --scores --counts 2 6  # whole-fit scores of every candidate count
 
 For every case: the true part count; the count the volumes can tell apart (a true part counts when most of its
 voxels are decided, ``artiseg.metrics.evidence_margin`` under the true motions >= 1 voxel^2, against every other
@@ -16,6 +17,14 @@ pieces of a link, "cut", against the true joints), and one over-segmented from t
 (``max_parts`` parts; a pair is a cut when both parts' majority true label agree, and only parts at least 90 %
 pure are kept). It prints, for each statistic, the largest on a cut, the smallest on a joint and how many pairs
 the best single threshold misjudges.
+
+``--scores`` measures the candidate scores of a whole fit (issue 20) on a fit with K parts from the automatic start,
+for every K of ``--counts``: the accuracy; the expected log-likelihood with the frames weighed as the fit weighs
+them (``model.evidence_frames``), for a penalised (BIC) choice; the share of decided voxels (margin >= 1 voxel^2),
+of all labelled voxels and of the least-decided part, with the margins summed over frames as they are and weighed
+as the fit weighs frames; and a held-out score, a fit on the even frames whose poses, interpolated to the odd frames
+(``interp``) or refitted there with the labels fixed (``refit``), leave a mean squared residual (voxel^2) on the odd
+frames.
 """
 
 from __future__ import annotations
@@ -39,6 +48,8 @@ def _cases() -> dict:
         "arm32x31": (lambda: artiseg.make_arm(frames=31, grid=32), 8),
         "arm48x61": (lambda: artiseg.make_arm(frames=61, grid=48), 8),
         "chain4": (lambda: make_tree("chain", links=4, frames=21, grid=40, seed=0), 8),
+        "chain3s1": (lambda: make_tree("chain", links=3, frames=25, grid=36, seed=1), 8),
+        "quadruped7": (lambda: make_tree("quadruped", links=7, frames=21, grid=48, seed=0), 10),
         "hexapod7": (lambda: make_tree("hexapod", links=7, frames=15, grid=44, seed=0), 12),
         "xarm6": (lambda: make_robot("xarm6", frames=41, grid=48), 12),
     }
@@ -59,9 +70,6 @@ def grab(state, problem, final, flat, shape, config, **kw):
     CAP.update(state=state, problem=problem, final=final, flat=flat, shape=shape, voxel=kw["voxel"])
     kw["auto"] = False
     return orig(state, problem, final, flat, shape, config, **kw)
-
-
-F.settle_parts = grab
 
 
 def per_frame_sse(problem, rot, trans, mask, voxel):
@@ -287,6 +295,81 @@ def _fit(scene, parts, **kw):
     return r, time.perf_counter() - tic
 
 
+# --scores: whole-fit scores of each candidate count (issue 20) -----------------------------------------------------
+def _sub(p: PoseProblem, idx) -> PoseProblem:
+    return PoseProblem(p.fields[idx], p.points, p.ref_values, p.spacing, p.origin)
+
+
+def _squares_of(problem, rot, trans, part, voxel):
+    """(F, P) squared residual (voxels) of every voxel under its part's (0-based ``part``) motion."""
+    out = []
+    for f in range(problem.fields.shape[0]):
+        res = _sub(problem, [f]).residuals(rot[f : f + 1], trans[f : f + 1])[0]  # (R, P)
+        out.append((res.double() / voxel).square().gather(0, part[None])[0])
+    return torch.stack(out)
+
+
+def scores(name: str, counts: list[int], held_out: bool = True) -> dict:
+    """The whole-fit scores (module docstring) of fits of every count in ``counts`` on case ``name``."""
+    from artiseg.config.fit import FitConfig
+    from artiseg.core.confidence import voxel_margins
+    from artiseg.core.em import run_em
+    from artiseg.core.poses import interpolate_poses
+
+    cfg = FitConfig()
+    sc = _cases()[name][0]()
+    vol, sp, _ = F._inputs(sc.volumes, sc.spacing, sc.origin)
+    occ = vol[0] != 0
+    problem, final, flat = F._problems(vol, occ, sp, cfg)
+    shape, voxel, T = tuple(occ.shape), float(sp.min()), vol.shape[0]
+    weight = cfg.model.evidence_frames / (T - 1)
+    even, odd = torch.arange(0, T, 2), torch.arange(1, T, 2)
+    if int(even[-1]) != T - 1:  # interpolation needs the last frame: extrapolate it as the last even one's
+        known = torch.cat([even, torch.tensor([T - 1])])
+    else:
+        known = even
+    out = {"case": name, "T": T, "P": int(flat.numel()), "true": int(sc.poses.shape[1]), "K": {}}
+    for K in counts:
+        tic = time.perf_counter()
+        st = run_em(problem, flat, shape, K, cfg, voxel=voxel, final_problem=final, timings={})
+        seconds = time.perf_counter() - tic
+        own = st.posterior.argmax(0)
+        lab = own > 0
+        m = voxel_margins(st.squares, own)
+        sizes = torch.bincount(own, minlength=K + 1)[1:]
+        share = {}
+        for key, scale in (("raw", 1.0), ("weighed", weight)):
+            per = [float((m[own == p + 1] * scale >= 1).double().mean()) if int(sizes[p]) else 0.0 for p in range(K)]
+            share[key] = (float((m[lab] * scale >= 1).double().mean()), min(per), per)
+        g = own.new_zeros(shape[0] * shape[1] * shape[2])
+        g[flat] = own
+        row = {"seconds": seconds, "accuracy": artiseg.evaluate(g.reshape(shape), sc.labels).accuracy,
+               "sizes": sizes.tolist(), "labelled": int(lab.sum()),
+               "loglik_weighed": float(st.loglik.double().sum()) * weight,
+               "decided": share["raw"][0], "least_decided": share["raw"][1],
+               "decided_weighed": share["weighed"][0], "least_decided_weighed": share["weighed"][1],
+               "part_decided_weighed": share["weighed"][2]}  # fmt: skip
+        if held_out:
+            se = run_em(_sub(problem, even), flat, shape, K, cfg, voxel=voxel, final_problem=_sub(final, even),
+                        timings={})  # fmt: skip
+            part = se.posterior[1:].argmax(0)
+            rot = se.rotation if known is even else torch.cat([se.rotation, se.rotation[-1:]])
+            trans = se.translation if known is even else torch.cat([se.translation, se.translation[-1:]])
+            ir, it = interpolate_poses(known, rot, trans, T)
+            fo = _sub(final, odd)
+            w = torch.nn.functional.one_hot(part, K).T.to(fo.points.dtype)
+            rr, tt, _ = optimize_poses(fo, ir[odd], it[odd], w, iterations=8, tol=1e-3 * voxel)
+            row["held_out_interp"] = float(_squares_of(fo, ir[odd], it[odd], part, voxel).mean())
+            row["held_out_refit"] = float(_squares_of(fo, rr, tt, part, voxel).mean())
+        out["K"][K] = row
+        print(f"{name:10s} K={K} acc {row['accuracy']:.3f} loglik(w) {row['loglik_weighed']:9.1f} decided "
+              f"{row['decided']:.3f} least {row['least_decided']:.3f} | weighed {row['decided_weighed']:.3f} least "
+              f"{row['least_decided_weighed']:.3f}"
+              + (f" | held-out interp {row['held_out_interp']:.4f} refit {row['held_out_refit']:.4f}" if held_out
+                 else "") + f"  {seconds:.1f} s", flush=True)  # fmt: skip
+    return out
+
+
 def run_case(name: str) -> dict:
     make, top = _cases()[name]
     scene = make()
@@ -321,11 +404,17 @@ def main() -> None:
     ap.add_argument("--cases", nargs="+", default=DEFAULT, choices=sorted(_cases()))
     ap.add_argument("--json", help="also write the rows here")
     ap.add_argument("--statistics", action="store_true", help="the merge statistics on cut links vs true joints")
+    ap.add_argument("--scores", action="store_true", help="whole-fit scores of fits with every count of --counts")
+    ap.add_argument("--counts", nargs=2, type=int, default=[2, 6], metavar=("FROM", "TO"))
+    ap.add_argument("--no-held-out", action="store_true", help="--scores without the held-out fits (half the time)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     if args.statistics:
         F.settle_parts = grab  # capture each fit's state for the measurement
         rows = statistics(args.cases, _cases())
+    elif args.scores:
+        ks = list(range(args.counts[0], args.counts[1] + 1))
+        rows = [scores(name, ks, held_out=not args.no_held_out) for name in args.cases]
     else:
         rows = []
         for name in args.cases:
