@@ -65,6 +65,7 @@ __all__ = [
     "PartEvidence",
     "accumulate_squares",
     "voxel_margins",
+    "decided_shares",
     "neighbour_parts",
     "relative_motion",
     "merge_costs",
@@ -108,6 +109,31 @@ def voxel_margins(squares: Tensor, own: Tensor) -> Tensor:
     mine = squares.gather(0, idx)[0]
     others = squares.scatter(0, idx, float("inf")).amin(0)
     return torch.where(inside, others - mine, out)
+
+
+def decided_shares(squares: Tensor, own: Tensor, weight: float, decided_margin: float) -> Tensor:
+    r"""The share of each part's voxels that its motion decides, with the margins weighed as the fit weighs frames.
+
+    The margin :math:`m(y)` (module docstring) sums the frames as they are, so it grows with the number of frames;
+    the fit weighs its ``T - 1`` frames as ``model.evidence_frames`` independent ones
+    (:func:`artiseg.core.likelihood.frame_weights`, the same ``weight`` for every frame). A voxel counts as decided
+    here when ``weight * m(y) >= decided_margin``: two pieces of one link, whose motions differ by what each fits of
+    the voxelisation's artefacts, stay undecided however long the sequence, while a link that turns on its own
+    joint is decided. ``parts="auto"`` (:mod:`artiseg.core.partcount`) reads the least of these shares.
+
+    Args:
+        squares: ``(R, P)`` summed squared residuals (voxel\ :sup:`2`); own: ``(P,)`` labels 0..R.
+        weight: each frame's weight in the fit; decided_margin: voxel\ :sup:`2`.
+
+    Returns:
+        ``(R,)`` float64 in [0, 1] (0 for an empty part; 1 for a single part, whose margin is infinite).
+    """
+    parts = squares.shape[0]
+    decided = (voxel_margins(squares, own) * weight >= decided_margin).double()  # NaN at label 0 compares False
+    index = (own.clamp(min=1) - 1).masked_fill(own == 0, parts)  # label 0 to a spare bin
+    count = torch.bincount(index, minlength=parts + 1)[:parts].double()
+    hits = torch.bincount(index, weights=decided, minlength=parts + 1)[:parts]
+    return torch.where(count > 0, hits / count.clamp(min=1), torch.zeros_like(hits))
 
 
 def neighbour_parts(labels: Tensor, parts: int) -> Tensor:
