@@ -11,6 +11,7 @@ import torch
 import artiseg
 from artiseg.core.confidence import (
     PartEvidence,
+    decided_shares,
     merge_targets,
     merge_tests,
     neighbour_parts,
@@ -26,6 +27,27 @@ def test_voxel_margins_are_the_best_other_part_minus_the_own():
     assert m[:3].tolist() == [2.0, 1.0, 0.5] and torch.isnan(m[3])
     one = voxel_margins(squares[:1], torch.tensor([1, 1, 0, 1]))
     assert torch.isinf(one[0]) and torch.isnan(one[2])
+
+
+def test_decided_shares_weigh_the_margins_as_the_fit_weighs_frames():
+    squares = torch.tensor([[0.0, 4.0, 0.0, 9.0, 1.0], [3.0, 0.0, 2.0, 0.0, 0.0]], dtype=torch.float64)
+    own = torch.tensor([1, 2, 1, 2, 0])  # margins 3, 4, 2, 9 (label 0 left out)
+    assert decided_shares(squares, own, 1.0, 1.0).tolist() == [1.0, 1.0]
+    assert decided_shares(squares, own, 0.25, 1.0).tolist() == [0.0, 1.0]  # part 1: 0.75 and 0.5 < 1
+    assert decided_shares(squares, torch.tensor([1, 1, 1, 1, 0]), 1.0, 1.0).tolist() == [0.5, 0.0]  # 2: empty
+    assert decided_shares(squares[:1], torch.tensor([1, 1, 0, 1, 1]), 0.01, 1.0).tolist() == [1.0]  # one part
+
+
+def test_auto_keeps_the_largest_count_whose_parts_are_decided():
+    """The paper's arm at 24^3 x 9 (hand 29 voxels): the fits of 2 and 3 parts leave their least-decided part 0.81
+    and 0.65 decided (margins weighed as the fit weighs frames), that of 4 parts 0.02 (it cuts the upper arm and
+    the forearm): auto keeps 3 (the pairwise merge cost merged the hand, 0.03-0.05 against 0.1, and kept 2)."""
+    arm = artiseg.make_arm(frames=9, grid=24)
+    r, _ = _fit(arm.volumes, "auto", arm.spacing, max_parts=4)
+    pc = r.part_count
+    assert r.parts == 3 and pc.chosen == 3, pc
+    assert [n for n, _ in pc.tried] == [4, 2, 3], pc  # the ceiling, then upward from 2 below it
+    assert artiseg.evaluate(r.labels, arm.labels).accuracy >= 0.9  # 0.952 (the fit with parts=3)
 
 
 def test_neighbours_are_parts_that_share_a_face():
@@ -169,12 +191,10 @@ def test_auto_chooses_the_parts_the_motion_shows(chain3, tmp_path):
     r, _ = _fit(vols, "auto", sp, max_parts=6)
     assert r.parts == 3, r.part_count
     pc = r.part_count
-    assert pc.chosen == 3 and pc.max_parts == 6 and pc.tried[0][0] == 6 and pc.tried[-1][0] == 3
-    assert bool(r.confidence.identified.all())
-    # which 3-part state wins (the merged pieces or the fresh start) hangs on the kernel set: the merged one ends at
-    # the higher likelihood and 0.80 accuracy (ATEN_CPU_CAPABILITY=default), the fresh one at 0.95 (avx512); the
-    # README states both. The floor holds either.
-    assert artiseg.evaluate(r.labels, labels).accuracy >= 0.75
+    # the ceiling (6 parts), then 2, 3 and 4, the first whose least-decided part falls below parts.decided_share
+    # (measured: 0.86, 0.58 for 2 and 3 parts; 0.21 for 4)
+    assert pc.chosen == 3 and pc.max_parts == 6 and [n for n, _ in pc.tried] == [6, 2, 3, 4], pc
+    assert artiseg.evaluate(r.labels, labels).accuracy >= 0.9  # 0.951, the fit with parts=3
     back = artiseg.FitResult.load(r.save(tmp_path / "r.npz"))
     assert back.part_count == pc
     for name in ("margin", "decided", "merge_cost", "separation", "closest", "identified"):

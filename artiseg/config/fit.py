@@ -363,28 +363,38 @@ class PartsOptions:
     given count that the data cannot fill.
 
     Attributes:
-        max_parts: ``parts="auto"`` starts from this many parts (over-segments) and merges what cannot be told
-            apart; more than the object can have (a tree with more links needs ``fit(max_parts=)``).
+        max_parts: the most parts ``parts="auto"`` may choose (the object may have fewer; a tree with more links needs
+            ``fit(max_parts=)``).
+        decided_share: ``parts="auto"`` keeps the largest count whose fit decides at least this share of every
+            part's voxels, the margins weighed as the fit weighs frames (:func:`artiseg.core.confidence.decided_shares`,
+            :mod:`artiseg.core.partcount`). Measured by ``scripts/bench_partcount.py --scores`` on six cases (the
+            README): fits whose parts are whole links leave their least-decided part 0.47 to 0.99 decided, fits that
+            cut a link in two (one part more than the truth; or too few frames to find the smallest link, so the
+            count's spare part cuts another) 0 to 0.21; 0.35 lies between.
         merge_cost: voxel^2 per voxel and frame: two touching parts are told apart when one rigid motion fitted to
             both explains them worse than their own motions by at least this much, per voxel of the smaller part
-            and per frame (:mod:`artiseg.core.confidence`); 0.1 is a relative motion of about 0.3 voxel RMS.
+            and per frame (:mod:`artiseg.core.confidence`); 0.1 is a relative motion of about 0.3 voxel RMS. It names
+            the parts a given count cannot fill (``FitResult.confidence``, ``unidentified``); it does not choose the
+            automatic count (no threshold on pairs tells a link cut in two from a true joint on every case measured).
         merge_ratio: 0 (default: off), or the parts must also leave, under one rigid motion, a sum of squared
             residuals at least ``1 + merge_ratio`` times what their own two motions leave (relative to the
             voxelisation's artefacts, which pieces of one link fit with motions of their own). Measured by
             ``scripts/bench_partcount.py --statistics``, 1.5 misjudges as many cut links and true joints as the
-            absolute cost does, and ``parts="auto"`` chose worse counts with it (the README), so it is not on.
+            absolute cost does, so it is not on.
         decided_margin: voxel^2: a voxel is decided when its part's motion explains it by at least this much
             better, summed over frames, than another's (the threshold of ``artiseg.metrics.evidence_margin``); it
-            only reports (``FitResult.confidence``).
+            reports (``FitResult.confidence``) and, on the weighed margins, counts for ``decided_share``.
         unidentified: a given part count the data cannot fill: ``"keep"`` (default) leaves EM's parts, names the
             parts that cannot be told apart in a warning and flags them (``FitResult.confidence``); ``"merge"``
             folds each into the part it follows, refits, and returns it empty and flagged (the result keeps R
             parts). Not the default: on short sequences the test flags parts that the truth holds apart (a 2-link
             chain over 4 frames, where most of one link's voxels are undecided), and merging them costs accuracy.
-        rounds: the most merge-and-refit rounds (each part takes part in one merge a round).
+        rounds: the most merge-and-refit rounds of ``unidentified="merge"`` (each part takes part in one merge a
+            round).
     """
 
     max_parts: int = 16
+    decided_share: float = 0.35
     merge_cost: float = 0.1
     merge_ratio: float = 0.0
     decided_margin: float = 1.0
@@ -397,6 +407,7 @@ class PartsOptions:
         _check(
             "parts", self,
             max_parts=(lambda v: 1 <= v <= MAX_PARTS, f"1..{MAX_PARTS}"), merge_cost=(_non_negative, ">= 0"),
+            decided_share=(lambda v: 0 <= v <= 1, "0..1"),
             merge_ratio=(_non_negative, ">= 0"),
             decided_margin=(_non_negative, ">= 0"), rounds=(_count0, f"0..{MAX_ITERATIONS}"),
         )  # fmt: skip

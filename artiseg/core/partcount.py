@@ -1,16 +1,29 @@
-r"""The parts the motion shows: merge what cannot be told apart, refit, and the automatic part count.
+r"""The parts the motion shows: the automatic part count, and merging what a given count cannot tell apart.
 
-``fit(parts="auto", max_parts=N)`` over-segments -- EM with N parts, which cuts large links into pieces that move
-as one -- then repeatedly folds every part that is not *identified* (:mod:`artiseg.core.confidence`: one rigid
-motion explains it and some neighbour within ``parts.merge_cost`` voxel^2 per voxel and frame of what their own
-motions do, or, with ``parts.merge_ratio > 0``, with a sum of squares below ``1 + merge_ratio`` times theirs) into
-the neighbour it cannot be told from, and reruns EM from the merged labels and poses, until every part is identified
-(at most ``parts.rounds`` rounds). The criterion is the anchors' (over-segment, then merge parts whose relative
-motion is near-rigid), measured as the cost of the merge per voxel and frame, so that it does not grow with the
-number of frames as a summed likelihood test would.
+``fit(parts="auto", max_parts=N)`` scores each candidate count :math:`K` by the whole fit with :math:`K` parts
+(EM from the automatic start): the share of each part's voxels that its motion decides,
 
-With a given count R the same test names the parts the data cannot fill; with ``parts.unidentified="merge"``
-(``"keep"``, only naming them, is the default) they are folded into the part they follow, EM reruns with the others, and the result keeps R parts, the
+.. math:: d_i(K) = \frac{|\{y \in i : w\,m(y) \ge m_0\}|}{|i|}, \qquad s(K) = \min_i d_i(K),
+
+with :math:`m(y)` the voxel margin of :mod:`artiseg.core.confidence` (how much better the voxel's own part's motion
+explains it than the best other part's, summed over frames), :math:`w` the weight the fit gives each frame
+(``model.evidence_frames`` / (T - 1): the sequence weighs as a few independent frames) and :math:`m_0` =
+``parts.decided_margin``. It keeps the largest :math:`K` with :math:`s(K) \ge` ``parts.decided_share`` (0.35).
+A real extra part makes its voxels decided; a part that cuts one link in two leaves the voxels of both pieces
+undecided, since each piece's motion explains the other's voxels as well, up to the voxelisation's artefacts that
+each piece fits (its margins do not grow with the weighed frames). The search runs upward from :math:`K = 2` and
+stops at the first count that fails (none of the measured score curves passes again above its first failure); the
+fit with ``N`` parts that ``fit`` runs first is scored as the ceiling. If two parts fail, the count is 1.
+
+Measured (``scripts/bench_partcount.py --scores``, the README): the score of a whole fit chooses where no pairwise
+statistic did. The penalised likelihood does not (a fit with one part too many gains as much likelihood as the true
+extra part does: on the 24^3 x 9 arm 171 from 2 to 3 parts, 203 from 3 to 4, so no penalty per part picks 3), nor
+does the held-out residual of the odd frames (it falls with every part, or bottoms out one or two parts too many).
+
+With a given count R the merge test of :mod:`artiseg.core.confidence` names the parts the data cannot fill; with
+``parts.unidentified="merge"`` (``"keep"``, only naming them, is the default) each is folded into the neighbour
+it cannot be told from (one rigid motion explains both within ``parts.merge_cost`` voxel^2 per voxel and frame),
+EM reruns from the merged labels and poses (at most ``parts.rounds`` rounds), and the result keeps R parts, the
 folded ones empty (no voxels, the poses of the part they joined) and flagged (``FitResult.confidence``).
 
 Shape:
@@ -27,12 +40,13 @@ import torch
 from torch import Tensor
 
 from ..config.fit import FitConfig
-from .confidence import PartEvidence, merge_targets, part_evidence
+from .confidence import PartEvidence, decided_shares, merge_targets, part_evidence
 from .em import run_em
+from .likelihood import frame_weights
 from .mstep import PoseProblem
 from .state import EMState, InitialGuess, PoseStepInfo
 
-__all__ = ["Settled", "evidence_of", "settle_parts"]
+__all__ = ["Settled", "evidence_of", "least_decided", "settle_parts"]
 
 log = logging.getLogger("artiseg")
 
@@ -47,12 +61,14 @@ class Settled:
         tried: ``(parts, identified parts)`` of every EM run, in order.
         folded: ``{part: the part it joined}`` (labels of ``state``) for the parts left empty by a merge with a
             given count; empty for ``auto``.
+        scores: for ``auto``, the score :math:`s(K)` (module docstring) of every fit of ``tried``; else empty.
     """
 
     state: EMState
     evidence: PartEvidence
     tried: tuple[tuple[int, int], ...]
     folded: dict[int, int]
+    scores: tuple[float, ...] = ()
 
 
 def _own(state: EMState) -> Tensor:
@@ -77,16 +93,27 @@ def evidence_of(
     )  # fmt: skip
 
 
+def least_decided(state: EMState, frames: int, config: FitConfig) -> float:
+    """The score :math:`s(K)` (module docstring) of a finished state (``state.squares`` set) of a ``frames``-frame
+    sequence: the least share of a part's voxels that the weighed margins decide."""
+    assert state.squares is not None  # set by EMEngine.finish
+    weight = float(frame_weights(frames - 1, config.model.evidence_frames, like=state.squares)[0])
+    shares = decided_shares(state.squares, _own(state), weight, config.parts.decided_margin)
+    return float(shares.min())
+
+
 def settle_parts(
     state: EMState, problem: PoseProblem, final: PoseProblem, flat: Tensor, shape: tuple[int, int, int],
     config: FitConfig, *, voxel: float, auto: bool, timings: dict[str, float],
 ) -> Settled:  # fmt: skip
-    """Merge the parts of a finished state that the motion does not tell apart, and rerun EM (module docstring).
+    """Choose the part count (``auto``), or merge the parts of a given count that the motion does not tell apart
+    and rerun EM (module docstring).
 
     Args:
-        state: EM's finished state with R parts; problem, final: EM's pose problems; flat ``(P,)``, shape: the
-            object voxels on the ``(D, H, W)`` grid; voxel: the smallest spacing.
-        auto: the part count is the fit's to choose (the result has the merged count); else the result keeps R
+        state: EM's finished state with R parts (for ``auto``: R = ``max_parts``, the ceiling); problem, final: EM's
+            pose problems; flat ``(P,)``, shape: the object voxels on the ``(D, H, W)`` grid; voxel: the smallest
+            spacing.
+        auto: the part count is the fit's to choose (the result has the chosen count); else the result keeps R
             parts, the folded ones empty (``parts.unidentified="merge"``) or as they are (``"keep"``).
         timings: ``merge`` is set to the seconds spent here.
 
@@ -97,9 +124,13 @@ def settle_parts(
     parts = state.posterior.shape[0] - 1
     evidence = evidence_of(state, final, flat, shape, voxel, config)
     tried = [(parts, int(evidence.identified.sum()))]
+    if auto:
+        settled = _choose_count(state, evidence, problem, final, flat, shape, config, voxel, tried)
+        timings["merge"] = time.perf_counter() - tic
+        return settled
     origin = list(range(1, parts + 1))  # the given count's label of each current part
     joined: dict[int, int] = {}  # given label -> the given label it was folded into
-    merging = auto or config.parts.unidentified.value == "merge"
+    merging = config.parts.unidentified.value == "merge"
     for _ in range(config.parts.rounds if merging else 0):
         own = _own(state)
         sizes = torch.bincount(own, minlength=state.posterior.shape[0])[1:].cpu()
@@ -126,33 +157,40 @@ def settle_parts(
                        timings=sub)  # fmt: skip
         evidence = evidence_of(state, final, flat, shape, voxel, config)
         tried.append((len(keep), int(evidence.identified.sum())))
-    if auto and len(tried) > 1:
-        state, evidence = _fresh_start(state, evidence, problem, final, flat, shape, config, voxel, tried)
     folded: dict[int, int] = {}
-    if not auto and len(origin) < parts:
+    if len(origin) < parts:
         state, evidence, folded = _expand(state, evidence, origin, joined, parts)
     timings["merge"] = time.perf_counter() - tic
     return Settled(state, evidence, tuple(tried), folded)
 
 
-def _fresh_start(
+def _choose_count(
     state: EMState, evidence: PartEvidence, problem: PoseProblem, final: PoseProblem, flat: Tensor,
     shape: tuple[int, int, int], config: FitConfig, voxel: float, tried: list[tuple[int, int]],
-) -> tuple[EMState, PartEvidence]:  # fmt: skip
-    """The merged state, or EM with the chosen count from the automatic start where that explains the data
-    better (the higher expected log-likelihood of EM's last iteration) with every part identified: merged pieces
-    can leave EM in a poorer optimum than a start that knows the count."""
-    count = state.posterior.shape[0] - 1
-    other = run_em(problem, flat, shape, count, config, voxel=voxel, final_problem=final, timings={})
-    other_evidence = evidence_of(other, final, flat, shape, voxel, config)
-    tried.append((count, int(other_evidence.identified.sum())))
-    score = state.history[-1].expected_loglik if state.history else float("-inf")
-    other_score = other.history[-1].expected_loglik if other.history else float("-inf")
-    log.info("parts=auto, %d parts: merged start %.1f, automatic start %.1f (expected log-likelihood)",
-             count, score, other_score)  # fmt: skip
-    if bool(other_evidence.identified.all()) and other_score > score:
-        return other, other_evidence
-    return state, evidence
+) -> Settled:  # fmt: skip
+    """``parts="auto"``: the largest count whose fit scores at least ``parts.decided_share`` (module docstring),
+    searched upward from 2 below the ceiling ``state`` (the fit with ``max_parts`` parts)."""
+    frames = int(final.fields.shape[0])
+    share = config.parts.decided_share
+    top = state.posterior.shape[0] - 1
+    scores = [least_decided(state, frames, config)]
+    best: tuple[EMState, PartEvidence] | None = (state, evidence) if scores[0] >= share else None
+    if best is None:
+        for count in range(2, top):
+            other = run_em(problem, flat, shape, count, config, voxel=voxel, final_problem=final, timings={})
+            other_evidence = evidence_of(other, final, flat, shape, voxel, config)
+            tried.append((count, int(other_evidence.identified.sum())))
+            scores.append(least_decided(other, frames, config))
+            log.info("parts=auto, %d parts: least decided part %.2f", count, scores[-1])
+            if scores[-1] < share:
+                break
+            best = other, other_evidence
+    if best is None:  # two parts are not told apart: one
+        one = run_em(problem, flat, shape, 1, config, voxel=voxel, final_problem=final, timings={})
+        best = one, evidence_of(one, final, flat, shape, voxel, config)
+        tried.append((1, int(best[1].identified.sum())))
+        scores.append(least_decided(one, frames, config))
+    return Settled(best[0], best[1], tuple(tried), {}, tuple(scores))
 
 
 def _final_part(joined: dict[int, int], p: int) -> int:

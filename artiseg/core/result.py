@@ -112,16 +112,20 @@ class PartCount:
 
     Attributes:
         chosen: the count of the result.
-        tried: ``(parts, identified parts)`` of every fit it ran, in order (the first over-segments).
-        max_parts: the count it started from.
+        tried: ``(parts, identified parts)`` of every fit it ran, in order (the first has ``max_parts`` parts).
+        max_parts: the most parts it could choose.
+        scores: the score of each fit of ``tried``, the least share of a part's voxels that the motion decides
+            (:mod:`artiseg.core.partcount`); empty in files written before it was recorded.
     """
 
     chosen: int
     tried: tuple[tuple[int, int], ...]
     max_parts: int
+    scores: tuple[float, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
-        return {"chosen": self.chosen, "tried": [list(t) for t in self.tried], "max_parts": self.max_parts}
+        return {"chosen": self.chosen, "tried": [list(t) for t in self.tried], "max_parts": self.max_parts,
+                "scores": list(self.scores)}  # fmt: skip
 
 
 @dataclasses.dataclass(eq=False)
@@ -471,8 +475,9 @@ def _part_count(data: Any, path: str | Path) -> PartCount | None:
         return None
     try:
         tried = tuple((int(a), int(b)) for a, b in data["tried"])
-        return PartCount(chosen=int(data["chosen"]), tried=tried, max_parts=int(data["max_parts"]))
-    except (TypeError, KeyError, ValueError):
+        scores = tuple(float(v) for v in data.get("scores", ()))
+        return PartCount(chosen=int(data["chosen"]), tried=tried, max_parts=int(data["max_parts"]), scores=scores)
+    except (TypeError, KeyError, ValueError, AttributeError):
         raise ResultFileError(f"{path}: part_count_json is not a record of part counts; the file is damaged") from None
 
 
