@@ -46,7 +46,8 @@ def test_auto_keeps_the_largest_count_whose_parts_are_decided():
     r, _ = _fit(arm.volumes, "auto", arm.spacing, max_parts=4)
     pc = r.part_count
     assert r.parts == 3 and pc.chosen == 3, pc
-    assert [n for n, _ in pc.tried] == [4, 2, 3], pc  # the ceiling, then upward from 2 below it
+    assert [n for n, _ in pc.tried] == [2, 3, 4], pc  # upward from 2, to the ceiling
+    assert len(pc.scores) == 3 and min(pc.scores[:2]) >= 0.35 > pc.scores[2], pc
     assert artiseg.evaluate(r.labels, arm.labels).accuracy >= 0.9  # 0.952 (the fit with parts=3)
 
 
@@ -191,9 +192,9 @@ def test_auto_chooses_the_parts_the_motion_shows(chain3, tmp_path):
     r, _ = _fit(vols, "auto", sp, max_parts=6)
     assert r.parts == 3, r.part_count
     pc = r.part_count
-    # the ceiling (6 parts), then 2, 3 and 4, the first whose least-decided part falls below parts.decided_share
-    # (measured: 0.86, 0.58 for 2 and 3 parts; 0.21 for 4)
-    assert pc.chosen == 3 and pc.max_parts == 6 and [n for n, _ in pc.tried] == [6, 2, 3, 4], pc
+    # 2, 3 and 4, the first whose least-decided part falls below parts.decided_share (measured: 0.86, 0.58 for 2
+    # and 3 parts; 0.21 for 4); 5 and 6 are never fitted
+    assert pc.chosen == 3 and pc.max_parts == 6 and [n for n, _ in pc.tried] == [2, 3, 4], pc
     assert artiseg.evaluate(r.labels, labels).accuracy >= 0.9  # 0.951, the fit with parts=3
     back = artiseg.FitResult.load(r.save(tmp_path / "r.npz"))
     assert back.part_count == pc

@@ -118,8 +118,12 @@ def run(args: argparse.Namespace) -> int:
     out = result.save(args.out)
     print(f"wrote {out}: {result.parts} parts, {result.poses.shape[0]} frames, fit in {result.timings['total']:.1f} s")
     if result.part_count is not None:
-        tried = ", ".join(f"{n} ({ok} told apart)" for n, ok in result.part_count.tried)
-        print(f"parts: chose {result.part_count.chosen} of at most {result.part_count.max_parts} (fits: {tried})")
+        pc = result.part_count
+        scores = list(pc.scores) + [None] * (len(pc.tried) - len(pc.scores))
+        tried = ", ".join(f"{n} parts: least decided {'?' if s is None else f'{s:.2f}'}" for (n, _), s in
+                          zip(pc.tried, scores, strict=True))  # fmt: skip
+        need = "" if result.config is None else f"; a count needs {result.config.parts.decided_share:.2f}"
+        print(f"parts: chose {pc.chosen} of at most {pc.max_parts} (fits: {tried}{need})")
     if result.confidence is not None:
         print(f"confidence: {result.confidence.summary()}")
     if result.refinement is not None:

@@ -33,7 +33,7 @@ from .distance import gaussian_smooth, signed_distance
 from .em import run_em
 from .grid import recentre, voxel_centres
 from .mstep import PoseProblem
-from .partcount import Settled, settle_parts
+from .partcount import Settled, choose_count, settle_parts
 from .poses import nearest_rotations, to_matrix
 from .result import Confidence, FitResult, FrameDiagnostics, PartCount
 from .state import EMState, InitialGuess
@@ -73,7 +73,7 @@ def fit(
             previous fit's ``labels``, a user's rough segmentation, the ground truth of a benchmark).
         init_poses: ``(T, R, 4, 4)`` ``frame_from_ref`` poses (world units) to start from with ``init_labels``;
             without them each part's motion is tracked from its start voxels.
-        max_parts: with ``parts="auto"``: the count it starts from and merges down (default ``parts.max_parts``).
+        max_parts: with ``parts="auto"``: the largest count it tries (default ``parts.max_parts``).
 
     Returns:
         A :class:`~artiseg.core.result.FitResult`.
@@ -100,19 +100,22 @@ def fit(
         if init_labels is not None:
             initial = _initial_guess(init_labels, init_poses, flat, origin64)
         with torch.no_grad():
-            state = run_em(
-                problem, flat, tuple(occupied0.shape), parts, config,  # type: ignore[arg-type]
-                voxel=float(spacing64.min()), progress=report, timings=timings, final_problem=final,
-                initial=initial,
-            )  # fmt: skip
-            settled = settle_parts(
-                state, problem, final, flat, tuple(occupied0.shape), config,  # type: ignore[arg-type]
-                voxel=float(spacing64.min()), auto=auto, timings=timings,
-            )  # fmt: skip
+            shape = tuple(occupied0.shape)
+            voxel = float(spacing64.min())
+            if auto:
+                settled = choose_count(problem, final, flat, shape, parts, config, voxel=voxel,  # type: ignore[arg-type]
+                                       timings=timings, progress=report)  # fmt: skip
+            else:
+                state = run_em(
+                    problem, flat, shape, parts, config,  # type: ignore[arg-type]
+                    voxel=voxel, progress=report, timings=timings, final_problem=final, initial=initial,
+                )  # fmt: skip
+                settled = settle_parts(state, problem, final, flat, shape, config, voxel=voxel,  # type: ignore[arg-type]
+                                       timings=timings)  # fmt: skip
     timings["total"] = time.perf_counter() - tic
     result = _result(settled.state, occupied0, flat, spacing64, origin64, config, timings, settled)
     if auto:
-        result.part_count = PartCount(chosen=result.parts, tried=settled.tried, max_parts=parts)
+        result.part_count = PartCount(chosen=result.parts, tried=settled.tried, max_parts=parts, scores=settled.scores)
         log.info("parts=auto: %d parts (tried %s)", result.parts, settled.tried)
     return result
 
@@ -264,7 +267,8 @@ def _result(
     labels = posterior.argmax(0)
     sizes = torch.bincount(labels.flatten(), minlength=parts + 1)[1:].tolist()
     empty = [i + 1 for i, n in enumerate(sizes) if n == 0 and not settled.folded.get(i + 1)]
-    _warn_unidentified(settled, parts)
+    if not settled.scores:  # a given count (parts="auto" chose its count by its own test: nothing to warn of)
+        _warn_unidentified(settled, parts)
     if empty:
         log.warning(
             "part(s) %s ended with no voxels: the fit found %d parts that the data tell apart, not %d; fit fewer "

@@ -12,8 +12,8 @@ explains it than the best other part's, summed over frames), :math:`w` the weigh
 A real extra part makes its voxels decided; a part that cuts one link in two leaves the voxels of both pieces
 undecided, since each piece's motion explains the other's voxels as well, up to the voxelisation's artefacts that
 each piece fits (its margins do not grow with the weighed frames). The search runs upward from :math:`K = 2` and
-stops at the first count that fails (none of the measured score curves passes again above its first failure); the
-fit with ``N`` parts that ``fit`` runs first is scored as the ceiling. If two parts fail, the count is 1.
+stops at the first count that fails (none of the measured score curves passes again above its first failure), so
+counts above it are never fitted; ``N`` is the last count tried. If two parts fail, the count is 1.
 
 Measured (``scripts/bench_partcount.py --scores``, the README): the score of a whole fit chooses where no pairwise
 statistic did. The penalised likelihood does not (a fit with one part too many gains as much likelihood as the true
@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -46,7 +47,7 @@ from .likelihood import frame_weights
 from .mstep import PoseProblem
 from .state import EMState, InitialGuess, PoseStepInfo
 
-__all__ = ["Settled", "evidence_of", "least_decided", "settle_parts"]
+__all__ = ["Settled", "choose_count", "evidence_of", "least_decided", "settle_parts"]
 
 log = logging.getLogger("artiseg")
 
@@ -104,17 +105,16 @@ def least_decided(state: EMState, frames: int, config: FitConfig) -> float:
 
 def settle_parts(
     state: EMState, problem: PoseProblem, final: PoseProblem, flat: Tensor, shape: tuple[int, int, int],
-    config: FitConfig, *, voxel: float, auto: bool, timings: dict[str, float],
+    config: FitConfig, *, voxel: float, timings: dict[str, float],
 ) -> Settled:  # fmt: skip
-    """Choose the part count (``auto``), or merge the parts of a given count that the motion does not tell apart
-    and rerun EM (module docstring).
+    """With a given count: name the parts that the motion does not tell apart, and with
+    ``parts.unidentified="merge"`` merge them and rerun EM (module docstring). ``parts="auto"`` is
+    :func:`choose_count`.
 
     Args:
-        state: EM's finished state with R parts (for ``auto``: R = ``max_parts``, the ceiling); problem, final: EM's
-            pose problems; flat ``(P,)``, shape: the object voxels on the ``(D, H, W)`` grid; voxel: the smallest
-            spacing.
-        auto: the part count is the fit's to choose (the result has the chosen count); else the result keeps R
-            parts, the folded ones empty (``parts.unidentified="merge"``) or as they are (``"keep"``).
+        state: EM's finished state with R parts; problem, final: EM's pose problems; flat ``(P,)``, shape: the
+            object voxels on the ``(D, H, W)`` grid; voxel: the smallest spacing. The result keeps R parts, the
+            folded ones empty (``parts.unidentified="merge"``) or as they are (``"keep"``).
         timings: ``merge`` is set to the seconds spent here.
 
     Returns:
@@ -124,10 +124,6 @@ def settle_parts(
     parts = state.posterior.shape[0] - 1
     evidence = evidence_of(state, final, flat, shape, voxel, config)
     tried = [(parts, int(evidence.identified.sum()))]
-    if auto:
-        settled = _choose_count(state, evidence, problem, final, flat, shape, config, voxel, tried)
-        timings["merge"] = time.perf_counter() - tic
-        return settled
     origin = list(range(1, parts + 1))  # the given count's label of each current part
     joined: dict[int, int] = {}  # given label -> the given label it was folded into
     merging = config.parts.unidentified.value == "merge"
@@ -164,32 +160,50 @@ def settle_parts(
     return Settled(state, evidence, tuple(tried), folded)
 
 
-def _choose_count(
-    state: EMState, evidence: PartEvidence, problem: PoseProblem, final: PoseProblem, flat: Tensor,
-    shape: tuple[int, int, int], config: FitConfig, voxel: float, tried: list[tuple[int, int]],
+def choose_count(
+    problem: PoseProblem, final: PoseProblem, flat: Tensor, shape: tuple[int, int, int], top: int,
+    config: FitConfig, *, voxel: float, timings: dict[str, float], progress: Callable[[str], None] | None = None,
 ) -> Settled:  # fmt: skip
     """``parts="auto"``: the largest count whose fit scores at least ``parts.decided_share`` (module docstring),
-    searched upward from 2 below the ceiling ``state`` (the fit with ``max_parts`` parts)."""
+    searched upward from 2 to ``top`` (``max_parts``), each count fitted by EM from the automatic start; the search
+    stops at the first count that fails, so the fits of larger counts are never run.
+
+    Args:
+        problem, final: EM's pose problems; flat ``(P,)``, shape: the object voxels on the ``(D, H, W)`` grid.
+        top: the largest count tried. voxel: the smallest spacing.
+        timings: ``start``, ``em`` and ``finish`` are the sums over the counts fitted; ``merge`` the rest (the
+            scores).
+        progress: passed to each fit (:func:`~artiseg.core.em.run_em`).
+    """
+    tic = time.perf_counter()
     frames = int(final.fields.shape[0])
     share = config.parts.decided_share
-    top = state.posterior.shape[0] - 1
-    scores = [least_decided(state, frames, config)]
-    best: tuple[EMState, PartEvidence] | None = (state, evidence) if scores[0] >= share else None
-    if best is None:
-        for count in range(2, top):
-            other = run_em(problem, flat, shape, count, config, voxel=voxel, final_problem=final, timings={})
-            other_evidence = evidence_of(other, final, flat, shape, voxel, config)
-            tried.append((count, int(other_evidence.identified.sum())))
-            scores.append(least_decided(other, frames, config))
-            log.info("parts=auto, %d parts: least decided part %.2f", count, scores[-1])
-            if scores[-1] < share:
-                break
-            best = other, other_evidence
+    tried: list[tuple[int, int]] = []
+    scores: list[float] = []
+    stages = {"start": 0.0, "em": 0.0, "finish": 0.0}
+
+    def fitted(count: int) -> tuple[EMState, PartEvidence]:
+        sub: dict[str, float] = {}
+        state = run_em(problem, flat, shape, count, config, voxel=voxel, final_problem=final, timings=sub,
+                       progress=progress)  # fmt: skip
+        for k in stages:
+            stages[k] += sub.get(k, 0.0)
+        evidence = evidence_of(state, final, flat, shape, voxel, config)
+        tried.append((count, int(evidence.identified.sum())))
+        scores.append(least_decided(state, frames, config))
+        log.info("parts=auto, %d parts: least decided part %.2f", count, scores[-1])
+        return state, evidence
+
+    best: tuple[EMState, PartEvidence] | None = None
+    for count in range(2, top + 1):
+        candidate = fitted(count)
+        if scores[-1] < share:
+            break
+        best = candidate
     if best is None:  # two parts are not told apart: one
-        one = run_em(problem, flat, shape, 1, config, voxel=voxel, final_problem=final, timings={})
-        best = one, evidence_of(one, final, flat, shape, voxel, config)
-        tried.append((1, int(best[1].identified.sum())))
-        scores.append(least_decided(one, frames, config))
+        best = fitted(1)
+    timings.update(stages)
+    timings["merge"] = time.perf_counter() - tic - sum(stages.values())
     return Settled(best[0], best[1], tuple(tried), {}, tuple(scores))
 
 

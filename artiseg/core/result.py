@@ -112,7 +112,8 @@ class PartCount:
 
     Attributes:
         chosen: the count of the result.
-        tried: ``(parts, identified parts)`` of every fit it ran, in order (the first has ``max_parts`` parts).
+        tried: ``(parts, identified parts)`` of every fit it ran, in order (upward from 2 parts, at most
+            ``max_parts``).
         max_parts: the most parts it could choose.
         scores: the score of each fit of ``tried``, the least share of a part's voxels that the motion decides
             (:mod:`artiseg.core.partcount`); empty in files written before it was recorded.
