@@ -588,7 +588,10 @@ def _compare_to_base(kind: str, mutant: Path, base: Path, mutation: str) -> str:
                 for k in want
                 if got[k].shape != want[k].shape
                 or not np.array_equal(
-                    got[k].astype(want[k].dtype) if got[k].dtype.kind == want[k].dtype.kind else got[k], want[k]
+                    got[k].astype(want[k].dtype) if got[k].dtype.kind == want[k].dtype.kind else got[k],
+                    want[k],
+                    equal_nan=want[k].dtype.kind in "fc"
+                    and got[k].dtype.kind in "fc",  # a result's margin: NaN off the object
                 )
             ]
             return f"different: values of {bad}" if bad else "same"

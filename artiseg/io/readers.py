@@ -82,6 +82,12 @@ def read_npz(path: str | Path) -> dict[str, np.ndarray]:
             raise ResultFileError(f"{path} holds a single array (.npy); artiseg reads the named arrays of an .npz file")
         with data:
             _check_directory(path, len(data.zip.infolist()))
+            # Every member read to its end, so its CRC-32 is checked: numpy reads an array's bytes and stops, and a
+            # damaged deflate stream that still decodes to that many bytes would pass unseen.
+            damaged = data.zip.testzip()
+            if damaged is not None:
+                raise ResultFileError(f"{path}: its member {damaged!r} is damaged (its CRC-32 does not match); the "
+                                      "file is corrupt")  # fmt: skip
             arrays = {k: data[k] for k in data.files}
     return {k: native(v, path, k) for k, v in arrays.items()}
 
