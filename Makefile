@@ -26,11 +26,15 @@ CAPABILITIES := default $(shell grep -qw avx2 /proc/cpuinfo 2>/dev/null && echo 
 
 .PHONY: setup demo test test-fast test-cpus bench lint clean
 
+# pip byte-compiles what it installs one file at a time (torch alone: 40 of its 60 s); compileall does it on every
+# core. The byte code is kept: every test process imports torch from it.
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet "torch==$(TORCH_VERSION)" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
-	$(BIN)/python -m pip install --quiet -e ".[dev,scenes]"
+	$(BIN)/python -m pip install --quiet --no-compile "torch==$(TORCH_VERSION)" $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
+	$(BIN)/python -m pip install --quiet --no-compile -e ".[dev,scenes]"
+	$(BIN)/python -m compileall -q -j 0 $$($(BIN)/python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])") \
+		> /dev/null || true
 	rm -f $(VENV)/.artiseg-installed-torch-*
 	touch $@
 

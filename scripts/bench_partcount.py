@@ -68,7 +68,6 @@ orig = F.settle_parts
 
 def grab(state, problem, final, flat, shape, config, **kw):
     CAP.update(state=state, problem=problem, final=final, flat=flat, shape=shape, voxel=kw["voxel"])
-    kw["auto"] = False
     return orig(state, problem, final, flat, shape, config, **kw)
 
 

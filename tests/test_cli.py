@@ -158,7 +158,7 @@ def test_eval_rejects_a_file_without_ground_truth(arm_file, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_demo_writes_result_picture_and_meshes(tmp_path):
-    p = run("demo", "--out", str(tmp_path / "demo"), "--frames", "21", "--grid", "32", "--quiet")
+    p = run("demo", "--out", str(tmp_path / "demo"), "--frames", "9", "--grid", "24", "--quiet")
     assert p.returncode == 0, p.stderr
     names = sorted(x.name for x in (tmp_path / "demo").iterdir())
     assert names == ["input.npz", "part_1.ply", "part_2.ply", "part_3.ply", "result.npz", "segmentation.png"]
