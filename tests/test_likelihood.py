@@ -79,3 +79,18 @@ def test_frame_weights_rescale_to_the_evidence_frames():
     like = torch.zeros(1, dtype=torch.float64)
     assert torch.equal(frame_weights(10, 5.0, like=like), torch.full((10,), 0.5, dtype=torch.float64))
     assert torch.equal(frame_weights(4, 0.0, like=like), torch.ones(4, dtype=torch.float64))  # 0: one each
+
+
+def test_evidence_summed_a_chunk_of_frames_at_a_time_is_the_evidence_of_all_frames():
+    from artiseg.core.likelihood import EvidenceSum, frame_weights
+
+    torch.manual_seed(0)
+    ll, sampled = torch.randn(7, 3, 20) * 5, torch.randn(7, 3, 20)
+    total = EvidenceSum(margin=0.3)
+    for span in (slice(0, 2), slice(2, 3), slice(3, 7)):
+        total.add(ll[span], sampled[span])
+    got = total.total(-2.0, 5.0, penalty=1.5, stands_for=20, tolerance=0.1)
+    want = integrate_frames(ll, -2.0, frame_weights(7, 5.0, like=ll))
+    want[1:] += hull_loglik(sampled, 0.3, 1.5, 20, 0.1)
+    # float32 sums of 7 terms of about 5 nats in another order
+    assert torch.allclose(got, want, atol=1e-5, rtol=1e-6)

@@ -22,7 +22,7 @@ from artiseg.core.starts import Starts
 from artiseg.scenes import make_arm
 
 _SYNCING = {"_local_scalar_dense", "nonzero", "masked_select", "_linalg_check_errors", "is_nonzero", "equal",
-            "_unique2", "unique_dim", "unique_consecutive", "item"}  # fmt: skip
+            "_unique2", "unique_dim", "unique_consecutive"}  # fmt: skip
 
 
 class HostReads(TorchDispatchMode):

@@ -125,7 +125,11 @@ def hull_loglik(sampled: Tensor, margin: float, penalty: float, frames: int, tol
     """
     if penalty <= 0:
         return sampled.new_zeros(sampled.shape[1:])
-    outside = (sampled < -margin).to(sampled.dtype).mean(0)
+    return _hull_penalty((sampled < -margin).to(sampled.dtype).mean(0), penalty, frames, tolerance)
+
+
+def _hull_penalty(outside: Tensor, penalty: float, frames: int, tolerance: float) -> Tensor:
+    """``(R, P)``: the hull term of the fraction ``outside`` ``(R, P)`` of the frames a voxel lies outside in."""
     return (outside - tolerance).clamp(min=0) * (-penalty * frames)
 
 
@@ -163,9 +167,9 @@ class EvidenceSum:
         each (:func:`frame_weights`), and with ``penalty > 0`` the hull term for frames that stand for
         ``stands_for`` frames."""
         assert self.loglik is not None, "no frames added"
-        weight = evidence_frames / self.frames if evidence_frames > 0 else 1.0
+        weight = frame_weights(self.frames, evidence_frames, like=self.loglik)[0]  # the same for every frame
         parts = self.loglik * weight
-        background = parts.new_full((1, parts.shape[-1]), self.frames * weight * outlier)
+        background = (self.frames * weight * outlier).expand(1, parts.shape[-1])
         if penalty > 0 and self.outside is not None:
-            parts = parts + (self.outside / self.frames - tolerance).clamp(min=0) * (-penalty * stands_for)
+            parts = parts + _hull_penalty(self.outside / self.frames, penalty, stands_for, tolerance)
         return torch.cat([background, parts])
