@@ -257,8 +257,10 @@ def test_a_fit_that_cannot_fit_in_memory_is_refused_before_the_work(monkeypatch)
     arm = artiseg.make_arm(frames=5, grid=16)
     voxels = int(arm.volumes[0].sum())
     need = fit_module.memory_estimate(5, 16**3, voxels, 3)
-    assert need == 8 * 5 * 16**3 + 48 * 5 * 3 * voxels + 300 * 2**20
+    # int16 final fields of 5 frames, float32 EM fields of all 5 (short: the cluster start tracks every frame), one
+    # EM frame (frame_stride 4: frame 4) of (R, P) tensors, the chunks, the interpreter
+    assert need == 2 * 5 * 16**3 + 4 * 5 * 16**3 + 48 * 1 * 3 * voxels + 4 * 4 * 2**24 + 300 * 2**20
     monkeypatch.setattr(fit_module, "machine_memory", lambda device: need - 1)
-    monkeypatch.setattr(fit_module, "signed_distance", lambda *a, **k: pytest.fail("the work started"))
-    with pytest.raises(InputError, match=r"the fit needs about 0\.3 GiB .* more than the 0\.3 GiB of this machine"):
+    monkeypatch.setattr(fit_module, "fit_fields", lambda *a, **k: pytest.fail("the work started"))
+    with pytest.raises(InputError, match=r"the fit needs about 0\.5 GiB .* more than the 0\.5 GiB of this machine"):
         artiseg.fit(arm.volumes, 3)

@@ -85,3 +85,56 @@ def test_float_distances_are_taken_as_given_not_recomputed_from_the_mask():
     v = 2.0 * (signed_distance(occ).clamp(min=0) + 0.5 * occ)
     sdf = signed_distance(v)
     assert torch.allclose(sdf[occ], (v - 0.5)[occ], atol=1e-5)
+
+
+def _moving_ball(frames: int = 7, size: int = 20) -> torch.Tensor:
+    idx = torch.stack(torch.meshgrid(*[torch.arange(size, dtype=torch.float32)] * 3, indexing="ij"), -1)
+    centres = torch.stack([torch.tensor([8.0 + 0.5 * t, 9.0, 10.0 - 0.3 * t]) for t in range(frames)])
+    return (idx[None] - centres[:, None, None, None]).norm(dim=-1) <= 5.2
+
+
+def test_fit_fields_em_frames_are_the_final_fields_smoothed_further_as_before():
+    from artiseg.core.distance import fit_fields, gaussian_smooth
+
+    vol = _moving_ball()
+    spacing = torch.tensor([1.0, 1.0, 1.5], dtype=torch.float64)
+    keep = [0, 3, 6]
+    em, final = fit_fields(vol, spacing, band=4.0, smooth=1.0, final_smooth=0.6, keep=keep)
+    reference = signed_distance(vol, spacing, band=4.0, smooth=0.6)
+    expected = gaussian_smooth(reference, (1.0 - 0.36) ** 0.5, spacing)
+    # the same float32 operations on the same values, a frame at a time: bit-identical
+    assert torch.equal(em.frames(keep).dense(), expected[keep])
+    assert em.shape == vol.shape and em.rows == (0, -1, -1, 1, -1, -1, 2)
+    # int16 fixed point: within half a step (max |S_t| / 32767) of the float32 field, plus float32 rounding
+    dense = final.dense()
+    step = reference.abs().flatten(1).amax(1) / 32767
+    bound = step / 2 + 4 * torch.finfo(torch.float32).eps * reference.abs().flatten(1).amax(1)
+    assert final.data.dtype == torch.int16 and final.nbytes == vol.numel() * 2
+    assert bool(((dense - reference).abs().flatten(1).amax(1) <= bound).all())
+    assert float(step.max()) < 2e-4  # this ball: 5 voxels deep, a 4-voxel band
+    _, plain = fit_fields(vol, spacing, band=4.0, smooth=1.0, final_smooth=0.6, keep=keep, compact=False)
+    assert torch.equal(plain.dense(), reference)
+
+
+def test_frame_fields_select_without_copying_and_refuse_frames_not_kept():
+    from artiseg.core.distance import FrameFields
+
+    data = torch.arange(5.0).reshape(5, 1, 1, 1).expand(5, 2, 2, 2).contiguous()
+    fields = FrameFields(data[[0, 2, 3]], None, (0, -1, 1, 2, -1))
+    run = fields.frames(slice(2, 4))
+    assert run.dense().data_ptr() == fields.data[1].data_ptr()  # a run of stored rows: a view
+    assert fields.frames(torch.tensor([3, 0])).dense()[:, 0, 0, 0].tolist() == [3.0, 0.0]
+    assert fields.frames(2).shape == (1, 2, 2, 2) and len(fields) == 5
+    with pytest.raises(ValueError, match=r"frames \[1\]"):
+        fields.frames([0, 1]).dense()
+
+
+def test_a_fit_keeps_the_em_fields_of_the_frames_its_start_and_em_read():
+    from artiseg.config.fit import FitConfig
+    from artiseg.core.starts import frames_read
+    from artiseg.core.state import select_frames
+
+    config = FitConfig()
+    long = frames_read(201, config)
+    assert long == [0, *select_frames(201, config.em.frame_stride).tolist()]  # strides 4: every 4th and the last
+    assert frames_read(41, config) == list(range(41))  # the cluster start tracks every frame of a short one

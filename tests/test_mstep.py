@@ -135,7 +135,7 @@ def test_a_gauss_newton_step_never_raises_the_cost_nor_moves_a_point_past_its_tr
     g = torch.Generator().manual_seed(1)
     rot = axis_angle_to_rotation_matrix(0.6 * torch.randn(n * 2, 3, generator=g)).reshape(n, 2, 3, 3)
     trans = 4.0 * torch.randn(n, 2, 3, generator=g)
-    problem = PoseProblem(problem.fields.expand(n, -1, -1, -1), problem.points, problem.ref_values,
+    problem = PoseProblem(problem.fields.dense().expand(n, -1, -1, -1), problem.points, problem.ref_values,
                           problem.spacing, problem.origin)  # fmt: skip
 
     def cost(r, t):

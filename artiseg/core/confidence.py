@@ -58,7 +58,7 @@ import dataclasses
 import torch
 from torch import Tensor
 
-from .mstep import PoseProblem, frame_chunks, optimize_poses, pack_points
+from .mstep import PoseProblem, optimize_poses, pack_points
 from .poses import to_matrix
 
 __all__ = [
@@ -240,7 +240,7 @@ def _sum_squares(problem: PoseProblem, rotation: Tensor, translation: Tensor, we
     ``(K, P)`` of 0 and 1) and every frame of ``problem``."""
     index, w = pack_points(weights, 0.5)
     total = torch.zeros(weights.shape[0], dtype=torch.float64, device=weights.device)
-    for span in frame_chunks(problem.fields.shape[0], index.numel()):
+    for span in problem.chunks(index.numel()):
         res = problem.frames(span).residuals(rotation[span], translation[span], index)  # (F', K, P')
         total += ((res.double() / voxel).square() * w.double()).sum((0, 2))
     return total
@@ -311,7 +311,7 @@ def part_evidence(
     if len(pairs):
         dev = own.device
         sample = _frame_sample(problem.fields.shape[0], _MERGE_FRAMES, dev)
-        sub = PoseProblem(problem.fields[sample], problem.points, problem.ref_values, problem.spacing, problem.origin)
+        sub = problem.frames(sample)
         c, q = merge_tests(sub, rotation[sample], translation[sample], own, squares, pairs.to(dev), voxel,
                            iterations=iterations)  # fmt: skip
         poses = torch.cat([_eye_like(rotation, translation), to_matrix(rotation, translation)])

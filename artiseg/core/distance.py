@@ -9,11 +9,19 @@ For occupancy the surface lies half a voxel outside the outermost occupied centr
 Float input is read as the paper's unsigned distance ``V`` (``V > 0`` inside) and becomes ``V - h`` inside.
 Outside the hull, distances are computed within a band and clamped beyond it: only points near the surface
 ever sample there.
+
+A fit holds its fields as :class:`FrameFields`: the frames it reads, float32 or int16 fixed point (one step per
+frame, ``max |S_t| / 32767``: about 0.0006 voxel for an object 20 voxels thick), materialised as float32 a chunk
+of frames at a time. :func:`fit_fields` makes the fit's two sets in one pass over the frames: the EM's (smoothed to
+``distance.smooth``, float32, only the frames the start and EM read) and the final refinement's (``final_smooth``,
+int16, every frame). At 128^3 x 200 frames they take 1.3 GB where two float32 copies of every frame took 3.4 GB.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -23,7 +31,7 @@ from torch import Tensor
 
 from ..checks import check_vector3, check_volumes, is_occupancy
 
-__all__ = ["signed_distance", "gaussian_smooth"]
+__all__ = ["signed_distance", "gaussian_smooth", "FrameFields", "fit_fields"]
 
 
 def _frame_sdf(
@@ -87,16 +95,21 @@ def signed_distance(
     """
     volumes = check_volumes(volumes, frames=1)
     spacing_np = check_vector3(spacing, "spacing", positive=True).numpy()
-    occupancy = is_occupancy(volumes)
     frames = volumes.detach().cpu().numpy()
-    workers = workers or min(torch.get_num_threads(), len(frames))
     out = torch.empty(frames.shape, dtype=torch.float32)  # written in place: one copy of the fields, not two
-    dest = out.numpy()
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        list(
-            pool.map(lambda t: _frame_sdf(frames[t], occupancy, spacing_np, band, smooth, dest[t]), range(len(frames)))
-        )
+    _sdf_frames(frames, is_occupancy(volumes), spacing_np, band, smooth, out.numpy(), workers)
     return out.to(volumes.device)
+
+
+def _sdf_frames(
+    frames: np.ndarray, occupancy: bool, spacing: np.ndarray, band: float, smooth: float, out: np.ndarray,
+    workers: int | None,
+) -> None:  # fmt: skip
+    """Write the signed distance of every frame of ``frames`` ``(T, D, H, W)`` into ``out``, ``workers`` threads
+    over frames (default: torch.get_num_threads())."""
+    workers = workers or min(torch.get_num_threads(), len(frames))
+    with ThreadPoolExecutor(max_workers=max(workers, 1)) as pool:
+        list(pool.map(lambda t: _frame_sdf(frames[t], occupancy, spacing, band, smooth, out[t]), range(len(frames))))
 
 
 def gaussian_smooth(fields: Tensor, sigma: float, spacing: Tensor | tuple[float, float, float] | float = 1.0) -> Tensor:
@@ -137,3 +150,155 @@ def _smooth_frames(fields: Tensor, sigma: float, sp: Tensor) -> Tensor:
             acc.add_(padded.narrow(axis, k, n), alpha=float(kernel[k]))
         out = acc
     return out
+
+
+_INT16_STEPS = 32767  # int16 fixed point: a frame's values are q * step, |q| <= 32767
+CHUNK_VOXELS = 1 << 24  # voxels of float32 fields made or materialised at once (64 MB)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameFields:
+    """The signed distance fields ``(T, D, H, W)`` of a sequence as a fit holds them: the frames it reads, each
+    float32 or int16 fixed point.
+
+    Selecting frames (:meth:`frames`) copies nothing; :meth:`dense` materialises them as float32 (a view where they
+    are stored float32 in a run). A fit materialises the final fields a chunk of frames at a time, so no float32
+    copy of every frame is held.
+
+    Attributes:
+        data: ``(S, D, H, W)`` float32, or int16 holding ``S_t = q * scale[row]``.
+        scale: ``(S,)`` float32 step of each stored int16 frame (world units); None for float32 data.
+        rows: ``(T,)`` the stored row of each frame, ``-1`` where the frame is not kept.
+
+    Example:
+        >>> f = FrameFields.of(torch.arange(6.0).reshape(6, 1, 1, 1))
+        >>> f.frames(slice(2, 4)).dense().flatten().tolist(), f.shape
+        ([2.0, 3.0], torch.Size([6, 1, 1, 1]))
+    """
+
+    data: Tensor
+    scale: Tensor | None
+    rows: tuple[int, ...]
+
+    @staticmethod
+    def of(fields: Tensor) -> FrameFields:
+        """Every frame of the float ``(T, D, H, W)`` ``fields``, stored as they are (no copy)."""
+        return FrameFields(fields, None, tuple(range(fields.shape[0])))
+
+    @property
+    def shape(self) -> torch.Size:
+        return torch.Size((len(self.rows), *self.data.shape[1:]))
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The dtype of :meth:`dense`."""
+        return self.data.dtype if self.scale is None else self.scale.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.data.device
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def frames(self, index: int | slice | Sequence[int] | Tensor) -> FrameFields:
+        """The frames ``index`` (a slice, frame numbers, or a long tensor of them: read back once) of these."""
+        if isinstance(index, int):
+            index = slice(index, index + 1)
+        if isinstance(index, slice):
+            rows = self.rows[index]
+        else:
+            picked = index.tolist() if isinstance(index, Tensor) else list(index)
+            rows = tuple(self.rows[t] for t in picked)
+        return FrameFields(self.data, self.scale, tuple(rows))
+
+    def dense(self) -> Tensor:
+        """``(T, D, H, W)`` float fields of these frames; a frame that is not stored is an error."""
+        missing = [t for t, r in enumerate(self.rows) if r < 0]
+        if missing:
+            raise ValueError(f"frames {missing[:8]} of these {len(self.rows)} are not stored: select stored frames")
+        n = len(self.rows)
+        first = self.rows[0] if n else 0
+        if self.rows == tuple(range(first, first + n)):  # a run of rows: a view
+            data = self.data[first : first + n]
+            scale = None if self.scale is None else self.scale[first : first + n]
+        else:
+            index = torch.tensor(self.rows, dtype=torch.long, device=self.device)
+            data = self.data.index_select(0, index)
+            scale = None if self.scale is None else self.scale.index_select(0, index)
+        if scale is None:
+            return data
+        return data.to(scale.dtype).mul_(scale.view(-1, *([1] * (data.ndim - 1))))
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the stored frames."""
+        return self.data.numel() * self.data.element_size()
+
+
+def _quantize(fields: Tensor) -> tuple[Tensor, Tensor]:
+    """int16 fixed point of float32 ``fields`` ``(F, D, H, W)``: ``q`` and each frame's step ``(F,)``, with
+    ``|q * step - fields| <= step / 2`` (plus float32 rounding)."""
+    top = fields.abs().flatten(1).amax(1).clamp(min=torch.finfo(fields.dtype).tiny)
+    step = top / _INT16_STEPS
+    q = torch.round(fields / step.view(-1, 1, 1, 1)).clamp_(-_INT16_STEPS, _INT16_STEPS).to(torch.int16)
+    return q, step
+
+
+def fit_fields(
+    volumes: Tensor,
+    spacing: Tensor | tuple[float, float, float] | float,
+    *,
+    band: float,
+    smooth: float,
+    final_smooth: float,
+    keep: Sequence[int],
+    compact: bool = True,
+) -> tuple[FrameFields, FrameFields]:
+    """The two sets of fields a fit reads, made in one pass over the frames, a chunk of frames at a time.
+
+    Args:
+        volumes: ``(T, D, H, W)`` as :func:`signed_distance`.
+        spacing: ``(3,)``.
+        band: outside distances are clamped at ``band`` voxels.
+        smooth: the EM's fields' total smoothing (voxels); final_smooth: the final fields' (at most ``smooth``).
+        keep: the frames whose EM fields are stored (the start's and EM's frames, frame 0 among them).
+        compact: store the final fields as int16 fixed point (module docstring); False keeps float32.
+
+    Returns:
+        ``(em, final)``: the EM's fields of the frames ``keep`` (float32; each is the final field smoothed further,
+        by ``sqrt(smooth^2 - final_smooth^2)``, as :func:`gaussian_smooth` would on all frames at once), and the
+        final fields of every frame, on the volumes' device.
+    """
+    volumes = check_volumes(volumes, frames=1)
+    sp = check_vector3(spacing, "spacing", positive=True)
+    frames, device = volumes.shape[0], volumes.device
+    keep = sorted({int(t) for t in keep})
+    if any(t < 0 or t >= frames for t in keep):
+        raise ValueError(f"keep: frames {keep} outside 0..{frames - 1}")
+    source = volumes.detach().cpu().numpy()
+    occupancy = is_occupancy(volumes)
+    grid = tuple(volumes.shape[1:])
+    extra = math.sqrt(max(smooth**2 - final_smooth**2, 0.0))
+    em = torch.empty((len(keep), *grid), dtype=torch.float32, device=device)
+    final = torch.empty((frames, *grid), dtype=torch.int16 if compact else torch.float32, device=device)
+    steps = torch.empty(frames, dtype=torch.float32, device=device)
+    row_of = {t: k for k, t in enumerate(keep)}
+    chunk = max(1, CHUNK_VOXELS // max(volumes[0].numel(), 1), min(torch.get_num_threads(), frames))
+    scratch = torch.empty((min(chunk, frames), *grid), dtype=torch.float32)
+    for start in range(0, frames, chunk):
+        stop = min(start + chunk, frames)
+        out = scratch[: stop - start]
+        _sdf_frames(source[start:stop], occupancy, sp.numpy(), band, final_smooth, out.numpy(), None)
+        values = out.to(device)
+        if compact:
+            final[start:stop], steps[start:stop] = _quantize(values)
+        else:
+            final[start:stop] = values
+        picked = [t for t in range(start, stop) if t in row_of]
+        if picked:
+            local = torch.tensor([t - start for t in picked], device=device)
+            rows = torch.tensor([row_of[t] for t in picked], device=device)
+            em[rows] = _smooth_frames(values.index_select(0, local), extra, sp) if extra > 0 else values[local]
+    em_rows = tuple(row_of.get(t, -1) for t in range(frames))
+    return FrameFields(em, None, em_rows), FrameFields(final, steps if compact else None, tuple(range(frames)))

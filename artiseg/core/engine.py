@@ -31,7 +31,7 @@ from .confidence import accumulate_squares
 from .estep import e_step
 from .likelihood import EvidenceSum, outlier_loglik, robust_loglik
 from .mrf import NeighbourCounts
-from .mstep import PoseProblem, cheapest_starts, frame_chunks, optimize_poses, pack_size, update_mrf, update_sigma
+from .mstep import PoseProblem, cheapest_starts, optimize_poses, pack_size, update_mrf, update_sigma
 from .poses import interpolate_poses, neighbour_poses
 from .robust import mad_sigma
 from .state import EMState, IterationRecord, PoseStepInfo, select_frames
@@ -83,18 +83,15 @@ class EMEngine:
         self.progress = progress or (lambda _: None)
         dev = problem.points.device
         self.em_frames = select_frames(self.frames, config.em.frame_stride, device=dev)
-        self.em_problem = self.subproblem(self.em_frames)
+        self.em_problem = self.subproblem(self.em_frames).dense()  # read every iteration: materialised once
         if config.model.hull_final is HullFinal.STRICT and config.model.hull_penalty <= 0:
             log.warning("model.hull_final=strict does nothing while the hull term is off (model.hull_penalty=0); "
                         "it is for visual hulls: FitConfig.for_hulls(), artiseg fit --hulls")  # fmt: skip
 
     def subproblem(self, frames: Tensor, problem: PoseProblem | None = None) -> PoseProblem:
+        """``problem`` (default: EM's) on the ``frames`` ``(F,)``; its fields are read when used."""
         p = problem or self.problem
-        if len(frames) == self.frames - 1:  # all frames but 0: a view, no copy
-            fields = p.fields[1:]
-        else:
-            fields = p.fields[frames]
-        return PoseProblem(fields, p.points, p.ref_values, p.spacing, p.origin)
+        return p.frames(slice(1, None) if len(frames) == self.frames - 1 else frames)
 
     # -- one EM iteration on the EM frames ---------------------------------------------------------------
     def iterate(self, state: EMState, *, robust: bool = True) -> EMState:
@@ -212,10 +209,10 @@ class EMEngine:
         total = EvidenceSum(margin)
         squares = post.new_zeros(post.shape, dtype=torch.float64)
         pack = int(pack_size(post, cfg.pose.min_weight))
-        spans = frame_chunks(self.frames - 1, post.numel(), _FINISH_SAMPLES)
+        spans = sub.chunks(post.numel(), _FINISH_SAMPLES)
         solved, sigmas = [], []
         for span in spans:
-            part = sub.frames(span)
+            part = sub.frames(span).dense()  # read by every step below: materialised once
             with torch.no_grad():
                 res = part.residuals(rot[1:][span], trans[1:][span])
                 sigma = update_sigma(res, post, self.sigma_min)

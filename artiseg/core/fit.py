@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import os
 import sys
 import time
@@ -29,14 +28,15 @@ from ..config.fit import FitConfig, config_from_dict, config_to_dict
 from ..errors import InputError, InputTypeError
 from ..io.volumes import VolumeSequence
 from .confidence import PartEvidence
-from .distance import gaussian_smooth, signed_distance
+from .distance import CHUNK_VOXELS, fit_fields
 from .em import run_em
 from .grid import recentre, voxel_centres
 from .mstep import PoseProblem
 from .partcount import Settled, choose_count, settle_parts
 from .poses import nearest_rotations, to_matrix
 from .result import Confidence, FitResult, FrameDiagnostics, PartCount
-from .state import EMState, InitialGuess
+from .starts import frames_read
+from .state import EMState, InitialGuess, select_frames
 
 __all__ = ["fit", "ArticulatedSegmenter", "memory_estimate"]
 
@@ -89,7 +89,7 @@ def fit(
     volumes, spacing64, origin64 = _inputs(volumes, spacing, origin)
     occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
     auto, parts = _part_count(parts, max_parts, int(occupied0.sum()), config, init_labels is not None)
-    _check_memory(volumes, int(occupied0.sum()), parts)
+    _check_memory(volumes, int(occupied0.sum()), parts, config)
     init_labels, init_poses = check_initial(init_labels, init_poses, occupied0, volumes.shape[0], parts)
     timings: dict[str, float] = {}
     tic = time.perf_counter()
@@ -120,24 +120,33 @@ def fit(
     return result
 
 
-_FIELD_BYTES = 8  # per voxel and frame: the EM's and the final distance fields, float32 each
-_SAMPLE_BYTES = 48  # per (frame, part, object voxel): the final stage's residuals, log-likelihoods, inlier weights
-# and posterior products, all frames at once (measured: the 26-part 96^3 x 60 animal peaked at 5.6 GB, the 29-part
-# 128^3 x 60 insect at 14.5 GB; this estimate gives 6.4 and 13.5)
+_SAMPLE_BYTES = 48  # per (EM frame, part, object voxel): an EM iteration's residuals, log-likelihoods, inlier
+# weights and posterior products
+_CHUNK_BYTES = 4 * 4 * CHUNK_VOXELS  # the chunks the final refinement and the merge tests hold: a float32 copy of a
+# chunk of compactly stored fields, the pose solver's batch
 _BASE_BYTES = 300 * 2**20  # torch, the interpreter and the volumes' own copy
 
 
-def memory_estimate(frames: int, grid_voxels: int, object_voxels: int, parts: int) -> int:
+def memory_estimate(
+    frames: int, grid_voxels: int, object_voxels: int, parts: int, config: FitConfig | None = None
+) -> int:  # fmt: skip
     """Bytes a fit of ``frames`` frames of ``grid_voxels`` voxels, ``object_voxels`` of them in frame 0's object,
-    with ``parts`` parts needs at its peak (the final refinement, which holds every frame's residuals at once):
-    ``8 T V + 48 T R P + 300 MiB``. An estimate, within about 20 % of the peaks measured on 3- to 29-part fits."""
-    return _FIELD_BYTES * frames * grid_voxels + _SAMPLE_BYTES * frames * parts * object_voxels + _BASE_BYTES
+    with ``parts`` parts needs at its peak: ``2 T V + 4 S V + 48 F R P + 256 MiB + 300 MiB``, with ``S`` the frames
+    whose EM fields are kept (:func:`~artiseg.core.starts.frames_read`) and ``F`` EM's frames (``em.frame_stride``):
+    the final fields of every frame in int16, the EM's in float32, an EM iteration's ``(F, R, P)`` tensors, the
+    chunks of the final refinement and the interpreter. An estimate: the arm at 64^3 x 201 frames peaked at 0.78 GB
+    (estimate 0.72), the 20-part creature at 64^3 x 101 at 0.88 GB (0.80)."""
+    config = config or FitConfig()
+    kept = len(frames_read(frames, config))
+    em = len(select_frames(frames, config.em.frame_stride))
+    fields = 2 * frames * grid_voxels + 4 * kept * grid_voxels
+    return fields + _SAMPLE_BYTES * em * parts * object_voxels + _CHUNK_BYTES + _BASE_BYTES
 
 
-def _check_memory(volumes: Tensor, object_voxels: int, parts: int) -> None:
+def _check_memory(volumes: Tensor, object_voxels: int, parts: int, config: FitConfig) -> None:
     """Refuse, before any work, a fit that needs more memory than the device has."""
     frames, grid = volumes.shape[0], volumes[0].numel()
-    need = memory_estimate(frames, grid, object_voxels, parts)
+    need = memory_estimate(frames, grid, object_voxels, parts, config)
     have = machine_memory(volumes.device)
     log.info("the fit needs about %.2f GiB (%d frames, %d voxels, %d of them object, %d parts)",
              need / 2**30, frames, grid, object_voxels, parts)  # fmt: skip
@@ -202,14 +211,17 @@ def _problems(
     :mod:`artiseg.core.grid`) on the volumes' device."""
     device = volumes.device
     opts = config.distance
-    final_fields = signed_distance(volumes, spacing64, band=opts.band, smooth=opts.final_smooth).to(device)
-    # The EM fields: the final ones smoothed further, to a total of `smooth` voxels.
-    fields = gaussian_smooth(final_fields, math.sqrt(max(opts.smooth**2 - opts.final_smooth**2, 0.0)), spacing64)
+    # The EM fields (the final ones smoothed further, to a total of `smooth` voxels) of the frames the start and EM
+    # read, and the final fields of every frame, int16 (artiseg.core.distance.FrameFields).
+    fields, final_fields = fit_fields(
+        volumes, spacing64, band=opts.band, smooth=opts.smooth, final_smooth=opts.final_smooth,
+        keep=frames_read(volumes.shape[0], config),
+    )  # fmt: skip
     spacing32 = spacing64.to(device=device, dtype=torch.float32)
     zero = torch.zeros(3, dtype=torch.float32, device=device)
     points, flat = voxel_centres(occupied0.to(device), spacing32, zero)
-    problem = PoseProblem(fields, points, fields[0].flatten()[flat], spacing32, zero)
-    final = PoseProblem(final_fields, points, final_fields[0].flatten()[flat], spacing32, zero)
+    problem = PoseProblem(fields, points, fields.frames(0).dense()[0].flatten()[flat], spacing32, zero)
+    final = PoseProblem(final_fields, points, final_fields.frames(0).dense()[0].flatten()[flat], spacing32, zero)
     return problem, final, flat
 
 

@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from ..config.fit import PoseOptimizer
+from .distance import CHUNK_VOXELS, FrameFields
 from .poses import PoseField, apply_twist, reorthonormalize, transform_points
 from .robust import cauchy_rho, cauchy_weight
 from .state import PoseStepInfo
@@ -55,31 +56,47 @@ class PoseProblem:
     """The fixed data of a motion estimate.
 
     Attributes:
-        fields: ``(T, D, H, W)`` signed distance of the frames whose poses are sought.
+        fields: ``(T, D, H, W)`` signed distance of the frames whose poses are sought, a
+            :class:`~artiseg.core.distance.FrameFields` (a tensor given is wrapped, not copied).
         points: ``(P, 3)`` frame-0 world points of the object voxels.
         ref_values: ``(P,)`` frame-0 signed distance at those points.
         spacing, origin: ``(3,)`` of the grid.
     """
 
-    fields: Tensor
+    fields: FrameFields
     points: Tensor
     ref_values: Tensor
     spacing: Tensor
     origin: Tensor
 
+    def __post_init__(self) -> None:
+        if isinstance(self.fields, Tensor):
+            self.fields = FrameFields.of(self.fields)
+
     def residuals(self, rotation: Tensor, translation: Tensor, index: Tensor | None = None) -> Tensor:
         """``r = S_t(F y) - S_0(y)``: ``(T, R, P')`` for poses ``(T, R, 3, 3)``, ``(T, R, 3)`` and point indices
         ``(R, P')`` (default: all points for every part)."""
         pts, ref = self._points(index, rotation.shape[1])
-        return distance_residuals(self.fields, rotation, translation, pts, ref, self.spacing, self.origin)
+        return distance_residuals(self.fields.dense(), rotation, translation, pts, ref, self.spacing, self.origin)
 
     def frame(self, t: int) -> PoseProblem:
-        """The same points on frame ``t`` alone (a view of its field, ``(1, D, H, W)``)."""
+        """The same points on frame ``t`` alone."""
         return self.frames(slice(t, t + 1))
 
-    def frames(self, span: slice) -> PoseProblem:
-        """The same points on the frames ``span`` (a view of their fields)."""
-        return PoseProblem(self.fields[span], self.points, self.ref_values, self.spacing, self.origin)
+    def frames(self, index: slice | Tensor) -> PoseProblem:
+        """The same points on the frames ``index`` (a slice, or a long tensor of frame numbers); nothing is
+        copied until the fields are read."""
+        return PoseProblem(self.fields.frames(index), self.points, self.ref_values, self.spacing, self.origin)
+
+    def chunks(self, per_frame: int, budget: int = 1 << 22) -> list[slice]:
+        """The problem's frames a chunk at a time (:func:`frame_chunks`): at most ``budget`` of ``per_frame``
+        samples and a bounded number of field voxels (the float32 copy a chunk reads of compactly stored fields)."""
+        return frame_chunks(len(self.fields), per_frame, budget, self.fields.shape[1:].numel())
+
+    def dense(self) -> PoseProblem:
+        """The same problem with its fields materialised (:meth:`FrameFields.dense`), for solvers that read them
+        many times."""
+        return PoseProblem(self.fields.dense(), self.points, self.ref_values, self.spacing, self.origin)
 
     def _points(self, index: Tensor | None, parts: int) -> tuple[Tensor, Tensor]:
         if index is None:
@@ -90,17 +107,12 @@ class PoseProblem:
 _GAUSS_NEWTON_POINTS = 1 << 21  # (frame, part, point) triples Gauss-Newton solves (or costs are taken) at once
 
 
-def frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22) -> list[slice]:
-    """The frames ``0..frames-1`` a chunk at a time, each at most ``budget`` of ``per_frame`` samples (one frame at
-    least): bounded working memory where each frame is computed alone."""
-    step = max(1, budget // max(per_frame, 1))
+def frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22, voxels: int = 0) -> list[slice]:
+    """The frames ``0..frames-1`` a chunk at a time, each at most ``budget`` of ``per_frame`` samples and
+    :data:`~artiseg.core.distance.CHUNK_VOXELS` of ``voxels`` field voxels a frame (one frame at least): bounded
+    working memory where each frame is computed alone."""
+    step = max(1, min(budget // max(per_frame, 1), CHUNK_VOXELS // max(voxels, 1)))
     return [slice(s, min(s + step, frames)) for s in range(0, frames, step)]
-
-
-def _frame_spans(frames: int, index: Tensor) -> list[slice]:
-    """The frames a batch at a time, each batch at most :data:`_GAUSS_NEWTON_POINTS` of the ``(R, P')`` points
-    ``index`` over its frames: the same results."""
-    return frame_chunks(frames, int(index.numel()), _GAUSS_NEWTON_POINTS)
 
 
 def pack_size(weights: Tensor, min_weight: float) -> Tensor:
@@ -144,7 +156,7 @@ def _evaluate(problem: PoseProblem, rot: Tensor, trans: Tensor, pts: Tensor, ref
     """Residuals ``(T, R, P')``, moved points and the gradient of the field there, both ``(T, R, P', 3)``."""
     with torch.enable_grad():
         moved = transform_points(rot, trans, pts).detach().requires_grad_(True)
-        values = sample_points(problem.fields, moved, problem.spacing, problem.origin)
+        values = sample_points(problem.fields.data, moved, problem.spacing, problem.origin)
         (grad,) = torch.autograd.grad(values.sum(), moved)
     return values.detach() - ref, moved.detach(), grad
 
@@ -161,6 +173,7 @@ def _gauss_newton(
     tol: float,
     robust_scale: float | None,
 ) -> tuple[Tensor, Tensor, PoseStepInfo]:
+    problem = problem.dense()  # read many times below: materialised once (its .fields.data are the frames')
     pts, ref = problem.points[index], problem.ref_values[index]
     w = weights.expand(rot.shape[0], -1, -1) if weights.ndim == 2 else weights
     max_step = 4.0 * problem.spacing.min()  # tensors, not floats: nothing here is read back to the host
@@ -232,6 +245,7 @@ def _torch_optimizer(
     tol: float,
     robust_scale: float | None,
 ) -> tuple[Tensor, Tensor, PoseStepInfo]:
+    problem = problem.dense()  # read many times below: materialised once (its .fields.data are the frames')
     pts, ref = problem.points[index], problem.ref_values[index]
     w = weights.expand(rot.shape[0], -1, -1) if weights.ndim == 2 else weights
     with torch.no_grad():
@@ -243,7 +257,7 @@ def _torch_optimizer(
 
     def loss() -> Tensor:
         new_rot, new_trans = field()
-        r = distance_residuals(problem.fields, new_rot, new_trans, pts, ref, problem.spacing, problem.origin)
+        r = distance_residuals(problem.fields.data, new_rot, new_trans, pts, ref, problem.spacing, problem.origin)
         return (w * cauchy_rho(r, robust_scale)).sum() / norm
 
     def run(steps: int) -> None:
@@ -336,7 +350,7 @@ def optimize_poses(
                 problem.frames(s), rotation[s], translation[s], index, w[s] if w.ndim == 3 else w,
                 iterations=iterations, damping=damping, tol=tol, robust_scale=robust_scale,
             )
-            for s in _frame_spans(rotation.shape[0], index)
+            for s in problem.chunks(int(index.numel()), _GAUSS_NEWTON_POINTS)
         ]  # fmt: skip
         if len(solved) == 1:
             return solved[0]
@@ -376,12 +390,12 @@ def cheapest_starts(
     index, w = pack_points(weights, min_weight)
 
     def cost(span: slice) -> Tensor:  # (C, F, R) of the frames' span
-        sub = problem.frames(span)
+        sub = problem.frames(span).dense()
         return torch.stack([(w * sub.residuals(r[span], t[span], index).square().clamp(max=cap * cap)).sum(-1)
                             for r, t in zip(rotations, translations, strict=True)])  # fmt: skip
 
     with torch.no_grad():
-        costs = torch.cat([cost(s) for s in _frame_spans(rotations.shape[1], index)], 1)  # (C, T, R)
+        costs = torch.cat([cost(s) for s in problem.chunks(int(index.numel()), _GAUSS_NEWTON_POINTS)], 1)  # (C, T, R)
     best = costs.argmin(0)  # (T, R): the first of equal costs
     pick = best[None, ..., None]
     rot = torch.gather(rotations, 0, pick[..., None].expand(1, *rotations.shape[1:]))[0]

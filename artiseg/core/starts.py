@@ -28,14 +28,14 @@ import torch
 from scipy import ndimage
 from torch import Tensor
 
-from ..config.fit import InitMethod
+from ..config.fit import FitConfig, InitMethod
 from .engine import EMEngine
 from .mstep import optimize_poses
 from .poses import identity_poses, interpolate_poses
 from .robust import mad_sigma
 from .state import EMState, InitialGuess, select_frames
 
-__all__ = ["Start", "Starts", "kmeans", "merge_clusters"]
+__all__ = ["Start", "Starts", "frames_read", "kmeans", "merge_clusters"]
 
 log = logging.getLogger("artiseg")
 
@@ -344,7 +344,7 @@ class Starts:
         onehot = torch.nn.functional.one_hot(assign, clusters).T.to(pts.dtype)  # (C, P)
         # Small clusters far down a chain move a lot between tracked frames and nothing carries their warm start:
         # at least _CLUSTER_STEPS steps over the sequence (every frame of a short one), every `track_stride`-th at most.
-        stride = max(1, min(self.engine.config.init.track_stride, (self.engine.frames - 1) // _CLUSTER_STEPS))
+        stride = _cluster_stride(self.engine.frames, self.engine.config)
         rot, trans = self.track(state.rotation, state.translation, onehot, None, stride=stride)
         fr = self.engine.em_frames
         with torch.no_grad():
@@ -360,3 +360,19 @@ class Starts:
         idx = torch.from_numpy(pick).to(rot.device)
         log.info("cluster start: %d clusters merged into %d parts", clusters, self.engine.parts)
         return self._all_parts(rot[:, idx], trans[:, idx], lam)
+
+
+def _cluster_stride(frames: int, config: FitConfig) -> int:
+    """The cluster start's tracking stride: ``init.track_stride``, shortened so that a sequence of ``frames`` frames
+    gives at least :data:`_CLUSTER_STEPS` steps."""
+    return max(1, min(config.init.track_stride, (frames - 1) // _CLUSTER_STEPS))
+
+
+def frames_read(frames: int, config: FitConfig) -> list[int]:
+    """The frames of a ``frames``-frame sequence whose EM fields the starts and EM read (frame 0, EM's frames, the
+    tracked ones): the only ones a fit keeps (:func:`artiseg.core.distance.fit_fields`)."""
+    strides = {config.em.frame_stride, config.init.track_stride, _cluster_stride(frames, config)}
+    picked = {0}
+    for stride in strides:
+        picked.update(select_frames(frames, stride).tolist())
+    return sorted(t for t in picked if t < frames)
