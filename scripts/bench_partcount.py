@@ -98,7 +98,7 @@ def stats(block=4):
     later = fin.frames(slice(1, None))
     rot, trans = st.rotation[1:], st.translation[1:]
     sample = _frame_sample(later.fields.shape[0], 32, own.device)
-    sub = PoseProblem(later.fields[sample], later.points, later.ref_values, later.spacing, later.origin)
+    sub = later.frames(sample)
     rot, trans = rot[sample], trans[sample]
     Fr = len(sample)
     c_abs = merge_costs(sub, rot, trans, own, st.squares, pairs, voxel)
@@ -296,7 +296,7 @@ def _fit(scene, parts, **kw):
 
 # --scores: whole-fit scores of each candidate count (issue 20) -----------------------------------------------------
 def _sub(p: PoseProblem, idx) -> PoseProblem:
-    return PoseProblem(p.fields[idx], p.points, p.ref_values, p.spacing, p.origin)
+    return p.frames(torch.as_tensor(idx, dtype=torch.long))
 
 
 def _squares_of(problem, rot, trans, part, voxel):
