@@ -51,6 +51,37 @@ def test_auto_keeps_the_largest_count_whose_parts_are_decided():
     assert artiseg.evaluate(r.labels, arm.labels).accuracy >= 0.9  # 0.952 (the fit with parts=3)
 
 
+@pytest.mark.slow
+def test_auto_finds_legs_of_a_few_percent_of_the_object():
+    """A 7-link hexapod at 32^3 x 9: a 896-voxel body and legs of 14 to 18 voxels (1.4 to 1.8 % of the object).
+    The staged start seeds a part in an unexplained region of at least init.min_part_voxels (1 %) of the object:
+    the fits of 2 and 3 parts take two legs (least decided 0.86, 0.88), that of 4 a piece of the body (0.12), and
+    auto keeps 3. With the former 3 % no leg was seeded, the 2-part fit cut the body in two (0.08) and auto chose 1
+    (accuracy 0.901, the body's share); measured 0.920 with 3 parts."""
+    from artiseg.config.fit import FitConfig, InitOptions
+    from artiseg.scenes import make_tree
+
+    tree = make_tree("hexapod", links=7, frames=9, grid=32, seed=0)
+    body = float((tree.labels == 1).sum() / (tree.labels > 0).sum())
+
+    def auto(config):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return artiseg.fit(
+                tree.volumes, "auto", spacing=tree.spacing, origin=tree.origin, max_parts=4, config=config
+            )
+
+    r = auto(None)
+    pc = r.part_count
+    assert r.parts == 3 and [n for n, _ in pc.tried] == [2, 3, 4], pc
+    assert min(pc.scores[:2]) >= 0.35 > pc.scores[2], pc
+    majority = {int(torch.mode(tree.labels[r.labels == p]).values) for p in (1, 2, 3)}
+    assert len(majority) == 3 and 1 in majority, majority  # the body and two different legs
+    assert artiseg.evaluate(r.labels, tree.labels).accuracy > body + 0.01
+    old = auto(FitConfig(init=InitOptions(min_part_voxels=0.03)))
+    assert old.parts == 1 and old.part_count.scores[0] < 0.35, old.part_count
+
+
 def test_neighbours_are_parts_that_share_a_face():
     labels = torch.zeros(4, 4, 4, dtype=torch.long)
     labels[0, 0, 0:2] = 1

@@ -329,7 +329,13 @@ class InitOptions:
             this radius in multiples of that voxel's depth (compact seeds lie within one part).
         split_fraction: when no voxels are left unexplained, the worst-fitting part is split: the new part starts
             from the ball around its end farthest from the other parts, of this fraction of the part's length.
-        min_part_voxels: smallest seed of a new part, as a fraction of the object's voxels.
+        min_part_voxels: the staged start seeds a new part in the largest connected region that the parts so far leave
+            unexplained only if that region holds at least this fraction of the object's voxels (and at least 8); else
+            it splits the worst-fitting part. 0.01: the legs of a 7-link hexapod at 44^3 (47 to 67 of 3065 voxels, 1.5
+            to 2.2 %) and the smallest links of a 7-link quadruped at 48^3 (33 and 47 of 1819) lie under the former
+            0.03, so every extra part cut the body in two instead and ``parts="auto"`` chose 1 and 5 parts (accuracy
+            0.892 and 0.908); with 0.01 it chooses 4 and 8 (0.915 and 0.950), and the other cases of
+            ``scripts/bench_partcount.py`` choose as before (:mod:`artiseg.core.partcount`).
         clusters_per_part: ``"clusters"`` start: this many clusters per part before merging.
         seed: random seed (k-means).
     """
@@ -341,7 +347,7 @@ class InitOptions:
     inlier_threshold: float = 3.0
     seed_radius: float = 1.5
     split_fraction: float = 0.3
-    min_part_voxels: float = 0.03
+    min_part_voxels: float = 0.01
     clusters_per_part: int = 5
     seed: int = 0
 

@@ -12,13 +12,45 @@ explains it than the best other part's, summed over frames), :math:`w` the weigh
 A real extra part makes its voxels decided; a part that cuts one link in two leaves the voxels of both pieces
 undecided, since each piece's motion explains the other's voxels as well, up to the voxelisation's artefacts that
 each piece fits (its margins do not grow with the weighed frames). The search runs upward from :math:`K = 2` and
-stops at the first count that fails (none of the measured score curves passes again above its first failure), so
-counts above it are never fitted; ``N`` is the last count tried. If two parts fail, the count is 1.
+stops at the first count that fails (no curve measured below passes again after its first failure), so counts above
+it are never fitted; ``N`` is the last count tried. If two parts fail, the count is 1.
 
-Measured (``scripts/bench_partcount.py --scores``, the README): the score of a whole fit chooses where no pairwise
-statistic did. The penalised likelihood does not (a fit with one part too many gains as much likelihood as the true
-extra part does: on the 24^3 x 9 arm 171 from 2 to 3 parts, 203 from 3 to 4, so no penalty per part picks 3), nor
-does the held-out residual of the odd frames (it falls with every part, or bottoms out one or two parts too many).
+Measured (``scripts/bench_partcount.py --scores``, default options; :math:`s(K)` for K = 2, 3, ..., in bold at the
+true count; "<8": the fit has a part of fewer than 8 voxels; "true": the true count / the true parts most of whose
+voxels the true motions decide):
+
+=======================  =======  ====================================================  ======
+case                     true     s(2), s(3), ...                                       chosen
+=======================  =======  ====================================================  ======
+arm 24^3 x 9             3 / 3    0.81, **0.65**, 0.02, 0.05                            3
+arm 32^3 x 31            3 / 3    0.86, **0.58**, 0.20, 0.00                            3
+arm 48^3 x 61            3 / 3    0.93, **0.73**, 0.07, 0.02                            3
+chain of 4, 40^3 x 21    4 / 4    1.00, 0.84, **0.31**, 0.33, 0.00                      3
+chain of 3 (seed 1)      3 / 3    0.96, **0.50**, 0.00 (<8), 0.00                       3
+quadruped of 7, 48^3     7 / 7    0.75, 0.76, 0.73, 0.67, 0.66, **0.59**, 0.43 (<8), 0  8
+hexapod of 7, 44^3 x 15  7 / 6    0.59, 0.76, 0.39, 0.24, 0.05, **0.00**, 0.00          4
+xarm6, 48^3 x 41         7 / 2    0.79, 0.73, 0.64, 0.20, 0.00, **0.00**                4
+hexapod of 7 (seed 1)    7 / 6    0.79, 0.40, 0.30, 0.25, 0.17, **0.00**, 0.00          3
+chain of 5 (seed 2)      5 / 4    0.92, 0.81, 0.00 (<8), **0.00 (<8)**, 0.03, 0.00      3
+hand at 40^3 x 21        16 / 10  0.90, 0.88, 0.84, 0.57, 0.25 (<8), 0.25 (<8), 0.14    5
+=======================  =======  ====================================================  ======
+
+The score fails where a count's fit does not find a true part but cuts a large one in two. It did so on every extra
+part of the hexapod (a 2734-voxel body, legs of 47 to 67 voxels) while the start did not seed regions under 3 % of
+the object (``init.min_part_voxels``, now 1 %): the parts of each fit were all mostly body (s = 0.11, 0.10, 0.04, 0
+for K = 2..5; accuracy 0.69 down to 0.26 for K = 2..9, against 0.892 for one part), so no score of those fits,
+however it sums the parts, could choose better than 1. Rules measured on the same curves and left out: going on past
+the first failure (stopping at two in a row) changes no choice on any case above, and costs one fit more; the
+all-voxel decided share passes a cut link (the arms at 32^3 and 48^3: 0.56 at K = 4); leaving out parts under 1 % of
+the object chooses 7 on the hand (a 4-voxel part) and keeps the chain of 3 (seed 1) at 3 only because its stray part
+is 1.2 %; a floor of 8 voxels under which a part counts as undecided would take the quadruped from 8 to its true 7
+(its 8-part fit cuts a 33-voxel link into 7 and 19 voxels, 3 of the 7 decided) but the 32^3 hexapod of the tests
+from 3 to 1 (its 2-part fit keeps 7 voxels of a leg, 6 of them decided).
+
+The score of a whole fit chooses where no pairwise statistic did (the README). The penalised likelihood does not (a
+fit with one part too many gains as much likelihood as the true extra part does: on the 24^3 x 9 arm 171 from 2 to
+3 parts, 203 from 3 to 4, so no penalty per part picks 3), nor does the held-out residual of the odd frames (it
+falls with every part, or bottoms out one or two parts too many).
 
 With a given count R the merge test of :mod:`artiseg.core.confidence` names the parts the data cannot fill; with
 ``parts.unidentified="merge"`` (``"keep"``, only naming them, is the default) each is folded into the neighbour
