@@ -426,3 +426,38 @@ def test_the_final_refinement_a_frame_at_a_time_gives_the_fit_of_all_frames_at_o
     assert torch.equal(whole.poses, chunked.poses)
     # posteriors: float32 sums of some 10 nats over 8 frames in another order, through a softmax
     assert torch.allclose(whole.posterior, chunked.posterior, atol=1e-4)
+
+
+def test_an_em_iteration_a_frame_at_a_time_gives_the_iteration_of_all_frames_at_once(monkeypatch):
+    # EMEngine.iterate streams the EM frames' data term: each frame's noise levels and inlier responsibilities are
+    # its own (bit-identical); the evidence is summed in another order (float32), so the posterior and the M-step's
+    # poses agree to that rounding
+    import artiseg.core.engine as engine
+    from artiseg.config.fit import config_from_dict
+    from artiseg.core.distance import signed_distance
+    from artiseg.core.grid import voxel_centres
+    from artiseg.core.mstep import PoseProblem
+    from artiseg.core.state import EMState
+
+    arm = artiseg.make_arm(frames=9, grid=24)
+    fields = signed_distance(arm.volumes, smooth=1.0)
+    one, zero = torch.ones(3), torch.zeros(3)
+    points, flat = voxel_centres(arm.volumes[0], one, zero)
+    problem = PoseProblem(fields, points, fields[0].flatten()[flat], one, zero)
+    config = config_from_dict({"em": {"frame_stride": 1}})
+    eng = engine.EMEngine(problem, flat, tuple(arm.volumes.shape[1:]), 3, config, 1.0, None)
+    post = torch.nn.functional.one_hot(arm.labels.flatten()[flat], 4).T.float() * 0.9 + 0.025  # near the truth
+    poses = arm.poses.float()
+    state = EMState(rotation=poses[..., :3, :3].contiguous(), translation=poses[..., :3, 3].contiguous(),
+                    sigma=torch.ones(9, 3), alpha=torch.zeros(4), beta=torch.zeros(()), posterior=post)  # fmt: skip
+    whole = eng.iterate(state)
+    monkeypatch.setattr(engine, "_EM_SAMPLES", 1)  # one frame a chunk
+    chunked = eng.iterate(state)
+    assert torch.equal(whole.sigma, chunked.sigma)
+    assert whole.inlier is not None and chunked.inlier is not None and chunked.inlier.shape == (8, 3, len(flat))
+    assert torch.equal(whole.inlier, chunked.inlier)
+    # evidence: float32 sums of some 10 nats over 8 frames in another order, through a softmax
+    assert torch.allclose(whole.posterior, chunked.posterior, atol=1e-4)
+    # poses: Gauss-Newton on weights that differ by that much (translations in voxels)
+    assert torch.allclose(whole.rotation, chunked.rotation, atol=1e-4)
+    assert torch.allclose(whole.translation, chunked.translation, atol=1e-3)

@@ -219,7 +219,7 @@ class FrameFields:
             raise ValueError(f"frames {missing[:8]} of these {len(self.rows)} are not stored: select stored frames")
         n = len(self.rows)
         first = self.rows[0] if n else 0
-        if self.rows == tuple(range(first, first + n)):  # a run of rows: a view
+        if self._is_run():  # a run of rows: a view
             data = self.data[first : first + n]
             scale = None if self.scale is None else self.scale[first : first + n]
         else:
@@ -229,6 +229,16 @@ class FrameFields:
         if scale is None:
             return data
         return data.to(scale.dtype).mul_(scale.view(-1, *([1] * (data.ndim - 1))))
+
+    def _is_run(self) -> bool:
+        first = self.rows[0] if self.rows else 0
+        return self.rows == tuple(range(first, first + len(self.rows)))
+
+    @property
+    def copies(self) -> bool:
+        """Whether :meth:`dense` copies (compact data, or rows that are no run): then a fit reads the frames a
+        chunk at a time."""
+        return self.scale is not None or not self._is_run()
 
     @property
     def nbytes(self) -> int:

@@ -101,15 +101,7 @@ class EMEngine:
         eps = cfg.model.frame_outlier if robust else 0.0
         rot, trans = state.rotation[fr], state.translation[fr]
         with torch.no_grad():
-            res = self.em_problem.residuals(rot, trans)
-            inlier = state.inlier if state.inlier is not None and eps > 0 else None
-            if robust:
-                w_sigma = state.posterior[1:] if inlier is None else state.posterior[1:] * inlier
-                sigma = update_sigma(res, w_sigma, self.sigma_min)
-            else:  # staged start: a robust noise level, so that a part does not creep into its neighbours
-                sigma = self.robust_sigma(res, state.posterior)
-            ll, inlier = robust_loglik(res, sigma, eps, self.outlier)
-            evidence = self._integrate(ll, res, self.em_problem)
+            sigma, inlier, evidence = self._frame_evidence(state, rot, trans, robust, eps)
             lam, kappa = e_step(
                 evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
             )
@@ -137,6 +129,33 @@ class EMEngine:
             posterior=lam, history=history, inlier=inlier if eps > 0 else None,
         )  # fmt: skip
 
+    def _frame_evidence(
+        self, state: EMState, rot: Tensor, trans: Tensor, robust: bool, eps: float
+    ) -> tuple[Tensor, Tensor | None, Tensor]:  # fmt: skip
+        """The E-step's data term on the EM frames, a chunk of frames at a time (about :data:`_EM_SAMPLES` moved
+        voxels a chunk; each frame is computed alone, so a problem of one chunk gets the values of all frames
+        at once): the noise levels ``(F, R)``, the inlier responsibilities ``(F, R, P)`` (None without the robust
+        mixture) and the evidence ``(R + 1, P)``. The residuals and log-likelihoods are never held for all frames."""
+        problem, post = self.em_problem, state.posterior[1:]
+        previous = state.inlier if state.inlier is not None and eps > 0 else None
+        margin, penalty, _ = self._hull_terms(final=False)
+        total = EvidenceSum(margin)
+        spans = problem.chunks(post.numel(), _EM_SAMPLES)
+        sigma = post.new_empty(rot.shape[:2])
+        inlier = post.new_empty((rot.shape[0], *post.shape)) if eps > 0 else None
+        for span in spans:
+            res = problem.frames(span).residuals(rot[span], trans[span])
+            if robust:
+                sigma[span] = update_sigma(res, post if previous is None else post * previous[span], self.sigma_min)
+            else:  # staged start: a robust noise level, so that a part does not creep into its neighbours
+                sigma[span] = self.robust_sigma(res, state.posterior)
+            ll, chunk_inlier = robust_loglik(res, sigma[span], eps, self.outlier)
+            if inlier is not None:
+                inlier[span] = chunk_inlier
+            total.add(ll, res + problem.ref_values if penalty > 0 else None)
+            del res, ll, chunk_inlier
+        return sigma, inlier, self._evidence(total)
+
     def robust_sigma(self, res: Tensor, posterior: Tensor) -> Tensor:
         """``(F, R)``: 1.4826 times the median absolute residual over each part's voxels (posterior > 0.5)."""
         own = posterior[1:] > 0.5
@@ -161,14 +180,6 @@ class EMEngine:
         _, penalty, tolerance = self._hull_terms(final)
         return total.total(self.outlier, self.config.model.evidence_frames, penalty=penalty,
                            stands_for=self.frames - 1, tolerance=tolerance)  # fmt: skip
-
-    def _integrate(self, ll: Tensor, res: Tensor, problem: PoseProblem, *, final: bool = False) -> Tensor:
-        """The evidence ``(R + 1, P)`` of the frames' log-likelihoods ``ll`` and residuals ``res`` ``(F, R, P)``
-        on ``problem``, all at once."""
-        margin, penalty, _ = self._hull_terms(final)
-        total = EvidenceSum(margin)
-        total.add(ll, res + problem.ref_values if penalty > 0 else None)
-        return self._evidence(total, final)
 
     def _warm_starts(self, state: EMState, sub: PoseProblem) -> tuple[Tensor, Tensor]:
         """Every frame's start for the final refinement from the EM frames' poses: for a frame between two EM
@@ -263,3 +274,4 @@ class EMEngine:
 
 
 _FINISH_SAMPLES = 1 << 22  # (frame, part, voxel) triples the final refinement holds at once (about 16 MB a tensor)
+_EM_SAMPLES = 1 << 22  # (frame, part, voxel) triples an EM iteration's data term holds at once

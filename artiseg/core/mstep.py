@@ -90,8 +90,10 @@ class PoseProblem:
 
     def chunks(self, per_frame: int, budget: int = 1 << 22) -> list[slice]:
         """The problem's frames a chunk at a time (:func:`frame_chunks`): at most ``budget`` of ``per_frame``
-        samples and a bounded number of field voxels (the float32 copy a chunk reads of compactly stored fields)."""
-        return frame_chunks(len(self.fields), per_frame, budget, self.fields.shape[1:].numel())
+        samples, and, where reading the fields copies them (:attr:`FrameFields.copies`), a bounded float32 copy."""
+        return frame_chunks(
+            len(self.fields), per_frame, budget, self.fields.shape[1:].numel() if self.fields.copies else 0
+        )
 
     def dense(self) -> PoseProblem:
         """The same problem with its fields materialised (:meth:`FrameFields.dense`), for solvers that read them
@@ -104,7 +106,7 @@ class PoseProblem:
         return self.points[index], self.ref_values[index]
 
 
-_GAUSS_NEWTON_POINTS = 1 << 21  # (frame, part, point) triples Gauss-Newton solves (or costs are taken) at once
+_GAUSS_NEWTON_POINTS = 1 << 20  # (frame, part, point) triples Gauss-Newton solves (or costs are taken) at once
 
 
 def frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22, voxels: int = 0) -> list[slice]:
@@ -343,8 +345,8 @@ def optimize_poses(
     if optimizer is PoseOptimizer.GAUSS_NEWTON:
         # Each (frame, part) is its own problem: solving the frames a chunk at a time gives the same poses (the
         # normal equations are summed in float64, which float32 batched reductions, rounding with the batch size,
-        # would not) and bounds the solver's working memory (some 50 floats per frame, part and point: about 1.2 GB
-        # at once for the 128^3 arm's 201 frames).
+        # would not) and bounds the solver's working memory (some 50 floats per frame, part and point: about 200 MB
+        # for a batch of _GAUSS_NEWTON_POINTS; all of the 128^3 arm's 201 frames at once took 1.2 GB).
         solved = [
             _gauss_newton(
                 problem.frames(s), rotation[s], translation[s], index, w[s] if w.ndim == 3 else w,
