@@ -105,22 +105,42 @@ def test_fit_fields_em_frames_are_the_final_fields_smoothed_further_as_before():
     # the same float32 operations on the same values, a frame at a time: bit-identical
     assert torch.equal(em.frames(keep).dense(), expected[keep])
     assert em.shape == vol.shape and em.rows == (0, -1, -1, 1, -1, -1, 2)
-    # int16 fixed point: within half a step (max |S_t| / 32767) of the float32 field, plus float32 rounding
+    # int16 fixed point in 8^3 blocks, the rest the band value: within half a step (max |S_t| / 32767) of the
+    # float32 field, plus float32 rounding
     dense = final.dense()
-    step = reference.abs().flatten(1).amax(1) / 32767
-    bound = step / 2 + 4 * torch.finfo(torch.float32).eps * reference.abs().flatten(1).amax(1)
-    assert final.data.dtype == torch.int16 and final.nbytes == vol.numel() * 2
+    top = reference.abs().flatten(1).amax(1)
+    bound = top / 32767 / 2 + 4 * torch.finfo(torch.float32).eps * top
+    assert final.shape == vol.shape and dense.shape == vol.shape
     assert bool(((dense - reference).abs().flatten(1).amax(1) <= bound).all())
-    assert float(step.max()) < 2e-4  # this ball: 5 voxels deep, a 4-voxel band
+    assert float((top / 32767).max()) < 2e-4  # this ball: 5 voxels deep, a 4-voxel band
+    assert torch.equal(final.frames(torch.tensor([5, 2])).dense(), dense[[5, 2]])
     _, plain = fit_fields(vol, spacing, band=4.0, smooth=1.0, final_smooth=0.6, keep=keep, compact=False)
     assert torch.equal(plain.dense(), reference)
+
+
+def test_block_fields_hold_any_grid_and_read_the_band_value_outside_their_blocks():
+    from artiseg.core.distance import fit_fields
+
+    vol = torch.zeros(3, 13, 9, 21, dtype=torch.bool)  # no axis a multiple of the 8-voxel block
+    vol[:, 5:9, 3:6, 2:19] = True
+    vol[1, 5:9, 3:6, 2:10] = False
+    em, final = fit_fields(vol, 1.0, band=2.0, smooth=0.0, final_smooth=0.0, keep=[0])
+    reference = signed_distance(vol, band=2.0)
+    assert torch.allclose(final.dense(), reference, atol=float(reference.abs().max()) / 32767)
+    assert float(final.dense()[:, 0, 0, 0].max()) == -2.0  # outside every kept block: the clamped band value
+    assert torch.equal(em.frames(0).dense(), reference[:1])
+    # a small ball in a large grid: the blocks that hold only the band value are left out
+    ball = _moving_ball(frames=2, size=40)
+    _, sparse = fit_fields(ball, 1.0, band=2.0, smooth=0.0, final_smooth=0.0, keep=[0])
+    assert sparse.data.shape[0] <= 2 * 27 and sparse.nbytes < 0.15 * ball.numel() * 4  # a 3^3 box of the 5^3 blocks
+    assert torch.allclose(sparse.dense(), signed_distance(ball, band=2.0), atol=6.0 / 32767)
 
 
 def test_frame_fields_select_without_copying_and_refuse_frames_not_kept():
     from artiseg.core.distance import FrameFields
 
     data = torch.arange(5.0).reshape(5, 1, 1, 1).expand(5, 2, 2, 2).contiguous()
-    fields = FrameFields(data[[0, 2, 3]], None, (0, -1, 1, 2, -1))
+    fields = FrameFields(data[[0, 2, 3]], (0, -1, 1, 2, -1))
     run = fields.frames(slice(2, 4))
     assert run.dense().data_ptr() == fields.data[1].data_ptr()  # a run of stored rows: a view
     assert fields.frames(torch.tensor([3, 0])).dense()[:, 0, 0, 0].tolist() == [3.0, 0.0]

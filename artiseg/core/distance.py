@@ -10,11 +10,13 @@ Float input is read as the paper's unsigned distance ``V`` (``V > 0`` inside) an
 Outside the hull, distances are computed within a band and clamped beyond it: only points near the surface
 ever sample there.
 
-A fit holds its fields as :class:`FrameFields`: the frames it reads, float32 or int16 fixed point (one step per
-frame, ``max |S_t| / 32767``: about 0.0006 voxel for an object 20 voxels thick), materialised as float32 a chunk
-of frames at a time. :func:`fit_fields` makes the fit's two sets in one pass over the frames: the EM's (smoothed to
-``distance.smooth``, float32, only the frames the start and EM read) and the final refinement's (``final_smooth``,
-int16, every frame). At 128^3 x 200 frames they take 1.3 GB where two float32 copies of every frame took 3.4 GB.
+A fit holds its fields compactly. :func:`fit_fields` makes its two sets in one pass over the frames, a chunk of
+frames at a time: the EM's (smoothed to ``distance.smooth``), float32 but only for the frames the start and EM read
+(:class:`FrameFields`), and the final refinement's (``final_smooth``) of every frame, kept only in the blocks of
+8^3 voxels that differ from the clamped band value, in int16 fixed point (:class:`BlockFields`: a step of
+``max |S_t| / 32767``, about 0.0006 voxel for an object 20 voxels thick), read as float32 a chunk of frames at a
+time. At 128^3 x 200 frames a 30-link tree's two sets take about 0.6 GB where two float32 copies of every frame
+took 3.4 GB.
 """
 
 from __future__ import annotations
@@ -31,7 +33,7 @@ from torch import Tensor
 
 from ..checks import check_vector3, check_volumes, is_occupancy
 
-__all__ = ["signed_distance", "gaussian_smooth", "FrameFields", "fit_fields"]
+__all__ = ["signed_distance", "gaussian_smooth", "FrameFields", "BlockFields", "fit_fields"]
 
 
 def _frame_sdf(
@@ -154,20 +156,28 @@ def _smooth_frames(fields: Tensor, sigma: float, sp: Tensor) -> Tensor:
 
 _INT16_STEPS = 32767  # int16 fixed point: a frame's values are q * step, |q| <= 32767
 CHUNK_VOXELS = 1 << 24  # voxels of float32 fields made or materialised at once (64 MB)
+BLOCK = 8  # the edge of the blocks BlockFields keeps
+
+
+def _select(rows: tuple[int, ...], index: int | slice | Sequence[int] | Tensor) -> tuple[int, ...]:
+    """``rows`` at ``index``: a frame, a slice, frame numbers, or a long tensor of them (read back once)."""
+    if isinstance(index, int):
+        index = slice(index, index + 1)
+    if isinstance(index, slice):
+        return rows[index]
+    picked = index.tolist() if isinstance(index, Tensor) else list(index)
+    return tuple(rows[t] for t in picked)
 
 
 @dataclasses.dataclass(frozen=True)
 class FrameFields:
-    """The signed distance fields ``(T, D, H, W)`` of a sequence as a fit holds them: the frames it reads, each
-    float32 or int16 fixed point.
+    """Float signed distance fields ``(T, D, H, W)`` of the frames a fit reads.
 
-    Selecting frames (:meth:`frames`) copies nothing; :meth:`dense` materialises them as float32 (a view where they
-    are stored float32 in a run). A fit materialises the final fields a chunk of frames at a time, so no float32
-    copy of every frame is held.
+    Selecting frames (:meth:`frames`) copies nothing; :meth:`dense` gives them as a tensor (a view where the rows
+    form a run).
 
     Attributes:
-        data: ``(S, D, H, W)`` float32, or int16 holding ``S_t = q * scale[row]``.
-        scale: ``(S,)`` float32 step of each stored int16 frame (world units); None for float32 data.
+        data: ``(S, D, H, W)`` the stored frames.
         rows: ``(T,)`` the stored row of each frame, ``-1`` where the frame is not kept.
 
     Example:
@@ -177,13 +187,12 @@ class FrameFields:
     """
 
     data: Tensor
-    scale: Tensor | None
     rows: tuple[int, ...]
 
     @staticmethod
     def of(fields: Tensor) -> FrameFields:
         """Every frame of the float ``(T, D, H, W)`` ``fields``, stored as they are (no copy)."""
-        return FrameFields(fields, None, tuple(range(fields.shape[0])))
+        return FrameFields(fields, tuple(range(fields.shape[0])))
 
     @property
     def shape(self) -> torch.Size:
@@ -191,68 +200,129 @@ class FrameFields:
 
     @property
     def dtype(self) -> torch.dtype:
-        """The dtype of :meth:`dense`."""
-        return self.data.dtype if self.scale is None else self.scale.dtype
+        return self.data.dtype
 
     @property
     def device(self) -> torch.device:
         return self.data.device
 
+    @property
+    def copies(self) -> bool:
+        """Whether :meth:`dense` copies (the rows are no run): then a fit reads the frames a chunk at a time."""
+        first = self.rows[0] if self.rows else 0
+        return self.rows != tuple(range(first, first + len(self.rows)))
+
+    @property
+    def nbytes(self) -> int:
+        return self.data.numel() * self.data.element_size()
+
     def __len__(self) -> int:
         return len(self.rows)
 
     def frames(self, index: int | slice | Sequence[int] | Tensor) -> FrameFields:
-        """The frames ``index`` (a slice, frame numbers, or a long tensor of them: read back once) of these."""
-        if isinstance(index, int):
-            index = slice(index, index + 1)
-        if isinstance(index, slice):
-            rows = self.rows[index]
-        else:
-            picked = index.tolist() if isinstance(index, Tensor) else list(index)
-            rows = tuple(self.rows[t] for t in picked)
-        return FrameFields(self.data, self.scale, tuple(rows))
+        """The frames ``index`` (a frame, a slice, frame numbers, or a long tensor of them) of these."""
+        return FrameFields(self.data, _select(self.rows, index))
 
     def dense(self) -> Tensor:
-        """``(T, D, H, W)`` float fields of these frames; a frame that is not stored is an error."""
+        """``(T, D, H, W)`` fields of these frames; a frame that is not stored is an error."""
         missing = [t for t, r in enumerate(self.rows) if r < 0]
         if missing:
             raise ValueError(f"frames {missing[:8]} of these {len(self.rows)} are not stored: select stored frames")
-        n = len(self.rows)
-        first = self.rows[0] if n else 0
-        if self._is_run():  # a run of rows: a view
-            data = self.data[first : first + n]
-            scale = None if self.scale is None else self.scale[first : first + n]
-        else:
-            index = torch.tensor(self.rows, dtype=torch.long, device=self.device)
-            data = self.data.index_select(0, index)
-            scale = None if self.scale is None else self.scale.index_select(0, index)
-        if scale is None:
-            return data
-        return data.to(scale.dtype).mul_(scale.view(-1, *([1] * (data.ndim - 1))))
+        if not self.copies:
+            first = self.rows[0] if self.rows else 0
+            return self.data[first : first + len(self.rows)]
+        return self.data.index_select(0, torch.tensor(self.rows, dtype=torch.long, device=self.device))
 
-    def _is_run(self) -> bool:
-        first = self.rows[0] if self.rows else 0
-        return self.rows == tuple(range(first, first + len(self.rows)))
+
+@dataclasses.dataclass(frozen=True)
+class BlockFields:
+    """Signed distance fields ``(T, D, H, W)`` kept only where they differ from the clamped band value: blocks of
+    ``BLOCK^3`` voxels in int16 fixed point (a step of ``max |S_t| / 32767`` a frame), the rest ``fill``. A thin
+    tree at 128^3 keeps about 17 % of its 8^3 blocks, the arm 10 %: 0.3 bytes a voxel instead of float32's 4. The
+    interface of :class:`FrameFields`; :meth:`dense` copies, so a fit reads these a chunk of frames at a time.
+
+    Attributes:
+        data: ``(N, b, b, b)`` int16 blocks of the stored frames, frame by frame, each ``value / scale``.
+        scale: ``(N,)`` float32 step of each block (its frame's).
+        place: ``(N,)`` long index of each block in its frame's grid of blocks (``(D, H, W)`` divided by ``b``,
+            rounded up; C order).
+        offsets: ``(S + 1,)`` stored frame ``k`` holds the blocks ``offsets[k]:offsets[k + 1]``.
+        rows: ``(T,)`` the stored frame of each frame.
+        grid: ``(D, H, W)``; fill: the value everywhere outside the blocks (``-band``, world units).
+    """
+
+    data: Tensor
+    scale: Tensor
+    place: Tensor
+    offsets: tuple[int, ...]
+    rows: tuple[int, ...]
+    grid: tuple[int, int, int]
+    fill: float
+
+    @property
+    def shape(self) -> torch.Size:
+        return torch.Size((len(self.rows), *self.grid))
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.scale.dtype
+
+    @property
+    def device(self) -> torch.device:
+        return self.data.device
 
     @property
     def copies(self) -> bool:
-        """Whether :meth:`dense` copies (compact data, or rows that are no run): then a fit reads the frames a
-        chunk at a time."""
-        return self.scale is not None or not self._is_run()
+        return True
 
     @property
     def nbytes(self) -> int:
-        """Bytes held by the stored frames."""
-        return self.data.numel() * self.data.element_size()
+        return sum(t.numel() * t.element_size() for t in (self.data, self.scale, self.place))
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def frames(self, index: int | slice | Sequence[int] | Tensor) -> BlockFields:
+        """The frames ``index`` of these (as :meth:`FrameFields.frames`)."""
+        return dataclasses.replace(self, rows=_select(self.rows, index))
+
+    def dense(self) -> Tensor:
+        """``(T, D, H, W)`` float32 fields of these frames."""
+        b, (d, h, w) = self.data.shape[-1], self.grid
+        nb = [-(-n // b) for n in (d, h, w)]
+        per_frame, frames = nb[0] * nb[1] * nb[2], len(self.rows)
+        out = torch.full((frames * per_frame, b, b, b), self.fill, dtype=self.dtype, device=self.device)
+        spans = [(self.offsets[r], self.offsets[r + 1]) for r in self.rows]
+        if any(z > a for a, z in spans):
+            src = torch.cat([torch.arange(a, z) for a, z in spans]).to(self.device)
+            shift = torch.cat([torch.full((z - a,), k * per_frame) for k, (a, z) in enumerate(spans)]).to(self.device)
+            values = self.data.index_select(0, src).to(self.dtype)
+            values.mul_(self.scale.index_select(0, src).view(-1, 1, 1, 1))
+            out.index_copy_(0, self.place.index_select(0, src) + shift, values)
+        out = out.view(frames, *nb, b, b, b).permute(0, 1, 4, 2, 5, 3, 6)
+        return out.reshape(frames, nb[0] * b, nb[1] * b, nb[2] * b)[:, :d, :h, :w].contiguous()
 
 
-def _quantize(fields: Tensor) -> tuple[Tensor, Tensor]:
-    """int16 fixed point of float32 ``fields`` ``(F, D, H, W)``: ``q`` and each frame's step ``(F,)``, with
-    ``|q * step - fields| <= step / 2`` (plus float32 rounding)."""
-    top = fields.abs().flatten(1).amax(1).clamp(min=torch.finfo(fields.dtype).tiny)
-    step = top / _INT16_STEPS
-    q = torch.round(fields / step.view(-1, 1, 1, 1)).clamp_(-_INT16_STEPS, _INT16_STEPS).to(torch.int16)
-    return q, step
+def _steps(fields: Tensor) -> Tensor:
+    """``(F,)`` the int16 step of each frame of ``fields`` ``(F, D, H, W)``: ``max |S_t| / 32767``."""
+    return fields.abs().flatten(1).amax(1).clamp(min=torch.finfo(fields.dtype).tiny) / _INT16_STEPS
+
+
+def _blocks(fields: Tensor, fill: float) -> tuple[Tensor, Tensor, Tensor, list[int]]:
+    """Float32 ``fields`` ``(F, D, H, W)`` as :class:`BlockFields` keeps them: ``(blocks, scale, place, counts)``,
+    ``counts[k]`` the blocks kept of frame ``k``: those with a value further than half a step from ``fill`` (a
+    block left out reads ``fill``, so every voxel is within half a step of its value, plus float32 rounding)."""
+    b, f, (d, h, w) = BLOCK, fields.shape[0], fields.shape[1:]
+    nb = [-(-n // b) for n in (d, h, w)]
+    padded = fields.new_full((f, nb[0] * b, nb[1] * b, nb[2] * b), fill)
+    padded[:, :d, :h, :w] = fields
+    cells = padded.view(f, nb[0], b, nb[1], b, nb[2], b).permute(0, 1, 3, 5, 2, 4, 6).reshape(f, -1, b, b, b)
+    step = _steps(fields)
+    keep = (cells - fill).abs().flatten(2).amax(2) > step.view(-1, 1) / 2  # (F, blocks a frame)
+    frame, place = torch.nonzero(keep, as_tuple=True)
+    kept = cells[frame, place] / step[frame].view(-1, 1, 1, 1)
+    blocks = torch.round(kept).clamp_(-_INT16_STEPS, _INT16_STEPS).to(torch.int16)
+    return blocks, step[frame], place, keep.sum(1).tolist()
 
 
 def fit_fields(
@@ -264,7 +334,7 @@ def fit_fields(
     final_smooth: float,
     keep: Sequence[int],
     compact: bool = True,
-) -> tuple[FrameFields, FrameFields]:
+) -> tuple[FrameFields, FrameFields | BlockFields]:
     """The two sets of fields a fit reads, made in one pass over the frames, a chunk of frames at a time.
 
     Args:
@@ -273,7 +343,7 @@ def fit_fields(
         band: outside distances are clamped at ``band`` voxels.
         smooth: the EM's fields' total smoothing (voxels); final_smooth: the final fields' (at most ``smooth``).
         keep: the frames whose EM fields are stored (the start's and EM's frames, frame 0 among them).
-        compact: store the final fields as int16 fixed point (module docstring); False keeps float32.
+        compact: keep the final fields as :class:`BlockFields`; False keeps them float32 (:class:`FrameFields`).
 
     Returns:
         ``(em, final)``: the EM's fields of the frames ``keep`` (float32; each is the final field smoothed further,
@@ -289,10 +359,12 @@ def fit_fields(
     source = volumes.detach().cpu().numpy()
     occupancy = is_occupancy(volumes)
     grid = tuple(volumes.shape[1:])
+    fill = -band * float(sp.min())
     extra = math.sqrt(max(smooth**2 - final_smooth**2, 0.0))
     em = torch.empty((len(keep), *grid), dtype=torch.float32, device=device)
-    final = torch.empty((frames, *grid), dtype=torch.int16 if compact else torch.float32, device=device)
-    steps = torch.empty(frames, dtype=torch.float32, device=device)
+    final = None if compact else torch.empty((frames, *grid), dtype=torch.float32, device=device)
+    parts: list[tuple[Tensor, Tensor, Tensor]] = []
+    counts: list[int] = []
     row_of = {t: k for k, t in enumerate(keep)}
     chunk = max(1, CHUNK_VOXELS // max(volumes[0].numel(), 1), min(torch.get_num_threads(), frames))
     scratch = torch.empty((min(chunk, frames), *grid), dtype=torch.float32)
@@ -301,8 +373,10 @@ def fit_fields(
         out = scratch[: stop - start]
         _sdf_frames(source[start:stop], occupancy, sp.numpy(), band, final_smooth, out.numpy(), None)
         values = out.to(device)
-        if compact:
-            final[start:stop], steps[start:stop] = _quantize(values)
+        if final is None:
+            blocks, scale, place, kept = _blocks(values, fill)
+            parts.append((blocks, scale, place))
+            counts.extend(kept)
         else:
             final[start:stop] = values
         picked = [t for t in range(start, stop) if t in row_of]
@@ -310,5 +384,9 @@ def fit_fields(
             local = torch.tensor([t - start for t in picked], device=device)
             rows = torch.tensor([row_of[t] for t in picked], device=device)
             em[rows] = _smooth_frames(values.index_select(0, local), extra, sp) if extra > 0 else values[local]
-    em_rows = tuple(row_of.get(t, -1) for t in range(frames))
-    return FrameFields(em, None, em_rows), FrameFields(final, steps if compact else None, tuple(range(frames)))
+    em_fields = FrameFields(em, tuple(row_of.get(t, -1) for t in range(frames)))
+    if final is not None:
+        return em_fields, FrameFields.of(final)
+    data, scale, place = (torch.cat(x) for x in zip(*parts, strict=True))
+    offsets = tuple(int(x) for x in np.cumsum([0, *counts]))
+    return em_fields, BlockFields(data, scale, place, offsets, tuple(range(frames)), grid, fill)  # type: ignore[arg-type]

@@ -32,7 +32,7 @@ import torch
 from torch import Tensor
 
 from ..config.fit import PoseOptimizer
-from .distance import CHUNK_VOXELS, FrameFields
+from .distance import CHUNK_VOXELS, BlockFields, FrameFields
 from .poses import PoseField, apply_twist, reorthonormalize, transform_points
 from .robust import cauchy_rho, cauchy_weight
 from .state import PoseStepInfo
@@ -57,13 +57,14 @@ class PoseProblem:
 
     Attributes:
         fields: ``(T, D, H, W)`` signed distance of the frames whose poses are sought, a
-            :class:`~artiseg.core.distance.FrameFields` (a tensor given is wrapped, not copied).
+            :class:`~artiseg.core.distance.FrameFields` (a tensor given is wrapped, not copied) or
+            :class:`~artiseg.core.distance.BlockFields`.
         points: ``(P, 3)`` frame-0 world points of the object voxels.
         ref_values: ``(P,)`` frame-0 signed distance at those points.
         spacing, origin: ``(3,)`` of the grid.
     """
 
-    fields: FrameFields
+    fields: FrameFields | BlockFields
     points: Tensor
     ref_values: Tensor
     spacing: Tensor
