@@ -284,13 +284,17 @@ def test_confidence_in_the_file_and_damaged_confidence_refused(small_fit, tmp_pa
 
 def test_a_fit_that_cannot_fit_in_memory_is_refused_before_the_work(monkeypatch):
     import artiseg.core.fit as fit_module
+    from artiseg.core.distance import kept_voxels
 
     arm = artiseg.make_arm(frames=5, grid=16)
     voxels = int(arm.volumes[0].sum())
-    need = fit_module.memory_estimate(5, 16**3, voxels, 3)
-    # int16 final fields of 5 frames, float32 EM fields of all 5 (short: the cluster start tracks every frame), one
-    # EM frame (frame_stride 4: frame 4) of (R, P) tensors, the chunks, the interpreter
-    assert need == 2 * 5 * 16**3 + 4 * 5 * 16**3 + 48 * 1 * 3 * voxels + 4 * 4 * 2**24 + 300 * 2**20
+    kept = kept_voxels(arm.volumes[0], 6.0)
+    assert 0 < kept <= 16**3 and kept % 512 == 0  # whole 8^3 blocks
+    need = fit_module.memory_estimate(5, 16**3, voxels, 3, kept_voxels=kept)
+    # float32 EM fields of all 5 frames (short: the cluster start tracks every frame) and the copy of EM's one
+    # frame (frame_stride 4: frame 4), int16 final fields of the kept blocks, that frame's (R, P) inlier weights,
+    # the chunks, the interpreter
+    assert need == 4 * (5 + 1) * 16**3 + 2 * 5 * kept + 16 * 1 * 3 * voxels + 4 * 4 * 2**24 + 300 * 2**20
     monkeypatch.setattr(fit_module, "machine_memory", lambda device: need - 1)
     monkeypatch.setattr(fit_module, "fit_fields", lambda *a, **k: pytest.fail("the work started"))
     with pytest.raises(InputError, match=r"the fit needs about 0\.5 GiB .* more than the 0\.5 GiB of this machine"):

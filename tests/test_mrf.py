@@ -93,3 +93,29 @@ def test_each_sweep_counts_the_newest_posterior():
     assert not torch.allclose(second, first, atol=1e-3)  # the second sweep does change the posterior
     one, kappa1 = e_step(evidence, alpha, beta, counts, start, sweeps=1)
     assert torch.allclose(one, first, atol=1e-6) and torch.allclose(kappa1, counts(start), atol=1e-6)
+
+
+def test_touching_labels_are_those_the_neighbour_counts_see():
+
+    g = torch.Generator().manual_seed(3)
+    occupied = torch.rand(9, 11, 7, generator=g) < 0.4
+    flat = torch.nonzero(occupied.flatten())[:, 0]
+    counts = NeighbourCounts(flat, (9, 11, 7))
+    labels = torch.randint(0, 12, (len(flat),), generator=g)
+    onehot = torch.nn.functional.one_hot(labels, 12).T.float()
+    expected = (onehot @ (counts(onehot) > 0).float().T) > 0  # the 26-neighbour counts of every label
+    off = ~torch.eye(12, dtype=torch.bool)
+    touch = counts.touching(labels, 12)
+    assert torch.equal(touch & off, expected & off) and torch.equal(touch, touch.T)
+    assert bool((touch & off).any()) and not bool((touch & off).all())
+
+
+def test_neighbour_counts_a_few_labels_at_a_time_are_the_counts_of_all(monkeypatch):
+    import artiseg.core.mrf as mrf
+
+    g = torch.Generator().manual_seed(4)
+    flat = torch.nonzero((torch.rand(6, 7, 8, generator=g) < 0.5).flatten())[:, 0]
+    prob = torch.rand(5, len(flat), generator=g)
+    whole = neighbour_counts(prob, flat, (6, 7, 8))
+    monkeypatch.setattr(mrf, "_GRID_VOXELS", 1)  # one label a batch
+    assert torch.equal(neighbour_counts(prob, flat, (6, 7, 8)), whole)

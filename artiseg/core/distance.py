@@ -28,12 +28,13 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy import ndimage
 from torch import Tensor
 
 from ..checks import check_vector3, check_volumes, is_occupancy
 
-__all__ = ["signed_distance", "gaussian_smooth", "FrameFields", "BlockFields", "fit_fields"]
+__all__ = ["signed_distance", "gaussian_smooth", "FrameFields", "BlockFields", "fit_fields", "kept_voxels"]
 
 
 def _frame_sdf(
@@ -301,6 +302,16 @@ class BlockFields:
             out.index_copy_(0, self.place.index_select(0, src) + shift, values)
         out = out.view(frames, *nb, b, b, b).permute(0, 1, 4, 2, 5, 3, 6)
         return out.reshape(frames, nb[0] * b, nb[1] * b, nb[2] * b)[:, :d, :h, :w].contiguous()
+
+
+def kept_voxels(occupied: Tensor, band: float) -> int:
+    """About how many voxels :class:`BlockFields` keeps of a frame whose object is ``occupied`` ``(D, H, W)``: those
+    of the ``BLOCK^3`` blocks within ``band + 2`` voxels of it (the smoothing spreads the band by a voxel or two).
+    For :func:`artiseg.core.fit.memory_estimate`, before any field is made."""
+    reach = int(math.ceil(band)) + 2
+    grown = F.max_pool3d(occupied[None, None].float(), 2 * reach + 1, stride=1, padding=reach)
+    blocks = F.max_pool3d(grown, BLOCK, stride=BLOCK, ceil_mode=True)
+    return int(blocks.sum()) * BLOCK**3
 
 
 def _steps(fields: Tensor) -> Tensor:

@@ -28,7 +28,7 @@ from ..config.fit import FitConfig, config_from_dict, config_to_dict
 from ..errors import InputError, InputTypeError
 from ..io.volumes import VolumeSequence
 from .confidence import PartEvidence
-from .distance import CHUNK_VOXELS, fit_fields
+from .distance import CHUNK_VOXELS, fit_fields, kept_voxels
 from .em import run_em
 from .grid import recentre, voxel_centres
 from .mstep import PoseProblem
@@ -120,33 +120,42 @@ def fit(
     return result
 
 
-_SAMPLE_BYTES = 48  # per (EM frame, part, object voxel): an EM iteration's residuals, log-likelihoods, inlier
-# weights and posterior products
-_CHUNK_BYTES = 4 * 4 * CHUNK_VOXELS  # the chunks the final refinement and the merge tests hold: a float32 copy of a
-# chunk of compactly stored fields, the pose solver's batch
+_SAMPLE_BYTES = 16  # per (EM frame, part, object voxel): the inlier responsibilities of this and the last EM
+# iteration, the pose solver's packed weights (the rest of an iteration goes a chunk of frames at a time)
+_CHUNK_BYTES = 4 * 4 * CHUNK_VOXELS  # the chunks of frames held at once: a float32 copy of a chunk of the final
+# fields, the pose solver's batch, an EM iteration's and the final refinement's residuals
 _BASE_BYTES = 300 * 2**20  # torch, the interpreter and the volumes' own copy
 
 
 def memory_estimate(
-    frames: int, grid_voxels: int, object_voxels: int, parts: int, config: FitConfig | None = None
+    frames: int, grid_voxels: int, object_voxels: int, parts: int, config: FitConfig | None = None, *,
+    kept_voxels: int | None = None,
 ) -> int:  # fmt: skip
     """Bytes a fit of ``frames`` frames of ``grid_voxels`` voxels, ``object_voxels`` of them in frame 0's object,
-    with ``parts`` parts needs at its peak: ``2 T V + 4 S V + 48 F R P + 256 MiB + 300 MiB``, with ``S`` the frames
-    whose EM fields are kept (:func:`~artiseg.core.starts.frames_read`) and ``F`` EM's frames (``em.frame_stride``):
-    the final fields of every frame in int16, the EM's in float32, an EM iteration's ``(F, R, P)`` tensors, the
-    chunks of the final refinement and the interpreter. An estimate: the arm at 64^3 x 201 frames peaked at 0.78 GB
-    (estimate 0.72), the 20-part creature at 64^3 x 101 at 0.88 GB (0.80)."""
+    with ``parts`` parts needs at its peak: ``4 S V + 2 T K + 16 F R P + 256 MiB + 300 MiB``, with ``S`` the frames
+    whose EM fields are kept (:func:`~artiseg.core.starts.frames_read`; plus ``F`` where EM's frames are copied out
+    of them), ``K`` the voxels of a frame's final field
+    kept (``kept_voxels``, :func:`~artiseg.core.distance.kept_voxels`; default ``V``, the most) and ``F`` EM's
+    frames (``em.frame_stride``): the EM's fields in float32, the final fields in int16 blocks, the EM's
+    ``(F, R, P)`` inlier weights, the chunks of frames in flight and the interpreter. An estimate: the peaks
+    measured on 3- to 30-part fits are listed in the README."""
     config = config or FitConfig()
-    kept = len(frames_read(frames, config))
-    em = len(select_frames(frames, config.em.frame_stride))
-    fields = 2 * frames * grid_voxels + 4 * kept * grid_voxels
-    return fields + _SAMPLE_BYTES * em * parts * object_voxels + _CHUNK_BYTES + _BASE_BYTES
+    kept = frames_read(frames, config)
+    em = select_frames(frames, config.em.frame_stride).tolist()
+    block = grid_voxels if kept_voxels is None else kept_voxels
+    # EM reads its frames as one tensor: a view of the kept ones where they follow frame 0 (long sequences), else
+    # a copy
+    em_copy = 0 if kept[1:] == em else len(em)
+    fields = 4 * (len(kept) + em_copy) * grid_voxels + 2 * frames * block
+    return fields + _SAMPLE_BYTES * len(em) * parts * object_voxels + _CHUNK_BYTES + _BASE_BYTES
 
 
 def _check_memory(volumes: Tensor, object_voxels: int, parts: int, config: FitConfig) -> None:
     """Refuse, before any work, a fit that needs more memory than the device has."""
     frames, grid = volumes.shape[0], volumes[0].numel()
-    need = memory_estimate(frames, grid, object_voxels, parts, config)
+    occupied = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
+    kept = kept_voxels(occupied, config.distance.band)
+    need = memory_estimate(frames, grid, object_voxels, parts, config, kept_voxels=kept)
     have = machine_memory(volumes.device)
     log.info("the fit needs about %.2f GiB (%d frames, %d voxels, %d of them object, %d parts)",
              need / 2**30, frames, grid, object_voxels, parts)  # fmt: skip
@@ -212,7 +221,7 @@ def _problems(
     device = volumes.device
     opts = config.distance
     # The EM fields (the final ones smoothed further, to a total of `smooth` voxels) of the frames the start and EM
-    # read, and the final fields of every frame, int16 (artiseg.core.distance.FrameFields).
+    # read, and the final fields of every frame in int16 blocks (artiseg.core.distance.BlockFields).
     fields, final_fields = fit_fields(
         volumes, spacing64, band=opts.band, smooth=opts.smooth, final_smooth=opts.final_smooth,
         keep=frames_read(volumes.shape[0], config),

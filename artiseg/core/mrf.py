@@ -72,11 +72,20 @@ def neighbour_counts(
     Returns:
         ``(C, P)``: for each voxel and label, the sum of that label's posterior over its 26 neighbours.
     """
-    c = prob.shape[0]
-    grid = prob.new_zeros(c, shape[0] * shape[1] * shape[2])
-    grid[:, flat] = prob
-    counts = grid_neighbour_counts(grid.reshape(c, *shape), kernel)
-    return counts.reshape(c, -1)[:, flat]
+    voxels = shape[0] * shape[1] * shape[2]
+    step = max(1, _GRID_VOXELS // max(voxels, 1))  # labels a batch: each is counted alone, so the same counts
+    out = []
+    for start in range(0, prob.shape[0], step):
+        part = prob[start : start + step]
+        grid = prob.new_zeros(part.shape[0], voxels)
+        grid[:, flat] = part
+        counts = grid_neighbour_counts(grid.reshape(part.shape[0], *shape), kernel)
+        out.append(counts.reshape(part.shape[0], -1)[:, flat])
+        del grid, counts
+    return out[0] if len(out) == 1 else torch.cat(out)
+
+
+_GRID_VOXELS = 1 << 23  # label grid voxels counted at once (the box sums hold about 3 copies: some 100 MB)
 
 
 def mrf_log_prior(alpha: Tensor, beta: Tensor, counts: Tensor) -> Tensor:
@@ -110,3 +119,25 @@ class NeighbourCounts(nn.Module):
 
     def forward(self, prob: Tensor) -> Tensor:
         return neighbour_counts(prob, self.flat, self.shape)  # type: ignore[arg-type]
+
+    def touching(self, labels: Tensor, count: int) -> Tensor:
+        """``(C, C)`` bool: the labels ``0..C-1`` of the object voxels ``labels`` ``(P,)`` that are 26-neighbours
+        somewhere (the diagonal: a label with two neighbouring voxels). What ``counts(onehot) > 0`` gives, on one
+        integer grid of the box instead of ``C`` float ones."""
+        grid = labels.new_full((self.shape[0] * self.shape[1] * self.shape[2],), -1)
+        grid[self.flat] = labels  # type: ignore[index]
+        grid = grid.view(self.shape)
+        touch = torch.zeros(count, count, dtype=torch.bool, device=labels.device)
+        size = self.shape
+        for di, dj, dk in _HALF_OFFSETS:  # each neighbour pair once; the other half is the transpose
+            a = grid[max(0, -di) : size[0] - max(0, di), max(0, -dj) : size[1] - max(0, dj),
+                     max(0, -dk) : size[2] - max(0, dk)]  # fmt: skip
+            b = grid[max(0, di) : size[0] - max(0, -di), max(0, dj) : size[1] - max(0, -dj),
+                     max(0, dk) : size[2] - max(0, -dk)]  # fmt: skip
+            both = (a >= 0) & (b >= 0)
+            touch[a[both], b[both]] = True
+        return touch | touch.T
+
+
+# the 13 offsets (i, j, k) > (0, 0, 0) lexicographically: with their negatives, the 26 neighbours
+_HALF_OFFSETS = [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) > (0, 0, 0)]

@@ -322,10 +322,6 @@ class Starts:
                 state = self.engine.iterate(state, robust=False)
         return Start(state, InitMethod.STAGED, guessed)
 
-    def _touching(self, onehot: Tensor) -> Tensor:
-        """``(R, R)`` bool: which of the voxel sets ``onehot`` ``(R, P)`` share a 26-neighbour boundary."""
-        return (onehot @ (self.engine.counts(onehot) > 0).to(onehot.dtype).T) > 0
-
     def _kmeans_start(self, state: EMState) -> EMState:
         pts = self.engine.problem.points
         assign = kmeans(self.engine.problem.points, self.engine.parts, self.engine.config.init.seed)
@@ -353,7 +349,7 @@ class Starts:
                 sub = self.engine.problem.frame(f)
                 sq += sub.residuals(rot[f : f + 1], trans[f : f + 1])[0] ** 2 / len(fr)
             cost = sq @ onehot.T  # (motions, clusters): summed misfit of each cluster under each motion
-            touch = self._touching(onehot)  # (C, C)
+            touch = self.engine.counts.touching(assign, clusters)  # (C, C): clusters that share a boundary
         label, pick = merge_clusters(cost.double().cpu().numpy(), touch.cpu().numpy(), self.engine.parts)
         lab = torch.from_numpy(label).to(assign.device)[assign]
         lam = torch.cat([pts.new_zeros(1, n), torch.nn.functional.one_hot(lab, self.engine.parts).T.to(pts.dtype)])
