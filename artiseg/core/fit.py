@@ -89,7 +89,7 @@ def fit(
     volumes, spacing64, origin64 = _inputs(volumes, spacing, origin)
     occupied0 = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
     auto, parts = _part_count(parts, max_parts, int(occupied0.sum()), config, init_labels is not None)
-    _check_memory(volumes, int(occupied0.sum()), parts, config)
+    _check_memory(volumes, occupied0, parts, config)
     init_labels, init_poses = check_initial(init_labels, init_poses, occupied0, volumes.shape[0], parts)
     timings: dict[str, float] = {}
     tic = time.perf_counter()
@@ -150,11 +150,12 @@ def memory_estimate(
     return fields + _SAMPLE_BYTES * len(em) * parts * object_voxels + _CHUNK_BYTES + _BASE_BYTES
 
 
-def _check_memory(volumes: Tensor, object_voxels: int, parts: int, config: FitConfig) -> None:
-    """Refuse, before any work, a fit that needs more memory than the device has."""
+def _check_memory(volumes: Tensor, occupied0: Tensor, parts: int, config: FitConfig) -> None:
+    """Refuse, before any work, a fit that needs more memory than the device has (``occupied0``: frame 0's
+    object, ``(D, H, W)`` bool)."""
     frames, grid = volumes.shape[0], volumes[0].numel()
-    occupied = (volumes[0] != 0) if is_occupancy(volumes) else (volumes[0] > 0)
-    kept = kept_voxels(occupied, config.distance.band)
+    object_voxels = int(occupied0.sum())
+    kept = kept_voxels(occupied0, config.distance.band)
     need = memory_estimate(frames, grid, object_voxels, parts, config, kept_voxels=kept)
     have = machine_memory(volumes.device)
     log.info("the fit needs about %.2f GiB (%d frames, %d voxels, %d of them object, %d parts)",
