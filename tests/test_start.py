@@ -117,3 +117,23 @@ def test_the_staged_start_counts_the_parts_it_had_to_guess():
     starts, _ = _starts(vol, 3)
     assert starts.start(InitMethod.STAGED).guessed == 2
     assert starts.start(InitMethod.CLUSTERS).guessed == 0  # only the staged start guesses
+
+
+def test_the_staged_start_seeds_every_separate_unexplained_region_at_once():
+    # A body with two arms sticking out on either side, the arms unexplained (label 0): one seed in each arm, the
+    # larger first, both attached to the body; capped at the parts left.
+    vol = torch.zeros(3, 12, 12, 30, dtype=torch.bool)
+    vol[:, 4:8, 4:8, 10:20] = True  # body
+    vol[:, 5:7, 5:7, 0:10] = True  # the long arm (40 voxels)
+    vol[:, 5:7, 5:7, 20:26] = True  # the short arm (24 voxels)
+    starts, pts = _starts(vol, 3)
+    body = (pts[:, 2] >= 9.5) & (pts[:, 2] < 19.5)
+    long_arm, short_arm = pts[:, 2] < 9.5, pts[:, 2] >= 19.5
+    post = torch.stack([(~body).float(), body.float()])
+    state = EMState(rotation=torch.eye(3).expand(3, 1, 3, 3), translation=torch.zeros(3, 1, 3),
+                    sigma=torch.ones(3, 1), alpha=torch.zeros(2), beta=torch.zeros(()), posterior=post)  # fmt: skip
+    seeds = starts.seeds(state, limit=2)
+    assert [(parent, guess) for _, parent, guess in seeds] == [(0, False), (0, False)]
+    assert bool(seeds[0][0].any()) and not bool((seeds[0][0] & ~long_arm).any())
+    assert bool(seeds[1][0].any()) and not bool((seeds[1][0] & ~short_arm).any())
+    assert len(starts.seeds(state, limit=1)) == 1 and bool((starts.seeds(state, limit=1)[0][0] & long_arm).any())

@@ -256,7 +256,8 @@ class EMOptions:
 
     Attributes:
         iterations: most EM iterations once all parts are in.
-        stage_iterations: EM iterations after each part is added (staged start).
+        stage_iterations: EM iterations after each round of parts the staged start adds (a round seeds every
+            separate unexplained region at once, or one guess).
         tol: stop when fewer than this fraction of voxels change label between iterations.
         frame_stride: EM runs on every ``frame_stride``-th frame (and the last); the poses of all frames are then
             refined with the final posterior. 1 uses every frame throughout.
@@ -329,9 +330,9 @@ class InitOptions:
             this radius in multiples of that voxel's depth (compact seeds lie within one part).
         split_fraction: when no voxels are left unexplained, the worst-fitting part is split: the new part starts
             from the ball around its end farthest from the other parts, of this fraction of the part's length.
-        min_part_voxels: the staged start seeds a new part in the largest connected region that the parts so far leave
-            unexplained only if that region holds at least this fraction of the object's voxels (and at least 8); else
-            it splits the worst-fitting part. 0.01: the legs of a 7-link hexapod at 44^3 (47 to 67 of 3065 voxels, 1.5
+        min_part_voxels: the staged start seeds a new part in each connected region that the parts so far leave
+            unexplained if that region holds at least this fraction of the object's voxels (and at least 8); when
+            none does, it splits the worst-fitting part. 0.01: the legs of a 7-link hexapod at 44^3 (47 to 67 of 3065 voxels, 1.5
             to 2.2 %) and the smallest links of a 7-link quadruped at 48^3 (33 and 47 of 1819) lie under the former
             0.03, so every extra part cut the body in two instead and ``parts="auto"`` chose 1 and 5 parts (accuracy
             0.892 and 0.908); with 0.01 it chooses 4 and 8 (0.915 and 0.950), and the other cases of

@@ -31,7 +31,7 @@ from .confidence import accumulate_squares
 from .estep import e_step
 from .likelihood import EvidenceSum, outlier_loglik, robust_loglik
 from .mrf import NeighbourCounts
-from .mstep import PoseProblem, cheapest_starts, optimize_poses, pack_size, update_mrf, update_sigma
+from .mstep import PoseProblem, cheapest_starts, optimize_poses, pack_points, pack_size, update_mrf, update_sigma
 from .poses import interpolate_poses, neighbour_poses
 from .robust import mad_sigma
 from .state import EMState, IterationRecord, PoseStepInfo, select_frames
@@ -155,6 +155,19 @@ class EMEngine:
             total.add(ll, res + problem.ref_values if penalty > 0 else None)
             del res, ll, chunk_inlier
         return sigma, inlier, self._evidence(total)
+
+    def own_square_residuals(self, state: EMState, own: Tensor) -> Tensor:
+        """``(P,)`` each voxel's squared residual under its own part's motion (``own`` ``(P,)``, 0-based parts of
+        ``state``), averaged over the EM frames; each part's voxels alone are warped, a chunk of frames at a time."""
+        parts = state.rotation.shape[1]
+        index, w = pack_points(torch.nn.functional.one_hot(own, parts).T.to(state.posterior.dtype), 0.5)
+        fr = self.em_frames
+        rot, trans = state.rotation[fr], state.translation[fr]
+        total = index.new_zeros(index.shape, dtype=state.posterior.dtype)
+        for span in self.em_problem.chunks(index.numel(), _EM_SAMPLES):
+            total += self.em_problem.frames(span).residuals(rot[span], trans[span], index).square().sum(0)
+        out = torch.zeros_like(state.posterior[0])
+        return out.index_put_((index[w > 0],), total[w > 0] / len(fr))
 
     def robust_sigma(self, res: Tensor, posterior: Tensor) -> Tensor:
         """``(F, R)``: 1.4826 times the median absolute residual over each part's voxels (posterior > 0.5)."""

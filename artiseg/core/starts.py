@@ -5,10 +5,15 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
 
 * **staged** -- one part for the whole object is tracked frame to frame (each tracked frame warm-started from the
   last, with Cauchy weights so it locks onto the dominant motion); a few EM iterations follow, in which label 0
-  takes the voxels that this one motion does not explain. The largest 26-connected set of unexplained voxels
-  seeds the next part (when too few voxels are unexplained, the worst-fitting part is split at its far end); its
-  motion is tracked the same way, each frame warm-started by carrying its last pose along with the motion of the
-  part it is attached to; a few EM iterations follow. Repeat until there are R parts.
+  takes the voxels that this one motion does not explain. Each 26-connected set of unexplained voxels (of
+  ``init.min_part_voxels`` or more, the largest first) seeds a part (when none is left, the worst-fitting part is
+  split at its far end, a guess); each new part's motion is tracked the same way, each frame warm-started by carrying
+  its last pose along with the motion of the part it is attached to; a few EM iterations follow the round. Repeat
+  until there are R parts. The sets of one round do not touch, so seeding them together gives each the seed and
+  motion it would get alone, and a tree whose legs all hang off one body takes a round, not a part, at a time:
+  the 19-link hexapod at 64^3 x 41 fits at accuracy 0.879 in a 15 s start, against 0.399 in 34 s when its parts
+  came one at a time, each followed by its own EM iterations (why the one-at-a-time order did so much worse there
+  was not traced).
 * **kmeans** -- R k-means clusters of the frame-0 voxels, each tracked.
 * **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R
   (:func:`merge_clusters`): on long trees of small links the staged start can spend a part on half of a rigid link.
@@ -193,62 +198,68 @@ class Starts:
         dist = (points - points[centre]).norm(dim=-1) / self.engine.voxel
         return region & (dist <= self.engine.config.init.seed_radius * float(depth[centre]))
 
-    def _largest_component(self, mask: Tensor, min_voxels: int) -> Tensor | None:
-        """The largest 26-connected component ``(P,)`` bool of ``mask``, or None if it is under ``min_voxels``."""
+    def _components(self, mask: Tensor, min_voxels: int, limit: int) -> list[Tensor]:
+        """The ``limit`` largest 26-connected components ``(P,)`` bool of ``mask`` of ``min_voxels`` or more, largest
+        first (ties in grid order)."""
         grid, flat = self._grid(mask)
         comp, count = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
         if not count:
-            return None
+            return []
         sizes = np.bincount(comp.ravel())[1:]
-        best = int(sizes.argmax()) + 1
-        log.debug("largest region: %d of %d voxels", int(sizes[best - 1]), int(mask.sum()))
-        if sizes[best - 1] < min_voxels:
-            return None
-        return torch.from_numpy(comp.ravel()[flat] == best).to(mask.device)
+        order = np.argsort(-sizes, kind="stable")
+        log.debug("largest region: %d of %d voxels", int(sizes[order[0]]), int(mask.sum()))
+        labels = comp.ravel()[flat]
+        return [torch.from_numpy(labels == c + 1).to(mask.device) for c in order[:limit] if sizes[c] >= min_voxels]
 
-    def seed(self, state: EMState) -> tuple[Tensor, int | None, bool]:
-        """Voxels ``(P,)`` bool that seed the next part, the part it is attached to (None for the first), and
-        whether the seed is a guess (nothing was left unexplained, so the worst-fitting part was split)."""
+    def seeds(self, state: EMState, limit: int) -> list[tuple[Tensor, int | None, bool]]:
+        """The seeds of the next parts, at most ``limit``: for each, voxels ``(P,)`` bool, the part it is attached to
+        (None for the first) and whether it is a guess. One seed in each connected region the parts so far leave
+        unexplained (of ``init.min_part_voxels`` or more, the largest first): such regions do not touch, so their
+        parts are seeded and tracked alike whether they come one after another or together, and one round of
+        stage iterations follows them all. With nothing left unexplained, one guess: the worst-fitting part split
+        at its far end."""
         p = state.posterior
         n = p.shape[1]
         if p.shape[0] == 1:
-            return self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None, False
+            return [(self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None, False)]
         min_voxels = max(8, int(self.engine.config.init.min_part_voxels * n))
-        region = self._largest_component(p[0] > 0.5, min_voxels)
-        if region is None:
-            # Too little is unexplained: split the part that fits worst, at its end farthest from the other parts
-            # (a chain of two rigid links under one compromise motion fits worst at its far end).
-            with torch.no_grad():
-                fr = self.engine.em_frames
-                res = self.engine.em_problem.residuals(state.rotation[fr], state.translation[fr])
-                err = (res**2).mean(0)  # (R, P)
-                own = p[1:].argmax(0)
-                mine = err.gather(0, own[None])[0]
-                count = torch.bincount(own, minlength=p.shape[0] - 1).clamp(min=1)
-                worst = int((torch.bincount(own, weights=mine, minlength=p.shape[0] - 1) / count).argmax())
-                inside = own == worst
-                pts = self.engine.problem.points
-                others = pts[~inside]
-                mine_pts = pts[inside]
-                if len(others):
-                    far = torch.cdist(mine_pts, others).amin(1)
-                else:
-                    far = (mine_pts - mine_pts.mean(0)).norm(dim=-1)
-                tip = mine_pts[int(far.argmax())]
-                extent = float((mine_pts - tip).norm(dim=-1).max())
-                ball = (pts - tip).norm(dim=-1) <= self.engine.config.init.split_fraction * extent
-            log.info("nothing left unexplained: splitting part %d at its far end", worst + 1)
-            return inside & ball, worst, True
-        seed = self._compact(region)
-        touching = self.engine.counts(region.to(p.dtype)[None])[0] > 0
-        mass = (p[1:] * (touching & ~region).to(p.dtype)).sum(1)
-        return seed, int(mass.argmax()), False
+        regions = self._components(p[0] > 0.5, min_voxels, limit)
+        if not regions:
+            return [self._split(state)]
+        out = []
+        for region in regions:
+            touching = self.engine.counts(region.to(p.dtype)[None])[0] > 0
+            mass = (p[1:] * (touching & ~region).to(p.dtype)).sum(1)
+            out.append((self._compact(region), int(mass.argmax()), False))
+        return out
 
-    def add_part(self, state: EMState, zscores: list[Tensor]) -> tuple[EMState, bool]:
-        """The state with one more part, seeded by :meth:`seed` and tracked, and whether its seed was a guess;
-        ``zscores`` holds the misfit ``(P,)`` of every part started so far, as it was tracked, and gains the new
-        part's."""
-        seed, parent, guess = self.seed(state)
+    def _split(self, state: EMState) -> tuple[Tensor, int, bool]:
+        """Too little is unexplained: split the part that fits worst, at its end farthest from the other parts (a
+        chain of two rigid links under one compromise motion fits worst at its far end)."""
+        p = state.posterior
+        with torch.no_grad():
+            own = p[1:].argmax(0)
+            mine = self.engine.own_square_residuals(state, own)
+            count = torch.bincount(own, minlength=p.shape[0] - 1).clamp(min=1)
+            worst = int((torch.bincount(own, weights=mine, minlength=p.shape[0] - 1) / count).argmax())
+            inside = own == worst
+            pts = self.engine.problem.points
+            others = pts[~inside]
+            mine_pts = pts[inside]
+            if len(others):
+                far = torch.cdist(mine_pts, others).amin(1)
+            else:
+                far = (mine_pts - mine_pts.mean(0)).norm(dim=-1)
+            tip = mine_pts[int(far.argmax())]
+            extent = float((mine_pts - tip).norm(dim=-1).max())
+            ball = (pts - tip).norm(dim=-1) <= self.engine.config.init.split_fraction * extent
+        log.info("nothing left unexplained: splitting part %d at its far end", worst + 1)
+        return inside & ball, worst, True
+
+    def add_part(self, state: EMState, zscores: list[Tensor], seed: Tensor, parent: int | None) -> EMState:
+        """The state with one more part, seeded by ``seed`` ``(P,)`` bool (:meth:`seeds`) and tracked, its warm start
+        carried by part ``parent``; ``zscores`` holds the misfit ``(P,)`` of every part started so far, as it was
+        tracked, and gains the new part's."""
         weights = seed.to(state.posterior.dtype)
         rot, trans = self.track(state.rotation, state.translation, weights[None], parent)
         rot, trans = rot[:, 0], trans[:, 0]
@@ -275,7 +286,7 @@ class Starts:
             alpha=torch.cat([state.alpha, state.alpha.new_zeros(1)]),
             posterior=lam,
         )
-        return grown, guess
+        return grown
 
     def start_from(self, initial: InitialGuess) -> Start:
         """Start from given labels of the frame-0 voxels and, optionally, the parts' poses; without poses, each
@@ -314,10 +325,11 @@ class Starts:
             return Start(self._cluster_start(state), method)
         zscores: list[Tensor] = []
         guessed = 0
-        for k in range(self.engine.parts):
-            state, guess = self.add_part(state, zscores)
-            guessed += guess
-            self.engine.progress(f"part {k + 1}/{self.engine.parts}")
+        while state.posterior.shape[0] <= self.engine.parts:
+            for seed, parent, guess in self.seeds(state, self.engine.parts + 1 - state.posterior.shape[0]):
+                state = self.add_part(state, zscores, seed, parent)
+                guessed += guess
+            self.engine.progress(f"part {state.posterior.shape[0] - 1}/{self.engine.parts}")
             for _ in range(self.engine.config.em.stage_iterations):
                 state = self.engine.iterate(state, robust=False)
         return Start(state, InitMethod.STAGED, guessed)
