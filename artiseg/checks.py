@@ -78,6 +78,8 @@ def check_volumes(volumes: object, *, frames: int = 2) -> Tensor:
                 f"but the minimum is {float(volumes.min()):.4g}; pass occupancy (bool) or clamp the distances"
             )
         occupied = volumes > 0
+    elif volumes.dtype == torch.bool:  # 0 and 1 by its type: nothing to check or convert
+        occupied = volumes
     else:
         if bool((volumes < 0).any()) or bool((volumes > 1).any()):
             raise InputError(

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 from conftest import box_sequence
@@ -158,3 +159,21 @@ def test_a_fit_keeps_the_em_fields_of_the_frames_its_start_and_em_read():
     long = frames_read(201, config)
     assert long == [0, *select_frames(201, config.em.frame_stride).tolist()]  # strides 4: every 4th and the last
     assert frames_read(41, config) == list(range(41))  # the cluster start tracks every frame of a short one
+
+
+def test_kept_voxels_counts_the_blocks_within_reach_of_the_object():
+    # The blocks within band + 2 voxels (a box about each object voxel) of a few voxels on an odd grid, near its
+    # edges too, against scipy's maximum filter of that box
+    from scipy import ndimage
+
+    from artiseg.core.distance import BLOCK, kept_voxels
+
+    occ = torch.zeros(29, 18, 41, dtype=torch.bool)
+    occ[0, 0, 0] = occ[14, 9, 20] = occ[28, 17, 40] = occ[3, 15, 33] = True
+    reach = 3 + 2  # band 2.5, rounded up, and 2
+    grown = ndimage.maximum_filter(occ.numpy(), size=2 * reach + 1, mode="constant", cval=False)
+    nb = [-(-n // BLOCK) for n in occ.shape]
+    padded = np.zeros([n * BLOCK for n in nb], dtype=bool)
+    padded[: occ.shape[0], : occ.shape[1], : occ.shape[2]] = grown
+    blocks = padded.reshape(nb[0], BLOCK, nb[1], BLOCK, nb[2], BLOCK).any(axis=(1, 3, 5))
+    assert kept_voxels(occ, 2.5) == int(blocks.sum()) * BLOCK**3

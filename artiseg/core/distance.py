@@ -309,7 +309,11 @@ def kept_voxels(occupied: Tensor, band: float) -> int:
     of the ``BLOCK^3`` blocks within ``band + 2`` voxels of it (the smoothing spreads the band by a voxel or two).
     For :func:`artiseg.core.fit.memory_estimate`, before any field is made."""
     reach = int(math.ceil(band)) + 2
-    grown = F.max_pool3d(occupied[None, None].float(), 2 * reach + 1, stride=1, padding=reach)
+    grown = occupied[None, None].float()
+    for axis in range(3):  # the box's maximum, one axis at a time (a 17^3 window at once took 23 s at 128^3)
+        size = [1, 1, 1]
+        size[axis] = 2 * reach + 1
+        grown = F.max_pool3d(grown, tuple(size), stride=1, padding=tuple(k // 2 for k in size))
     blocks = F.max_pool3d(grown, BLOCK, stride=BLOCK, ceil_mode=True)
     return int(blocks.sum()) * BLOCK**3
 
