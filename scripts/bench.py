@@ -19,7 +19,9 @@ import resource
 import subprocess
 import sys
 import tempfile
+import threading
 import time
+import traceback
 from pathlib import Path
 
 VARIANTS = {
@@ -48,6 +50,51 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} threads), Python {platform.python_version()}"
 
 
+class RssPeak:
+    """The resident set's peak, sampled every 20 ms while the block runs, the last ``artiseg`` log message (INFO)
+    before it and the artiseg functions the main thread was in then (innermost last): which step of the fit holds
+    the most memory."""
+
+    def __init__(self) -> None:
+        self.peak, self.message, self.stack, self._last = 0, "", [], "(before any log message)"
+        self._main = threading.get_ident()
+
+    def __enter__(self) -> RssPeak:
+        import logging
+
+        outer = self
+
+        class Last(logging.Handler):
+            def emit(self, record: logging.LogRecord) -> None:
+                outer._last = record.getMessage()[:200]
+
+        self._log = logging.getLogger("artiseg")
+        self._handler, self._level = Last(logging.INFO), self._log.level
+        self._log.addHandler(self._handler)
+        self._log.setLevel(logging.INFO)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def _sample(self) -> None:
+        page = os.sysconf("SC_PAGE_SIZE")
+        while not self._stop.wait(0.02):
+            with open("/proc/self/statm") as fh:
+                rss = int(fh.read().split()[1]) * page
+            if rss > self.peak:
+                frame = sys._current_frames().get(self._main)
+                where = traceback.extract_stack(frame) if frame is not None else []
+                self.peak, self.message = rss, self._last
+                self.stack = [f"{Path(f.filename).stem}.{f.name}:{f.lineno}" for f in where if "artiseg" in f.filename]
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self._log.removeHandler(self._handler)
+        self._log.setLevel(self._level)
+
+
 def child(path: str, overrides: list[str], device: str, from_truth: bool = False) -> dict:
     import numpy as np
     import torch
@@ -65,11 +112,12 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
     parts = int(data["gt_poses"].shape[1])
     config = apply_overrides(artiseg.FitConfig(), overrides)
     base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    tic = time.perf_counter()
-    result = artiseg.fit(vol, parts, spacing=spacing, origin=origin, config=config)
-    if device == "cuda":
-        torch.cuda.synchronize()
-    wall = time.perf_counter() - tic
+    with RssPeak() as where:
+        tic = time.perf_counter()
+        result = artiseg.fit(vol, parts, spacing=spacing, origin=origin, config=config)
+        if device == "cuda":
+            torch.cuda.synchronize()
+        wall = time.perf_counter() - tic
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     gt, gt_poses = torch.from_numpy(data["gt_labels"]), torch.from_numpy(data["gt_poses"])
     # What the data decide: voxels whose true motion fits better than every other part's (artiseg.metrics)
@@ -78,6 +126,7 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
     scores = artiseg.evaluate(result.labels.cpu(), gt, poses=result.poses.cpu(), true_poses=gt_poses,
                               spacing=spacing, origin=origin, margin=margin)  # fmt: skip
     out = {"wall_s": wall, "peak_rss_mb": peak / 1024, "peak_rss_over_start_mb": (peak - base) / 1024,
+           "peak_sampled_mb": where.peak / 2**20, "peak_after_log": where.message, "peak_in": where.stack[-4:],
            "timings": result.timings, "em_iterations": len(result.history), **scores.as_dict()}  # fmt: skip
     if device == "cuda":
         out["cuda_peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
@@ -215,6 +264,8 @@ def main() -> int:
             print(f"{name:48s} acc {r['accuracy']:.4f}  mIoU {r['mean_iou']:.4f}  RI {r['rand_index']:.4f}  "
                   f"EPE {r['epe']:.3f} (max {r['epe_max']:.2f})  fit {r['wall_s']:.1f} s  "
                   f"peak {r['peak_rss_mb']:.0f} MB", flush=True)  # fmt: skip
+            print(f"{'':48s} the fit's peak (sampled every 20 ms) {r['peak_sampled_mb']:.0f} MB, after the log line "
+                  f"{r['peak_after_log']!r}, in {' > '.join(r['peak_in']) or '?'}")  # fmt: skip
             if "phantom_absorbed" in r:
                 print(f"{'':48s} label 0 took {r['phantom_absorbed']:.0%} of the {r['phantom_voxels']} phantom voxels;"
                       f" {r['object_accuracy']:.4f} of the true object's voxels have the right part")  # fmt: skip

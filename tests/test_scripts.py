@@ -26,6 +26,7 @@ def test_bench_writes_its_figures(tmp_path):
     data = json.loads(out.read_text())
     r = data["runs"]["default"]
     assert 0.5 < r["accuracy"] <= 1 and 0 <= r["epe"] < 3 and r["wall_s"] > 0 and r["peak_rss_mb"] > 0
+    assert 0 < r["peak_sampled_mb"] <= r["peak_rss_mb"] + 1 and r["peak_after_log"]  # the fit's peak, and when
     assert "issue 2 targets" in text and data["machine"]
 
 
