@@ -119,6 +119,9 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
             torch.cuda.synchronize()
         wall = time.perf_counter() - tic
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # The fit's own figures first, to stderr: a failure in the scoring below (memory, on a long 128^3 sequence) says them
+    print(json.dumps({"fit_s": wall, "peak_sampled_mb": where.peak / 2**20, "peak_in": where.stack[-4:],
+                      "timings": result.timings}), file=sys.stderr, flush=True)  # fmt: skip
     gt, gt_poses = torch.from_numpy(data["gt_labels"]), torch.from_numpy(data["gt_poses"])
     # What the data decide: voxels whose true motion fits better than every other part's (artiseg.metrics)
     margin = evidence_margin(vol.cpu(), gt, gt_poses, spacing=spacing, origin=origin,
@@ -141,33 +144,46 @@ def child(path: str, overrides: list[str], device: str, from_truth: bool = False
     if bool(phantom.any()):  # carved hulls: how much phantom volume label 0 absorbed
         out["phantom_voxels"] = int(phantom.sum())
         out["phantom_absorbed"] = float((result.labels.cpu()[phantom] == 0).float().mean())
-    # The raw work: one grid_sample pass over every (frame, part, frame-0 voxel), as one fit iteration needs.
-    fields = signed_distance(vol, 1.0, smooth=config.distance.smooth).to(device)
+    # The raw work: one grid_sample pass over every (frame, part, frame-0 voxel), as one fit iteration needs, and the
+    # alternative, warping the whole grid of every frame for every part; a chunk of frames at a time (about 4M
+    # samples, or 4M grid voxels), the chunks' times summed, so that a long 128^3 sequence fits in memory.
     pts, _ = voxel_centres(vol[0].bool(), torch.ones(3, device=device), torch.zeros(3, device=device))
-    moved = pts.expand(vol.shape[0], parts, -1, -1).contiguous()
-    one, grad = [], []
-    for _ in range(5):
-        tic = time.perf_counter()
-        sample_points(fields, moved, torch.ones(3, device=device), torch.zeros(3, device=device))
-        if device == "cuda":
-            torch.cuda.synchronize()
-        one.append(time.perf_counter() - tic)
-        m = moved.clone().requires_grad_(True)
-        tic = time.perf_counter()
-        sample_points(fields, m, torch.ones(3, device=device), torch.zeros(3, device=device)).sum().backward()
-        if device == "cuda":
-            torch.cuda.synchronize()
-        grad.append(time.perf_counter() - tic)
-    # The alternative: warping the whole grid of every frame for every part.
-    eye = torch.eye(3, device=device).expand(vol.shape[0], 3, 3)  # one pass per part below
-    tic = time.perf_counter()
-    for _ in range(3):
-        warp_volume(fields, eye, torch.zeros(vol.shape[0], 3, device=device), torch.ones(3, device=device),
-                    torch.zeros(3, device=device))  # fmt: skip
-    whole = (time.perf_counter() - tic) / 3 * parts
-    out.update(samples=int(moved.shape[0] * moved.shape[1] * moved.shape[2]), grid_sample_s=sorted(one)[2],
-               grid_sample_fwd_bwd_s=sorted(grad)[2], whole_grid_warp_s=whole)  # fmt: skip
+    unit, zero = torch.ones(3, device=device), torch.zeros(3, device=device)
+    one = grad = whole = 0.0
+    step = max(1, (1 << 22) // (parts * len(pts)))
+    for s in range(0, vol.shape[0], step):
+        fields = signed_distance(vol[s : s + step], 1.0, smooth=config.distance.smooth).to(device)
+        moved = pts.expand(fields.shape[0], parts, -1, -1).contiguous()
+        times = [[], []]
+        for _ in range(3):
+            tic = time.perf_counter()
+            sample_points(fields, moved, unit, zero)
+            _sync(device)
+            times[0].append(time.perf_counter() - tic)
+            m = moved.clone().requires_grad_(True)
+            tic = time.perf_counter()
+            sample_points(fields, m, unit, zero).sum().backward()
+            _sync(device)
+            times[1].append(time.perf_counter() - tic)
+        one, grad = one + sorted(times[0])[1], grad + sorted(times[1])[1]
+        if s == 0:  # the whole-grid warp of a few frames (one pass per part), scaled to all of them
+            few = fields[: max(1, (1 << 22) // fields[0].numel())]
+            eye = torch.eye(3, device=device).expand(len(few), 3, 3)
+            tic = time.perf_counter()
+            warp_volume(few, eye, torch.zeros(len(few), 3, device=device), unit, zero)
+            _sync(device)
+            whole = (time.perf_counter() - tic) * parts * vol.shape[0] / len(few)
+        del fields, moved
+    out.update(samples=int(vol.shape[0] * parts * len(pts)), grid_sample_s=one, grid_sample_fwd_bwd_s=grad,
+               whole_grid_warp_s=whole)  # fmt: skip
     return out
+
+
+def _sync(device: str) -> None:
+    if device == "cuda":
+        import torch
+
+        torch.cuda.synchronize()
 
 
 def run_child(path: Path, overrides: list[str], device: str, from_truth: bool = False) -> dict:
@@ -184,7 +200,7 @@ def run_child(path: Path, overrides: list[str], device: str, from_truth: bool = 
         cmd += ["--set", item]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise SystemExit(f"benchmark child failed:\n{proc.stderr}")
+        raise SystemExit(f"benchmark child failed (exit {proc.returncode}):\n{proc.stderr}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 

@@ -52,6 +52,8 @@ def _cases() -> dict:
         "quadruped7": (lambda: make_tree("quadruped", links=7, frames=21, grid=48, seed=0), 10),
         "hexapod7": (lambda: make_tree("hexapod", links=7, frames=15, grid=44, seed=0), 12),
         "xarm6": (lambda: make_robot("xarm6", frames=41, grid=48), 12),
+        "hexapod7s1": (lambda: make_tree("hexapod", links=7, frames=15, grid=44, seed=1), 12),
+        "hand16": (lambda: make_tree("hand", links=16, frames=21, grid=40, seed=0), 20),
     }
 
 
