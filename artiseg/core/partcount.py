@@ -35,6 +35,12 @@ chain of 5 (seed 2)      5 / 4    0.92, 0.81, 0.00 (<8), **0.00 (<8)**, 0.03, 0.
 hand at 40^3 x 21        16 / 10  0.90, 0.88, 0.84, 0.57, 0.25 (<8), 0.25 (<8), 0.14    5
 =======================  =======  ====================================================  ======
 
+The scores above were measured before the staged start seeded every separate unexplained region in one round
+(:mod:`artiseg.core.starts`); the chains' and arms' starts did not change with it. On the trees, measured again
+(``scripts/bench_partcount.py --cases quadruped7 hexapod7 hexapod7s1 hand16``, one thread): the quadruped of 7
+chooses 8 (accuracy 0.949, 0.989 on its decided voxels), the hexapod of 7 chooses 5 (0.948; it chose 4 at 0.915),
+the hexapod of seed 1 chooses 3 (0.922) and the hand 7 (0.652, 0.687 decided; it chose 5).
+
 The score fails where a count's fit does not find a true part but cuts a large one in two. It did so on every extra
 part of the hexapod (a 2734-voxel body, legs of 47 to 67 voxels) while the start did not seed regions under 3 % of
 the object (``init.min_part_voxels``, now 1 %): the parts of each fit were all mostly body (s = 0.11, 0.10, 0.04, 0
