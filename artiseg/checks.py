@@ -87,11 +87,12 @@ def check_volumes(volumes: object, *, frames: int = 2) -> Tensor:
                 "threshold them (volumes > level) or pass float distances"
             )
         occupied = volumes != 0
-    counts = occupied.flatten(1).sum(1)
-    empty = torch.nonzero(counts == 0).flatten().tolist()
+    # any/all, not a count: a sum of bool widens to int64 first, 3.4 GB for 200 frames at 128^3
+    flat = occupied.flatten(1)
+    empty = torch.nonzero(~flat.any(1)).flatten().tolist()
     if empty:
         raise InputError(f"frame(s) {_short(empty)} hold no object voxel; drop them or check the threshold")
-    full = torch.nonzero(counts == occupied[0].numel()).flatten().tolist()
+    full = torch.nonzero(flat.all(1)).flatten().tolist()
     if full:
         raise InputError(
             f"frame(s) {_short(full)} are completely full, so there is no surface to measure distances from; "
