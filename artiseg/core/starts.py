@@ -329,7 +329,7 @@ class Starts:
             for seed, parent, guess in self.seeds(state, self.engine.parts + 1 - state.posterior.shape[0]):
                 state = self.add_part(state, zscores, seed, parent)
                 guessed += guess
-            self.engine.progress(f"part {state.posterior.shape[0] - 1}/{self.engine.parts}")
+                self.engine.progress(f"part {state.posterior.shape[0] - 1}/{self.engine.parts}")  # a step a part
             for _ in range(self.engine.config.em.stage_iterations):
                 state = self.engine.iterate(state, robust=False)
         return Start(state, InitMethod.STAGED, guessed)
