@@ -113,7 +113,6 @@ def fit(
                 settled = settle_parts(state, problem, final, flat, shape, config, voxel=voxel,  # type: ignore[arg-type]
                                        timings=timings)  # fmt: skip
     timings["total"] = time.perf_counter() - tic
-    del problem, final  # the distance fields (0.6 GB at 128^3 x 200): freed before the whole-grid posterior is made
     result = _result(settled.state, occupied0, flat, spacing64, origin64, config, timings, settled)
     if auto:
         result.part_count = PartCount(chosen=result.parts, tried=settled.tried, max_parts=parts, scores=settled.scores)
