@@ -33,6 +33,7 @@ from scipy import ndimage
 from torch import Tensor
 
 from ..checks import check_vector3, check_volumes, is_occupancy
+from .memory import release_freed
 
 __all__ = ["signed_distance", "gaussian_smooth", "FrameFields", "BlockFields", "fit_fields", "kept_voxels"]
 
@@ -349,6 +350,7 @@ def fit_fields(
     final_smooth: float,
     keep: Sequence[int],
     compact: bool = True,
+    checked: bool = False,
 ) -> tuple[FrameFields, FrameFields | BlockFields]:
     """The two sets of fields a fit reads, made in one pass over the frames, a chunk of frames at a time.
 
@@ -359,13 +361,16 @@ def fit_fields(
         smooth: the EM's fields' total smoothing (voxels); final_smooth: the final fields' (at most ``smooth``).
         keep: the frames whose EM fields are stored (the start's and EM's frames, frame 0 among them).
         compact: keep the final fields as :class:`BlockFields`; False keeps them float32 (:class:`FrameFields`).
+        checked: ``volumes`` are :func:`~artiseg.checks.check_volumes`'s output already (:func:`artiseg.fit`
+            checks them first): not checked again.
 
     Returns:
         ``(em, final)``: the EM's fields of the frames ``keep`` (float32; each is the final field smoothed further,
         by ``sqrt(smooth^2 - final_smooth^2)``, as :func:`gaussian_smooth` would on all frames at once), and the
         final fields of every frame, on the volumes' device.
     """
-    volumes = check_volumes(volumes, frames=1)
+    if not checked:
+        volumes = check_volumes(volumes, frames=1)
     sp = check_vector3(spacing, "spacing", positive=True)
     frames, device = volumes.shape[0], volumes.device
     keep = sorted({int(t) for t in keep})
@@ -399,6 +404,7 @@ def fit_fields(
             local = torch.tensor([t - start for t in picked], device=device)
             rows = torch.tensor([row_of[t] for t in picked], device=device)
             em[rows] = _smooth_frames(values.index_select(0, local), extra, sp) if extra > 0 else values[local]
+        release_freed()  # the thread pool's and the chunk's temporaries (artiseg.core.memory)
     em_fields = FrameFields(em, tuple(row_of.get(t, -1) for t in range(frames)))
     if final is not None:
         return em_fields, FrameFields.of(final)

@@ -103,7 +103,9 @@ def _start_and_converge(
     tic = time.perf_counter()
     state = converge(engine, start.state)
     timings["em"] += time.perf_counter() - tic
-    return start, state
+    # The last iteration's (F, R, P) inlier weights are read only by a next iteration: not by the finish, nor while
+    # the other start runs (init.method=best)
+    return start, dataclasses.replace(state, inlier=None)
 
 
 def _objective(state: EMState) -> float:

@@ -30,6 +30,7 @@ from ..config.fit import FitConfig, HullFinal
 from .confidence import accumulate_squares
 from .estep import e_step
 from .likelihood import EvidenceSum, outlier_loglik, robust_loglik
+from .memory import release_freed
 from .mrf import NeighbourCounts
 from .mstep import PoseProblem, cheapest_starts, optimize_poses, pack_points, pack_size, update_mrf, update_sigma
 from .poses import interpolate_poses, neighbour_poses
@@ -124,6 +125,7 @@ class EMEngine:
         full_sigma[fr] = sigma
         record = IterationRecord(parts=lam.shape[0] - 1, label_change=change_, beta=beta_, expected_loglik=expected_)
         history = [*state.history, record]
+        release_freed()  # the iteration's chunks of frames (artiseg.core.memory)
         return dataclasses.replace(
             state, rotation=rotation, translation=translation, sigma=full_sigma, alpha=alpha, beta=beta,
             posterior=lam, history=history, inlier=inlier if eps > 0 else None,
@@ -254,6 +256,7 @@ class EMEngine:
                 total.add(ll, res + part.ref_values if penalty > 0 else None)
                 squares += accumulate_squares(res, self.voxel)
             del res, inlier, ll
+            release_freed()
         r, t = torch.cat([s[0] for s in solved]), torch.cat([s[1] for s in solved])
         sigma = torch.cat(sigmas)
         with torch.no_grad():
@@ -269,6 +272,7 @@ class EMEngine:
             for span in spans:  # the second pass: each frame's log-likelihood under the final posterior
                 ll, _ = robust_loglik(sub.frames(span).residuals(r[span], t[span]), sigma[span], eps, self.outlier)
                 per_frame.append(torch.einsum("rp,trp->t", lam[1:], ll) + lam[0].sum() * self.outlier)
+                release_freed()
         rot, trans = rot.clone(), trans.clone()
         rot[1:], trans[1:] = r, t
         full_sigma = torch.cat([sigma.new_full((1, sigma.shape[1]), self.sigma_min), sigma])

@@ -31,6 +31,7 @@ from .confidence import PartEvidence
 from .distance import CHUNK_VOXELS, fit_fields, kept_voxels
 from .em import run_em
 from .grid import recentre, voxel_centres
+from .memory import release_freed
 from .mstep import PoseProblem
 from .partcount import Settled, choose_count, settle_parts
 from .poses import nearest_rotations, to_matrix
@@ -113,6 +114,7 @@ def fit(
                 settled = settle_parts(state, problem, final, flat, shape, config, voxel=voxel,  # type: ignore[arg-type]
                                        timings=timings)  # fmt: skip
     timings["total"] = time.perf_counter() - tic
+    release_freed()  # before the whole-grid posterior: what the stages freed (artiseg.core.memory)
     result = _result(settled.state, occupied0, flat, spacing64, origin64, config, timings, settled)
     if auto:
         result.part_count = PartCount(chosen=result.parts, tried=settled.tried, max_parts=parts, scores=settled.scores)
@@ -225,7 +227,7 @@ def _problems(
     # read, and the final fields of every frame in int16 blocks (artiseg.core.distance.BlockFields).
     fields, final_fields = fit_fields(
         volumes, spacing64, band=opts.band, smooth=opts.smooth, final_smooth=opts.final_smooth,
-        keep=frames_read(volumes.shape[0], config),
+        keep=frames_read(volumes.shape[0], config), checked=True,  # by _inputs
     )  # fmt: skip
     spacing32 = spacing64.to(device=device, dtype=torch.float32)
     zero = torch.zeros(3, dtype=torch.float32, device=device)

@@ -107,7 +107,7 @@ class PoseProblem:
         return self.points[index], self.ref_values[index]
 
 
-_GAUSS_NEWTON_POINTS = 1 << 20  # (frame, part, point) triples Gauss-Newton solves (or costs are taken) at once
+_GAUSS_NEWTON_POINTS = 1 << 18  # (frame, part, point) triples Gauss-Newton solves (or costs are taken) at once
 
 
 def frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22, voxels: int = 0) -> list[slice]:
@@ -346,8 +346,9 @@ def optimize_poses(
     if optimizer is PoseOptimizer.GAUSS_NEWTON:
         # Each (frame, part) is its own problem: solving the frames a chunk at a time gives the same poses (the
         # normal equations are summed in float64, which float32 batched reductions, rounding with the batch size,
-        # would not) and bounds the solver's working memory (some 50 floats per frame, part and point: about 200 MB
-        # for a batch of _GAUSS_NEWTON_POINTS; all of the 128^3 arm's 201 frames at once took 1.2 GB).
+        # would not) and bounds the solver's working memory (some 50 floats per frame, part and point: about 50 MB
+        # for a batch of _GAUSS_NEWTON_POINTS; all of the 128^3 arm's 201 frames at once took 1.2 GB). A batch of
+        # 2^18 rather than 2^20 took the 19-link hexapod's peak from 920 to 760 MB at the same speed.
         solved = [
             _gauss_newton(
                 problem.frames(s), rotation[s], translation[s], index, w[s] if w.ndim == 3 else w,

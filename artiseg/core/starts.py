@@ -35,6 +35,7 @@ from torch import Tensor
 
 from ..config.fit import FitConfig, InitMethod
 from .engine import EMEngine
+from .memory import release_freed
 from .mstep import optimize_poses
 from .poses import identity_poses, interpolate_poses
 from .robust import mad_sigma
@@ -160,6 +161,7 @@ class Starts:
             trans_k.append(tr[0])
             prev = t
         known = torch.cat([frames.new_zeros(1), frames])
+        release_freed()  # the tracked frames' solver batches (artiseg.core.memory)
         return interpolate_poses(known, torch.stack(rot_k), torch.stack(trans_k), self.engine.frames)
 
     def zscore(self, rotation: Tensor, translation: Tensor, weights: Tensor) -> Tensor:

@@ -1,0 +1,67 @@
+"""Handing freed memory back to the system (artiseg.core.memory): it returns what the allocator holds freed, the
+fit calls it in its loops, and the results do not change."""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import artiseg
+from artiseg.core import distance, engine, memory, starts
+from artiseg.core import fit as fit_module
+from artiseg.scenes.arm import make_arm
+
+glibc = pytest.mark.skipif(
+    not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="malloc_trim is glibc's"
+)
+
+
+def _resident_mb() -> float:
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+@glibc
+def test_release_freed_returns_the_holes_a_heap_keeps():
+    # A freed 32 MB block raises glibc's mmap threshold, so the 1 MB blocks after it come from the heap; the last
+    # one kept pins the heap's top, so freeing the others leaves ~60 MB of holes resident until trimmed.
+    np.ones(32 * 2**18, dtype=np.float32)  # 32 MB, allocated and freed
+    blocks = [np.ones(2**18, dtype=np.float32) for _ in range(64)]  # 64 x 1 MB, every page touched
+    last = blocks[-1]
+    del blocks
+    before = _resident_mb()
+    assert memory.release_freed() is True
+    after = _resident_mb()
+    assert before - after > 32, (before, after)
+    assert float(last.sum()) == 2**18  # what is live is untouched
+
+
+def test_release_freed_does_nothing_where_the_c_library_has_no_trim(monkeypatch):
+    monkeypatch.setattr(memory, "_trim", lambda: None)
+    assert memory.release_freed() is False
+
+
+def test_the_fit_releases_in_its_loops_and_its_result_does_not_change(monkeypatch):
+    arm = make_arm(frames=9, grid=24)
+    config = artiseg.FitConfig()
+    kept = artiseg.fit(arm.volumes, 3, config=config)
+    calls = {"n": 0}
+
+    def count() -> bool:
+        calls["n"] += 1
+        return False
+
+    for module in (distance, engine, fit_module, starts):
+        monkeypatch.setattr(module, "release_freed", count)
+    plain = artiseg.fit(arm.volumes, 3, config=config)
+    # once per chunk of distance fields, tracked motion, EM iteration (the start's included) and chunk of the final
+    # refinement, and once before the result
+    assert calls["n"] >= len(plain.history) + 3
+    assert torch.equal(plain.labels, kept.labels)
+    assert torch.equal(plain.poses, kept.poses)
+    assert torch.equal(plain.posterior, kept.posterior)
