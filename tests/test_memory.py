@@ -28,17 +28,18 @@ def _resident_mb() -> float:
 
 @glibc
 def test_release_freed_returns_the_holes_a_heap_keeps():
-    # A freed 32 MB block raises glibc's mmap threshold, so the 1 MB blocks after it come from the heap; the last
-    # one kept pins the heap's top, so freeing the others leaves ~60 MB of holes resident until trimmed.
-    np.ones(32 * 2**18, dtype=np.float32)  # 32 MB, allocated and freed
-    blocks = [np.ones(2**18, dtype=np.float32) for _ in range(64)]  # 64 x 1 MB, every page touched
-    last = blocks[-1]
+    # A freed 16 MB block raises glibc's mmap threshold, so the 1 MB blocks after it come from the heap; freeing
+    # every other one leaves 1 MB holes between live blocks, which no free() hands back: they stay resident until
+    # trimmed.
+    np.ones(16 * 2**18, dtype=np.float32)  # 16 MB, allocated and freed
+    blocks = [np.ones(2**18, dtype=np.float32) for _ in range(96)]  # 96 x 1 MB, every page touched
+    live = blocks[1::2]
     del blocks
     before = _resident_mb()
     assert memory.release_freed() is True
     after = _resident_mb()
-    assert before - after > 32, (before, after)
-    assert float(last.sum()) == 2**18  # what is live is untouched
+    assert before - after > 24, (before, after)  # of the 48 MB of holes
+    assert all(float(b.sum()) == 2**18 for b in live)  # what is live is untouched
 
 
 def test_release_freed_does_nothing_where_the_c_library_has_no_trim(monkeypatch):
@@ -46,6 +47,7 @@ def test_release_freed_does_nothing_where_the_c_library_has_no_trim(monkeypatch)
     assert memory.release_freed() is False
 
 
+@pytest.mark.filterwarnings("ignore:parts the motion does not tell apart")
 def test_the_fit_releases_in_its_loops_and_its_result_does_not_change(monkeypatch):
     arm = make_arm(frames=9, grid=24)
     config = artiseg.FitConfig()
@@ -65,3 +67,30 @@ def test_the_fit_releases_in_its_loops_and_its_result_does_not_change(monkeypatc
     assert torch.equal(plain.labels, kept.labels)
     assert torch.equal(plain.poses, kept.poses)
     assert torch.equal(plain.posterior, kept.posterior)
+
+
+@pytest.mark.filterwarnings("ignore:parts the motion does not tell apart", "ignore:the motion tells")
+def test_a_given_count_frees_the_em_fields_before_the_final_refinement_and_fits_the_same(monkeypatch):
+    arm = make_arm(frames=9, grid=24)
+    freed = artiseg.fit(arm.volumes, 3)
+    seen = {}
+    original = engine.EMEngine.release_fields
+
+    def spy(self):
+        original(self)
+        seen["em"] = self.problem.fields
+        with pytest.raises(ValueError, match="not stored"):
+            self.em_problem.residuals(self.problem.points.new_zeros(1, 1, 3, 3), self.problem.points.new_zeros(1, 1, 3))
+
+    monkeypatch.setattr(engine.EMEngine, "release_fields", spy)
+    again = artiseg.fit(arm.volumes, 3)
+    assert seen["em"].nbytes == 0 and len(seen["em"]) == 9  # the same frames, nothing stored
+    monkeypatch.setattr(engine.EMEngine, "release_fields", lambda self: None)
+    kept = artiseg.fit(arm.volumes, 3)
+    for a in (again, kept):
+        assert torch.equal(a.labels, freed.labels) and torch.equal(a.poses, freed.poses)
+        assert torch.equal(a.posterior, freed.posterior)
+    merging = artiseg.fit(
+        arm.volumes, 3, config=artiseg.FitConfig(parts=artiseg.config.fit.PartsOptions(unidentified="merge"))
+    )
+    assert merging.labels.shape == freed.labels.shape  # merging runs EM again on the fields: they are kept

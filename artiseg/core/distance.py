@@ -225,6 +225,11 @@ class FrameFields:
         """The frames ``index`` (a frame, a slice, frame numbers, or a long tensor of them) of these."""
         return FrameFields(self.data, _select(self.rows, index))
 
+    def released(self) -> FrameFields:
+        """These frames with none of them stored: the same shape, the data freed (once nothing else holds it), every
+        read an error."""
+        return FrameFields(self.data.new_empty((0, *self.data.shape[1:])), (-1,) * len(self.rows))
+
     def dense(self) -> Tensor:
         """``(T, D, H, W)`` fields of these frames; a frame that is not stored is an error."""
         missing = [t for t, r in enumerate(self.rows) if r < 0]

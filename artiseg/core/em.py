@@ -45,6 +45,7 @@ def run_em(
     timings: dict[str, float] | None = None,
     final_problem: PoseProblem | None = None,
     initial: InitialGuess | None = None,
+    release_fields: bool = False,
 ) -> EMState:
     """Run the whole EM fit.
 
@@ -60,6 +61,8 @@ def run_em(
             ``problem``).
         initial: start from these labels and, optionally, poses (in the fit's internal frame) instead of the
             automatic start (``init.method``).
+        release_fields: free ``problem``'s fields before the final refinement, which reads ``final_problem``'s
+            (:meth:`~artiseg.core.engine.EMEngine.release_fields`): for a caller that runs no more EM on them.
 
     Returns:
         The final :class:`~artiseg.core.state.EMState` with ``R`` parts.
@@ -87,6 +90,8 @@ def run_em(
                  start.guessed, score, other_score)  # fmt: skip
         if other_score > score:
             state = other
+    if release_fields:
+        engine.release_fields()
     tic = time.perf_counter()
     state = engine.finish(state)
     timings["finish"] = time.perf_counter() - tic

@@ -28,6 +28,7 @@ from torch import Tensor
 
 from ..config.fit import FitConfig, HullFinal
 from .confidence import accumulate_squares
+from .distance import FrameFields
 from .estep import e_step
 from .likelihood import EvidenceSum, outlier_loglik, robust_loglik
 from .memory import release_freed
@@ -88,6 +89,16 @@ class EMEngine:
         if config.model.hull_final is HullFinal.STRICT and config.model.hull_penalty <= 0:
             log.warning("model.hull_final=strict does nothing while the hull term is off (model.hull_penalty=0); "
                         "it is for visual hulls: FitConfig.for_hulls(), artiseg fit --hulls")  # fmt: skip
+
+    def release_fields(self) -> None:
+        """Free the EM's fields (0.4 GB for 51 frames at 128^3), which :meth:`finish` does not read, for a fit that
+        runs no more EM on them. The problem is the caller's too: its fields are emptied there as well, and reading
+        them after is an error. The final problem's fields are kept."""
+        if self.final_problem is self.problem or not isinstance(self.problem.fields, FrameFields):
+            return
+        self.problem.fields = self.problem.fields.released()
+        assert isinstance(self.em_problem.fields, FrameFields)  # a selection of the same fields
+        self.em_problem = dataclasses.replace(self.em_problem, fields=self.em_problem.fields.released())
 
     def subproblem(self, frames: Tensor, problem: PoseProblem | None = None) -> PoseProblem:
         """``problem`` (default: EM's) on the ``frames`` ``(F,)``; its fields are read when used."""

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from ..checks import check_initial, check_parts, check_vector3, check_volumes, is_occupancy, machine_memory
-from ..config.fit import FitConfig, config_from_dict, config_to_dict
+from ..config.fit import FitConfig, Unidentified, config_from_dict, config_to_dict
 from ..errors import InputError, InputTypeError
 from ..io.volumes import VolumeSequence
 from .confidence import PartEvidence
@@ -107,9 +107,12 @@ def fit(
                 settled = choose_count(problem, final, flat, shape, parts, config, voxel=voxel,  # type: ignore[arg-type]
                                        timings=timings, progress=report)  # fmt: skip
             else:
+                # Only parts.unidentified="merge" runs EM again on the EM's fields: else they are freed before the
+                # final refinement (0.4 GB at 128^3 x 200 frames)
                 state = run_em(
                     problem, flat, shape, parts, config,  # type: ignore[arg-type]
                     voxel=voxel, progress=report, timings=timings, final_problem=final, initial=initial,
+                    release_fields=config.parts.unidentified is not Unidentified.MERGE,
                 )  # fmt: skip
                 settled = settle_parts(state, problem, final, flat, shape, config, voxel=voxel,  # type: ignore[arg-type]
                                        timings=timings)  # fmt: skip
