@@ -38,8 +38,8 @@ def _trim() -> Callable[[int], int] | None:
 
 def release_freed() -> bool:
     """Return the pages the C allocator holds freed to the system; whether the allocator could be asked. The
-    memory of live tensors and arrays is untouched, so results do not change; it costs about a millisecond per
-    hundred MB held freed."""
+    memory of live tensors and arrays is untouched, so results do not change. Measured cost: called at every
+    log message of a 96^3 x 100-frame, 30-part fit, the calls took 1.0 s of its 214 s."""
     trim = _trim()
     if trim is None:
         return False
