@@ -44,13 +44,26 @@ def test_bench_suite_writes_json_and_markdown(tmp_path):
     assert table[0].startswith("| case |") and len([line for line in table if line.startswith("| arm")]) == 2
 
 
-def _suite():
+def _script(name):
+    """The script ``scripts/<name>.py`` as a module, its ``main`` not run."""
     import importlib.util
 
-    spec = importlib.util.spec_from_file_location("bench_suite", SCRIPTS / "bench_suite.py")
-    suite = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(suite)
-    return suite
+    spec = importlib.util.spec_from_file_location(name, SCRIPTS / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _suite():
+    return _script("bench_suite")
+
+
+def run_here(monkeypatch, name, *args):
+    """``scripts/<name>.py ARGS`` in this process (a child would spend 5 s importing torch and trimesh again):
+    for a script that fits in its own process, unlike bench.py and bench_suite.py, which start children."""
+    module = _script(name)
+    monkeypatch.setattr(sys, "argv", [f"{name}.py", *map(str, args)])
+    assert module.main() == 0
 
 
 def test_bench_suite_spread_over_motion_seeds(monkeypatch, capsys):
@@ -92,10 +105,10 @@ def test_bench_suite_says_why_a_case_failed():
 
 
 @pytest.mark.parametrize("cameras", [[], ["--cameras", "6"]])
-def test_bench_kinematics_writes_every_true_joint(tmp_path, cameras):
+def test_bench_kinematics_writes_every_true_joint(tmp_path, monkeypatch, cameras):
     out = tmp_path / "kin.json"
     refine = [] if cameras else ["--refine"]
-    run("bench_kinematics.py", "--grid", "24", "--frames", "9", *cameras, *refine, "--json", str(out))
+    run_here(monkeypatch, "bench_kinematics", "--grid", "24", "--frames", "9", *cameras, *refine, "--json", out)
     (case,) = json.loads(out.read_text())
     assert case["case"] == "arm" and len(case["joints"]) == 2 and 0 <= case["types_right"] <= 2
     assert case["cameras"] == (6 if cameras else 0)
@@ -109,12 +122,13 @@ def test_bench_kinematics_writes_every_true_joint(tmp_path, cameras):
         assert "refined" not in case
 
 
-def test_bench_kinematics_from_the_truth_scores_the_joint_fits_alone(tmp_path):
+def test_bench_kinematics_from_the_truth_scores_the_joint_fits_alone(tmp_path, monkeypatch, capsys):
     out = tmp_path / "kin.json"
-    run("bench_kinematics.py", "--grid", "24", "--frames", "9", "--from-truth", "--json", str(out))
+    run_here(monkeypatch, "bench_kinematics", "--grid", "24", "--frames", "9", "--from-truth", "--json", out)
     (case,) = json.loads(out.read_text())
     assert case["from_truth"] and case["types_right"] == 2 and case["tree_edit_distance"] == 0
     assert all(j["position_voxel"] < 0.01 and j["axis_deg"] < 0.1 for j in case["joints"])
-    p = subprocess.run([sys.executable, str(SCRIPTS / "bench_kinematics.py"), "--from-truth", "--cameras", "6"],
-                       capture_output=True, text=True, timeout=60)  # fmt: skip
-    assert p.returncode == 2 and "leave out --cameras" in p.stderr
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        run_here(monkeypatch, "bench_kinematics", "--from-truth", "--cameras", "6")
+    assert stop.value.code == 2 and "leave out --cameras" in capsys.readouterr().err
