@@ -92,6 +92,28 @@ def test_merge_clusters_folds_an_isolated_cluster_instead_of_keeping_it():
     assert labels[0] == labels[1] == labels[2] != labels[3] == labels[4] == labels[5]
 
 
+def test_merge_clusters_weighs_misfit_per_voxel_so_a_small_link_outlasts_a_split_body():
+    import numpy as np
+
+    # A rigid body of four 100-voxel clusters (0-3), each tracked a little off: under another body cluster's motion
+    # a cluster misfits by 0.01 voxel^2 a voxel (1 summed). At the chain's end a 5-voxel link (4) moves on its own:
+    # under any body motion it misfits by 0.19 a voxel (0.95 summed, less than the body's 1). Summed, the link is
+    # the cheapest merge and two groups keep the body cut in two; per voxel the body's pieces merge first.
+    size = np.array([100.0, 100, 100, 100, 5])
+    per_voxel = np.full((5, 5), 0.01)
+    per_voxel[:, 4] = per_voxel[4, :4] = 0.19
+    np.fill_diagonal(per_voxel, 0.0)
+    cost = per_voxel * size[None, :]  # (motion, cluster) summed misfit
+    touch = np.zeros((5, 5), dtype=bool)
+    for i in range(4):
+        touch[i, i + 1] = touch[i + 1, i] = True
+    labels, pick = merge_clusters(cost, touch, 2, sizes=size)
+    assert labels[0] == labels[1] == labels[2] == labels[3] != labels[4]
+    assert pick[labels[4]] == 4  # the link keeps its own motion
+    summed, _ = merge_clusters(cost, touch, 2)  # the summed criterion, for contrast: the link joins the body
+    assert summed[3] == summed[4]
+
+
 @pytest.mark.parametrize(("frames", "stride"), [(41, 1), (81, 2), (201, 4)])
 def test_cluster_start_tracks_at_least_forty_steps(monkeypatch, frames, stride):
     vol = torch.zeros(frames, 12, 12, 12, dtype=torch.bool)

@@ -15,8 +15,9 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
   came one at a time, each followed by its own EM iterations (why the one-at-a-time order did so much worse there
   was not traced).
 * **kmeans** -- R k-means clusters of the frame-0 voxels, each tracked.
-* **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R
-  (:func:`merge_clusters`): on long trees of small links the staged start can spend a part on half of a rigid link.
+* **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R, the
+  pair whose shared motion misfits their voxels least per voxel first (:func:`merge_clusters`): on long trees of
+  small links the staged start can spend a part on half of a rigid link.
 * **best** (the default, chosen in :func:`artiseg.core.em.run_em`) -- staged and, when it guessed two or more parts
   (:attr:`Start.guessed`), clusters as well, each run to convergence; the one whose EM ends at the higher expected
   log-likelihood wins.
@@ -48,17 +49,31 @@ log = logging.getLogger("artiseg")
 _CLUSTER_STEPS = 40  # the cluster start tracks at least this many steps over the sequence
 
 
-def merge_clusters(cost: np.ndarray, touch: np.ndarray, target: int) -> tuple[np.ndarray, np.ndarray]:
+def merge_clusters(
+    cost: np.ndarray, touch: np.ndarray, target: int, sizes: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Greedy agglomeration of clusters by motion, down to ``target`` groups.
 
     Each group may move with the motion of any of its member clusters; merging two groups costs the misfit of the
-    best motion of either for both, minus their own. The touching pair that costs least merges first; a group
-    that touches no other (an empty cluster, an island of voxels) may merge with any group.
+    best motion of either for both, minus their own, per voxel of the two (with ``sizes``; summed without). The
+    touching pair that costs least merges first; a group that touches no other (an empty cluster, an island of
+    voxels) may merge with any group.
+
+    Per voxel, a small link whose motion misfits each of its voxels by much is kept apart from a large body whose
+    pieces' tracked motions differ by a little on each of many voxels; summed, the small link would be the cheaper
+    merge, and the parts left over would cut the body. On the suite's trees from exact volumes (64^3 x 41 frames,
+    motion seed 0) the cluster start's fits went from 0.783 to 0.962 of the decided voxels right (20-link creature),
+    0.605 to 0.775 (31-link insect) and 0.748 to 0.791 (30-link creature), default options. Of 11 of the four
+    robots' 12 scenes (motion seeds 0-2; a1's seed 2 not run) 5 came out the same, and on the others 0.822 to
+    0.902 and 0.745 to 0.867 (mini cheetah, seeds 0, 1), 0.684 to 0.803 (a1, seed 1), 0.885 to 0.905 and 0.911
+    to 0.905 (panda, seeds 0, 2; accuracy on all voxels 0.803 to 0.818, 0.736 to 0.776), 0.745 to 0.717 (xarm6,
+    seed 0). Carved hulls: see the README's suite.
 
     Args:
         cost: ``(C, C)`` summed misfit of cluster ``c`` (column) under cluster ``m``'s motion (row).
         touch: ``(C, C)`` bool, clusters that share a boundary.
         target: number of groups to keep.
+        sizes: ``(C,)`` voxels of each cluster: the merge cost per voxel (None: summed).
 
     Returns:
         ``(C,)`` the group 0..target-1 of every cluster, and ``(target,)`` the cluster whose motion each group keeps.
@@ -69,6 +84,7 @@ def merge_clusters(cost: np.ndarray, touch: np.ndarray, target: int) -> tuple[np
     motions = np.eye(n, dtype=bool)  # (motion, group): the motions a group may use
     group = np.arange(n)
     alive = np.ones(n, dtype=bool)
+    size = np.ones(n) if sizes is None else sizes.astype(np.float64).copy()
     while alive.sum() > target:
         idx = np.flatnonzero(alive)
         s, m = cost[:, idx], motions[:, idx]
@@ -79,6 +95,8 @@ def merge_clusters(cost: np.ndarray, touch: np.ndarray, target: int) -> tuple[np
         alone = ~near.any(1)
         allowed = pairs & (near | alone[:, None] | alone[None, :])
         delta = np.where(allowed, both - own[:, None] - own[None, :], np.inf)
+        if sizes is not None:
+            delta = delta / np.maximum(size[idx][:, None] + size[idx][None, :], 1.0)
         i, j = np.unravel_index(int(np.argmin(delta)), delta.shape)
         a, b = idx[i], idx[j]
         cost[:, a] += cost[:, b]
@@ -86,6 +104,7 @@ def merge_clusters(cost: np.ndarray, touch: np.ndarray, target: int) -> tuple[np
         touch[a] |= touch[b]
         touch[:, a] |= touch[:, b]
         group[group == b] = a
+        size[a] += size[b]
         alive[b] = False
     keep = np.flatnonzero(alive)
     labels = np.searchsorted(keep, group)
@@ -364,7 +383,8 @@ class Starts:
                 sq += sub.residuals(rot[f : f + 1], trans[f : f + 1])[0] ** 2 / len(fr)
             cost = sq @ onehot.T  # (motions, clusters): summed misfit of each cluster under each motion
             touch = self.engine.counts.touching(assign, clusters)  # (C, C): clusters that share a boundary
-        label, pick = merge_clusters(cost.double().cpu().numpy(), touch.cpu().numpy(), self.engine.parts)
+        sizes = onehot.sum(1).double().cpu().numpy()
+        label, pick = merge_clusters(cost.double().cpu().numpy(), touch.cpu().numpy(), self.engine.parts, sizes)
         lab = torch.from_numpy(label).to(assign.device)[assign]
         lam = torch.cat([pts.new_zeros(1, n), torch.nn.functional.one_hot(lab, self.engine.parts).T.to(pts.dtype)])
         idx = torch.from_numpy(pick).to(rot.device)
