@@ -68,7 +68,8 @@ def merge_clusters(
     0.902 and 0.745 to 0.867 (mini cheetah, seeds 0, 1), 0.684 to 0.803 (a1, seed 1), 0.885 to 0.905 and 0.911
     to 0.905 (panda, seeds 0, 2; accuracy on all voxels 0.803 to 0.818, 0.736 to 0.776), 0.745 to 0.717 (xarm6,
     seed 0). Carved hulls, seed 0: panda, a1 and the mini cheetah the same, xarm6 0.869 to 0.874 (its EPE
-    4.2 to 5.9 voxel), the 20-link creature 0.626 to 0.554.
+    4.2 to 5.9 voxel), the 20-link creature 0.626 to 0.554 on two threads and to 0.797 on one (the summed
+    cost: 0.626 on both).
 
     Args:
         cost: ``(C, C)`` summed misfit of cluster ``c`` (column) under cluster ``m``'s motion (row).
