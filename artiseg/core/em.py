@@ -79,9 +79,10 @@ def run_em(
         # left unexplained it guesses (splits the worst part at its far end). One guess, the last link of a chain,
         # is safe; with more its allocation is doubtful (robots: 2-8 guesses), so the cluster start runs too and the
         # start that ends at the higher expected log-likelihood of the data (the term the M-step maximises; the
-        # prior's terms left out) wins. On the benchmark's robots from exact volumes that is the cluster start on
-        # all 12 scenes, with motions far closer to the truth (EPE 0.4-1.7 voxel, against 0.4-8.2 under the earlier
-        # rule, which kept the start whose touching parts moved more distinctly). The likelihood does not
+        # prior's terms left out) wins. On the benchmark's robots from exact volumes that was the cluster start on
+        # all 12 scenes when it was measured (before merge_clusters' per-voxel cost), with motions far closer to the
+        # truth (EPE 0.4-1.7 voxel, against 0.4-8.2 under the earlier rule, which kept the start whose touching parts
+        # moved more distinctly). The likelihood does not
         # judge a staged start that did not guess: on the 32^3 arm a part spent on the elbow's non-rigid region
         # fits better than the hand does (0.66 accuracy against 0.95).
         _, other = _start_and_converge(engine, starts, InitMethod.CLUSTERS, None, timings)
