@@ -90,7 +90,10 @@ def test_a_given_count_frees_the_em_fields_before_the_final_refinement_and_fits_
     for a in (again, kept):
         assert torch.equal(a.labels, freed.labels) and torch.equal(a.poses, freed.poses)
         assert torch.equal(a.posterior, freed.posterior)
+    calls = []
+    monkeypatch.setattr(engine.EMEngine, "release_fields", lambda self: calls.append(self))
     merging = artiseg.fit(
         arm.volumes, 3, config=artiseg.FitConfig(parts=artiseg.config.fit.PartsOptions(unidentified="merge"))
     )
-    assert merging.labels.shape == freed.labels.shape  # merging runs EM again on the fields: they are kept
+    assert not calls  # merging runs EM again on the fields: they are kept
+    assert merging.labels.shape == freed.labels.shape

@@ -82,9 +82,8 @@ def run_em(
         # prior's terms left out) wins. On the benchmark's robots from exact volumes that was the cluster start on
         # all 12 scenes when it was measured (before merge_clusters' per-voxel cost), with motions far closer to the
         # truth (EPE 0.4-1.7 voxel, against 0.4-8.2 under the earlier rule, which kept the start whose touching parts
-        # moved more distinctly). The likelihood does not
-        # judge a staged start that did not guess: on the 32^3 arm a part spent on the elbow's non-rigid region
-        # fits better than the hand does (0.66 accuracy against 0.95).
+        # moved more distinctly). The likelihood does not judge a staged start that did not guess: on the 32^3 arm
+        # a part spent on the elbow's non-rigid region fits better than the hand does (0.66 accuracy against 0.95).
         _, other = _start_and_converge(engine, starts, InitMethod.CLUSTERS, None, timings)
         score, other_score = _objective(state), _objective(other)
         log.info("start staged (%d parts guessed): expected log-likelihood %.1f; start clusters: %.1f",
