@@ -143,7 +143,8 @@ def test_the_staged_start_counts_the_parts_it_had_to_guess():
 
 def test_the_staged_start_seeds_every_separate_unexplained_region_at_once():
     # A body with two arms sticking out on either side, the arms unexplained (label 0): one seed in each arm, the
-    # larger first, both attached to the body; capped at the parts left.
+    # larger first, both attached to the body, while parts are left over; when the regions would take every part
+    # left, the largest alone (the carved arm: a phantom region beside the forearm took the hand's part).
     vol = torch.zeros(3, 12, 12, 30, dtype=torch.bool)
     vol[:, 4:8, 4:8, 10:20] = True  # body
     vol[:, 5:7, 5:7, 0:10] = True  # the long arm (40 voxels)
@@ -154,8 +155,12 @@ def test_the_staged_start_seeds_every_separate_unexplained_region_at_once():
     post = torch.stack([(~body).float(), body.float()])
     state = EMState(rotation=torch.eye(3).expand(3, 1, 3, 3), translation=torch.zeros(3, 1, 3),
                     sigma=torch.ones(3, 1), alpha=torch.zeros(2), beta=torch.zeros(()), posterior=post)  # fmt: skip
-    seeds = starts.seeds(state, limit=2)
+    seeds = starts.seeds(state, limit=3)
     assert [(parent, guess) for _, parent, guess in seeds] == [(0, False), (0, False)]
     assert bool(seeds[0][0].any()) and not bool((seeds[0][0] & ~long_arm).any())
     assert bool(seeds[1][0].any()) and not bool((seeds[1][0] & ~short_arm).any())
-    assert len(starts.seeds(state, limit=1)) == 1 and bool((starts.seeds(state, limit=1)[0][0] & long_arm).any())
+    for limit in (2, 1):  # the parts run short: one at a time, the largest region first
+        (seed, parent, guess), *rest = starts.seeds(state, limit=limit)
+        assert not rest and (parent, guess) == (0, False)
+        assert bool(seed.any()) and not bool((seed & ~long_arm).any())
+

@@ -13,7 +13,11 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
   motion it would get alone, and a tree whose legs all hang off one body takes a round, not a part, at a time:
   the 19-link hexapod at 64^3 x 41 fits at accuracy 0.879 in a 15 s start, against 0.399 in 34 s when its parts
   came one at a time, each followed by its own EM iterations (why the one-at-a-time order did so much worse there
-  was not traced).
+  was not traced). When the sets would take every part left, only the largest is seeded: the parts then run
+  short, and the round's EM iterations may explain the smaller sets (by a new part's motion, or as label 0). On
+  the arm carved from 8 cameras the round seeded the 2192-voxel forearm and hand together with an 80-voxel set
+  beside them, which took the last part (accuracy 0.654, 0.750 on decided voxels); one at a time, the largest set
+  after the forearm's round (398 voxels) takes it (0.867, 0.994).
 * **kmeans** -- R k-means clusters of the frame-0 voxels, each tracked.
 * **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R, the
   pair whose shared motion misfits their voxels least per voxel first (:func:`merge_clusters`): on long trees of
@@ -230,7 +234,7 @@ class Starts:
             return []
         sizes = np.bincount(comp.ravel())[1:]
         order = np.argsort(-sizes, kind="stable")
-        log.debug("largest region: %d of %d voxels", int(sizes[order[0]]), int(mask.sum()))
+        log.debug("unexplained regions: %s of %d voxels", sizes[order[:8]].tolist(), int(mask.sum()))
         labels = comp.ravel()[flat]
         return [torch.from_numpy(labels == c + 1).to(mask.device) for c in order[:limit] if sizes[c] >= min_voxels]
 
@@ -239,8 +243,10 @@ class Starts:
         (None for the first) and whether it is a guess. One seed in each connected region the parts so far leave
         unexplained (of ``init.min_part_voxels`` or more, the largest first): such regions do not touch, so their
         parts are seeded and tracked alike whether they come one after another or together, and one round of
-        stage iterations follows them all. With nothing left unexplained, one guess: the worst-fitting part split
-        at its far end."""
+        stage iterations follows them all. Only while parts are left over for more regions than there are: when the
+        regions would take every part left, the largest alone is seeded, and the stage iterations that follow may
+        explain the others (the parts run short, so none is spent on a region that a new part's motion, or label 0,
+        takes anyway). With nothing left unexplained, one guess: the worst-fitting part split at its far end."""
         p = state.posterior
         n = p.shape[1]
         if p.shape[0] == 1:
@@ -249,6 +255,8 @@ class Starts:
         regions = self._components(p[0] > 0.5, min_voxels, limit)
         if not regions:
             return [self._split(state)]
+        if len(regions) == limit:  # the parts run short: one at a time
+            regions = regions[:1]
         out = []
         for region in regions:
             touching = self.engine.counts(region.to(p.dtype)[None])[0] > 0
