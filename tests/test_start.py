@@ -141,26 +141,38 @@ def test_the_staged_start_counts_the_parts_it_had_to_guess():
     assert starts.start(InitMethod.CLUSTERS).guessed == 0  # only the staged start guesses
 
 
-def test_the_staged_start_seeds_every_separate_unexplained_region_at_once():
-    # A body with two arms sticking out on either side, the arms unexplained (label 0): one seed in each arm, the
-    # larger first, both attached to the body, while parts are left over; when the regions would take every part
-    # left, the largest alone (the carved arm: a phantom region beside the forearm took the hand's part).
+def _body_and_arms(second: int):
+    """Starts of 3 parts on a body with a 40-voxel arm on one side and a ``second``-voxel one on the other, and the
+    state of one part holding the body, the arms unexplained (label 0); the voxel centres and the two arms' masks."""
     vol = torch.zeros(3, 12, 12, 30, dtype=torch.bool)
     vol[:, 4:8, 4:8, 10:20] = True  # body
     vol[:, 5:7, 5:7, 0:10] = True  # the long arm (40 voxels)
-    vol[:, 5:7, 5:7, 20:26] = True  # the short arm (24 voxels)
+    vol[:, 5:7, 5:7, 20 : 20 + second // 4] = True  # the other arm
     starts, pts = _starts(vol, 3)
     body = (pts[:, 2] >= 9.5) & (pts[:, 2] < 19.5)
-    long_arm, short_arm = pts[:, 2] < 9.5, pts[:, 2] >= 19.5
     post = torch.stack([(~body).float(), body.float()])
     state = EMState(rotation=torch.eye(3).expand(3, 1, 3, 3), translation=torch.zeros(3, 1, 3),
                     sigma=torch.ones(3, 1), alpha=torch.zeros(2), beta=torch.zeros(()), posterior=post)  # fmt: skip
-    seeds = starts.seeds(state, limit=3)
-    assert [(parent, guess) for _, parent, guess in seeds] == [(0, False), (0, False)]
-    assert bool(seeds[0][0].any()) and not bool((seeds[0][0] & ~long_arm).any())
-    assert bool(seeds[1][0].any()) and not bool((seeds[1][0] & ~short_arm).any())
-    for limit in (2, 1):  # the parts run short: one at a time, the largest region first
-        (seed, parent, guess), *rest = starts.seeds(state, limit=limit)
-        assert not rest and (parent, guess) == (0, False)
-        assert bool(seed.any()) and not bool((seed & ~long_arm).any())
+    return starts, state, pts[:, 2] < 9.5, pts[:, 2] >= 19.5
 
+
+def test_the_staged_start_seeds_every_separate_unexplained_region_at_once():
+    # One seed in each arm, the larger first, both attached to the body; capped at the parts left.
+    starts, state, long_arm, short_arm = _body_and_arms(24)
+    for limit in (3, 2):  # parts to spare, or just enough: both arms (alike in size) in one round
+        seeds = starts.seeds(state, limit=limit)
+        assert [(parent, guess) for _, parent, guess in seeds] == [(0, False), (0, False)]
+        assert bool(seeds[0][0].any()) and not bool((seeds[0][0] & ~long_arm).any())
+        assert bool(seeds[1][0].any()) and not bool((seeds[1][0] & ~short_arm).any())
+    (seed, _, _), *rest = starts.seeds(state, limit=1)
+    assert not rest and bool((seed & long_arm).any())
+
+
+def test_when_parts_run_short_a_round_leaves_regions_far_smaller_than_the_largest_for_later():
+    # A long arm and an 8-voxel nub (a fifth of it) unexplained: with parts to spare both are seeded; when they would
+    # take every part left, the arm alone (the carved arm: a phantom region beside the forearm took the hand's part).
+    starts, state, long_arm, nub = _body_and_arms(8)
+    assert len(starts.seeds(state, limit=3)) == 2
+    (seed, parent, guess), *rest = starts.seeds(state, limit=2)
+    assert not rest and (parent, guess) == (0, False)
+    assert bool(seed.any()) and not bool((seed & ~long_arm).any())

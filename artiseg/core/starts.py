@@ -13,11 +13,11 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
   motion it would get alone, and a tree whose legs all hang off one body takes a round, not a part, at a time:
   the 19-link hexapod at 64^3 x 41 fits at accuracy 0.879 in a 15 s start, against 0.399 in 34 s when its parts
   came one at a time, each followed by its own EM iterations (why the one-at-a-time order did so much worse there
-  was not traced). When the sets would take every part left, only the largest is seeded: the parts then run
-  short, and the round's EM iterations may explain the smaller sets (by a new part's motion, or as label 0). On
-  the arm carved from 8 cameras the round seeded the 2192-voxel forearm and hand together with an 80-voxel set
-  beside them, which took the last part (accuracy 0.654, 0.750 on decided voxels); one at a time, the largest set
-  after the forearm's round (398 voxels) takes it (0.867, 0.994).
+  was not traced). When the sets would take every part left, the parts run short, and only the sets of a
+  quarter of the largest one's size or more are seeded; the round's EM iterations may explain the smaller ones (by
+  a new part's motion, or as label 0). On the arm carved from 8 cameras the round seeded the 2192-voxel forearm and
+  hand together with an 80-voxel set beside them, which took the last part (accuracy 0.654, 0.750 on decided
+  voxels); now the largest set after the forearm's round (398 voxels) takes it (0.867, 0.994).
 * **kmeans** -- R k-means clusters of the frame-0 voxels, each tracked.
 * **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R, the
   pair whose shared motion misfits their voxels least per voxel first (:func:`merge_clusters`): on long trees of
@@ -49,6 +49,15 @@ from .state import EMState, InitialGuess, select_frames
 __all__ = ["Start", "Starts", "frames_read", "kmeans", "merge_clusters"]
 
 log = logging.getLogger("artiseg")
+
+# When the staged start's unexplained regions would take every part left, a round seeds only those of this share of
+# the largest one's size or more (Starts.seeds). Measured: on the arm carved from 8 cameras, an 80-voxel region
+# beside the 2192-voxel forearm and hand (3.6 %) took the hand's part when seeded with it; one at a time (a share of
+# 1) mended that but took the automatic count of the 7-link hexapod at 44^3 from 5 parts to 4 (accuracy 0.948 to
+# 0.915), whose 6 legs, alike in size, are fitted with fewer parts than legs at every candidate count; a quarter
+# applied to every round (parts short or not) cost the carved 20- and 31-link trees 0.11 and 0.18 of their decided
+# voxels, whose small regions are real links.
+_SHORT_ROUND_FRACTION = 0.25
 
 _CLUSTER_STEPS = 40  # the cluster start tracks at least this many steps over the sequence
 
@@ -243,10 +252,11 @@ class Starts:
         (None for the first) and whether it is a guess. One seed in each connected region the parts so far leave
         unexplained (of ``init.min_part_voxels`` or more, the largest first): such regions do not touch, so their
         parts are seeded and tracked alike whether they come one after another or together, and one round of
-        stage iterations follows them all. Only while parts are left over for more regions than there are: when the
-        regions would take every part left, the largest alone is seeded, and the stage iterations that follow may
-        explain the others (the parts run short, so none is spent on a region that a new part's motion, or label 0,
-        takes anyway). With nothing left unexplained, one guess: the worst-fitting part split at its far end."""
+        stage iterations follows them all. When the regions would take every part left, the parts run short, and
+        only the regions of at least :data:`_SHORT_ROUND_FRACTION` of the largest one's size are seeded: a large
+        region is more likely to hold several links that need parts, and the stage iterations that follow may explain
+        the small ones (by a new part's motion, or as label 0). With nothing left unexplained, one guess: the
+        worst-fitting part split at its far end."""
         p = state.posterior
         n = p.shape[1]
         if p.shape[0] == 1:
@@ -255,8 +265,9 @@ class Starts:
         regions = self._components(p[0] > 0.5, min_voxels, limit)
         if not regions:
             return [self._split(state)]
-        if len(regions) == limit:  # the parts run short: one at a time
-            regions = regions[:1]
+        if len(regions) == limit:  # the parts run short: only the regions of the largest one's size
+            least = _SHORT_ROUND_FRACTION * float(regions[0].sum())
+            regions = [r for r in regions if float(r.sum()) >= least]
         out = []
         for region in regions:
             touching = self.engine.counts(region.to(p.dtype)[None])[0] > 0
