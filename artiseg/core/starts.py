@@ -268,12 +268,10 @@ class Starts:
         if len(regions) == limit:  # the parts run short: only the regions of the largest one's size
             least = _SHORT_ROUND_FRACTION * float(regions[0].sum())
             regions = [r for r in regions if float(r.sum()) >= least]
-        out = []
-        for region in regions:
-            touching = self.engine.counts(region.to(p.dtype)[None])[0] > 0
-            mass = (p[1:] * (touching & ~region).to(p.dtype)).sum(1)
-            out.append((self._compact(region), int(mass.argmax()), False))
-        return out
+        inside = torch.stack(regions)  # (K, P)
+        beside = (self.engine.counts(inside.to(p.dtype)) > 0) & ~inside  # the voxels next to each region
+        parents = (beside.to(p.dtype) @ p[1:].T).argmax(1)  # (K,) the part most of them belong to
+        return [(self._compact(region), int(parent), False) for region, parent in zip(regions, parents.tolist())]
 
     def _split(self, state: EMState) -> tuple[Tensor, int, bool]:
         """Too little is unexplained: split the part that fits worst, at its end farthest from the other parts (a
