@@ -271,7 +271,8 @@ class Starts:
         inside = torch.stack(regions)  # (K, P)
         beside = (self.engine.counts(inside.to(p.dtype)) > 0) & ~inside  # the voxels next to each region
         parents = (beside.to(p.dtype) @ p[1:].T).argmax(1)  # (K,) the part most of them belong to
-        return [(self._compact(region), int(parent), False) for region, parent in zip(regions, parents.tolist())]
+        pairs = zip(regions, parents.tolist(), strict=True)
+        return [(self._compact(region), int(parent), False) for region, parent in pairs]
 
     def _split(self, state: EMState) -> tuple[Tensor, int, bool]:
         """Too little is unexplained: split the part that fits worst, at its end farthest from the other parts (a
