@@ -15,6 +15,7 @@ from artiseg.core.confidence import (
     merge_targets,
     merge_tests,
     neighbour_parts,
+    share_lower_bound,
     voxel_margins,
 )
 from artiseg.errors import InputError, ResultFileError
@@ -27,6 +28,42 @@ def test_voxel_margins_are_the_best_other_part_minus_the_own():
     assert m[:3].tolist() == [2.0, 1.0, 0.5] and torch.isnan(m[3])
     one = voxel_margins(squares[:1], torch.tensor([1, 1, 0, 1]))
     assert torch.isinf(one[0]) and torch.isnan(one[2])
+
+
+def test_share_lower_bound_is_the_wilson_interval_s_lower_end():
+    shares = torch.tensor([3 / 7, 300 / 700, 6 / 7, 1.0, 0.0, 0.5])
+    counts = torch.tensor([7, 700, 7, 10, 5, 0])
+    low = share_lower_bound(shares, counts, 1.0)
+    # by hand: (p + z^2/2n - z sqrt(p(1-p)/n + z^2/4n^2)) / (1 + z^2/n), z = 1
+    n, p = counts[:4].double(), shares[:4].double()
+    want = (p + 0.5 / n - torch.sqrt(p * (1 - p) / n + 0.25 / n**2)) / (1 + 1 / n)
+    torch.testing.assert_close(low[:4], want, rtol=1e-12, atol=0)
+    assert low[0] < 0.35 < low[1] < shares[1]  # 3 of 7 fails the default share, 300 of 700 passes it
+    assert low[3] < 1.0 and low[4] == 0 and low[5] == 0  # all decided of few voxels; none decided; an empty part
+    assert torch.equal(share_lower_bound(shares, counts, 0.0)[:5], shares[:5].double())  # z = 0: the shares
+    more = share_lower_bound(torch.full((3,), 0.5), torch.tensor([10, 100, 1000]), 1.0)
+    assert bool((more.diff() > 0).all()) and bool((more < 0.5).all())  # nearer the share with more voxels
+
+
+def test_the_automatic_count_scores_a_small_part_by_its_share_s_lower_bound():
+    # Two parts: 100 voxels all decided, and 7 voxels of which 3 are decided (a link cut into 7 and 19 voxels, as on
+    # the quadruped of 7): share 0.43 passes parts.decided_share 0.35, its Wilson bound 0.26 does not.
+    from artiseg.core.partcount import least_decided
+    from artiseg.core.state import EMState
+
+    own = torch.tensor([1] * 100 + [2] * 7)
+    squares = torch.zeros(2, 107, dtype=torch.float64)
+    squares[1, :100] = 1e9  # part 1's voxels: the other part's motion misfits them by far
+    squares[0, 100:103] = 1e9  # 3 of part 2's 7 voxels decided, 4 not (both motions fit them alike)
+    post = torch.nn.functional.one_hot(own, 3).T.float()
+    state = EMState(rotation=torch.eye(3).expand(6, 2, 3, 3), translation=torch.zeros(6, 2, 3), sigma=torch.ones(6, 2),
+                    alpha=torch.zeros(3), beta=torch.zeros(()), posterior=post, squares=squares)  # fmt: skip
+    config = artiseg.FitConfig()
+    assert config.parts.share_z == 1.0
+    score = least_decided(state, 6, config)
+    assert score == pytest.approx(0.2623, abs=1e-4) and score < config.parts.decided_share
+    raw = dataclasses.replace(config, parts=dataclasses.replace(config.parts, share_z=0.0))
+    assert least_decided(state, 6, raw) == pytest.approx(3 / 7)
 
 
 def test_decided_shares_weigh_the_margins_as_the_fit_weighs_frames():
@@ -55,8 +92,9 @@ def test_auto_keeps_the_largest_count_whose_parts_are_decided():
 def test_auto_finds_legs_of_a_few_percent_of_the_object():
     """A 7-link hexapod at 32^3 x 9: a 896-voxel body and legs of 14 to 18 voxels (1.4 to 1.8 % of the object).
     The staged start seeds a part in an unexplained region of at least init.min_part_voxels (1 %) of the object:
-    the fits of 2 and 3 parts take two legs (least decided 0.86, 0.88), that of 4 a piece of the body (0.12), and
-    auto keeps 3. With the former 3 % no leg was seeded, the 2-part fit cut the body in two (0.08) and auto chose 1
+    the fits of 2 and 3 parts take two legs (least decided 0.86, 0.88; at the shares' lower bound, which
+    parts="auto" reads, 0.68 and 0.68: a leg keeps 6 decided voxels of 7), that of 4 a piece of the body (0.12;
+    bound 0.04), and auto keeps 3. With the former 3 % no leg was seeded, the 2-part fit cut the body in two (0.08) and auto chose 1
     (accuracy 0.901, the body's share); measured 0.920 with 3 parts."""
     from artiseg.config.fit import FitConfig, InitOptions
     from artiseg.scenes import make_tree
@@ -223,8 +261,8 @@ def test_auto_chooses_the_parts_the_motion_shows(chain3, tmp_path):
     r, _ = _fit(vols, "auto", sp, max_parts=6)
     assert r.parts == 3, r.part_count
     pc = r.part_count
-    # 2, 3 and 4, the first whose least-decided part falls below parts.decided_share (measured: 0.86, 0.58 for 2
-    # and 3 parts; 0.21 for 4); 5 and 6 are never fitted
+    # 2, 3 and 4, the first whose least-decided part falls below parts.decided_share (measured, the share's lower
+    # bound: 0.84, 0.55 for 2 and 3 parts; 0.16 for 4); 5 and 6 are never fitted
     assert pc.chosen == 3 and pc.max_parts == 6 and [n for n, _ in pc.tried] == [2, 3, 4], pc
     assert artiseg.evaluate(r.labels, labels).accuracy >= 0.9  # 0.951, the fit with parts=3
     back = artiseg.FitResult.load(r.save(tmp_path / "r.npz"))

@@ -378,6 +378,12 @@ class PartsOptions:
             README): fits whose parts are whole links leave their least-decided part 0.47 to 0.99 decided, fits that
             cut a link in two (one part more than the truth; or too few frames to find the smallest link, so the
             count's spare part cuts another) 0 to 0.21; 0.35 lies between.
+        share_z: the share a part of ``n`` voxels is scored by is the lower end of the Wilson score interval of its
+            decided share, this many standard errors down (:func:`artiseg.core.confidence.share_lower_bound`): the
+            share of a small part is a proportion of few voxels. 0: the share as it is. With 1 the quadruped of 7
+            links at 48^3 x 21 chooses its 7 parts instead of 8 (its 8-part fit cut a 33-voxel link into 7 and 19
+            voxels, 3 of the 7 decided: 0.43 passes 0.35, its bound 0.26 does not); the nine other cases of
+            ``scripts/bench_partcount.py`` choose as before.
         merge_cost: voxel^2 per voxel and frame: two touching parts are told apart when one rigid motion fitted to
             both explains them worse than their own motions by at least this much, per voxel of the smaller part
             and per frame (:mod:`artiseg.core.confidence`); 0.1 is a relative motion of about 0.3 voxel RMS. It names
@@ -402,6 +408,7 @@ class PartsOptions:
 
     max_parts: int = 16
     decided_share: float = 0.35
+    share_z: float = 1.0
     merge_cost: float = 0.1
     merge_ratio: float = 0.0
     decided_margin: float = 1.0
@@ -414,7 +421,7 @@ class PartsOptions:
         _check(
             "parts", self,
             max_parts=(lambda v: 1 <= v <= MAX_PARTS, f"1..{MAX_PARTS}"), merge_cost=(_non_negative, ">= 0"),
-            decided_share=(lambda v: 0 <= v <= 1, "0..1"),
+            decided_share=(lambda v: 0 <= v <= 1, "0..1"), share_z=(lambda v: 0 <= v <= 10, "0..10"),
             merge_ratio=(_non_negative, ">= 0"),
             decided_margin=(_non_negative, ">= 0"), rounds=(_count0, f"0..{MAX_ITERATIONS}"),
         )  # fmt: skip

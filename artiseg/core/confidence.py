@@ -66,6 +66,7 @@ __all__ = [
     "accumulate_squares",
     "voxel_margins",
     "decided_shares",
+    "share_lower_bound",
     "neighbour_parts",
     "relative_motion",
     "merge_costs",
@@ -134,6 +135,30 @@ def decided_shares(squares: Tensor, own: Tensor, weight: float, decided_margin: 
     count = torch.bincount(index, minlength=parts + 1)[:parts].double()
     hits = torch.bincount(index, weights=decided, minlength=parts + 1)[:parts]
     return torch.where(count > 0, hits / count.clamp(min=1), torch.zeros_like(hits))
+
+
+def share_lower_bound(shares: Tensor, counts: Tensor, z: float) -> Tensor:
+    r"""The lower end of the Wilson score interval of proportions ``shares`` of ``counts`` trials, ``z`` standard
+    errors down:
+
+    .. math:: \frac{\hat p + \frac{z^2}{2n} - z \sqrt{\frac{\hat p (1 - \hat p)}{n} + \frac{z^2}{4n^2}}}{1 + \frac{z^2}{n}}
+
+    It stays in [0, 1], is ``shares`` itself for ``z = 0``, approaches it as ``n`` grows, and is 0 for a share of 0
+    (and for an empty part, ``n = 0``). ``parts="auto"`` scores each part's decided share by it
+    (:mod:`artiseg.core.partcount`): 3 decided voxels of 7 score 0.26 at ``z = 1``, 300 of 700 score 0.41.
+
+    Args:
+        shares: ``(R,)`` in [0, 1]; counts: ``(R,)`` trials (voxels) of each; z: >= 0.
+
+    Returns:
+        ``(R,)`` float64.
+    """
+    p, n = shares.double(), counts.double().clamp(min=1)
+    zz = z * z
+    centre = p + zz / (2 * n)
+    spread = z * torch.sqrt(p * (1 - p) / n + zz / (4 * n * n))
+    low = ((centre - spread) / (1 + zz / n)).clamp(0.0, 1.0)
+    return torch.where((counts > 0) & (p > 0), low, torch.zeros_like(low))
 
 
 def neighbour_parts(labels: Tensor, parts: int) -> Tensor:

@@ -3,12 +3,15 @@ r"""The parts the motion shows: the automatic part count, and merging what a giv
 ``fit(parts="auto", max_parts=N)`` scores each candidate count :math:`K` by the whole fit with :math:`K` parts
 (EM from the automatic start): the share of each part's voxels that its motion decides,
 
-.. math:: d_i(K) = \frac{|\{y \in i : w\,m(y) \ge m_0\}|}{|i|}, \qquad s(K) = \min_i d_i(K),
+.. math:: d_i(K) = \frac{|\{y \in i : w\,m(y) \ge m_0\}|}{|i|}, \qquad s(K) = \min_i L(d_i(K), |i|),
 
 with :math:`m(y)` the voxel margin of :mod:`artiseg.core.confidence` (how much better the voxel's own part's motion
 explains it than the best other part's, summed over frames), :math:`w` the weight the fit gives each frame
-(``model.evidence_frames`` / (T - 1): the sequence weighs as a few independent frames) and :math:`m_0` =
-``parts.decided_margin``. It keeps the largest :math:`K` with :math:`s(K) \ge` ``parts.decided_share`` (0.35).
+(``model.evidence_frames`` / (T - 1): the sequence weighs as a few independent frames), :math:`m_0` =
+``parts.decided_margin``, and :math:`L(d, n)` the lower end of the Wilson score interval of a share :math:`d` of
+:math:`n` voxels, ``parts.share_z`` (1) standard errors down
+(:func:`~artiseg.core.confidence.share_lower_bound`): a part of few voxels must be decided by a wider margin of its
+share. It keeps the largest :math:`K` with :math:`s(K) \ge` ``parts.decided_share`` (0.35).
 A real extra part makes its voxels decided; a part that cuts one link in two leaves the voxels of both pieces
 undecided, since each piece's motion explains the other's voxels as well, up to the voxelisation's artefacts that
 each piece fits (its margins do not grow with the weighed frames). The search runs upward from :math:`K = 2` and
@@ -40,6 +43,15 @@ The scores above were measured before the staged start seeded every separate une
 (``scripts/bench_partcount.py --cases quadruped7 hexapod7 hexapod7s1 hand16``, one thread): the quadruped of 7
 chooses 8 (accuracy 0.949, 0.989 on its decided voxels), the hexapod of 7 chooses 5 (0.948; it chose 4 at 0.915),
 the hexapod of seed 1 chooses 3 (0.922) and the hand 7 (0.652, 0.687 decided; it chose 5).
+
+The lower bound (``parts.share_z`` = 1; the curves above are of the shares as they are, ``share_z`` = 0) changes
+one choice of the ten cases of ``scripts/bench_partcount.py`` (one thread, the staged start of the rounds): the
+quadruped of 7 chooses **7**, its true count, not 8 (accuracy 0.942, 0.982 on the decided voxels, against 0.949,
+0.989 at 8). Its 8-part fit cut a 33-voxel link into 7 and 19 voxels, 3 of the 7 decided: 0.43 passes 0.35, its
+bound 0.26 does not; its 7-part fit scores 0.63 (bound 0.57). The least share and its bound, K = 2, 3, ...: the
+quadruped 0.75/0.72, 0.77/0.73, 0.78/0.74, 0.58/0.52, 0.67/0.60, 0.63/0.57, 0.43/0.26; the hand 0.91/0.87,
+0.67/0.61, 0.80/0.74, 0.72/0.67, 0.73/0.67, 0.52/0.50, 0.25/0.10 (it stops at 8 and chooses 7, as before); on the
+others the bound moves the least share by 0.01 to 0.11, and no count crosses 0.35.
 
 The score fails where a count's fit does not find a true part but cuts a large one in two. It did so on every extra
 part of the hexapod (a 2734-voxel body, legs of 47 to 67 voxels) while the start did not seed regions under 3 % of
@@ -79,7 +91,7 @@ import torch
 from torch import Tensor
 
 from ..config.fit import FitConfig
-from .confidence import PartEvidence, decided_shares, merge_targets, part_evidence
+from .confidence import PartEvidence, decided_shares, merge_targets, part_evidence, share_lower_bound
 from .em import run_em
 from .likelihood import frame_weights
 from .mstep import PoseProblem
@@ -137,8 +149,10 @@ def least_decided(state: EMState, frames: int, config: FitConfig) -> float:
     sequence: the least share of a part's voxels that the weighed margins decide."""
     assert state.squares is not None  # set by EMEngine.finish
     weight = float(frame_weights(frames - 1, config.model.evidence_frames, like=state.squares)[0])
-    shares = decided_shares(state.squares, _own(state), weight, config.parts.decided_margin)
-    return float(shares.min())
+    own = _own(state)
+    shares = decided_shares(state.squares, own, weight, config.parts.decided_margin)
+    voxels = torch.bincount(own, minlength=shares.shape[0] + 1)[1:]
+    return float(share_lower_bound(shares, voxels, config.parts.share_z).min())
 
 
 def settle_parts(
