@@ -115,8 +115,9 @@ class PartCount:
         tried: ``(parts, identified parts)`` of every fit it ran, in order (upward from 2 parts, at most
             ``max_parts``).
         max_parts: the most parts it could choose.
-        scores: the score of each fit of ``tried``, the least share of a part's voxels that the motion decides
-            (:mod:`artiseg.core.partcount`); empty in files written before it was recorded.
+        scores: the score of each fit of ``tried``, the least share of a part's voxels that the motion decides,
+            each share taken at its lower confidence bound (``parts.share_z``; :mod:`artiseg.core.partcount`); empty
+            in files written before it was recorded.
     """
 
     chosen: int
