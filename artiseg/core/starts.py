@@ -265,7 +265,7 @@ class Starts:
         regions = self._components(p[0] > 0.5, min_voxels, limit)
         if not regions:
             return [self._split(state)]
-        if len(regions) == limit:  # the parts run short: only the regions of the largest one's size
+        if len(regions) == limit:  # the parts run short: only regions of a quarter of the largest one's size or more
             least = _SHORT_ROUND_FRACTION * float(regions[0].sum())
             regions = [r for r in regions if float(r.sum()) >= least]
         inside = torch.stack(regions)  # (K, P)
