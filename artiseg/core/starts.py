@@ -234,9 +234,9 @@ class Starts:
         dist = (points - points[centre]).norm(dim=-1) / self.engine.voxel
         return region & (dist <= self.engine.config.init.seed_radius * float(depth[centre]))
 
-    def _components(self, mask: Tensor, min_voxels: int, limit: int) -> list[Tensor]:
+    def _components(self, mask: Tensor, min_voxels: int, limit: int) -> list[tuple[Tensor, int]]:
         """The ``limit`` largest 26-connected components ``(P,)`` bool of ``mask`` of ``min_voxels`` or more, largest
-        first (ties in grid order)."""
+        first (ties in grid order), each with its voxel count."""
         grid, flat = self._grid(mask)
         comp, count = ndimage.label(grid, structure=np.ones((3, 3, 3), dtype=bool))
         if not count:
@@ -245,7 +245,8 @@ class Starts:
         order = np.argsort(-sizes, kind="stable")
         log.debug("unexplained regions: %s of %d voxels", sizes[order[:8]].tolist(), int(mask.sum()))
         labels = comp.ravel()[flat]
-        return [torch.from_numpy(labels == c + 1).to(mask.device) for c in order[:limit] if sizes[c] >= min_voxels]
+        return [(torch.from_numpy(labels == c + 1).to(mask.device), int(sizes[c])) for c in order[:limit]
+                if sizes[c] >= min_voxels]  # fmt: skip
 
     def seeds(self, state: EMState, limit: int) -> list[tuple[Tensor, int | None, bool]]:
         """The seeds of the next parts, at most ``limit``: for each, voxels ``(P,)`` bool, the part it is attached to
@@ -262,12 +263,12 @@ class Starts:
         if p.shape[0] == 1:
             return [(self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None, False)]
         min_voxels = max(8, int(self.engine.config.init.min_part_voxels * n))
-        regions = self._components(p[0] > 0.5, min_voxels, limit)
-        if not regions:
+        found = self._components(p[0] > 0.5, min_voxels, limit)
+        if not found:
             return [self._split(state)]
-        if len(regions) == limit:  # the parts run short: only regions of a quarter of the largest one's size or more
-            least = _SHORT_ROUND_FRACTION * float(regions[0].sum())
-            regions = [r for r in regions if float(r.sum()) >= least]
+        if len(found) == limit:  # the parts run short: only regions of a quarter of the largest one's size or more
+            found = [(r, size) for r, size in found if size >= _SHORT_ROUND_FRACTION * found[0][1]]
+        regions = [r for r, _ in found]
         inside = torch.stack(regions)  # (K, P)
         beside = (self.engine.counts(inside.to(p.dtype)) > 0) & ~inside  # the voxels next to each region
         parents = (beside.to(p.dtype) @ p[1:].T).argmax(1)  # (K,) the part most of them belong to
