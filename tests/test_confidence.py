@@ -94,8 +94,10 @@ def test_auto_finds_legs_of_a_few_percent_of_the_object():
     The staged start seeds a part in an unexplained region of at least init.min_part_voxels (1 %) of the object:
     the fits of 2 and 3 parts take two legs (least decided 0.86, 0.88; at the shares' lower bound, which
     parts="auto" reads, 0.68 and 0.68: a leg keeps 6 decided voxels of 7), that of 4 a piece of the body (0.12;
-    bound 0.04), and auto keeps 3. With the former 3 % no leg was seeded, the 2-part fit cut the body in two (0.08) and auto chose 1
-    (accuracy 0.901, the body's share); measured 0.920 with 3 parts."""
+    bound 0.04), and auto keeps 3; measured 0.9185 with 3 parts. With the former 3 % floor no leg reaches it: no leg
+    was seeded, the 2-part fit cut the body in two (0.08) and auto chose 1 (accuracy 0.901, the body's share), until
+    the regions under the floor were seeded before a split; now the 2-part fit takes a leg there too (0.68),
+    measured 2 parts, 0.908."""
     from artiseg.config.fit import FitConfig, InitOptions
     from artiseg.scenes import make_tree
 
@@ -116,8 +118,9 @@ def test_auto_finds_legs_of_a_few_percent_of_the_object():
     majority = {int(torch.mode(tree.labels[r.labels == p]).values) for p in (1, 2, 3)}
     assert len(majority) == 3 and 1 in majority, majority  # the body and two different legs
     assert artiseg.evaluate(r.labels, tree.labels).accuracy > body + 0.01
-    old = auto(FitConfig(init=InitOptions(min_part_voxels=0.03)))
-    assert old.parts == 1 and old.part_count.scores[0] < 0.35, old.part_count
+    floor = auto(FitConfig(init=InitOptions(min_part_voxels=0.03)))
+    assert floor.parts >= 2 and floor.part_count.scores[0] >= 0.35, floor.part_count
+    assert artiseg.evaluate(floor.labels, tree.labels).accuracy > body
 
 
 def test_neighbours_are_parts_that_share_a_face():

@@ -176,3 +176,25 @@ def test_when_parts_run_short_a_round_leaves_regions_far_smaller_than_the_larges
     (seed, parent, guess), *rest = starts.seeds(state, limit=2)
     assert not rest and (parent, guess) == (0, False)
     assert bool(seed.any()) and not bool((seed & ~long_arm).any())
+
+
+def test_a_region_under_the_floor_is_seeded_before_a_part_is_split():
+    # A 2000-voxel body and a 16-voxel arm left unexplained: the arm is under the 1 % floor (20 voxels) but holds
+    # 8 or more, so it seeds the next part, attached to the body, instead of a split of the body. It counts as a
+    # guess (init.method=best then runs the cluster start too), as a split does.
+    vol = torch.zeros(3, 14, 14, 30, dtype=torch.bool)
+    vol[:, 2:12, 2:12, 4:24] = True  # body
+    vol[:, 6:8, 6:8, 24:28] = True  # arm
+    starts, pts = _starts(vol, 2)
+    arm = pts[:, 2] >= 23.5
+    post = torch.stack([arm.float(), (~arm).float()])
+    state = EMState(rotation=torch.eye(3).expand(3, 1, 3, 3), translation=torch.zeros(3, 1, 3),
+                    sigma=torch.ones(3, 1), alpha=torch.zeros(2), beta=torch.zeros(()), posterior=post)  # fmt: skip
+    assert int(arm.sum()) == 16 < int(0.01 * len(pts)) + 1
+    (seed, parent, guess), *rest = starts.seeds(state, limit=1)
+    assert not rest and (parent, guess) == (0, True)
+    assert bool(seed.any()) and not bool((seed & ~arm).any())
+    post = torch.stack([(arm & (pts[:, 0] < 6.5) & (pts[:, 1] < 6.5)).float(), (~arm).float()])  # 4 voxels: too few
+    post[1] = 1 - post[0]
+    (seed, parent, guess), *rest = starts.seeds(dataclasses.replace(state, posterior=post), limit=1)
+    assert not rest and guess and bool((seed & ~arm).any())  # nothing of 8 voxels left: the body split

@@ -75,8 +75,9 @@ def run_em(
     first = InitMethod.STAGED if method is InitMethod.BEST else method
     start, state = _start_and_converge(engine, starts, first, initial, timings)
     if method is InitMethod.BEST and initial is None and start.guessed >= _GUESSES:
-        # The staged start seeds each part where the motions found so far leave voxels unexplained; with nothing
-        # left unexplained it guesses (splits the worst part at its far end). One guess, the last link of a chain,
+        # The staged start seeds each part where the motions found so far leave voxels unexplained; with no region
+        # of init.min_part_voxels left it guesses (seeds a smaller region, or splits the worst part at its far
+        # end). One guess, the last link of a chain,
         # is safe; with more its allocation is doubtful (robots: 2-8 guesses), so the cluster start runs too and the
         # start that ends at the higher expected log-likelihood of the data (the term the M-step maximises; the
         # prior's terms left out) wins. On the benchmark's robots from exact volumes that was the cluster start on
@@ -84,6 +85,13 @@ def run_em(
         # truth (EPE 0.4-1.7 voxel, against 0.4-8.2 under the earlier rule, which kept the start whose touching parts
         # moved more distinctly). The likelihood does not judge a staged start that did not guess: on the 32^3 arm
         # a part spent on the elbow's non-rigid region fits better than the hand does (0.66 accuracy against 0.95).
+        # Nor does it judge every guessing one: the staged start is the better fit of the 7-link hexapod at 44^3 x 15
+        # (7 parts: accuracy 0.973 against the cluster start's 0.778) and of the 31-link insect at 64^3 x 30 (0.821
+        # against 0.659), yet the cluster start ends higher on both (pieces of the large body, each under its own
+        # motion, fit the voxelisation's artefacts: their voxels' mean squared residual 0.28 against 0.41 voxel^2 on
+        # the hexapod), as it does on the panda and the mini cheetah (64^3 x 41), where it is the better fit (0.818
+        # against 0.695, 0.813 against 0.561). The share of decided voxels, which chooses the part count, prefers
+        # the staged start on all four, so it does not judge either.
         _, other = _start_and_converge(engine, starts, InitMethod.CLUSTERS, None, timings)
         score, other_score = _objective(state), _objective(other)
         log.info("start staged (%d parts guessed): expected log-likelihood %.1f; start clusters: %.1f",

@@ -6,9 +6,10 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
 * **staged** -- one part for the whole object is tracked frame to frame (each tracked frame warm-started from the
   last, with Cauchy weights so it locks onto the dominant motion); a few EM iterations follow, in which label 0
   takes the voxels that this one motion does not explain. Each 26-connected set of unexplained voxels (of
-  ``init.min_part_voxels`` or more, the largest first) seeds a part (when none is left, the worst-fitting part is
-  split at its far end, a guess); each new part's motion is tracked the same way, each frame warm-started by carrying
-  its last pose along with the motion of the part it is attached to; a few EM iterations follow the round. Repeat
+  ``init.min_part_voxels`` or more, the largest first) seeds a part; when no set reaches that floor, the sets of 8
+  voxels or more do, and only when none is left is the worst-fitting part split at its far end, a guess. Each new
+  part's motion is tracked the same way, each frame warm-started by carrying its last pose along with the motion
+  of the part it is attached to; a few EM iterations follow the round. Repeat
   until there are R parts. The sets of one round do not touch, so seeding them together gives each the seed and
   motion it would get alone, and a tree whose legs all hang off one body takes a round, not a part, at a time:
   the 19-link hexapod at 64^3 x 41 fits at accuracy 0.879 in a 15 s start, against 0.399 in 34 s when its parts
@@ -58,6 +59,10 @@ log = logging.getLogger("artiseg")
 # applied to every round (parts short or not) cost the carved 20- and 31-link trees 0.11 and 0.18 of their decided
 # voxels, whose small regions are real links.
 _SHORT_ROUND_FRACTION = 0.25
+
+# The fewest voxels a region must hold to seed a part (the fewest a part may hold, :func:`artiseg.checks.check_parts`);
+# Starts.seeds falls back to it when no region reaches init.min_part_voxels.
+_MIN_SEED_VOXELS = 8
 
 _CLUSTER_STEPS = 40  # the cluster start tracks at least this many steps over the sequence
 
@@ -146,8 +151,8 @@ class Start:
     Attributes:
         state: the first :class:`~artiseg.core.state.EMState`, with all R parts.
         method: how it was made (None: from an :class:`~artiseg.core.state.InitialGuess`).
-        guessed: the parts the staged start seeded by splitting a part, with nothing left unexplained (0 for the
-            other starts).
+        guessed: the parts the staged start seeded by splitting a part, with nothing left unexplained, or in a
+            region under ``init.min_part_voxels`` (0 for the other starts).
     """
 
     state: EMState
@@ -250,20 +255,31 @@ class Starts:
 
     def seeds(self, state: EMState, limit: int) -> list[tuple[Tensor, int | None, bool]]:
         """The seeds of the next parts, at most ``limit``: for each, voxels ``(P,)`` bool, the part it is attached to
-        (None for the first) and whether it is a guess. One seed in each connected region the parts so far leave
-        unexplained (of ``init.min_part_voxels`` or more, the largest first): such regions do not touch, so their
-        parts are seeded and tracked alike whether they come one after another or together, and one round of
-        stage iterations follows them all. When the regions would take every part left, the parts run short, and
-        only the regions of at least :data:`_SHORT_ROUND_FRACTION` of the largest one's size are seeded: a large
-        region is more likely to hold several links that need parts, and the stage iterations that follow may explain
-        the small ones (by a new part's motion, or as label 0). With nothing left unexplained, one guess: the
-        worst-fitting part split at its far end."""
+        (None for the first) and whether it is a guess (a split, or a region under the floor). One seed in each
+        connected region the parts so far leave unexplained, of ``init.min_part_voxels`` or more, the largest first:
+        such regions do not touch, so their parts are seeded and tracked alike whether they come one after another or
+        together, and one round of stage iterations follows them all. When the regions would take every part left,
+        the parts run short, and only the regions of at least :data:`_SHORT_ROUND_FRACTION` of the largest one's size
+        are seeded: a large region is more likely to hold several links that need parts, and the stage iterations
+        that follow may explain the small ones (by a new part's motion, or as label 0).
+
+        When no region reaches the floor, the regions of :data:`_MIN_SEED_VOXELS` or more are seeded the same way:
+        the floor keeps a round to the regions that stand out, but a region that the parts so far still leave
+        unexplained after a round's EM is evidence of a part, where a split is a guess. The 7-link hexapod at 44^3 x
+        15 (a 2734-voxel body, legs of 47 to 67 voxels) left two legs' 29 and 25 voxels under its 30-voxel floor, and
+        the staged start spent its 6th and 7th parts on splitting the body (accuracy 0.598 and 0.778), against 0.962
+        and 0.973 when those regions are seeded. Such seeds count as guesses (:attr:`Start.guessed`), so
+        ``init.method=best`` still runs the cluster start beside them. With nothing of 8 voxels left unexplained,
+        one guess: the worst-fitting part split at its far end."""
         p = state.posterior
         n = p.shape[1]
         if p.shape[0] == 1:
             return [(self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None, False)]
-        min_voxels = max(8, int(self.engine.config.init.min_part_voxels * n))
+        min_voxels = max(_MIN_SEED_VOXELS, int(self.engine.config.init.min_part_voxels * n))
         found = self._components(p[0] > 0.5, min_voxels, limit)
+        weak = not found  # none at the floor: a region under it is still evidence, where a split is a guess
+        if weak:
+            found = self._components(p[0] > 0.5, _MIN_SEED_VOXELS, limit)
         if not found:
             return [self._split(state)]
         if len(found) == limit:  # the parts run short: only regions of a quarter of the largest one's size or more
@@ -273,7 +289,7 @@ class Starts:
         beside = (self.engine.counts(inside.to(p.dtype)) > 0) & ~inside  # the voxels next to each region
         parents = (beside.to(p.dtype) @ p[1:].T).argmax(1)  # (K,) the part most of them belong to
         pairs = zip(regions, parents.tolist(), strict=True)
-        return [(self._compact(region), int(parent), False) for region, parent in pairs]
+        return [(self._compact(region), int(parent), weak) for region, parent in pairs]
 
     def _split(self, state: EMState) -> tuple[Tensor, int, bool]:
         """Too little is unexplained: split the part that fits worst, at its end farthest from the other parts (a
