@@ -53,6 +53,12 @@ quadruped 0.75/0.72, 0.77/0.73, 0.78/0.74, 0.58/0.52, 0.67/0.60, 0.63/0.57, 0.43
 0.67/0.61, 0.80/0.74, 0.72/0.67, 0.73/0.67, 0.52/0.50, 0.25/0.10 (it stops at 8 and chooses 7, as before); on the
 others the bound moves the least share by 0.01 to 0.11, and no count crosses 0.35.
 
+Since the staged start seeds regions under ``init.min_part_voxels`` before it splits a part, the hexapod of 7 chooses
+6, the count its volumes tell apart (accuracy 0.962, 0.969 decided; its 6-part fit had split the body, 0.598), and
+the other cases choose as before. A pairwise score (each part's share decided against each other part on its own,
+the least over pairs) lifts the chain of 4's 4-part fit from 0.25 to 0.52, but its 5-part fit (a 9-voxel piece of
+the last link under its own motion) to 0.51 as well, and takes xarm6 from 4 to 5: measured, left out.
+
 The score fails where a count's fit does not find a true part but cuts a large one in two. It did so on every extra
 part of the hexapod (a 2734-voxel body, legs of 47 to 67 voxels) while the start did not seed regions under 3 % of
 the object (``init.min_part_voxels``, now 1 %): the parts of each fit were all mostly body (s = 0.11, 0.10, 0.04, 0
