@@ -77,9 +77,9 @@ def run_em(
     if method is InitMethod.BEST and initial is None and start.guessed >= _GUESSES:
         # The staged start seeds each part where the motions found so far leave voxels unexplained; with no region
         # of init.min_part_voxels left it guesses (seeds a smaller region, or splits the worst part at its far
-        # end). One guess, the last link of a chain,
-        # is safe; with more its allocation is doubtful (robots: 2-8 guesses), so the cluster start runs too and the
-        # start that ends at the higher expected log-likelihood of the data (the term the M-step maximises; the
+        # end). One guess, the last link of a chain, is safe; with more its allocation is doubtful (robots: 2-8
+        # guesses), so the cluster start runs too and the start that ends at the higher expected log-likelihood of
+        # the data (the term the M-step maximises; the
         # prior's terms left out) wins. On the benchmark's robots from exact volumes that was the cluster start on
         # all 12 scenes when it was measured (before merge_clusters' per-voxel cost), with motions far closer to the
         # truth (EPE 0.4-1.7 voxel, against 0.4-8.2 under the earlier rule, which kept the start whose touching parts
@@ -91,7 +91,7 @@ def run_em(
         # motion, fit the voxelisation's artefacts: their voxels' mean squared residual 0.28 against 0.41 voxel^2 on
         # the hexapod), as it does on the panda and the mini cheetah (64^3 x 41), where it is the better fit (0.818
         # against 0.695, 0.813 against 0.561). The share of decided voxels, which chooses the part count, prefers
-        # the staged start on all four, so it does not judge either.
+        # the staged start on all four, so it does not judge either (the README has a fifth case).
         _, other = _start_and_converge(engine, starts, InitMethod.CLUSTERS, None, timings)
         score, other_score = _objective(state), _objective(other)
         log.info("start staged (%d parts guessed): expected log-likelihood %.1f; start clusters: %.1f",

@@ -276,10 +276,10 @@ class Starts:
         if p.shape[0] == 1:
             return [(self._compact(torch.ones(n, dtype=torch.bool, device=p.device)), None, False)]
         min_voxels = max(_MIN_SEED_VOXELS, int(self.engine.config.init.min_part_voxels * n))
-        found = self._components(p[0] > 0.5, min_voxels, limit)
-        weak = not found  # none at the floor: a region under it is still evidence, where a split is a guess
-        if weak:
-            found = self._components(p[0] > 0.5, _MIN_SEED_VOXELS, limit)
+        found = self._components(p[0] > 0.5, _MIN_SEED_VOXELS, limit)  # largest first: those at the floor lead
+        strong = [(r, size) for r, size in found if size >= min_voxels]
+        weak = not strong  # none at the floor: a region under it is still evidence, where a split is a guess
+        found = found if weak else strong
         if not found:
             return [self._split(state)]
         if len(found) == limit:  # the parts run short: only regions of a quarter of the largest one's size or more
