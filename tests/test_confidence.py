@@ -72,6 +72,8 @@ def test_decided_shares_weigh_the_margins_as_the_fit_weighs_frames():
     assert decided_shares(squares, own, 1.0, 1.0).tolist() == [1.0, 1.0]
     assert decided_shares(squares, own, 0.25, 1.0).tolist() == [0.0, 1.0]  # part 1: 0.75 and 0.5 < 1
     assert decided_shares(squares, torch.tensor([1, 1, 1, 1, 0]), 1.0, 1.0).tolist() == [0.5, 0.0]  # 2: empty
+    shares, counts = decided_shares(squares, torch.tensor([1, 1, 1, 1, 0]), 1.0, 1.0, return_counts=True)
+    assert shares.tolist() == [0.5, 0.0] and counts.tolist() == [4.0, 0.0]  # label 0 counts for no part
     assert decided_shares(squares[:1], torch.tensor([1, 1, 0, 1, 1]), 0.01, 1.0).tolist() == [1.0]  # one part
 
 

@@ -54,6 +54,7 @@ Shape:
 from __future__ import annotations
 
 import dataclasses
+from typing import Literal, overload
 
 import torch
 from torch import Tensor
@@ -112,7 +113,17 @@ def voxel_margins(squares: Tensor, own: Tensor) -> Tensor:
     return torch.where(inside, others - mine, out)
 
 
-def decided_shares(squares: Tensor, own: Tensor, weight: float, decided_margin: float) -> Tensor:
+@overload
+def decided_shares(
+    squares: Tensor, own: Tensor, weight: float, decided_margin: float, *, return_counts: Literal[False] = False
+) -> Tensor: ...
+@overload
+def decided_shares(
+    squares: Tensor, own: Tensor, weight: float, decided_margin: float, *, return_counts: Literal[True]
+) -> tuple[Tensor, Tensor]: ...
+def decided_shares(
+    squares: Tensor, own: Tensor, weight: float, decided_margin: float, *, return_counts: bool = False
+) -> Tensor | tuple[Tensor, Tensor]:
     r"""The share of each part's voxels that its motion decides, with the margins weighed as the fit weighs frames.
 
     The margin :math:`m(y)` (module docstring) sums the frames as they are, so it grows with the number of frames;
@@ -125,16 +136,20 @@ def decided_shares(squares: Tensor, own: Tensor, weight: float, decided_margin: 
     Args:
         squares: ``(R, P)`` summed squared residuals (voxel\ :sup:`2`); own: ``(P,)`` labels 0..R.
         weight: each frame's weight in the fit; decided_margin: voxel\ :sup:`2`.
+        return_counts: also return each part's voxel count (as ``torch.unique`` does), for
+            :func:`share_lower_bound`.
 
     Returns:
-        ``(R,)`` float64 in [0, 1] (0 for an empty part; 1 for a single part, whose margin is infinite).
+        ``(R,)`` float64 in [0, 1] (0 for an empty part; 1 for a single part, whose margin is infinite), and with
+        ``return_counts`` the ``(R,)`` float64 voxel counts.
     """
     parts = squares.shape[0]
     decided = (voxel_margins(squares, own) * weight >= decided_margin).double()  # NaN at label 0 compares False
     index = (own.clamp(min=1) - 1).masked_fill(own == 0, parts)  # label 0 to a spare bin
     count = torch.bincount(index, minlength=parts + 1)[:parts].double()
     hits = torch.bincount(index, weights=decided, minlength=parts + 1)[:parts]
-    return torch.where(count > 0, hits / count.clamp(min=1), torch.zeros_like(hits))
+    shares = torch.where(count > 0, hits / count.clamp(min=1), torch.zeros_like(hits))
+    return (shares, count) if return_counts else shares
 
 
 def share_lower_bound(shares: Tensor, counts: Tensor, z: float) -> Tensor:

@@ -155,9 +155,7 @@ def least_decided(state: EMState, frames: int, config: FitConfig) -> float:
     sequence: the least share of a part's voxels that the weighed margins decide."""
     assert state.squares is not None  # set by EMEngine.finish
     weight = float(frame_weights(frames - 1, config.model.evidence_frames, like=state.squares)[0])
-    own = _own(state)
-    shares = decided_shares(state.squares, own, weight, config.parts.decided_margin)
-    voxels = torch.bincount(own, minlength=shares.shape[0] + 1)[1:]
+    shares, voxels = decided_shares(state.squares, _own(state), weight, config.parts.decided_margin, return_counts=True)
     return float(share_lower_bound(shares, voxels, config.parts.share_z).min())
 
 
