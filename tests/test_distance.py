@@ -177,3 +177,38 @@ def test_kept_voxels_counts_the_blocks_within_reach_of_the_object():
     padded[: occ.shape[0], : occ.shape[1], : occ.shape[2]] = grown
     blocks = padded.reshape(nb[0], BLOCK, nb[1], BLOCK, nb[2], BLOCK).any(axis=(1, 3, 5))
     assert kept_voxels(occ, 2.5) == int(blocks.sum()) * BLOCK**3
+
+
+def _scipy_sdf(occ: np.ndarray, spacing: tuple[float, float, float], band: float) -> np.ndarray:
+    from scipy import ndimage
+
+    h, limit = 0.5 * min(spacing), band * min(spacing)
+    inside = ndimage.distance_transform_edt(occ, sampling=spacing)
+    outside = ndimage.distance_transform_edt(~occ, sampling=spacing)
+    return np.clip(np.where(occ, inside - h, -(outside - h)), -limit, None)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_signed_distance_is_the_exact_euclidean_transform(seed):
+    # The torch transform (shifts within the band outside, within the object's depth inside) against scipy's exact
+    # EDT: random blobs touching the grid's edges, anisotropic spacing, a ball deeper than the band (a second pass
+    # inside) and one a voxel thin, in one sequence. Distances are float32 square roots of sums of squares.
+    from scipy import ndimage
+
+    rng = np.random.default_rng(seed)
+    shape = tuple(int(n) for n in rng.integers(14, 34, 3))
+    spacing = (1.0, 1.0, 1.0) if seed == 0 else tuple(float(s) for s in rng.choice([0.6, 1.0, 1.7], 3))
+    band = float(rng.choice([2.0, 3.5, 6.0]))
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1) * np.array(spacing)
+    centre = np.array(shape) * np.array(spacing) / 2
+    frames = [
+        ndimage.binary_opening(rng.random(shape) < 0.6),  # blobs, many touching the edges
+        np.linalg.norm(idx - centre, axis=-1) <= 0.45 * min(np.array(shape) * np.array(spacing)),  # deep ball
+        np.zeros(shape, dtype=bool),
+    ]
+    frames[2][shape[0] // 2, 2:-2, 3] = True  # a line one voxel thin
+    occ = np.stack(frames)
+    ours = signed_distance(torch.from_numpy(occ), spacing, band=band).double().numpy()
+    ref = np.stack([_scipy_sdf(f, spacing, band) for f in occ])
+    top = float(np.abs(ref).max())
+    assert np.abs(ours - ref).max() <= 4 * float(np.finfo(np.float32).eps) * top

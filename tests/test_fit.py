@@ -430,8 +430,9 @@ def test_the_final_refinement_a_frame_at_a_time_gives_the_fit_of_all_frames_at_o
 
 def test_an_em_iteration_a_frame_at_a_time_gives_the_iteration_of_all_frames_at_once(monkeypatch):
     # EMEngine.iterate streams the EM frames' data term: each frame's noise levels and inlier responsibilities are
-    # its own (bit-identical); the evidence is summed in another order (float32), so the posterior and the M-step's
-    # poses agree to that rounding
+    # its own, but grid_sample's vectorised loops split a chunk of frames otherwise than one frame, so a residual
+    # may differ by a float32 rounding (one voxel of 5,000 here moved its responsibility by 6e-8); the evidence is
+    # summed in another order (float32), so the posterior and the M-step's poses agree to that rounding
     import artiseg.core.engine as engine
     from artiseg.config.fit import config_from_dict
     from artiseg.core.distance import signed_distance
@@ -453,9 +454,9 @@ def test_an_em_iteration_a_frame_at_a_time_gives_the_iteration_of_all_frames_at_
     whole = eng.iterate(state)
     monkeypatch.setattr(engine, "_EM_SAMPLES", 1)  # one frame a chunk
     chunked = eng.iterate(state)
-    assert torch.equal(whole.sigma, chunked.sigma)
+    assert torch.allclose(whole.sigma, chunked.sigma, rtol=1e-5, atol=0)  # a mean of some 1,000 squares a part
     assert whole.inlier is not None and chunked.inlier is not None and chunked.inlier.shape == (8, 3, len(flat))
-    assert torch.equal(whole.inlier, chunked.inlier)
+    assert torch.allclose(whole.inlier, chunked.inlier, rtol=0, atol=1e-5)  # responsibilities in [0, 1]
     # evidence: float32 sums of some 10 nats over 8 frames in another order, through a softmax
     assert torch.allclose(whole.posterior, chunked.posterior, atol=1e-4)
     # poses: Gauss-Newton on weights that differ by that much (translations in voxels)

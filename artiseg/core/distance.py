@@ -10,6 +10,12 @@ Float input is read as the paper's unsigned distance ``V`` (``V > 0`` inside) an
 Outside the hull, distances are computed within a band and clamped beyond it: only points near the surface
 ever sample there.
 
+The distances are exact (Euclidean, to voxel centres, anisotropic spacing included) and made with torch on the
+volumes' device: the separable transform of Saito and Toriwaki, each axis a minimum over shifted copies within the
+distance that is needed (the band outside; inside, the object's depth, found by a first pass), on the box of the
+object and the band only, a few frames at a time. Its cost grows with the box's voxels times the band and the
+object's depth, not with the grid.
+
 A fit holds its fields compactly. :func:`fit_fields` makes its two sets in one pass over the frames, a chunk of
 frames at a time: the EM's (smoothed to ``distance.smooth``), float32 but only for the frames the start and EM read
 (:class:`FrameFields`), and the final refinement's (``final_smooth``) of every frame, kept only in the blocks of
@@ -24,50 +30,178 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy import ndimage
 from torch import Tensor
 
 from ..checks import check_vector3, check_volumes, is_occupancy
 from .memory import release_freed
 
+_INT16_STEPS = 32767  # int16 fixed point: a frame's values are q * step, |q| <= 32767
+CHUNK_VOXELS = 1 << 24  # voxels of float32 fields made or materialised at once (64 MB)
+BLOCK = 8  # the edge of the blocks BlockFields keeps
+
 __all__ = ["signed_distance", "gaussian_smooth", "FrameFields", "BlockFields", "fit_fields", "kept_voxels"]
 
 
-def _frame_sdf(
-    frame: np.ndarray, occupancy: bool, spacing: np.ndarray, band: float, smooth: float, out: np.ndarray
-) -> None:
-    """Write one frame's signed distance into ``out`` (float32, the frame's shape)."""
-    inside = frame > 0 if not occupancy else frame.astype(bool)
-    h = 0.5 * float(spacing.min())
-    band_world = band * float(spacing.min())
-    out.fill(-band_world)
-    # Crop to the object's box plus the band (and the smoothing support): the rest is clamped anyway.
-    margin = int(np.ceil(band + 3 * smooth)) + 2
-    nz = (
-        np.nonzero(inside.any(axis=(1, 2)))[0],
-        np.nonzero(inside.any(axis=(0, 2)))[0],
-        np.nonzero(inside.any(axis=(0, 1)))[0],
-    )
-    box = tuple(
-        slice(max(int(a[0]) - margin, 0), min(int(a[-1]) + margin + 1, n)) for a, n in zip(nz, frame.shape, strict=True)
-    )
-    crop = inside[box]
-    sampling = tuple(float(s) for s in spacing)
+def _min_plus(g: Tensor, dim: int, reach: int, step: float) -> Tensor:
+    """``min over |k| <= reach`` of ``g`` shifted by ``k`` samples along ``dim`` plus ``(k step)^2``: one stage of
+    the separable squared distance transform (Saito and Toriwaki), within ``reach`` samples."""
+    n = g.shape[dim]
+    out = g.clone()
+    tmp = torch.empty_like(g)
+    for k in range(1, min(reach, n - 1) + 1):
+        c, m = (k * step) ** 2, n - k
+        for src, dst in ((k, 0), (0, k)):  # the voxel k further on, then the one k before
+            shifted = torch.add(g.narrow(dim, src, m), c, out=tmp.narrow(dim, 0, m))
+            o = out.narrow(dim, dst, m)
+            torch.minimum(o, shifted, out=o)
+    return out
+
+
+def _nearest_along(target: Tensor, dim: int, reach: int) -> Tensor:
+    """Distance in samples along ``dim`` from every voxel to the nearest True voxel of ``target`` on its line, exact
+    up to ``reach`` (beyond it, at least the true one and more than ``reach``). Steps of 1, 2, 4, ... samples: a
+    line's distance is the sum of such steps, so ``log2(reach)`` shifts instead of ``reach``."""
+    d = torch.where(target, 0.0, float("inf"))
+    n, step, covered = target.shape[dim], 1, 0
+    tmp = torch.empty_like(d)
+    while covered < reach and step < n:
+        m = n - step
+        for src, dst in ((step, 0), (0, step)):
+            shifted = torch.add(d.narrow(dim, src, m), float(step), out=tmp.narrow(dim, 0, m))
+            o = d.narrow(dim, dst, m)
+            torch.minimum(o, shifted, out=o)  # in place: a step may build on this step's own updates (still true)
+        covered += step
+        step *= 2
+    return d
+
+
+def _squared_distance(target: Tensor, spacing: Sequence[float], reach: float) -> Tensor:
+    """``(F, D, H, W)`` float32 squared world distance from every voxel to the nearest True voxel of ``target``
+    (within the array: nothing beyond it counts), exact wherever that distance is at most ``reach`` (world units);
+    elsewhere the squared distance to some True voxel (``inf`` if none is within ``reach`` along the axes), so at
+    least the true one and more than ``reach^2``.
+
+    The separable transform, each axis minimised over offsets within ``reach``: the nearest True voxel of a point at
+    distance ``d <= reach`` lies within ``d / spacing`` samples of it along every axis. The cost is ``reach`` shifts
+    of the box an axis, not the grid's length."""
+    g = (_nearest_along(target, 1, int(math.ceil(reach / spacing[0]))) * spacing[0]).square_()
+    for dim, s in zip((2, 3), spacing[1:], strict=True):
+        g = _min_plus(g, dim, int(math.ceil(reach / s)), s)
+    return g
+
+
+def _inside_distance(inside: Tensor, spacing: Sequence[float], guess: float) -> tuple[Tensor, float]:
+    """``(F, D, H, W)`` exact world distance from every voxel of ``inside`` to the nearest voxel that is not, and the
+    largest of them. Tried within ``guess``; where some voxel lies further, its squared distance found bounds every
+    voxel's (the transform's values are distances to real voxels), so a second pass within that is exact."""
+    outside = ~inside
+    reach, exact = guess, False
+    while True:
+        g = _squared_distance(outside, spacing, reach)
+        top = float(g.max())  # over the inside: the outside voxels read 0
+        if exact or top <= reach * reach:
+            return g.sqrt_(), math.sqrt(top)
+        exact = math.isfinite(top)  # then the next pass, within the bound, is exact
+        reach = math.sqrt(top) * (1 + 1e-6) if exact else 2 * reach
+
+
+def _sdf_box(
+    frames: Tensor, inner: tuple[slice, slice, slice], occupancy: bool, spacing: Sequence[float], band: float,
+    smooth: float, depth: float,
+) -> tuple[Tensor, float]:  # fmt: skip
+    """Signed distance ``(F, d, h, w)`` float32 of a box of frames ``(F, d, h, w)`` (:func:`_tiles`), and the largest
+    inside distance.
+
+    ``inner`` (a box within it) holds every object voxel of the frames with a margin of the band and a voxel: the
+    distances within it are those of the whole grid, and the rest of the box, read by the smoothing, is the band
+    value. ``depth``: a guess of the largest inside distance (world units; the previous box's)."""
+    inside = frames[(slice(None), *inner)]
+    inside = inside > 0 if not occupancy else inside.bool()
+    h = 0.5 * min(spacing)
+    band_world = band * min(spacing)
     if occupancy:
-        d_in = ndimage.distance_transform_edt(crop, sampling=sampling)
+        d_in, depth = _inside_distance(inside, spacing, depth or band_world)
     else:
-        d_in = frame[box].astype(np.float64)
-    d_out = ndimage.distance_transform_edt(~crop, sampling=sampling)
-    sdf = np.where(crop, d_in - h, -(d_out - h))
-    np.clip(sdf, -band_world, None, out=sdf)
+        d_in = frames[(slice(None), *inner)].float()
+    d_out = _squared_distance(inside, spacing, band_world + h).sqrt_()
+    sdf = frames.new_full(frames.shape, -band_world, dtype=torch.float32)
+    sdf[(slice(None), *inner)] = torch.where(inside, d_in - h, h - d_out).clamp_(min=-band_world)
     if smooth > 0:
-        sdf = ndimage.gaussian_filter(sdf, sigma=[smooth * float(spacing.min()) / s for s in spacing], mode="nearest")
-    out[box] = sdf
+        sdf = _smooth_frames(sdf, smooth, torch.tensor(spacing, dtype=torch.float64))
+    return sdf, depth
+
+
+def _boxes(volumes: Tensor, margin: int) -> list[tuple[slice, slice, slice]]:
+    """Each frame's box: the bounding box of its object (the nonzero voxels of ``volumes`` ``(T, D, H, W)``) grown
+    by ``margin`` voxels and clipped to the grid. Every frame must hold an object voxel
+    (:func:`~artiseg.checks.check_volumes`). One read to the host a chunk of frames."""
+    grid = volumes.shape[1:]
+    step = max(1, CHUNK_VOXELS // max(volumes[0].numel(), 1))
+    flags: list[list[np.ndarray]] = [[], [], []]
+    for s in range(0, volumes.shape[0], step):
+        chunk = volumes[s : s + step]
+        occupied = chunk if chunk.dtype == torch.bool else chunk != 0
+        rows = occupied.amax(3)  # (F, D, H): the lines along the last axis that hold some
+        for axis, plane in enumerate((rows.amax(2), rows.amax(1), occupied.amax(2).amax(1))):
+            flags[axis].append(plane.cpu().numpy())  # (F, n): which planes across the axis hold object voxels
+    planes = [np.concatenate(f) for f in flags]
+    boxes = []
+    for t in range(volumes.shape[0]):
+        box = []
+        for f, n in zip(planes, grid, strict=True):
+            nz = np.flatnonzero(f[t])
+            box.append(slice(max(int(nz[0]) - margin, 0), min(int(nz[-1]) + margin + 1, n)))
+        boxes.append(tuple(box))
+    return boxes  # type: ignore[return-value]
+
+
+Box = tuple[slice, slice, slice]
+
+
+def _chunks(boxes: list[Box], budget: int) -> list[tuple[int, int, Box]]:
+    """Consecutive frames grouped under the union of their boxes, ``(start, stop, box)``, each group's frames times
+    its box's voxels at most ``budget`` (one frame at least)."""
+
+    def union(a: tuple[slice, ...], b: tuple[slice, ...]) -> tuple[slice, slice, slice]:
+        return tuple(slice(min(x.start, y.start), max(x.stop, y.stop)) for x, y in zip(a, b, strict=True))  # type: ignore[return-value]
+
+    def size(box: tuple[slice, ...]) -> int:
+        return math.prod(s.stop - s.start for s in box)
+
+    out: list[tuple[int, int, Box]] = []
+    start, box = 0, boxes[0]
+    for t in range(1, len(boxes)):
+        grown = union(box, boxes[t])
+        if (t + 1 - start) * size(grown) > budget:
+            out.append((start, t, box))
+            start, box = t, boxes[t]
+        else:
+            box = grown
+    out.append((start, len(boxes), box))
+    return out
+
+
+def _tiles(volumes: Tensor, band: float, smooth: float, align: int = 1) -> list[tuple[slice, Box, Box]]:
+    """The pieces a sequence's fields are made in: ``(frames, box, inner)``. Consecutive frames share the union of
+    their objects' boxes grown by the band and a voxel (``inner``, relative to ``box``), at most about
+    ``CHUNK_VOXELS / 4`` voxels a piece; ``box`` is that grown further by the smoothing's reach (three standard
+    deviations and a voxel), its lower corner on a multiple of ``align`` (clipped to the grid throughout)."""
+    grid = volumes.shape[1:]
+    edt = int(math.ceil(band + 0.5)) + 1  # samples: at least the band and half a voxel in world units on every axis
+    reach = int(math.ceil(3 * smooth)) + 1 if smooth > 0 else 0
+    tiles = []
+    for start, stop, inner in _chunks(_boxes(volumes, edt), CHUNK_VOXELS // 4):
+        box = tuple(
+            slice(max(s.start - reach, 0) // align * align, min(s.stop + reach, n))
+            for s, n in zip(inner, grid, strict=True)
+        )
+        rel = tuple(slice(s.start - o.start, s.stop - o.start) for s, o in zip(inner, box, strict=True))
+        tiles.append((slice(start, stop), box, rel))
+    return tiles  # type: ignore[return-value]
 
 
 def signed_distance(
@@ -76,7 +210,6 @@ def signed_distance(
     *,
     band: float = 6.0,
     smooth: float = 0.0,
-    workers: int | None = None,
 ) -> Tensor:
     """Signed distance fields of a volume sequence.
 
@@ -86,7 +219,6 @@ def signed_distance(
         spacing: ``(3,)`` voxel size in world units, array-axis order.
         band: outside distances are computed up to ``band`` voxels and clamped there.
         smooth: Gaussian smoothing of the result, standard deviation in voxels (0: none).
-        workers: threads used over frames (default: torch.get_num_threads()).
 
     Returns:
         ``(T, D, H, W)`` float32 signed distance in world units, positive inside, on the input's device.
@@ -98,22 +230,13 @@ def signed_distance(
         (2.5, -0.5)
     """
     volumes = check_volumes(volumes, frames=1)
-    spacing_np = check_vector3(spacing, "spacing", positive=True).numpy()
-    frames = volumes.detach().cpu().numpy()
-    out = torch.empty(frames.shape, dtype=torch.float32)  # written in place: one copy of the fields, not two
-    _sdf_frames(frames, is_occupancy(volumes), spacing_np, band, smooth, out.numpy(), workers)
-    return out.to(volumes.device)
-
-
-def _sdf_frames(
-    frames: np.ndarray, occupancy: bool, spacing: np.ndarray, band: float, smooth: float, out: np.ndarray,
-    workers: int | None,
-) -> None:  # fmt: skip
-    """Write the signed distance of every frame of ``frames`` ``(T, D, H, W)`` into ``out``, ``workers`` threads
-    over frames (default: torch.get_num_threads())."""
-    workers = workers or min(torch.get_num_threads(), len(frames))
-    with ThreadPoolExecutor(max_workers=max(workers, 1)) as pool:
-        list(pool.map(lambda t: _frame_sdf(frames[t], occupancy, spacing, band, smooth, out[t]), range(len(frames))))
+    sp = tuple(float(s) for s in check_vector3(spacing, "spacing", positive=True))
+    out = torch.full(volumes.shape, -band * min(sp), dtype=torch.float32, device=volumes.device)
+    occupancy = is_occupancy(volumes)
+    depth = 0.0
+    for frames, box, inner in _tiles(volumes, band, smooth):
+        out[(frames, *box)], depth = _sdf_box(volumes[(frames, *box)], inner, occupancy, sp, band, smooth, depth)
+    return out
 
 
 def gaussian_smooth(fields: Tensor, sigma: float, spacing: Tensor | tuple[float, float, float] | float = 1.0) -> Tensor:
@@ -154,11 +277,6 @@ def _smooth_frames(fields: Tensor, sigma: float, sp: Tensor) -> Tensor:
             acc.add_(padded.narrow(axis, k, n), alpha=float(kernel[k]))
         out = acc
     return out
-
-
-_INT16_STEPS = 32767  # int16 fixed point: a frame's values are q * step, |q| <= 32767
-CHUNK_VOXELS = 1 << 24  # voxels of float32 fields made or materialised at once (64 MB)
-BLOCK = 8  # the edge of the blocks BlockFields keeps
 
 
 def _select(rows: tuple[int, ...], index: int | slice | Sequence[int] | Tensor) -> tuple[int, ...]:
@@ -329,20 +447,30 @@ def _steps(fields: Tensor) -> Tensor:
     return fields.abs().flatten(1).amax(1).clamp(min=torch.finfo(fields.dtype).tiny) / _INT16_STEPS
 
 
-def _blocks(fields: Tensor, fill: float) -> tuple[Tensor, Tensor, Tensor, list[int]]:
-    """Float32 ``fields`` ``(F, D, H, W)`` as :class:`BlockFields` keeps them: ``(blocks, scale, place, counts)``,
+def _blocks(
+    fields: Tensor, fill: float, corner: tuple[int, int, int] = (0, 0, 0), grid: tuple[int, int, int] | None = None
+) -> tuple[Tensor, Tensor, Tensor, list[int]]:
+    """Float32 ``fields`` ``(F, d, h, w)`` as :class:`BlockFields` keeps them: ``(blocks, scale, place, counts)``,
     ``counts[k]`` the blocks kept of frame ``k``: those with a value further than half a step from ``fill`` (a
-    block left out reads ``fill``, so every voxel is within half a step of its value, plus float32 rounding)."""
+    block left out reads ``fill``, so every voxel is within half a step of its value, plus float32 rounding).
+
+    ``fields`` may be a box of the frames, whose lower corner is the block ``corner`` of a ``grid`` ``(D, H, W)``
+    (default: the fields' own shape) and outside which the frames read ``fill``: ``place`` then indexes the grid's
+    blocks."""
     b, f, (d, h, w) = BLOCK, fields.shape[0], fields.shape[1:]
     nb = [-(-n // b) for n in (d, h, w)]
     padded = fields.new_full((f, nb[0] * b, nb[1] * b, nb[2] * b), fill)
     padded[:, :d, :h, :w] = fields
     cells = padded.view(f, nb[0], b, nb[1], b, nb[2], b).permute(0, 1, 3, 5, 2, 4, 6).reshape(f, -1, b, b, b)
-    step = _steps(fields)
+    step = _steps(fields).clamp(min=abs(fill) / _INT16_STEPS)  # the frame outside the box reads fill
     keep = (cells - fill).abs().flatten(2).amax(2) > step.view(-1, 1) / 2  # (F, blocks a frame)
     frame, place = torch.nonzero(keep, as_tuple=True)
     kept = cells[frame, place] / step[frame].view(-1, 1, 1, 1)
     blocks = torch.round(kept).clamp_(-_INT16_STEPS, _INT16_STEPS).to(torch.int16)
+    if grid is not None:  # the box's blocks among the grid's
+        whole = [-(-n // b) for n in grid]
+        z, y, x = place // (nb[1] * nb[2]), place // nb[2] % nb[1], place % nb[2]
+        place = ((z + corner[0]) * whole[1] + y + corner[1]) * whole[2] + x + corner[2]
     return blocks, step[frame], place, keep.sum(1).tolist()
 
 
@@ -377,39 +505,41 @@ def fit_fields(
     if not checked:
         volumes = check_volumes(volumes, frames=1)
     sp = check_vector3(spacing, "spacing", positive=True)
+    sp_t = tuple(float(s) for s in sp)
     frames, device = volumes.shape[0], volumes.device
     keep = sorted({int(t) for t in keep})
     if any(t < 0 or t >= frames for t in keep):
         raise ValueError(f"keep: frames {keep} outside 0..{frames - 1}")
-    source = volumes.detach().cpu().numpy()
     occupancy = is_occupancy(volumes)
     grid = tuple(volumes.shape[1:])
-    fill = -band * float(sp.min())
+    fill = -band * min(sp_t)
     extra = math.sqrt(max(smooth**2 - final_smooth**2, 0.0))
-    em = torch.empty((len(keep), *grid), dtype=torch.float32, device=device)
-    final = None if compact else torch.empty((frames, *grid), dtype=torch.float32, device=device)
+    em = torch.full((len(keep), *grid), fill, dtype=torch.float32, device=device)
+    final = None if compact else torch.full((frames, *grid), fill, dtype=torch.float32, device=device)
     parts: list[tuple[Tensor, Tensor, Tensor]] = []
     counts: list[int] = []
     row_of = {t: k for k, t in enumerate(keep)}
-    chunk = max(1, CHUNK_VOXELS // max(volumes[0].numel(), 1), min(torch.get_num_threads(), frames))
-    scratch = torch.empty((min(chunk, frames), *grid), dtype=torch.float32)
-    for start in range(0, frames, chunk):
-        stop = min(start + chunk, frames)
-        out = scratch[: stop - start]
-        _sdf_frames(source[start:stop], occupancy, sp.numpy(), band, final_smooth, out.numpy(), None)
-        values = out.to(device)
+    # Each piece's box holds the reach of the final smoothing and the EM's further one (of at most ``smooth`` in
+    # all): the fields beyond it read the band value, as on the whole grid. Its corner lies on the blocks' grid.
+    depth = 0.0
+    for frames_, box, inner in _tiles(volumes, band, max(smooth, final_smooth), align=BLOCK):
+        start, stop = frames_.start, frames_.stop
+        values, depth = _sdf_box(volumes[(frames_, *box)], inner, occupancy, sp_t, band, final_smooth, depth)
         if final is None:
-            blocks, scale, place, kept = _blocks(values, fill)
+            corner = (box[0].start // BLOCK, box[1].start // BLOCK, box[2].start // BLOCK)
+            blocks, scale, place, kept = _blocks(values, fill, corner, grid)  # type: ignore[arg-type]
             parts.append((blocks, scale, place))
             counts.extend(kept)
         else:
-            final[start:stop] = values
+            final[(slice(start, stop), *box)] = values
         picked = [t for t in range(start, stop) if t in row_of]
         if picked:
             local = torch.tensor([t - start for t in picked], device=device)
-            rows = torch.tensor([row_of[t] for t in picked], device=device)
-            em[rows] = _smooth_frames(values.index_select(0, local), extra, sp) if extra > 0 else values[local]
-        release_freed()  # the thread pool's and the chunk's temporaries (artiseg.core.memory)
+            chosen = values.index_select(0, local)
+            em[row_of[picked[0]] : row_of[picked[-1]] + 1][(slice(None), *box)] = (
+                _smooth_frames(chosen, extra, sp) if extra > 0 else chosen
+            )
+        release_freed()  # the chunk's temporaries (artiseg.core.memory)
     em_fields = FrameFields(em, tuple(row_of.get(t, -1) for t in range(frames)))
     if final is not None:
         return em_fields, FrameFields.of(final)
