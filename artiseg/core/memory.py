@@ -2,7 +2,7 @@
 
 A fit allocates and frees many tensors of 1-64 MB a chunk of frames at a time. glibc's allocator keeps what is
 freed: past the first free of a large block it serves every request below 32 MiB from its heaps (one per thread
-that allocates: the distance fields are computed in a thread pool), and a heap only shrinks from its top. The
+that allocates: torch's own threads among them), and a heap only shrinks from its top. The
 freed holes stay resident, so the resident set of a long fit grows by hundreds of MB more than its tensors hold
 (a 128^3 x 200-frame, 30-part fit held 1.36 GB of tensors in a resident set of 2.43 GB when it built its result;
 ``malloc_trim`` brought that to 1.74 GB). :func:`release_freed` asks the allocator to return every free page, as
