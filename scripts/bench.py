@@ -294,8 +294,10 @@ def main() -> int:
     d = rows["default"]
     print("timings (default): " + ", ".join(f"{k} {v:.2f} s" for k, v in d["timings"].items()))
     print(f"raw work: one grid_sample pass over {d['samples']:,} samples (T x R x P) takes {d['grid_sample_s']:.3f} s "
-          f"({d['grid_sample_fwd_bwd_s']:.3f} s with its backward); the fit costs {d['wall_s'] / d['grid_sample_s']:.0f} "
-          f"such passes. Warping the whole grid instead would take {d['whole_grid_warp_s']:.2f} s a pass.")  # fmt: skip
+          f"({d['grid_sample_fwd_bwd_s']:.3f} s with its backward); the fit costs "
+          f"{d['wall_s'] / d['grid_sample_fwd_bwd_s']:.0f} such passes with their backward (issue 17's bare passes; "
+          f"{d['wall_s'] / d['grid_sample_s']:.0f} forward only). Warping the whole grid instead would take "
+          f"{d['whole_grid_warp_s']:.2f} s a pass.")  # fmt: skip
     if not args.robot and not args.tree and not args.cameras:  # issue 2's targets are about the arm's exact volumes
         targets = {"accuracy >= 0.98": d["accuracy"] >= 0.98, "EPE <= 0.5 voxel": d["epe"] <= 0.5,
                    "fit <= 30 s": d["wall_s"] <= 30, "peak memory <= 2 GB": d["peak_rss_mb"] <= 2048}  # fmt: skip
