@@ -45,6 +45,8 @@ BLOCK = 8  # the edge of the blocks BlockFields keeps
 
 __all__ = ["signed_distance", "gaussian_smooth", "FrameFields", "BlockFields", "fit_fields", "kept_voxels"]
 
+Box = tuple[slice, slice, slice]  # a box of a grid, (D, H, W) order
+
 
 def _min_plus(g: Tensor, dim: int, reach: int, step: float) -> Tensor:
     """``min over |k| <= reach`` of ``g`` shifted by ``k`` samples along ``dim`` plus ``(k step)^2``: one stage of
@@ -100,17 +102,20 @@ def _inside_distance(inside: Tensor, spacing: Sequence[float], guess: float) -> 
     voxel's (the transform's values are distances to real voxels), so a second pass within that is exact."""
     outside = ~inside
     reach, exact = guess, False
+    across = math.dist([0.0] * 3, [n * s for n, s in zip(inside.shape[1:], spacing, strict=True)])
     while True:
         g = _squared_distance(outside, spacing, reach)
         top = float(g.max())  # over the inside: the outside voxels read 0
         if exact or top <= reach * reach:
             return g.sqrt_(), math.sqrt(top)
+        if not math.isfinite(top) and reach > across:  # every voxel of the box searched: a frame with no outside
+            raise ValueError("a frame of this box holds no voxel outside its object")
         exact = math.isfinite(top)  # then the next pass, within the bound, is exact
         reach = math.sqrt(top) * (1 + 1e-6) if exact else 2 * reach
 
 
 def _sdf_box(
-    frames: Tensor, inner: tuple[slice, slice, slice], occupancy: bool, spacing: Sequence[float], band: float,
+    frames: Tensor, inner: Box, occupancy: bool, spacing: Sequence[float], band: float,
     smooth: float, depth: float,
 ) -> tuple[Tensor, float]:  # fmt: skip
     """Signed distance ``(F, d, h, w)`` float32 of a box of frames ``(F, d, h, w)`` (:func:`_tiles`), and the largest
@@ -135,7 +140,7 @@ def _sdf_box(
     return sdf, depth
 
 
-def _boxes(volumes: Tensor, margin: int) -> list[tuple[slice, slice, slice]]:
+def _boxes(volumes: Tensor, margin: int) -> list[Box]:
     """Each frame's box: the bounding box of its object (the nonzero voxels of ``volumes`` ``(T, D, H, W)``) grown
     by ``margin`` voxels and clipped to the grid. Every frame must hold an object voxel
     (:func:`~artiseg.checks.check_volumes`). One read to the host a chunk of frames."""
@@ -157,9 +162,6 @@ def _boxes(volumes: Tensor, margin: int) -> list[tuple[slice, slice, slice]]:
             box.append(slice(max(int(nz[0]) - margin, 0), min(int(nz[-1]) + margin + 1, n)))
         boxes.append(tuple(box))
     return boxes  # type: ignore[return-value]
-
-
-Box = tuple[slice, slice, slice]
 
 
 def _chunks(boxes: list[Box], budget: int) -> list[tuple[int, int, Box]]:
