@@ -94,17 +94,22 @@ def _moving_ball(frames: int = 7, size: int = 20) -> torch.Tensor:
     return (idx[None] - centres[:, None, None, None]).norm(dim=-1) <= 5.2
 
 
-def test_fit_fields_em_frames_are_the_final_fields_smoothed_further_as_before():
+@pytest.mark.parametrize("smooth, final_smooth", [(1.0, 0.6), (2.0, 1.4)])  # the default; wider kernels, a wider box
+def test_fit_fields_em_frames_are_the_final_fields_smoothed_further_as_before(smooth, final_smooth):
     from artiseg.core.distance import fit_fields, gaussian_smooth
 
-    vol = _moving_ball()
+    vol = _moving_ball(size=36)  # the fields made in a box within the grid, its reach the smoothing's
     spacing = torch.tensor([1.0, 1.0, 1.5], dtype=torch.float64)
     keep = [0, 3, 6]
-    em, final = fit_fields(vol, spacing, band=4.0, smooth=1.0, final_smooth=0.6, keep=keep)
-    reference = signed_distance(vol, spacing, band=4.0, smooth=0.6)
-    expected = gaussian_smooth(reference, (1.0 - 0.36) ** 0.5, spacing)
-    # the same float32 operations on the same values, a frame at a time: bit-identical
-    assert torch.equal(em.frames(keep).dense(), expected[keep])
+    em, final = fit_fields(vol, spacing, band=4.0, smooth=smooth, final_smooth=final_smooth, keep=keep)
+    reference = signed_distance(vol, spacing, band=4.0, smooth=final_smooth)
+    expected = gaussian_smooth(reference, (smooth**2 - final_smooth**2) ** 0.5, spacing)
+    # the same float32 operations on the same values, on the piece's box: the same to float32 rounding (beyond the
+    # box the band value itself, where smoothing the whole grid sums its weights times it)
+    top = reference.abs().max()
+    assert torch.allclose(
+        em.frames(keep).dense(), expected[keep], rtol=0, atol=4 * torch.finfo(torch.float32).eps * top
+    )
     assert em.shape == vol.shape and em.rows == (0, -1, -1, 1, -1, -1, 2)
     # int16 fixed point in 8^3 blocks, the rest the band value: within half a step (max |S_t| / 32767) of the
     # float32 field, plus float32 rounding
@@ -115,8 +120,8 @@ def test_fit_fields_em_frames_are_the_final_fields_smoothed_further_as_before():
     assert bool(((dense - reference).abs().flatten(1).amax(1) <= bound).all())
     assert float((top / 32767).max()) < 2e-4  # this ball: 5 voxels deep, a 4-voxel band
     assert torch.equal(final.frames(torch.tensor([5, 2])).dense(), dense[[5, 2]])
-    _, plain = fit_fields(vol, spacing, band=4.0, smooth=1.0, final_smooth=0.6, keep=keep, compact=False)
-    assert torch.equal(plain.dense(), reference)
+    _, plain = fit_fields(vol, spacing, band=4.0, smooth=smooth, final_smooth=final_smooth, keep=keep, compact=False)
+    assert torch.allclose(plain.dense(), reference, rtol=0, atol=4 * torch.finfo(torch.float32).eps * float(top.max()))
 
 
 def test_block_fields_hold_any_grid_and_read_the_band_value_outside_their_blocks():

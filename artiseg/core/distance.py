@@ -124,14 +124,14 @@ def _sdf_box(
     ``inner`` (a box within it) holds every object voxel of the frames with a margin of the band and a voxel: the
     distances within it are those of the whole grid, and the rest of the box, read by the smoothing, is the band
     value. ``depth``: a guess of the largest inside distance (world units; the previous box's)."""
-    inside = frames[(slice(None), *inner)]
-    inside = inside > 0 if not occupancy else inside.bool()
+    crop = frames[(slice(None), *inner)]
+    inside = crop > 0 if not occupancy else crop.bool()
     h = 0.5 * min(spacing)
     band_world = band * min(spacing)
     if occupancy:
         d_in, depth = _inside_distance(inside, spacing, depth or band_world)
     else:
-        d_in = frames[(slice(None), *inner)].float()
+        d_in = crop.float()
     d_out = _squared_distance(inside, spacing, band_world + h).sqrt_()
     sdf = frames.new_full(frames.shape, -band_world, dtype=torch.float32)
     sdf[(slice(None), *inner)] = torch.where(inside, d_in - h, h - d_out).clamp_(min=-band_world)
@@ -187,14 +187,19 @@ def _chunks(boxes: list[Box], budget: int) -> list[tuple[int, int, Box]]:
     return out
 
 
-def _tiles(volumes: Tensor, band: float, smooth: float, align: int = 1) -> list[tuple[slice, Box, Box]]:
+def _radius(sigma: float) -> int:
+    """The half-width in samples of :func:`_smooth_frames`' kernel of ``sigma`` samples (0 for no smoothing)."""
+    return max(1, int(math.ceil(3 * sigma))) if sigma > 0 else 0
+
+
+def _tiles(volumes: Tensor, band: float, reach: int, align: int = 1) -> list[tuple[slice, Box, Box]]:
     """The pieces a sequence's fields are made in: ``(frames, box, inner)``. Consecutive frames share the union of
     their objects' boxes grown by the band and a voxel (``inner``, relative to ``box``), at most about
-    ``CHUNK_VOXELS / 4`` voxels a piece; ``box`` is that grown further by the smoothing's reach (three standard
-    deviations and a voxel), its lower corner on a multiple of ``align`` (clipped to the grid throughout)."""
+    ``CHUNK_VOXELS / 4`` voxels a piece; ``box`` is that grown further by the smoothing's ``reach`` (samples: the
+    kernels' half-widths, :func:`_radius`, summed), its lower corner on a multiple of ``align`` (clipped to the grid
+    throughout)."""
     grid = volumes.shape[1:]
     edt = int(math.ceil(band + 0.5)) + 1  # samples: at least the band and half a voxel in world units on every axis
-    reach = int(math.ceil(3 * smooth)) + 1 if smooth > 0 else 0
     tiles = []
     for start, stop, inner in _chunks(_boxes(volumes, edt), CHUNK_VOXELS // 4):
         box = tuple(
@@ -236,7 +241,7 @@ def signed_distance(
     out = torch.full(volumes.shape, -band * min(sp), dtype=torch.float32, device=volumes.device)
     occupancy = is_occupancy(volumes)
     depth = 0.0
-    for frames, box, inner in _tiles(volumes, band, smooth):
+    for frames, box, inner in _tiles(volumes, band, _radius(smooth)):
         out[(frames, *box)], depth = _sdf_box(volumes[(frames, *box)], inner, occupancy, sp, band, smooth, depth)
     return out
 
@@ -266,7 +271,7 @@ def _smooth_frames(fields: Tensor, sigma: float, sp: Tensor) -> Tensor:
     out = fields
     for axis in range(1, 4):  # a weighted sum of shifted copies along each grid axis
         s = sigma * float(sp.min()) / float(sp[axis - 1])
-        radius = max(1, int(math.ceil(3 * s)))
+        radius = _radius(s)
         x = torch.arange(-radius, radius + 1, dtype=fields.dtype, device=fields.device)
         kernel = torch.exp(-0.5 * (x / s) ** 2)
         kernel = kernel / kernel.sum()
@@ -521,10 +526,10 @@ def fit_fields(
     parts: list[tuple[Tensor, Tensor, Tensor]] = []
     counts: list[int] = []
     row_of = {t: k for k, t in enumerate(keep)}
-    # Each piece's box holds the reach of the final smoothing and the EM's further one (of at most ``smooth`` in
-    # all): the fields beyond it read the band value, as on the whole grid. Its corner lies on the blocks' grid.
+    # Each piece's box holds the reach of the final smoothing and the EM's further one: the fields beyond it read the
+    # band value, as on the whole grid. Its corner lies on the blocks' grid.
     depth = 0.0
-    for frames_, box, inner in _tiles(volumes, band, max(smooth, final_smooth), align=BLOCK):
+    for frames_, box, inner in _tiles(volumes, band, _radius(final_smooth) + _radius(extra), align=BLOCK):
         start, stop = frames_.start, frames_.stop
         values, depth = _sdf_box(volumes[(frames_, *box)], inner, occupancy, sp_t, band, final_smooth, depth)
         if final is None:
