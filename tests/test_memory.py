@@ -97,3 +97,37 @@ def test_a_given_count_frees_the_em_fields_before_the_final_refinement_and_fits_
     )
     assert not calls  # merging runs EM again on the fields: they are kept
     assert merging.labels.shape == freed.labels.shape
+
+
+def test_em_fields_in_blocks_read_as_float_and_fit_the_same(monkeypatch):
+    # Over 256 MiB of float32 EM fields (a long sequence on a fine grid), a fit keeps them in int16 blocks; each
+    # read materialises its frames. Forced here on a small arm: the fields within half a step of the float32 ones
+    # (the final fields' bound), the fit's labels the same, and its motions of the arm and forearm (106 and 78
+    # voxels) within 0.1 voxel on their voxels; the 23-voxel hand, which the motion does not tell from the forearm
+    # (the warning), moves by up to 2 voxels with that rounding.
+    from artiseg.core import fit as fitmod
+    from artiseg.core.distance import BlockFields, fit_fields
+
+    arm = make_arm(frames=9, grid=24)
+    keep = [0, 4, 8]
+    em, _ = fit_fields(arm.volumes, 1.0, band=6.0, smooth=1.0, final_smooth=0.6, keep=keep)
+    blocks, _ = fit_fields(arm.volumes, 1.0, band=6.0, smooth=1.0, final_smooth=0.6, keep=keep, compact_em=True)
+    assert isinstance(blocks, BlockFields) and blocks.rows == em.rows and blocks.nbytes < em.nbytes / 2
+    dense, reference = blocks.frames(keep).dense(), em.frames(keep).dense()
+    top = reference.abs().flatten(1).amax(1).view(-1, 1, 1, 1)
+    assert bool(((dense - reference).abs() <= top / 32767 / 2 + 4 * torch.finfo(torch.float32).eps * top).all())
+    with pytest.raises(ValueError, match="not stored"):
+        blocks.frames([1]).dense()
+    assert blocks.released().nbytes == 0 and len(blocks.released()) == 9
+    assert not fitmod.compact_em_fields(51, 64**3) and fitmod.compact_em_fields(51, 128**3)  # 51 MB, 408 MB
+    plain = artiseg.fit(arm.volumes, 3)
+    monkeypatch.setattr(fitmod, "_EM_FIELD_BYTES", 0)
+    compact = artiseg.fit(arm.volumes, 3)
+    assert torch.equal(compact.labels, plain.labels)
+    index = torch.nonzero(plain.labels).double()
+    homogeneous = torch.cat([index, torch.ones(len(index), 1, dtype=index.dtype)], 1)
+    labels = plain.labels[plain.labels > 0]
+    for part in (1, 2):
+        mine = homogeneous[labels == part]
+        moved = [torch.einsum("tij,pj->tpi", r.poses[:, part - 1], mine) for r in (plain, compact)]
+        assert float((moved[0] - moved[1]).norm(dim=-1).max()) < 0.1

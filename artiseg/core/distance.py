@@ -379,7 +379,7 @@ class BlockFields:
         place: ``(N,)`` long index of each block in its frame's grid of blocks (``(D, H, W)`` divided by ``b``,
             rounded up; C order).
         offsets: ``(S + 1,)`` stored frame ``k`` holds the blocks ``offsets[k]:offsets[k + 1]``.
-        rows: ``(T,)`` the stored frame of each frame.
+        rows: ``(T,)`` the stored frame of each frame, ``-1`` where the frame is not kept.
         grid: ``(D, H, W)``; fill: the value everywhere outside the blocks (``-band``, world units).
     """
 
@@ -418,8 +418,16 @@ class BlockFields:
         """The frames ``index`` of these (as :meth:`FrameFields.frames`)."""
         return dataclasses.replace(self, rows=_select(self.rows, index))
 
+    def released(self) -> BlockFields:
+        """These frames with none of them stored (as :meth:`FrameFields.released`)."""
+        empty = self.data.new_empty((0, *self.data.shape[1:]))
+        return BlockFields(empty, self.scale[:0], self.place[:0], (0,), (-1,) * len(self.rows), self.grid, self.fill)
+
     def dense(self) -> Tensor:
-        """``(T, D, H, W)`` float32 fields of these frames."""
+        """``(T, D, H, W)`` float32 fields of these frames; a frame that is not stored is an error."""
+        missing = [t for t, r in enumerate(self.rows) if r < 0]
+        if missing:
+            raise ValueError(f"frames {missing[:8]} of these {len(self.rows)} are not stored: select stored frames")
         b, (d, h, w) = self.data.shape[-1], self.grid
         nb = [-(-n // b) for n in (d, h, w)]
         per_frame, frames = nb[0] * nb[1] * nb[2], len(self.rows)
@@ -490,8 +498,9 @@ def fit_fields(
     final_smooth: float,
     keep: Sequence[int],
     compact: bool = True,
+    compact_em: bool = False,
     checked: bool = False,
-) -> tuple[FrameFields, FrameFields | BlockFields]:
+) -> tuple[FrameFields | BlockFields, FrameFields | BlockFields]:
     """The two sets of fields a fit reads, made in one pass over the frames, a chunk of frames at a time.
 
     Args:
@@ -501,11 +510,13 @@ def fit_fields(
         smooth: the EM's fields' total smoothing (voxels); final_smooth: the final fields' (at most ``smooth``).
         keep: the frames whose EM fields are stored (the start's and EM's frames, frame 0 among them).
         compact: keep the final fields as :class:`BlockFields`; False keeps them float32 (:class:`FrameFields`).
+        compact_em: keep the EM's fields as :class:`BlockFields` too (a long sequence on a fine grid: 0.4 GB of
+            float32 for 51 frames at 128^3, some 0.04 GB so); each read then materialises its frames.
         checked: ``volumes`` are :func:`~artiseg.checks.check_volumes`'s output already (:func:`artiseg.fit`
             checks them first): not checked again.
 
     Returns:
-        ``(em, final)``: the EM's fields of the frames ``keep`` (float32; each is the final field smoothed further,
+        ``(em, final)``: the EM's fields of the frames ``keep`` (float32, or int16 blocks; each is the final field smoothed further,
         by ``sqrt(smooth^2 - final_smooth^2)``, as :func:`gaussian_smooth` would on all frames at once), and the
         final fields of every frame, on the volumes' device.
     """
@@ -521,10 +532,12 @@ def fit_fields(
     grid = tuple(volumes.shape[1:])
     fill = -band * min(sp_t)
     extra = math.sqrt(max(smooth**2 - final_smooth**2, 0.0))
-    em = torch.full((len(keep), *grid), fill, dtype=torch.float32, device=device)
+    em = None if compact_em else torch.full((len(keep), *grid), fill, dtype=torch.float32, device=device)
     final = None if compact else torch.full((frames, *grid), fill, dtype=torch.float32, device=device)
     parts: list[tuple[Tensor, Tensor, Tensor]] = []
     counts: list[int] = []
+    em_parts: list[tuple[Tensor, Tensor, Tensor]] = []
+    em_counts: list[int] = []
     row_of = {t: k for k, t in enumerate(keep)}
     # Each piece's box holds the reach of the final smoothing and the EM's further one: the fields beyond it read the
     # band value, as on the whole grid. Its corner lies on the blocks' grid.
@@ -532,8 +545,8 @@ def fit_fields(
     for frames_, box, inner in _tiles(volumes, band, _radius(final_smooth) + _radius(extra), align=BLOCK):
         start, stop = frames_.start, frames_.stop
         values, depth = _sdf_box(volumes[(frames_, *box)], inner, occupancy, sp_t, band, final_smooth, depth)
+        corner = (box[0].start // BLOCK, box[1].start // BLOCK, box[2].start // BLOCK)
         if final is None:
-            corner = (box[0].start // BLOCK, box[1].start // BLOCK, box[2].start // BLOCK)
             blocks, scale, place, kept = _blocks(values, fill, corner, grid)  # type: ignore[arg-type]
             parts.append((blocks, scale, place))
             counts.extend(kept)
@@ -543,13 +556,26 @@ def fit_fields(
         if picked:
             local = torch.tensor([t - start for t in picked], device=device)
             chosen = values.index_select(0, local)
-            em[row_of[picked[0]] : row_of[picked[-1]] + 1][(slice(None), *box)] = (
-                _smooth_frames(chosen, extra, sp) if extra > 0 else chosen
-            )
+            chosen = _smooth_frames(chosen, extra, sp) if extra > 0 else chosen
+            if em is None:
+                blocks, scale, place, kept = _blocks(chosen, fill, corner, grid)  # type: ignore[arg-type]
+                em_parts.append((blocks, scale, place))
+                em_counts.extend(kept)
+            else:
+                em[row_of[picked[0]] : row_of[picked[-1]] + 1][(slice(None), *box)] = chosen
         release_freed()  # the chunk's temporaries (artiseg.core.memory)
-    em_fields = FrameFields(em, tuple(row_of.get(t, -1) for t in range(frames)))
+    em_rows = tuple(row_of.get(t, -1) for t in range(frames))
+    em_fields = FrameFields(em, em_rows) if em is not None else _block_fields(em_parts, em_counts, em_rows, grid, fill)
     if final is not None:
         return em_fields, FrameFields.of(final)
+    return em_fields, _block_fields(parts, counts, tuple(range(frames)), grid, fill)  # type: ignore[arg-type]
+
+
+def _block_fields(
+    parts: list[tuple[Tensor, Tensor, Tensor]], counts: list[int], rows: tuple[int, ...], grid: tuple[int, ...],
+    fill: float,
+) -> BlockFields:  # fmt: skip
+    """:class:`BlockFields` of the pieces :func:`_blocks` cut, frame by frame."""
     data, scale, place = (torch.cat(x) for x in zip(*parts, strict=True))
     offsets = tuple(int(x) for x in np.cumsum([0, *counts]))
-    return em_fields, BlockFields(data, scale, place, offsets, tuple(range(frames)), grid, fill)  # type: ignore[arg-type]
+    return BlockFields(data, scale, place, offsets, rows, grid, fill)  # type: ignore[arg-type]

@@ -85,7 +85,9 @@ class EMEngine:
         self.progress = progress or (lambda _: None)
         dev = problem.points.device
         self.em_frames = select_frames(self.frames, config.em.frame_stride, device=dev)
-        self.em_problem = self.subproblem(self.em_frames).dense()  # read every iteration: materialised once
+        self.em_problem = self.subproblem(self.em_frames)
+        if isinstance(self.em_problem.fields, FrameFields):  # read every iteration: materialised once (float32)
+            self.em_problem = self.em_problem.dense()
         if config.model.hull_final is HullFinal.STRICT and config.model.hull_penalty <= 0:
             log.warning("model.hull_final=strict does nothing while the hull term is off (model.hull_penalty=0); "
                         "it is for visual hulls: FitConfig.for_hulls(), artiseg fit --hulls")  # fmt: skip
@@ -94,10 +96,9 @@ class EMEngine:
         """Free the EM's fields (0.4 GB for 51 frames at 128^3), which :meth:`finish` does not read, for a fit that
         runs no more EM on them. The problem is the caller's too: its fields are emptied there as well, and reading
         them after is an error. The final problem's fields are kept."""
-        if self.final_problem is self.problem or not isinstance(self.problem.fields, FrameFields):
+        if self.final_problem is self.problem:
             return
         self.problem.fields = self.problem.fields.released()
-        assert isinstance(self.em_problem.fields, FrameFields)  # a selection of the same fields
         self.em_problem = dataclasses.replace(self.em_problem, fields=self.em_problem.fields.released())
 
     def subproblem(self, frames: Tensor, problem: PoseProblem | None = None) -> PoseProblem:

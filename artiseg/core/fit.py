@@ -132,13 +132,25 @@ _CHUNK_BYTES = 4 * 4 * CHUNK_VOXELS  # the chunks of frames held at once: a floa
 _BASE_BYTES = 300 * 2**20  # torch, the interpreter and the volumes' own copy
 
 
+_EM_FIELD_BYTES = 1 << 28  # EM fields of more float32 bytes than this (256 MiB) are kept in int16 blocks
+
+
+def compact_em_fields(kept_frames: int, grid_voxels: int) -> bool:
+    """Whether a fit keeps its EM fields in int16 blocks (:class:`~artiseg.core.distance.BlockFields`) rather than
+    float32: where ``kept_frames`` float32 fields of ``grid_voxels`` voxels would take more than 256 MiB (51 frames
+    at 128^3 take 0.4 GB). Every read of them then materialises its frames, a chunk at a time; a fit under the
+    bound reads the float32 fields as before."""
+    return 4 * kept_frames * grid_voxels > _EM_FIELD_BYTES
+
+
 def memory_estimate(
     frames: int, grid_voxels: int, object_voxels: int, parts: int, config: FitConfig | None = None, *,
     kept_voxels: int | None = None,
 ) -> int:  # fmt: skip
     """Bytes a fit of ``frames`` frames of ``grid_voxels`` voxels, ``object_voxels`` of them in frame 0's object,
-    with ``parts`` parts needs at its peak: ``4 S V + 2 T K + 16 F R P + 256 MiB + 300 MiB``, with ``S`` the frames
-    whose EM fields are kept (:func:`~artiseg.core.starts.frames_read`; plus ``F`` where EM's frames are copied out
+    with ``parts`` parts needs at its peak: ``4 S V + 2 T K + 16 F R P + 256 MiB + 300 MiB`` (``2 (S + T) K + ...``
+    where the EM fields are kept in blocks, :func:`compact_em_fields`), with ``S`` the frames whose EM fields are
+    kept (:func:`~artiseg.core.starts.frames_read`; plus ``F`` where EM's frames are copied out
     of them), ``K`` the voxels of a frame's final field
     kept (``kept_voxels``, :func:`~artiseg.core.distance.kept_voxels`; default ``V``, the most) and ``F`` EM's
     frames (``em.frame_stride``): the EM's fields in float32, the final fields in int16 blocks, the EM's
@@ -151,7 +163,10 @@ def memory_estimate(
     # EM reads its frames as one tensor: a view of the kept ones where they follow frame 0 (long sequences), else
     # a copy
     em_copy = 0 if kept[1:] == em else len(em)
-    fields = 4 * (len(kept) + em_copy) * grid_voxels + 2 * frames * block
+    if compact_em_fields(len(kept), grid_voxels):  # int16 blocks, a chunk of frames materialised at a time
+        fields = 2 * (len(kept) + frames) * block
+    else:
+        fields = 4 * (len(kept) + em_copy) * grid_voxels + 2 * frames * block
     return fields + _SAMPLE_BYTES * len(em) * parts * object_voxels + _CHUNK_BYTES + _BASE_BYTES
 
 
@@ -228,9 +243,10 @@ def _problems(
     opts = config.distance
     # The EM fields (the final ones smoothed further, to a total of `smooth` voxels) of the frames the start and EM
     # read, and the final fields of every frame in int16 blocks (artiseg.core.distance.BlockFields).
+    keep = frames_read(volumes.shape[0], config)
     fields, final_fields = fit_fields(
         volumes, spacing64, band=opts.band, smooth=opts.smooth, final_smooth=opts.final_smooth,
-        keep=frames_read(volumes.shape[0], config), checked=True,  # by _inputs
+        keep=keep, compact_em=compact_em_fields(len(keep), volumes[0].numel()), checked=True,  # by _inputs
     )  # fmt: skip
     spacing32 = spacing64.to(device=device, dtype=torch.float32)
     zero = torch.zeros(3, dtype=torch.float32, device=device)

@@ -207,11 +207,14 @@ class Starts:
         """How badly a tracked motion ``(T, 3, 3)``, ``(T, 3)`` explains each voxel: the RMS over the EM frames of
         its residual in units of each frame's robust noise level (1.4826 MAD over the voxels with
         ``weights > 0``), ``(P,)``."""
-        fr = self.engine.em_frames
-        res = self.engine.em_problem.residuals(rotation[fr, None], translation[fr, None])[:, 0]  # (F, P)
+        fr, problem = self.engine.em_frames, self.engine.em_problem
         mask = weights > 0
-        sigma = mad_sigma(res[:, mask], dim=1).clamp(min=self.engine.sigma_min)
-        return ((res / sigma[:, None]) ** 2).mean(0).sqrt()
+        scaled = weights.new_empty((len(fr), len(weights)))  # (F, P), a chunk of frames' fields read at a time
+        for span in problem.chunks(len(weights)):
+            res = problem.frames(span).residuals(rotation[fr[span], None], translation[fr[span], None])[:, 0]
+            sigma = mad_sigma(res[:, mask], dim=1).clamp(min=self.engine.sigma_min)
+            scaled[span] = (res / sigma[:, None]) ** 2
+        return scaled.mean(0).sqrt()
 
     def _grid(self, mask: Tensor) -> tuple[np.ndarray, np.ndarray]:
         """A mask ``(P,)`` over the object's voxels as a ``(D, H, W)`` numpy grid, and the voxels' flat indices."""
