@@ -534,10 +534,8 @@ def fit_fields(
     extra = math.sqrt(max(smooth**2 - final_smooth**2, 0.0))
     em = None if compact_em else torch.full((len(keep), *grid), fill, dtype=torch.float32, device=device)
     final = None if compact else torch.full((frames, *grid), fill, dtype=torch.float32, device=device)
-    parts: list[tuple[Tensor, Tensor, Tensor]] = []
-    counts: list[int] = []
-    em_parts: list[tuple[Tensor, Tensor, Tensor]] = []
-    em_counts: list[int] = []
+    pieces: list[tuple[Tensor, Tensor, Tensor, list[int]]] = []  # _blocks' pieces of the final fields
+    em_pieces: list[tuple[Tensor, Tensor, Tensor, list[int]]] = []  # and of the EM's, where those are blocks too
     row_of = {t: k for k, t in enumerate(keep)}
     # Each piece's box holds the reach of the final smoothing and the EM's further one: the fields beyond it read the
     # band value, as on the whole grid. Its corner lies on the blocks' grid.
@@ -547,9 +545,7 @@ def fit_fields(
         values, depth = _sdf_box(volumes[(frames_, *box)], inner, occupancy, sp_t, band, final_smooth, depth)
         corner = (box[0].start // BLOCK, box[1].start // BLOCK, box[2].start // BLOCK)
         if final is None:
-            blocks, scale, place, kept = _blocks(values, fill, corner, grid)  # type: ignore[arg-type]
-            parts.append((blocks, scale, place))
-            counts.extend(kept)
+            pieces.append(_blocks(values, fill, corner, grid))  # type: ignore[arg-type]
         else:
             final[(slice(start, stop), *box)] = values
         picked = [t for t in range(start, stop) if t in row_of]
@@ -558,24 +554,21 @@ def fit_fields(
             chosen = values.index_select(0, local)
             chosen = _smooth_frames(chosen, extra, sp) if extra > 0 else chosen
             if em is None:
-                blocks, scale, place, kept = _blocks(chosen, fill, corner, grid)  # type: ignore[arg-type]
-                em_parts.append((blocks, scale, place))
-                em_counts.extend(kept)
+                em_pieces.append(_blocks(chosen, fill, corner, grid))  # type: ignore[arg-type]
             else:
                 em[row_of[picked[0]] : row_of[picked[-1]] + 1][(slice(None), *box)] = chosen
         release_freed()  # the chunk's temporaries (artiseg.core.memory)
     em_rows = tuple(row_of.get(t, -1) for t in range(frames))
-    em_fields = FrameFields(em, em_rows) if em is not None else _block_fields(em_parts, em_counts, em_rows, grid, fill)
+    em_fields = FrameFields(em, em_rows) if em is not None else _block_fields(em_pieces, em_rows, grid, fill)
     if final is not None:
         return em_fields, FrameFields.of(final)
-    return em_fields, _block_fields(parts, counts, tuple(range(frames)), grid, fill)  # type: ignore[arg-type]
+    return em_fields, _block_fields(pieces, tuple(range(frames)), grid, fill)  # type: ignore[arg-type]
 
 
 def _block_fields(
-    parts: list[tuple[Tensor, Tensor, Tensor]], counts: list[int], rows: tuple[int, ...], grid: tuple[int, ...],
-    fill: float,
-) -> BlockFields:  # fmt: skip
-    """:class:`BlockFields` of the pieces :func:`_blocks` cut, frame by frame."""
-    data, scale, place = (torch.cat(x) for x in zip(*parts, strict=True))
-    offsets = tuple(int(x) for x in np.cumsum([0, *counts]))
+    pieces: list[tuple[Tensor, Tensor, Tensor, list[int]]], rows: tuple[int, ...], grid: tuple[int, ...], fill: float
+) -> BlockFields:
+    """:class:`BlockFields` of the pieces :func:`_blocks` cut, frame by frame, ``rows`` as the attribute."""
+    data, scale, place = (torch.cat([p[k] for p in pieces]) for k in range(3))
+    offsets = tuple(int(x) for x in np.cumsum([0, *[n for p in pieces for n in p[3]]]))
     return BlockFields(data, scale, place, offsets, rows, grid, fill)  # type: ignore[arg-type]

@@ -160,12 +160,10 @@ def memory_estimate(
     kept = frames_read(frames, config)
     em = select_frames(frames, config.em.frame_stride).tolist()
     block = grid_voxels if kept_voxels is None else kept_voxels
-    # EM reads its frames as one tensor: a view of the kept ones where they follow frame 0 (long sequences), else
-    # a copy
-    em_copy = 0 if kept[1:] == em else len(em)
     if compact_em_fields(len(kept), grid_voxels):  # int16 blocks, a chunk of frames materialised at a time
         fields = 2 * (len(kept) + frames) * block
-    else:
+    else:  # EM reads its frames as one tensor: a view of the kept ones where they follow frame 0, else a copy
+        em_copy = 0 if kept[1:] == em else len(em)
         fields = 4 * (len(kept) + em_copy) * grid_voxels + 2 * frames * block
     return fields + _SAMPLE_BYTES * len(em) * parts * object_voxels + _CHUNK_BYTES + _BASE_BYTES
 

@@ -225,7 +225,7 @@ def _gauss_newton(
         its = its + (~done).long()
         if early_exit and bool(accept.all()):  # on the CPU: the common cases without selecting every point
             rot, trans, r, q, g, cost = new_rot, new_trans, new_r, new_q, new_g, new_cost
-        elif not (early_exit and not bool(accept.any())):
+        elif not early_exit or bool(accept.any()):  # (on the CPU, a step none took changes nothing)
             rot = torch.where(accept[..., None, None], new_rot, rot)
             trans = torch.where(accept[..., None], new_trans, trans)
             r = torch.where(accept[..., None], new_r, r)
