@@ -14,7 +14,7 @@ from artiseg.core.engine import EMEngine
 from artiseg.core.grid import voxel_centres
 from artiseg.core.mstep import PoseProblem
 from artiseg.core.starts import Start, Starts, merge_clusters
-from artiseg.core.state import EMState, IterationRecord
+from artiseg.core.state import EMState
 
 
 def _starts(volumes, parts):
@@ -24,8 +24,12 @@ def _starts(volumes, parts):
     return Starts(EMEngine(problem, flat, tuple(volumes.shape[1:]), parts, FitConfig(), 1.0, None)), pts
 
 
-@pytest.mark.parametrize(("winner", "guessed", "kept"), [("staged", 2, 1), ("clusters", 2, 2), ("clusters", 1, 1)])
-def test_best_keeps_the_start_that_em_ends_higher_on_when_the_staged_start_guessed(monkeypatch, winner, guessed, kept):
+@pytest.mark.parametrize(
+    ("winner", "guessed", "kept"), [("staged", 2, 1), ("clusters", 2, 2), ("tie", 2, 1), ("clusters", 1, 1)]
+)
+def test_best_keeps_the_start_whose_fit_decides_more_voxels_when_the_staged_start_guessed(
+    monkeypatch, winner, guessed, kept
+):
     vol = torch.zeros(3, 16, 16, 16, dtype=torch.bool)
     vol[:, 4:12, 4:12, 3:13] = True
     starts, pts = _starts(vol, 2)
@@ -38,15 +42,45 @@ def test_best_keeps_the_start_that_em_ends_higher_on_when_the_staged_start_guess
         state = EMState(rot, trans, torch.ones(3, 2), torch.zeros(3), torch.zeros(()), lam)
         return Start(state, method, guessed if method is InitMethod.STAGED else 0)
 
-    def converged(engine, state):  # each start's EM ends at a known objective
-        score = 10.0 if state.posterior[1].any() == (winner == "staged") else 5.0
-        return dataclasses.replace(state, history=[IterationRecord(2, 0.0, 0.0, score)])
+    def share(self, state):  # each start's fit decides a known share of the voxels
+        staged = bool(state.posterior[1].any())
+        if winner == "tie":
+            return 0.5
+        return 0.8 if staged == (winner == "staged") else 0.3
 
     monkeypatch.setattr(Starts, "start", start)
-    monkeypatch.setattr(em, "converge", converged)
+    monkeypatch.setattr(em, "converge", lambda engine, state: state)
+    monkeypatch.setattr(EMEngine, "decided_share", share)
     monkeypatch.setattr(EMEngine, "finish", lambda self, state: state)
     state = em.run_em(engine.problem, engine.flat, engine.shape, 2, FitConfig(), voxel=1.0)
-    assert int(state.posterior[:, 0].argmax()) == kept  # one guess: the staged start stands, unjudged
+    assert int(state.posterior[:, 0].argmax()) == kept  # one guess: the staged start stands, unjudged; a tie: staged
+
+
+def test_decided_share_is_high_for_the_right_labels_and_nothing_for_swapped_ones_or_label_0():
+    # Two boxes: one still, one moving by a voxel along every axis a frame, so that no voxel's distance to the
+    # surface stays as it was (a box sliding along one of its axes would leave its side voxels undecided). Under the
+    # true motions the right labels are decided almost everywhere; the same motions with the labels swapped explain
+    # every voxel worse than the other part does (negative margins), and label 0 counts as undecided.
+    frames = 4
+    vol = torch.zeros(frames, 24, 20, 20, dtype=torch.bool)
+    for t in range(frames):
+        vol[t, 2:7, 4:12, 4:12] = True
+        vol[t, 10 + t : 15 + t, 4 + t : 12 + t, 4 + t : 12 + t] = True
+    starts, pts = _starts(vol, 2)
+    engine = starts.engine
+    moving = pts[:, 0] >= 9
+    rot = torch.eye(3).expand(frames, 2, 3, 3).clone()
+    trans = torch.zeros(frames, 2, 3)
+    trans[:, 1] = torch.arange(frames, dtype=torch.float32)[:, None]
+    labels = 1 + moving.long()
+
+    def share(labels):
+        lam = torch.nn.functional.one_hot(labels, 3).T.float()
+        return engine.decided_share(EMState(rot, trans, torch.ones(frames, 2), torch.zeros(3), torch.zeros(()), lam))
+
+    right, swapped, none = share(labels), share(3 - labels), share(torch.zeros_like(labels))
+    assert right >= 0.9, right
+    assert swapped == 0.0 and none == 0.0, (swapped, none)
 
 
 @pytest.mark.slow

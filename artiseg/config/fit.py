@@ -70,7 +70,7 @@ class InitMethod(str, enum.Enum):
     STAGED = "staged"  #: add one part at a time where the current parts leave voxels unexplained
     KMEANS = "kmeans"  #: k-means split of the frame-0 voxels, then tracking of each cluster
     CLUSTERS = "clusters"  #: many small clusters tracked, touching ones merged by motion down to R
-    BEST = "best"  #: STAGED; if it guessed two or more parts, CLUSTERS too, and the one EM ends higher on
+    BEST = "best"  #: STAGED; if it guessed two or more parts, CLUSTERS too, and the one whose fit decides more voxels
 
 
 class HullFinal(str, enum.Enum):
@@ -316,10 +316,11 @@ class InitOptions:
     """How the parts are started apart.
 
     Attributes:
-        method: ``"best"`` (default): ``"staged"``, and when it had to guess two or more parts (nothing left
-            unexplained: it split the worst-fitting part), ``"clusters"`` as well, each run to convergence; the one
-            whose EM ends at the higher expected log-likelihood is kept (on the benchmark's robots the clusters
-            start, with motions far closer to the truth). Or one of ``"staged"``, ``"clusters"``, ``"kmeans"``.
+        method: ``"best"`` (default): ``"staged"``, and when it had to guess two or more parts (it seeded a region
+            under ``min_part_voxels``, or split the worst-fitting part with nothing left unexplained), ``"clusters"`` as
+            well, each run to convergence; the one whose fit decides the larger share of the object's voxels is
+            kept (:meth:`~artiseg.core.engine.EMEngine.decided_share`; the staged start on a tie). Or one of
+            ``"staged"``, ``"clusters"``, ``"kmeans"``.
         track_stride: initial motions are tracked frame to frame on every ``track_stride``-th frame, each
             warm-started from the last, and interpolated in between.
         track_iterations: Gauss-Newton iterations per tracked frame.
@@ -451,7 +452,7 @@ def _section_types() -> dict[str, type]:
 
 
 _RETIRED = {  # options that earlier versions had: read with a warning, so that old configs and modules still load
-    ("init", "redundant"): "init.method=best judges its two starts by EM's likelihood now",
+    ("init", "redundant"): "init.method=best judges its two starts by their fits now",
 }
 
 

@@ -7,8 +7,8 @@ prior (:mod:`artiseg.core.likelihood`, :mod:`artiseg.core.estep`). Given the pos
 M-step solves every (frame, part) motion at once, batched (:mod:`artiseg.core.mstep`).
 
 EM needs the parts started apart (:mod:`artiseg.core.starts`); :func:`run_em` starts them (``init.method``; ``best``
-runs a second start when the first had to guess parts, and keeps the one EM ends higher on), runs EM to
-convergence, and refines every frame's poses once more with the final posterior.
+runs a second start when the first had to guess parts, and keeps the one whose fit decides more of the voxels),
+runs EM to convergence, and refines every frame's poses once more with the final posterior.
 """
 
 from __future__ import annotations
@@ -77,24 +77,22 @@ def run_em(
     if method is InitMethod.BEST and initial is None and start.guessed >= _GUESSES:
         # The staged start seeds each part where the motions found so far leave voxels unexplained; with no region
         # of init.min_part_voxels left it guesses (seeds a smaller region, or splits the worst part at its far
-        # end). One guess, the last link of a chain, is safe; with more its allocation is doubtful (robots: 2-8
-        # guesses), so the cluster start runs too and the start that ends at the higher expected log-likelihood of
-        # the data (the term the M-step maximises; the
-        # prior's terms left out) wins. On the benchmark's robots from exact volumes that was the cluster start on
-        # all 12 scenes when it was measured (before merge_clusters' per-voxel cost), with motions far closer to the
-        # truth (EPE 0.4-1.7 voxel, against 0.4-8.2 under the earlier rule, which kept the start whose touching parts
-        # moved more distinctly). The likelihood does not judge a staged start that did not guess: on the 32^3 arm
-        # a part spent on the elbow's non-rigid region fits better than the hand does (0.66 accuracy against 0.95).
-        # Nor does it judge every guessing one: the staged start is the better fit of the 7-link hexapod at 44^3 x 15
-        # (7 parts: accuracy 0.973 against the cluster start's 0.778) and of the 31-link insect at 64^3 x 30 (0.821
-        # against 0.659), yet the cluster start ends higher on both (pieces of the large body, each under its own
-        # motion, fit the voxelisation's artefacts: their voxels' mean squared residual 0.28 against 0.41 voxel^2 on
-        # the hexapod), as it does on the panda and the mini cheetah (64^3 x 41), where it is the better fit (0.818
-        # against 0.695, 0.813 against 0.561). The share of decided voxels, which chooses the part count, prefers
-        # the staged start on all four, so it does not judge either (the README has a fifth case).
+        # end). One guess, the last link of a chain, is left to it; after two the cluster start runs too. The start
+        # whose converged fit decides the larger share of the object's voxels wins (EMEngine.decided_share: the
+        # voxel's best other part explains it worse than its own by parts.decided_margin over the sequence; the
+        # fit's own margins, no ground truth), the staged start on a tie. Measured on 31 scenes (README, "Start"):
+        # robots with motion seeds 0-2, trees of 3 to 31 links, arms and chains, exact and carved; the accuracy on
+        # the voxels the true motions decide, mean over the scenes: 0.851 with the earlier judge, the higher
+        # expected log-likelihood, which picked the better start on 6 of the 16 scenes where it judged (this
+        # judge: 10): pieces of a large body, each under its own motion, fit the voxelisation's artefacts, and a
+        # fit that cuts a link in two to spend a part scores higher than the true segmentation (xarm6: 80729
+        # against 80327 from the truth). 0.863 with the staged start alone, 0.865 with this judge; judging after
+        # one guess too, 0.874 (15 of 21 right), but the cluster start's k-means draws its first centres by voxel
+        # order, and a 2-link chain's fit then depends on the order of the grid's axes (its staged start guesses
+        # once; tests/test_properties.py). The better start of each scene would give 0.899.
         _, other = _start_and_converge(engine, starts, InitMethod.CLUSTERS, None, timings)
-        score, other_score = _objective(state), _objective(other)
-        log.info("start staged (%d parts guessed): expected log-likelihood %.1f; start clusters: %.1f",
+        score, other_score = engine.decided_share(state), engine.decided_share(other)
+        log.info("start staged (%d parts guessed): %.3f of the voxels decided; start clusters: %.3f",
                  start.guessed, score, other_score)  # fmt: skip
         if other_score > score:
             state = other
@@ -119,12 +117,6 @@ def _start_and_converge(
     # The last iteration's (F, R, P) inlier weights are read only by a next iteration: not by the finish, nor while
     # the other start runs (init.method=best)
     return start, dataclasses.replace(state, inlier=None)
-
-
-def _objective(state: EMState) -> float:
-    """How well a converged state explains the data: the expected log-likelihood of its last EM iteration, the
-    prior's terms left out (-inf before any iteration)."""
-    return state.history[-1].expected_loglik if state.history else float("-inf")
 
 
 def converge(engine: EMEngine, state: EMState) -> EMState:

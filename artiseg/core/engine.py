@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from ..config.fit import FitConfig, HullFinal
-from .confidence import accumulate_squares
+from .confidence import accumulate_squares, voxel_margins
 from .distance import FrameFields
 from .estep import e_step
 from .likelihood import EvidenceSum, outlier_loglik, robust_loglik
@@ -182,6 +182,21 @@ class EMEngine:
             total += self.em_problem.frames(span).residuals(rot[span], trans[span], index).square().sum(0)
         out = torch.zeros_like(state.posterior[0])
         return out.index_put_((index[w > 0],), total[w > 0] / len(fr))
+
+    def decided_share(self, state: EMState) -> float:
+        """The share of the object's voxels whose label the state's motions decide, on the EM frames: the voxel's
+        margin (:func:`~artiseg.core.confidence.voxel_margins`: the best other part's sum of squared residuals over
+        the frames minus its own part's) reaches ``parts.decided_margin``, the sums over the EM frames scaled to the
+        sequence's ``T - 1`` (the margin a finished fit reports). Label 0 counts as undecided. One pass over every
+        (EM frame, part, voxel), a chunk of frames at a time."""
+        post = state.posterior
+        fr = self.em_frames
+        rot, trans = state.rotation[fr], state.translation[fr]
+        squares = post.new_zeros(post[1:].shape, dtype=torch.float64)  # (R, P)
+        for span in self.em_problem.chunks(post[1:].numel(), _EM_SAMPLES):
+            squares += accumulate_squares(self.em_problem.frames(span).residuals(rot[span], trans[span]), self.voxel)
+        margin = voxel_margins(squares * ((self.frames - 1) / len(fr)), post.argmax(0))
+        return float((margin >= self.config.parts.decided_margin).double().mean())  # NaN (label 0) compares False
 
     def robust_sigma(self, res: Tensor, posterior: Tensor) -> Tensor:
         """``(F, R)``: 1.4826 times the median absolute residual over each part's voxels (posterior > 0.5)."""

@@ -23,9 +23,9 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
 * **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R, the
   pair whose shared motion misfits their voxels least per voxel first (:func:`merge_clusters`): on long trees of
   small links the staged start can spend a part on half of a rigid link.
-* **best** (the default, chosen in :func:`artiseg.core.em.run_em`) -- staged and, when it guessed two or more parts
-  (:attr:`Start.guessed`), clusters as well, each run to convergence; the one whose EM ends at the higher expected
-  log-likelihood wins.
+* **best** (the default, chosen in :func:`artiseg.core.em.run_em`) -- staged and, when it guessed two or more
+  parts (:attr:`Start.guessed`), clusters as well, each run to convergence; the one whose fit decides the larger
+  share of the object's voxels wins (:meth:`~artiseg.core.engine.EMEngine.decided_share`).
 * a given segmentation (and, optionally, poses): ``fit(init_labels=, init_poses=)``.
 """
 
