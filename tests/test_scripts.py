@@ -132,3 +132,20 @@ def test_bench_kinematics_from_the_truth_scores_the_joint_fits_alone(tmp_path, m
     with pytest.raises(SystemExit) as stop:
         run_here(monkeypatch, "bench_kinematics", "--from-truth", "--cameras", "6")
     assert stop.value.code == 2 and "leave out --cameras" in capsys.readouterr().err
+
+
+def test_bench_starts_scores_both_starts_and_every_rule(tmp_path):
+    js, md = tmp_path / "starts.json", tmp_path / "starts.md"
+    run("bench_starts.py", "--cases", "arm24", "chain3@1", "--jobs", "1", "--json", str(js), "--markdown", str(md))
+    rows = json.loads(js.read_text())
+    assert [r["scene"] for r in rows] == ["arm24", "chain3@1"]
+    for r in rows:
+        staged, clusters = r["staged"], r["clusters"]
+        assert all(0 < s["accuracy"] <= 1 and 0 <= s["decided_accuracy"] <= 1 for s in (staged, clusters))
+        kept = "clusters" if clusters["decided_share"] > staged["decided_share"] else "staged"
+        assert r["winner"] == kept  # the start init.method=best kept is the one whose fit decides more voxels
+    table = md.read_text()
+    assert "| arm24 |" in table and "| decided share (default) |" in table and "| staged alone |" in table
+    bad = subprocess.run([sys.executable, str(SCRIPTS / "bench_starts.py"), "--cases", "nothing"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 2 and "unknown scene 'nothing'" in bad.stderr

@@ -13,7 +13,7 @@ from artiseg.core.distance import signed_distance
 from artiseg.core.engine import EMEngine
 from artiseg.core.grid import voxel_centres
 from artiseg.core.mstep import PoseProblem
-from artiseg.core.starts import Start, Starts, merge_clusters
+from artiseg.core.starts import Start, Starts, farthest_points, kmeans, merge_clusters
 from artiseg.core.state import EMState
 
 
@@ -25,22 +25,21 @@ def _starts(volumes, parts):
 
 
 @pytest.mark.parametrize(
-    ("winner", "guessed", "kept"), [("staged", 2, 1), ("clusters", 2, 2), ("tie", 2, 1), ("clusters", 1, 1)]
+    ("method", "winner", "kept"),
+    [("best", "staged", 1), ("best", "clusters", 2), ("best", "tie", 1), ("staged", "clusters", 1)],
 )
-def test_best_keeps_the_start_whose_fit_decides_more_voxels_when_the_staged_start_guessed(
-    monkeypatch, winner, guessed, kept
-):
+def test_best_keeps_the_start_whose_fit_decides_more_voxels(monkeypatch, method, winner, kept):
     vol = torch.zeros(3, 16, 16, 16, dtype=torch.bool)
     vol[:, 4:12, 4:12, 3:13] = True
     starts, pts = _starts(vol, 2)
     engine = starts.engine
 
-    def start(self, method):  # each start: one part's voxels, and the parts the staged start had to guess
+    def start(self, method):  # each start: one part's voxels
         lam = torch.zeros(3, len(pts))
         lam[1 if method is InitMethod.STAGED else 2] = 1.0
         rot, trans = torch.eye(3).expand(3, 2, 3, 3).clone(), torch.zeros(3, 2, 3)
         state = EMState(rot, trans, torch.ones(3, 2), torch.zeros(3), torch.zeros(()), lam)
-        return Start(state, method, guessed if method is InitMethod.STAGED else 0)
+        return Start(state, method)
 
     def share(self, state):  # each start's fit decides a known share of the voxels
         staged = bool(state.posterior[1].any())
@@ -52,8 +51,9 @@ def test_best_keeps_the_start_whose_fit_decides_more_voxels_when_the_staged_star
     monkeypatch.setattr(em, "converge", lambda engine, state: state)
     monkeypatch.setattr(EMEngine, "decided_share", share)
     monkeypatch.setattr(EMEngine, "finish", lambda self, state: state)
-    state = em.run_em(engine.problem, engine.flat, engine.shape, 2, FitConfig(), voxel=1.0)
-    assert int(state.posterior[:, 0].argmax()) == kept  # one guess: the staged start stands, unjudged; a tie: staged
+    config = FitConfig(init=InitOptions(method=method))
+    state = em.run_em(engine.problem, engine.flat, engine.shape, 2, config, voxel=1.0)
+    assert int(state.posterior[:, 0].argmax()) == kept  # a tie: staged; init.method=staged runs no other start
 
 
 def test_decided_share_is_high_for_the_right_labels_and_nothing_for_swapped_ones_or_label_0():
@@ -81,6 +81,34 @@ def test_decided_share_is_high_for_the_right_labels_and_nothing_for_swapped_ones
     right, swapped, none = share(labels), share(3 - labels), share(torch.zeros_like(labels))
     assert right >= 0.9, right
     assert swapped == 0.0 and none == 0.0, (swapped, none)
+
+
+def _same_partition(a, b):
+    """Whether two labellings group the points alike (up to the clusters' names)."""
+    pairs = torch.unique(torch.stack([a, b]), dim=1)
+    return pairs.shape[1] == len(torch.unique(a)) == len(torch.unique(b))
+
+
+def test_kmeans_depends_on_the_points_positions_not_their_order_or_axis_order():
+    gen = torch.Generator().manual_seed(0)
+    pts = torch.rand(600, 3, generator=gen) * torch.tensor([12.0, 5.0, 7.0])
+    base = kmeans(pts, 9)
+    order = torch.randperm(len(pts), generator=gen)
+    assert _same_partition(base[order], kmeans(pts[order], 9))  # the points in another order
+    assert _same_partition(base, kmeans(pts[:, [2, 0, 1]], 9))  # the axes in another order
+    assert _same_partition(base, kmeans(pts * torch.tensor([1.0, -1.0, 1.0]), 9))  # an axis flipped
+    assert len(torch.unique(base)) == 9
+    other = kmeans(pts, 9, seed=3)  # another seed starts the sampling elsewhere: still 9 clusters
+    assert len(torch.unique(other)) == 9
+
+
+def test_farthest_points_spread_from_the_point_farthest_from_the_centroid():
+    pts = torch.tensor([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [10.0, 0.0, 0.0], [9.0, 1.0, 0.0]])
+    picked = farthest_points(pts, 3).tolist()
+    assert picked[0] == 3  # 5.6 from the centroid (4.4, 0.2, 0)
+    assert picked[1] == 0  # 10 from the first
+    assert picked[2] == 2  # 2 from its nearest pick (0, 0, 0): farther from both picks than any other point
+    assert farthest_points(pts, 2, first=1).tolist() == [1, 3]
 
 
 @pytest.mark.slow
@@ -215,7 +243,7 @@ def test_when_parts_run_short_a_round_leaves_regions_far_smaller_than_the_larges
 def test_a_region_under_the_floor_is_seeded_before_a_part_is_split():
     # A 2000-voxel body and a 16-voxel arm left unexplained: the arm is under the 1 % floor (20 voxels) but holds
     # 8 or more, so it seeds the next part, attached to the body, instead of a split of the body. It counts as a
-    # guess (init.method=best then runs the cluster start too), as a split does.
+    # guess, as a split does.
     vol = torch.zeros(3, 14, 14, 30, dtype=torch.bool)
     vol[:, 2:12, 2:12, 4:24] = True  # body
     vol[:, 6:8, 6:8, 24:28] = True  # arm

@@ -70,7 +70,7 @@ class InitMethod(str, enum.Enum):
     STAGED = "staged"  #: add one part at a time where the current parts leave voxels unexplained
     KMEANS = "kmeans"  #: k-means split of the frame-0 voxels, then tracking of each cluster
     CLUSTERS = "clusters"  #: many small clusters tracked, touching ones merged by motion down to R
-    BEST = "best"  #: STAGED; if it guessed two or more parts, CLUSTERS too, and the one whose fit decides more voxels
+    BEST = "best"  #: STAGED and CLUSTERS, and the one whose fit decides more of the voxels
 
 
 class HullFinal(str, enum.Enum):
@@ -316,11 +316,11 @@ class InitOptions:
     """How the parts are started apart.
 
     Attributes:
-        method: ``"best"`` (default): ``"staged"``, and when it had to guess two or more parts (it seeded a region
-            under ``min_part_voxels``, or split the worst-fitting part with nothing left unexplained), ``"clusters"`` as
-            well, each run to convergence; the one whose fit decides the larger share of the object's voxels is
-            kept (:meth:`~artiseg.core.engine.EMEngine.decided_share`; the staged start on a tie). Or one of
-            ``"staged"``, ``"clusters"``, ``"kmeans"``.
+        method: ``"best"`` (default): ``"staged"`` and ``"clusters"``, each run to convergence; the one whose
+            fit decides the larger share of the object's voxels is kept
+            (:meth:`~artiseg.core.engine.EMEngine.decided_share`; the staged start on a tie). Or one of
+            ``"staged"`` (half the start's time: the arm at 64^3 x 201 fits in 9.6 s instead of 14.2, the same
+            labels), ``"clusters"``, ``"kmeans"``.
         track_stride: initial motions are tracked frame to frame on every ``track_stride``-th frame, each
             warm-started from the last, and interpolated in between.
         track_iterations: Gauss-Newton iterations per tracked frame.
@@ -339,7 +339,9 @@ class InitOptions:
             0.892 and 0.908); with 0.01 it chooses 4 and 8 (0.915 and 0.950), and the other cases of
             ``scripts/bench_partcount.py`` choose as before (:mod:`artiseg.core.partcount`).
         clusters_per_part: ``"clusters"`` start: this many clusters per part before merging.
-        seed: random seed (k-means).
+        seed: k-means (the cluster and k-means starts): 0 spreads its first centres by farthest-point sampling from
+            the point farthest from the centroid, which depends on the voxels' positions only (not on the grid's axis
+            order); another seed starts that sampling at a voxel drawn at random.
     """
 
     method: InitMethod = InitMethod.BEST

@@ -7,7 +7,7 @@ prior (:mod:`artiseg.core.likelihood`, :mod:`artiseg.core.estep`). Given the pos
 M-step solves every (frame, part) motion at once, batched (:mod:`artiseg.core.mstep`).
 
 EM needs the parts started apart (:mod:`artiseg.core.starts`); :func:`run_em` starts them (``init.method``; ``best``
-runs a second start when the first had to guess parts, and keeps the one whose fit decides more of the voxels),
+runs the cluster start beside the staged one and keeps the one whose fit decides more of the voxels),
 runs EM to convergence, and refines every frame's poses once more with the final posterior.
 """
 
@@ -29,8 +29,6 @@ from .state import EMState, InitialGuess
 __all__ = ["run_em", "converge"]
 
 log = logging.getLogger("artiseg")
-
-_GUESSES = 2  # init.method=best: the cluster start runs too when the staged start guessed this many parts
 
 
 def run_em(
@@ -74,22 +72,22 @@ def run_em(
     method = config.init.method
     first = InitMethod.STAGED if method is InitMethod.BEST else method
     start, state = _start_and_converge(engine, starts, first, initial, timings)
-    if method is InitMethod.BEST and initial is None and start.guessed >= _GUESSES:
-        # The staged start seeds each part where the motions found so far leave voxels unexplained; with no region
-        # of init.min_part_voxels left it guesses (seeds a smaller region, or splits the worst part at its far
-        # end). One guess, the last link of a chain, is left to it; after two the cluster start runs too. The start
-        # whose converged fit decides the larger share of the object's voxels wins (EMEngine.decided_share: the
-        # voxel's best other part explains it worse than its own by parts.decided_margin over the sequence; the
-        # fit's own margins, no ground truth), the staged start on a tie. Measured on 31 scenes (README, "Start"):
-        # robots with motion seeds 0-2, trees of 3 to 31 links, arms and chains, exact and carved; the accuracy on
-        # the voxels the true motions decide, mean over the scenes: 0.851 with the earlier judge, the higher
-        # expected log-likelihood, which picked the better start on 6 of the 16 scenes where it judged (this
-        # judge: 10): pieces of a large body, each under its own motion, fit the voxelisation's artefacts, and a
-        # fit that cuts a link in two to spend a part scores higher than the true segmentation (xarm6: 80729
-        # against 80327 from the truth). 0.863 with the staged start alone, 0.865 with this judge; judging after
-        # one guess too, 0.874 (15 of 21 right), but the cluster start's k-means draws its first centres by voxel
-        # order, and a 2-link chain's fit then depends on the order of the grid's axes (its staged start guesses
-        # once; tests/test_properties.py). The better start of each scene would give 0.899.
+    if method is InitMethod.BEST and initial is None:
+        # Both starts, each run to convergence: the one whose converged fit decides the larger share of the
+        # object's voxels wins (EMEngine.decided_share: the voxel's best other part explains it worse than its own
+        # by parts.decided_margin over the sequence; the fit's own margins, no ground truth), the staged start on a
+        # tie. Measured on 38 scenes (scripts/bench_starts.py, docs/starts.md; robots with motion seeds 0-2, trees of
+        # 3 to 31 links, arms and chains, exact and carved), the accuracy on the voxels the true motions decide,
+        # mean over the scenes: 0.858 with the earlier rule (after two or more guesses of the staged start, the
+        # higher expected log-likelihood: pieces of a large body, each under its own motion, fit the voxelisation's
+        # artefacts, and a fit that cuts a link in two to spend a part scores higher than the true segmentation;
+        # xarm6: 80729 against 80327 from the truth), 0.896 now. Judging only after the staged start guessed
+        # (once: 0.879, twice: 0.875) spares the second start on most arms and chains, but the 4-link chains of
+        # motion seeds 1 and 2 go wrong without a guess (0.570 and 0.896, against 0.988 and 0.986 from the
+        # cluster start). The cost: the arm at 64^3 x 201 fits in 14.2 s instead of 9.6 (the same labels within
+        # 0.0002 of accuracy). The cluster start's k-means spreads its centres by farthest-point sampling
+        # (starts.kmeans): drawn at random in voxel order, the grid's axis order decided which start won a 2-link
+        # chain (tests/test_properties.py).
         _, other = _start_and_converge(engine, starts, InitMethod.CLUSTERS, None, timings)
         score, other_score = engine.decided_share(state), engine.decided_share(other)
         log.info("start staged (%d parts guessed): %.3f of the voxels decided; start clusters: %.3f",

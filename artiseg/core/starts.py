@@ -23,9 +23,9 @@ With every part at the identity EM cannot tell the parts apart, so the parts are
 * **clusters** -- many small k-means clusters tracked together, touching clusters merged by motion down to R, the
   pair whose shared motion misfits their voxels least per voxel first (:func:`merge_clusters`): on long trees of
   small links the staged start can spend a part on half of a rigid link.
-* **best** (the default, chosen in :func:`artiseg.core.em.run_em`) -- staged and, when it guessed two or more
-  parts (:attr:`Start.guessed`), clusters as well, each run to convergence; the one whose fit decides the larger
-  share of the object's voxels wins (:meth:`~artiseg.core.engine.EMEngine.decided_share`).
+* **best** (the default, chosen in :func:`artiseg.core.em.run_em`) -- staged and clusters, each run
+  to convergence; the one whose fit decides the larger share of the object's voxels wins
+  (:meth:`~artiseg.core.engine.EMEngine.decided_share`).
 * a given segmentation (and, optionally, poses): ``fit(init_labels=, init_poses=)``.
 """
 
@@ -47,7 +47,7 @@ from .poses import identity_poses, interpolate_poses
 from .robust import mad_sigma
 from .state import EMState, InitialGuess, select_frames
 
-__all__ = ["Start", "Starts", "frames_read", "kmeans", "merge_clusters"]
+__all__ = ["Start", "Starts", "farthest_points", "frames_read", "kmeans", "merge_clusters"]
 
 log = logging.getLogger("artiseg")
 
@@ -132,11 +132,37 @@ def merge_clusters(
     return labels, pick
 
 
+def farthest_points(points: Tensor, count: int, first: int | None = None) -> Tensor:
+    """``(count,)`` indices of ``count`` points of ``points`` ``(P, 3)`` spread by farthest-point sampling: each the
+    point farthest from those taken so far, the first (unless ``first`` is given) the point farthest from the
+    centroid. Ties go to the point farthest from the centroid, then to the lowest index: on a grid, distances tie
+    often, and a choice by index alone would depend on the order of the grid's axes (only an exact tie on both,
+    as under a symmetry of the object, still does)."""
+    pts = points.double()
+    central = (pts - pts.mean(0)).square().sum(-1)  # (P,) squared distance from the centroid: the tie-break
+
+    def farthest(dist: Tensor) -> int:
+        tied = dist >= dist.max() * (1.0 - 1e-12)
+        return int(torch.where(tied, central, torch.full_like(central, -1.0)).argmax())
+
+    picked = [farthest(central) if first is None else first]
+    nearest = (pts - pts[picked[0]]).square().sum(-1)
+    for _ in range(count - 1):
+        picked.append(farthest(nearest))
+        nearest = torch.minimum(nearest, (pts - pts[picked[-1]]).square().sum(-1))
+    return torch.tensor(picked, dtype=torch.long, device=points.device)
+
+
 def kmeans(points: Tensor, clusters: int, seed: int = 0) -> Tensor:
-    """``(P,)`` k-means clusters 0..clusters-1 of points ``(P, 3)`` (50 Lloyd iterations from ``clusters`` points
-    drawn with ``seed``)."""
-    gen = torch.Generator(device="cpu").manual_seed(seed)
-    centres = points[torch.randperm(len(points), generator=gen)[:clusters].to(points.device)]
+    """``(P,)`` k-means clusters 0..clusters-1 of points ``(P, 3)``: 50 Lloyd iterations from ``clusters`` centres
+    spread by farthest-point sampling (:func:`farthest_points`). With ``seed`` 0 the first centre is the point
+    farthest from the centroid, so the clusters depend on the points' positions only, not on the order they come in
+    (which a grid's axis order sets); another seed draws the first centre at random."""
+    first = None
+    if seed:
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        first = int(torch.randint(len(points), (1,), generator=gen))
+    centres = points[farthest_points(points, clusters, first)]
     for _ in range(50):
         assign = torch.cdist(points, centres).argmin(1)
         centres = torch.stack([points[assign == k].mean(0) if bool((assign == k).any()) else centres[k]
@@ -152,7 +178,7 @@ class Start:
         state: the first :class:`~artiseg.core.state.EMState`, with all R parts.
         method: how it was made (None: from an :class:`~artiseg.core.state.InitialGuess`).
         guessed: the parts the staged start seeded by splitting a part, with nothing left unexplained, or in a
-            region under ``init.min_part_voxels`` (0 for the other starts).
+            region under ``init.min_part_voxels`` (0 for the other starts): how doubtful its allocation is (logged).
     """
 
     state: EMState
@@ -271,9 +297,9 @@ class Starts:
         unexplained after a round's EM is evidence of a part, where a split is a guess. The 7-link hexapod at 44^3 x
         15 (a 2734-voxel body, legs of 47 to 67 voxels) left two legs' 29 and 25 voxels under its 30-voxel floor, and
         the staged start spent its 6th and 7th parts on splitting the body (accuracy 0.598 and 0.778), against 0.962
-        and 0.973 when those regions are seeded. Such seeds count as guesses (:attr:`Start.guessed`), so
-        ``init.method=best`` still runs the cluster start beside them. With nothing of 8 voxels left unexplained,
-        one guess: the worst-fitting part split at its far end."""
+        and 0.973 when those regions are seeded. Such seeds count as guesses (:attr:`Start.guessed`, logged with the
+        choice of start). With nothing of 8 voxels left unexplained, one guess: the worst-fitting part split at its
+        far end."""
         p = state.posterior
         n = p.shape[1]
         if p.shape[0] == 1:
