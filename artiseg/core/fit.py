@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from ..checks import check_initial, check_parts, check_vector3, check_volumes, is_occupancy, machine_memory
-from ..config.fit import FitConfig, Unidentified, config_from_dict, config_to_dict
+from ..config.fit import FitConfig, InitMethod, Unidentified, config_from_dict, config_to_dict
 from ..errors import InputError, InputTypeError
 from ..io.volumes import VolumeSequence
 from .confidence import PartEvidence
@@ -94,7 +94,8 @@ def fit(
     init_labels, init_poses = check_initial(init_labels, init_poses, occupied0, volumes.shape[0], parts)
     timings: dict[str, float] = {}
     tic = time.perf_counter()
-    with _progress_bar(progress, parts + config.em.iterations + 1) as report:
+    both = config.init.method is InitMethod.BEST and init_labels is None  # the cluster start's EM reports too
+    with _progress_bar(progress, parts + config.em.iterations * (2 if both else 1) + 1) as report:
         problem, final, flat = _problems(volumes, occupied0, spacing64, config)
         timings["distance"] = time.perf_counter() - tic
         initial = None
@@ -269,7 +270,7 @@ def _initial_guess(labels: Tensor, poses: Tensor | None, flat: Tensor, origin64:
 @contextlib.contextmanager
 def _progress_bar(show: bool, steps: int) -> Iterator[Callable[[str], None]]:
     """A reporter of the fit's stages: to the log, and to a progress bar of ``steps`` steps on stderr if ``show``
-    (a second start, init.method=best, adds steps); the bar is closed however the fit ends."""
+    (a guess: EM that converges early takes fewer, ``parts="auto"`` more); the bar is closed however the fit ends."""
     bar = None
     if show:
         from tqdm.auto import tqdm
