@@ -120,9 +120,9 @@ def test_em_fields_in_blocks_read_as_float_and_fit_the_same(monkeypatch):
         blocks.frames([1]).dense()
     assert blocks.released().nbytes == 0 and len(blocks.released()) == 9
     assert not fitmod.compact_em_fields(51, 64**3) and fitmod.compact_em_fields(51, 128**3)  # 51 MB, 408 MB
-    # The staged start alone: on this small arm its one guess (the hand) lets init.method=best run the cluster start
-    # too, whose fit moves by 106 of 414 voxels with the blocks' rounding (both times it wins on its decided share,
-    # 0.720 and 0.686 against 0.657 and 0.676): the start's sensitivity, not the fields' storage, which this tests.
+    # The staged start alone: init.method=best runs the cluster start too, and on this small arm that start's fit
+    # moves by 106 of 414 voxels with the blocks' rounding (both times it wins on its decided share, 0.720 and 0.686
+    # against 0.657 and 0.676): the start's sensitivity, not the fields' storage, which this tests.
     staged = artiseg.FitConfig(init=artiseg.config.InitOptions(method="staged"))
     plain = artiseg.fit(arm.volumes, 3, config=staged)
     monkeypatch.setattr(fitmod, "_EM_FIELD_BYTES", 0)
