@@ -118,12 +118,6 @@ def _start_and_converge(
 
 
 def converge(engine: EMEngine, state: EMState) -> EMState:
-    """EM iterations from ``state`` until the labels stop changing (``em.tol``) or ``em.iterations`` ran out."""
-    for it in range(engine.config.em.iterations):
-        state = engine.iterate(state)
-        record = state.history[-1]
-        engine.progress(f"EM {it + 1}: {record.label_change:.2e} of labels changed")
-        log.debug("EM iteration %d: %s", it + 1, record)
-        if record.label_change < engine.config.em.tol:
-            return dataclasses.replace(state, converged=True)
-    return state
+    """EM iterations from ``state`` until the labels stop changing (``em.tol``) or ``em.iterations`` ran out
+    (:meth:`~artiseg.core.engine.EMEngine.converge`)."""
+    return engine.converge(state)

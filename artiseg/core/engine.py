@@ -106,6 +106,17 @@ class EMEngine:
         p = problem or self.problem
         return p.frames(slice(1, None) if len(frames) == self.frames - 1 else frames)
 
+    def converge(self, state: EMState) -> EMState:
+        """EM iterations from ``state`` until the labels stop changing (``em.tol``) or ``em.iterations`` ran out."""
+        for it in range(self.config.em.iterations):
+            state = self.iterate(state)
+            record = state.history[-1]
+            self.progress(f"EM {it + 1}: {record.label_change:.2e} of labels changed")
+            log.debug("EM iteration %d: %s", it + 1, record)
+            if record.label_change < self.config.em.tol:
+                return dataclasses.replace(state, converged=True)
+        return state
+
     # -- one EM iteration on the EM frames ---------------------------------------------------------------
     def iterate(self, state: EMState, *, robust: bool = True) -> EMState:
         """One EM iteration; ``robust=False`` uses the plain Gaussian (the staged start)."""
