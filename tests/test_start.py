@@ -7,7 +7,7 @@ import torch
 from conftest import arm_scores
 
 import artiseg
-from artiseg.config.fit import FitConfig, InitMethod, InitOptions
+from artiseg.config.fit import FitConfig, InitMethod, InitOptions, PartsOptions
 from artiseg.core import em
 from artiseg.core.distance import signed_distance
 from artiseg.core.engine import EMEngine
@@ -51,7 +51,7 @@ def test_best_keeps_the_start_whose_fit_decides_more_voxels(monkeypatch, method,
     monkeypatch.setattr(em, "converge", lambda engine, state: state)
     monkeypatch.setattr(EMEngine, "decided_share", share)
     monkeypatch.setattr(EMEngine, "finish", lambda self, state: state)
-    config = FitConfig(init=InitOptions(method=method))
+    config = FitConfig(init=InitOptions(method=method), parts=PartsOptions(moves=0))  # the judge alone
     state = em.run_em(engine.problem, engine.flat, engine.shape, 2, config, voxel=1.0)
     assert int(state.posterior[:, 0].argmax()) == kept  # a tie: staged; init.method=staged runs no other start
 

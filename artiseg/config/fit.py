@@ -407,6 +407,11 @@ class PartsOptions:
             chain over 4 frames, where most of one link's voxels are undecided), and merging them costs accuracy.
         rounds: the most merge-and-refit rounds of ``unidentified="merge"`` (each part takes part in one merge a
             round).
+        moves: the most split-and-merge moves after EM from the automatic start (:mod:`artiseg.core.moves`): the
+            pair of parts the fit cannot tell apart is merged and the freed part spent on the part that two motions
+            explain best, EM runs again, and the move is kept if the fit then decides more of the voxels. 0: none.
+            On the 38 scenes of ``scripts/bench_starts.py`` the accuracy on decided voxels went from 0.896 to 0.905
+            (the 8-link chain 0.781 to 0.937, panda 0.855 to 0.927); a fit whose parts are all told apart makes none.
     """
 
     max_parts: int = 16
@@ -417,6 +422,7 @@ class PartsOptions:
     decided_margin: float = 1.0
     unidentified: Unidentified = Unidentified.KEEP
     rounds: int = 12
+    moves: int = 4
 
     def __post_init__(self) -> None:
         _check_types("parts", self)
@@ -427,6 +433,7 @@ class PartsOptions:
             decided_share=(lambda v: 0 <= v <= 1, "0..1"), share_z=(lambda v: 0 <= v <= 10, "0..10"),
             merge_ratio=(_non_negative, ">= 0"),
             decided_margin=(_non_negative, ">= 0"), rounds=(_count0, f"0..{MAX_ITERATIONS}"),
+            moves=(_count0, f"0..{MAX_ITERATIONS}"),
         )  # fmt: skip
 
 

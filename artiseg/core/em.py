@@ -8,7 +8,9 @@ M-step solves every (frame, part) motion at once, batched (:mod:`artiseg.core.ms
 
 EM needs the parts started apart (:mod:`artiseg.core.starts`); :func:`run_em` starts them (``init.method``; ``best``
 runs the cluster start beside the staged one and keeps the one whose fit decides more of the voxels),
-runs EM to convergence, and refines every frame's poses once more with the final posterior.
+runs EM to convergence, tries split-and-merge moves on the winner (:mod:`artiseg.core.moves`: a part the fit
+cannot tell from its neighbour re-spent on a part that holds two links), and refines every frame's poses once more
+with the final posterior.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from torch import Tensor
 
 from ..config.fit import FitConfig, InitMethod
 from .engine import EMEngine
+from .moves import respend
 from .mstep import PoseProblem
 from .starts import Start, Starts
 from .state import EMState, InitialGuess
@@ -94,6 +97,10 @@ def run_em(
                  start.guessed, score, other_score)  # fmt: skip
         if other_score > score:
             state = other
+    if config.parts.moves > 0 and initial is None:
+        tic = time.perf_counter()
+        state, _ = respend(engine, starts, state, config.parts.moves)
+        timings["moves"] = time.perf_counter() - tic
     if release_fields:
         engine.release_fields()
     tic = time.perf_counter()
