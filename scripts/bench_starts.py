@@ -3,6 +3,7 @@
 
     python scripts/bench_starts.py                   # every scene below, 2 processes of one thread each
     python scripts/bench_starts.py --cases hex7 xarm6 --jobs 1 --json starts.json --markdown starts.md
+    python scripts/bench_starts.py --set parts.moves=0   # without the split-and-merge moves (artiseg.core.moves)
 
 ``best`` runs the staged and the cluster start, each to convergence, and keeps the one whose fit decides the larger
 share of the object's voxels (``EMEngine.decided_share``). Per scene this fits once with ``best`` (its log line gives
@@ -20,6 +21,7 @@ term as ``artiseg fit --hulls`` does).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import multiprocessing
@@ -76,8 +78,8 @@ def scene(name: str):
     return seq, overrides
 
 
-def measure(name: str) -> dict:
-    """Both starts' fits of one scene, scored (a process of its own: one thread)."""
+def measure(name: str, extra: tuple[str, ...] = ()) -> dict:
+    """Both starts' fits of one scene, scored (a process of its own: one thread); ``extra``: option overrides."""
     import torch
 
     torch.set_num_threads(1)
@@ -100,7 +102,7 @@ def measure(name: str) -> dict:
     vol, gt, gtp = (torch.from_numpy(arr[k]) for k in ("volumes", "gt_labels", "gt_poses"))
     sp, org = torch.from_numpy(arr["spacing"]), torch.from_numpy(arr["origin"])
     parts = int(gtp.shape[1])
-    config = apply_overrides(artiseg.FitConfig(), overrides)
+    config = apply_overrides(artiseg.FitConfig(), [*overrides, *extra])
     margin = evidence_margin(vol, gt, gtp, spacing=sp, origin=org, smooth=config.distance.final_smooth,
                              band=config.distance.band)  # fmt: skip
     best = artiseg.fit(vol, parts, spacing=sp, origin=org, config=config)
@@ -162,6 +164,8 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=2, help="processes at once (each one thread)")
     parser.add_argument("--json", help="write the rows here")
     parser.add_argument("--markdown", help="write the tables here")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.OPTION=VALUE",
+                        help="an option override for every fit (e.g. parts.moves=0: without the split-and-merge moves)")
     args = parser.parse_args()
     for name in args.cases:
         key = name.removesuffix("_c").partition("@")[0]
@@ -169,7 +173,7 @@ def main() -> int:
             parser.error(f"unknown scene {name!r}: one of {', '.join(SCENES)} (with @SEED and/or _c)")
     with multiprocessing.get_context("spawn").Pool(args.jobs, maxtasksperchild=1) as pool:
         rows = []
-        for row in pool.imap(measure, args.cases):
+        for row in pool.imap(functools.partial(measure, extra=tuple(args.set)), args.cases):
             rows.append(row)
             w, o = row[row["winner"]], row["staged" if row["winner"] == "clusters" else "clusters"]
             print(f"{row['scene']:16s} guessed {row['guessed']}  kept {row['winner']:8s} "
