@@ -51,10 +51,11 @@ def test_origin_is_honoured_exactly(small_arm, small_fit):
 
 @pytest.mark.slow
 def test_spacing_scales_the_world(small_arm, small_fit):
-    # Every length option is in voxels, so spacing 2 is the same problem up to float rounding.
+    # Every length option is in voxels, so spacing 2 is the same problem up to float rounding: the same
+    # segmentation up to the parts' names (a split-and-merge move renumbers them, artiseg.core.moves; with
+    # ATEN_CPU_CAPABILITY=default the rounding keeps a move in one fit and undoes it in the other: 0.98 agree).
     r = artiseg.fit(small_arm.volumes, 3, spacing=2.0)
-    fg = small_arm.volumes[0]
-    assert (r.labels == small_fit.labels)[fg].float().mean() > 0.95
+    assert evaluate(r.labels, small_fit.labels).accuracy > 0.95
     world = small_arm.poses.clone()
     world[..., :3, 3] *= 2.0
     s = evaluate(
