@@ -51,7 +51,7 @@ import logging
 import torch
 from torch import Tensor
 
-from .confidence import _MERGE_FRAMES, _frame_sample, merge_tests, neighbour_parts
+from .confidence import _MERGE_FRAMES, _frame_sample, accumulate_squares, merge_tests, neighbour_parts
 from .engine import _EM_SAMPLES, EMEngine
 from .mstep import optimize_poses, pack_points
 from .starts import Starts, kmeans, merge_clusters
@@ -86,9 +86,9 @@ class Move:
 
 
 def cheapest_merge(engine: EMEngine, state: EMState) -> tuple[int, int, float] | None:
-    """The touching pair of parts that one rigid motion explains best, on EM's frames, if its merge cost is under
-    ``parts.merge_cost``: ``(kept, dropped, cost)`` with 0-based parts, the larger one kept; None if every pair is
-    told apart."""
+    """The touching pair of parts that one rigid motion explains best, on (at most 32 of) EM's frames, if its merge
+    cost is under ``parts.merge_cost``: ``(kept, dropped, cost)`` with 0-based parts, the larger one kept; None if
+    every pair is told apart."""
     own = state.posterior.argmax(0)
     parts = state.posterior.shape[0] - 1
     grid = own.new_zeros(engine.shape[0] * engine.shape[1] * engine.shape[2])
@@ -168,7 +168,7 @@ def best_split(engine: EMEngine, state: EMState) -> tuple[Tensor, int, float] | 
     sq = torch.zeros(index.shape, dtype=torch.float64, device=pts.device)
     for span in engine.em_problem.chunks(index.numel(), _EM_SAMPLES):
         res = engine.em_problem.frames(span).residuals(rot[span], trans[span], index)
-        sq += (res.double() / engine.voxel).square().sum(0)
+        sq += accumulate_squares(res, engine.voxel)
     sq = sq * w.double()
     member = piece[index]  # (pieces, P') the piece of each voxel of the part
     cost = torch.zeros(pieces, pieces + 1, dtype=torch.float64, device=pts.device)
