@@ -8,6 +8,7 @@ from artiseg.core.poses import (
     interpolate_poses,
     neighbour_poses,
     reorthonormalize,
+    rotation_from_axis_angle,
     transform_points,
 )
 from artiseg.core.warp import sample_points
@@ -38,6 +39,27 @@ def test_gradcheck_through_pose_twist():
 
     twist = (torch.rand(1, 1, 6, dtype=torch.float64) * 0.02).requires_grad_(True)
     assert torch.autograd.gradcheck(f, (twist,))
+
+
+def test_rotation_from_axis_angle_is_kornias_rotation():
+    torch.manual_seed(4)
+    axes = torch.nn.functional.normalize(torch.randn(40, 3, dtype=torch.float64), dim=-1)
+    # both branches and the switch between them (theta^2 = 1e-6), up to half a turn and past it
+    angles = torch.tensor([0.0, 1e-7, 1e-4, 9.99e-4, 1.001e-3, 0.01, 0.3, 1.0, 2.5, 3.14159, 4.0]).double()
+    vectors = (axes[:, None] * angles[None, :, None]).reshape(-1, 3)
+    want = axis_angle_to_rotation_matrix(vectors)
+    assert float((rotation_from_axis_angle(vectors) - want).abs().max()) < 1e-14  # float64: the same to rounding
+    # float32: within a few eps of the exact rotation (its entries are at most 1)
+    assert float((rotation_from_axis_angle(vectors.float()).double() - want).abs().max()) < 8 * 2.0**-23
+    assert rotation_from_axis_angle(torch.zeros(2, 5, 3)).shape == (2, 5, 3, 3)
+
+
+def test_rotation_from_axis_angle_differentiates_at_zero_like_kornia():
+    for at in (torch.zeros(1, 3, dtype=torch.float64), torch.full((1, 3), 0.2, dtype=torch.float64)):
+        ours = torch.autograd.functional.jacobian(rotation_from_axis_angle, at)
+        theirs = torch.autograd.functional.jacobian(axis_angle_to_rotation_matrix, at)
+        assert torch.isfinite(ours).all()
+        assert torch.allclose(ours, theirs, atol=1e-12)
 
 
 def test_apply_twist_rotates_about_pivot():

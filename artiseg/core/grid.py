@@ -45,6 +45,7 @@ __all__ = [
     "world_from_voxel",
     "voxel_from_world",
     "grid_from_world",
+    "grid_affine",
     "unravel",
     "voxel_centres",
     "as_vector3",
@@ -83,12 +84,22 @@ def grid_from_world(points: Tensor, shape: Sequence[int], spacing: Tensor, origi
     Returns:
         ``(..., 3)`` normalised coordinates for ``grid_sample(..., align_corners=True)``.
     """
-    size = torch.as_tensor(shape, dtype=points.dtype, device=points.device)
-    # A grid axis of size 1 has one voxel: map it to 0 rather than divide by zero.
-    scale = 2.0 / (size - 1).clamp(min=1)
-    normalised = voxel_from_world(points, spacing, origin) * scale - 1.0
-    normalised = torch.where(size > 1, normalised, torch.zeros_like(normalised))
-    return normalised.flip(-1)
+    matrix, offset = grid_affine(shape, spacing.to(points.dtype), origin.to(points.dtype))
+    # One fused multiply-add (and one product in the backward); the subtraction, division, scaling and flip written
+    # out took the pose solver's sampling of the fit's points as long as the trilinear sampling itself
+    return torch.addmm(offset, points.reshape(-1, 3), matrix).reshape(points.shape)
+
+
+def grid_affine(shape: Sequence[int], spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor]:
+    """The affine map of :func:`grid_from_world`: ``grid = points @ matrix + offset``, ``matrix`` ``(3, 3)`` (a
+    scaling with its columns reversed) and ``offset`` ``(3,)``, in ``spacing``'s dtype and device.
+
+    Along axis ``a``: ``grid[2 - a] = 2 (x_a - origin_a) / (spacing_a (size_a - 1)) - 1``; a grid axis of size 1
+    has one voxel, mapped to 0 rather than divided by zero."""
+    size = torch.as_tensor(list(shape), dtype=spacing.dtype, device=spacing.device)
+    scale = torch.where(size > 1, 2.0 / ((size - 1).clamp(min=1) * spacing), torch.zeros_like(spacing))
+    offset = torch.where(size > 1, -origin * scale - 1.0, torch.zeros_like(origin))
+    return torch.diag(scale).flip(-1), offset.flip(-1)
 
 
 def unravel(flat: Tensor, shape: Sequence[int]) -> Tensor:

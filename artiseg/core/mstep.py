@@ -33,6 +33,7 @@ from torch import Tensor
 
 from ..config.fit import PoseOptimizer
 from .distance import CHUNK_VOXELS, BlockFields, FrameFields
+from .grid import grid_affine
 from .poses import PoseField, apply_twist, reorthonormalize, transform_points
 from .robust import cauchy_rho, cauchy_weight
 from .state import PoseStepInfo
@@ -155,13 +156,63 @@ def reads_are_free(device: torch.device) -> bool:
     return device.type == "cpu"
 
 
-def _evaluate(problem: PoseProblem, rot: Tensor, trans: Tensor, pts: Tensor, ref: Tensor) -> tuple[Tensor, ...]:
-    """Residuals ``(T, R, P')``, moved points and the gradient of the field there, both ``(T, R, P', 3)``."""
+def _evaluate(
+    problem: PoseProblem, rot: Tensor, trans: Tensor, pts: Tensor, ref: Tensor, affine: tuple[Tensor, Tensor]
+) -> tuple[Tensor, ...]:
+    """Residuals ``(T, R, P')``, moved points and the gradient of the field there, both ``(T, R, P', 3)``;
+    ``affine``: the fields' :func:`~artiseg.core.grid.grid_affine`."""
     with torch.enable_grad():
         moved = transform_points(rot, trans, pts).detach().requires_grad_(True)
-        values = sample_points(problem.fields.data, moved, problem.spacing, problem.origin)
+        values = sample_points(problem.fields.data, moved, problem.spacing, problem.origin, affine=affine)
         (grad,) = torch.autograd.grad(values.sum(), moved)
     return values.detach() - ref, moved.detach(), grad
+
+
+@dataclasses.dataclass(frozen=True)
+class _Linearisation:
+    """The Gauss-Newton model of every (frame, part) problem at its current poses, all ``(T, R, ...)``: the normal
+    equations ``hess`` ``(6, 6)`` and ``grad`` ``(6,)`` of the twist about ``pivot`` ``(3,)``, the farthest point's
+    distance from it ``radius`` and ``flat``, the model gain below which a step is lost in the float32 rounding of
+    the cost. A refused step leaves it as it was, so an iteration keeps these and not the ``(T, R, P)`` residuals,
+    points and gradients they come from."""
+
+    hess: Tensor
+    grad: Tensor
+    pivot: Tensor
+    radius: Tensor
+    flat: Tensor
+
+    def where(self, accept: Tensor, other: _Linearisation) -> _Linearisation:
+        """This model where ``accept`` ``(T, R)``, else ``other``'s."""
+        pick = [accept[(...,) + (None,) * (x.ndim - accept.ndim)] for x in (self.hess, self.grad, self.pivot)]
+        return _Linearisation(
+            torch.where(pick[0], self.hess, other.hess), torch.where(pick[1], self.grad, other.grad),
+            torch.where(pick[2], self.pivot, other.pivot), torch.where(accept, self.radius, other.radius),
+            torch.where(accept, self.flat, other.flat),
+        )  # fmt: skip
+
+
+def _linearise(
+    w: Tensor, r: Tensor, q: Tensor, g: Tensor, robust_scale: float | None, rounding: Tensor
+) -> _Linearisation:
+    """The Gauss-Newton model at residuals ``r`` ``(T, R, P)``, moved points ``q`` and field gradients there ``g``
+    ``(T, R, P, 3)``, with weights ``w`` ``(T, R, P)``."""
+    we = w * cauchy_weight(r, robust_scale)
+    norm = we.sum(-1, keepdim=True).clamp(min=1e-12)
+    pivot = (we.unsqueeze(-1) * q).sum(-2) / norm
+    arm = q - pivot.unsqueeze(-2)
+    (a0, a1, a2), (g0, g1, g2) = arm.unbind(-1), g.unbind(-1)  # [arm x g, g], written out: 40% quicker
+    jac = torch.stack([a1 * g2 - a2 * g1, a2 * g0 - a0 * g2, a0 * g1 - a1 * g0, g0, g1, g2, r], dim=-1)
+    # The normal equations summed in float64: a float32 sum over the points rounds with the kernel the batch
+    # size picks (a chunk of frames solved alone would take another path), a float64 one far below float32.
+    # One product gives both: J^T W [J, r].
+    wjac = (we.unsqueeze(-1) * jac[..., :6]).double()
+    normal = wjac.transpose(-1, -2) @ jac.double()
+    # Rounding the points moves a cost by about rounding * sqrt(sum_p (w_p rho'(r_p) |g_p|)^2) (a random walk; the
+    # sum's own rounding is far less). A step whose model gain is no more has converged and is not taken:
+    # comparing the two costs would decide it, and whether the solve goes on, by their last bits.
+    flat = rounding * ((we * r).square() * g.square().sum(-1)).sum(-1).sqrt()
+    return _Linearisation(normal[..., :6], normal[..., 6], pivot, arm.norm(dim=-1).amax(-1), flat)
 
 
 def _gauss_newton(
@@ -184,58 +235,47 @@ def _gauss_newton(
     span = (problem.origin.abs() + problem.spacing * problem.spacing.new_tensor(problem.fields.shape[-3:])).max()
     rounding = 4.0 * torch.finfo(problem.fields.dtype).eps * span
     early_exit = reads_are_free(rot.device)
-    r, q, g = _evaluate(problem, rot, trans, pts, ref)
+    affine = grid_affine(problem.fields.shape[-3:], problem.spacing.to(pts.dtype), problem.origin.to(pts.dtype))
+    r, q, g = _evaluate(problem, rot, trans, pts, ref, affine)
     cost = (w * cauchy_rho(r, robust_scale)).sum(-1)
+    model = _linearise(w, r, q, g, robust_scale, rounding)
     mu = torch.full_like(cost, damping)
     # A (frame, part) without weight has nothing to fit: leave it where it is.
     done = w.sum(-1) <= 1e-6
     its = torch.zeros_like(cost, dtype=torch.long)
-    for _ in range(iterations):
-        we = w * cauchy_weight(r, robust_scale)
-        norm = we.sum(-1, keepdim=True).clamp(min=1e-12)
-        pivot = (we.unsqueeze(-1) * q).sum(-2) / norm
-        arm = q - pivot.unsqueeze(-2)
-        (a0, a1, a2), (g0, g1, g2) = arm.unbind(-1), g.unbind(-1)  # [arm x g, g], written out: 40% quicker
-        jac = torch.stack([a1 * g2 - a2 * g1, a2 * g0 - a0 * g2, a0 * g1 - a1 * g0, g0, g1, g2], dim=-1)
-        # The normal equations summed in float64: a float32 sum over the points rounds with the kernel the batch
-        # size picks (a chunk of frames solved alone would take another path), a float64 one far below float32.
-        # One product gives both: J^T W [J, r].
-        wjac = (we.unsqueeze(-1) * jac).double()
-        normal = wjac.transpose(-1, -2) @ torch.cat([jac, r.unsqueeze(-1)], dim=-1).double()
-        hess, grad = normal[..., :6], normal[..., 6]
-        diag = torch.diagonal(hess, dim1=-2, dim2=-1)
-        lm = hess + (mu.double().unsqueeze(-1) * diag + 1e-9 * diag.sum(-1, keepdim=True) + 1e-12).diag_embed()
-        step = -torch.linalg.solve_ex(lm, grad.unsqueeze(-1))[0].squeeze(-1)  # a failed solve: not finite, no step
-        hess, grad, step = hess.to(r.dtype), grad.to(r.dtype), step.to(r.dtype)
+    for it in range(iterations):
+        diag = torch.diagonal(model.hess, dim1=-2, dim2=-1)
+        lm = model.hess + (mu.double().unsqueeze(-1) * diag + 1e-9 * diag.sum(-1, keepdim=True) + 1e-12).diag_embed()
+        # a failed solve: not finite, no step
+        step = -torch.linalg.solve_ex(lm, model.grad.unsqueeze(-1))[0].squeeze(-1)
+        hess, grad, step = model.hess.to(r.dtype), model.grad.to(r.dtype), step.to(r.dtype)
         step = torch.where(done.unsqueeze(-1) | ~torch.isfinite(step), torch.zeros_like(step), step)
         # Trust region: no step moves a point by more than `max_step` (a few voxels).
-        radius = arm.norm(dim=-1).amax(-1)
-        moved_by = step[..., :3].norm(dim=-1) * radius + step[..., 3:].norm(dim=-1)
+        moved_by = step[..., :3].norm(dim=-1) * model.radius + step[..., 3:].norm(dim=-1)
         step = step * (max_step / moved_by.clamp(min=max_step)).unsqueeze(-1)
-        new_rot, new_trans = apply_twist(rot, trans, step, pivot)
-        new_r, new_q, new_g = _evaluate(problem, new_rot, new_trans, pts, ref)
+        new_rot, new_trans = apply_twist(rot, trans, step, model.pivot)
+        new_r, new_q, new_g = _evaluate(problem, new_rot, new_trans, pts, ref, affine)
         new_cost = (w * cauchy_rho(new_r, robust_scale)).sum(-1)
-        # Rounding the points moves a cost by about rounding * sqrt(sum_p (w_p rho'(r_p) |g_p|)^2) (a random walk; the
-        # sum's own rounding is far less). A step whose model gain is no more has converged and is not taken:
-        # comparing the two costs would decide it, and whether the solve goes on, by their last bits.
         gain = -(grad * step).sum(-1) - 0.5 * torch.einsum("tka,tkab,tkb->tk", step, hess, step)
-        flat = gain <= rounding * ((we * r).square() * g.square().sum(-1)).sum(-1).sqrt()
+        flat = gain <= model.flat
         accept = (new_cost <= cost) & ~done & ~flat
         moved_by = moved_by.clamp(max=max_step)
         its = its + (~done).long()
-        if early_exit and bool(accept.all()):  # on the CPU: the common cases without selecting every point
-            rot, trans, r, q, g, cost = new_rot, new_trans, new_r, new_q, new_g, new_cost
-        elif not early_exit or bool(accept.any()):  # (on the CPU, a step none took changes nothing)
-            rot = torch.where(accept[..., None, None], new_rot, rot)
-            trans = torch.where(accept[..., None], new_trans, trans)
-            r = torch.where(accept[..., None], new_r, r)
-            q = torch.where(accept[..., None, None], new_q, q)
-            g = torch.where(accept[..., None, None], new_g, g)
-            cost = torch.where(accept, new_cost, cost)
         # A refused step is followed by one about half as long at most (mu >= 1), however low mu had fallen.
         mu = torch.where(accept, mu * 0.3, (mu * 10).clamp(min=1.0)).clamp(1e-8, 1e8)
         done = done | flat | (accept & (moved_by < tol)) | (mu >= 1e8)
-        if early_exit and bool(done.all()):
+        last = it == iterations - 1 or (early_exit and bool(done.all()))
+        if early_exit and bool(accept.all()):  # on the CPU: the common case without selecting
+            rot, trans, cost = new_rot, new_trans, new_cost
+            if not last:
+                model = _linearise(w, new_r, new_q, new_g, robust_scale, rounding)
+        elif not early_exit or bool(accept.any()):  # (on the CPU, a step none took changes nothing)
+            rot = torch.where(accept[..., None, None], new_rot, rot)
+            trans = torch.where(accept[..., None], new_trans, trans)
+            cost = torch.where(accept, new_cost, cost)
+            if not last:  # the model at the new poses where the step was taken, else the old one
+                model = _linearise(w, new_r, new_q, new_g, robust_scale, rounding).where(accept, model)
+        if last:
             break
     return rot, trans, PoseStepInfo(its, done, cost)
 

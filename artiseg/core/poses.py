@@ -3,7 +3,9 @@
 A pose batch is a pair ``rotation (..., 3, 3)``, ``translation (..., 3)`` for ``frame_from_ref``
 (see :mod:`artiseg.core.grid`): ``x_t = rotation @ x_0 + translation``. Updates are small twists applied on the
 left about a pivot ``c`` (the centre of the moving points), which keeps rotation and translation well
-conditioned: ``x' = exp(omega) (x - c) + c + v``. The exponential map is kornia's.
+conditioned: ``x' = exp(omega) (x - c) + c + v``. The exponential map is :func:`rotation_from_axis_angle`
+(Rodrigues' formula, the same rotations as kornia's ``axis_angle_to_rotation_matrix`` in a tenth of its operations:
+the pose solvers apply it once per step to batches as small as one part of one frame).
 
 :class:`PoseField` is the one ``nn.Module`` that owns pose parameters (for the Adam / LBFGS M-step).
 """
@@ -18,6 +20,7 @@ __all__ = [
     "identity_poses",
     "transform_points",
     "apply_twist",
+    "rotation_from_axis_angle",
     "reorthonormalize",
     "nearest_rotations",
     "to_matrix",
@@ -60,18 +63,39 @@ def apply_twist(rotation: Tensor, translation: Tensor, twist: Tensor, pivot: Ten
     Returns:
         The new ``rotation``, ``translation`` so that ``x' = exp(omega) (x - c) + c + v`` for ``x`` the old image.
     """
-    rot = axis_angle_to_rotation_matrix(twist[..., :3].reshape(-1, 3)).reshape(twist.shape[:-1] + (3, 3))
+    rot = rotation_from_axis_angle(twist[..., :3])
     new_rot = rot @ rotation
     new_trans = (rot @ (translation - pivot).unsqueeze(-1)).squeeze(-1) + pivot + twist[..., 3:]
     return new_rot, new_trans
+
+
+def rotation_from_axis_angle(axis_angle: Tensor) -> Tensor:
+    """Rotation matrices ``(..., 3, 3)`` of axis-angle vectors ``(..., 3)`` (the unit axis times the angle in
+    radians): Rodrigues' formula ``R = (1 - b theta^2) I + a [w]x + b w w^T``, ``a = sin(theta) / theta``,
+    ``b = (1 - cos(theta)) / theta^2``.
+
+    Both coefficients are taken from the half angle, ``a = sinc(h) cos(h)`` and ``b = sinc(h)^2 / 2`` with
+    ``h = theta / 2``, which float32 rounds to a few eps where ``1 - cos(theta)`` would lose most of its digits, and
+    below ``theta = 1e-3`` from their series to ``theta^2`` (error ``theta^4 / 120``). Differentiable, at 0 too."""
+    theta2 = (axis_angle * axis_angle).sum(-1)
+    small = theta2 < 1e-6
+    half = 0.5 * theta2.clamp(min=1e-6).sqrt()  # the series branch reads none of it: no sqrt at 0 in the backward
+    sinc = torch.sin(half) / half
+    a = torch.where(small, 1.0 - theta2 / 6.0, sinc * torch.cos(half))[..., None, None]
+    b = torch.where(small, 0.5 - theta2 / 24.0, 0.5 * sinc * sinc)[..., None, None]
+    x, y, z = axis_angle.unbind(-1)
+    zero = torch.zeros_like(x)
+    cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).unflatten(-1, (3, 3))
+    eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
+    return (1.0 - b * theta2[..., None, None]) * eye + a * cross + b * (axis_angle.unsqueeze(-1) * axis_angle.unsqueeze(-2))
 
 
 def reorthonormalize(rotation: Tensor) -> Tensor:
     """``(..., 3, 3)``: one Newton step towards the nearest rotations, ``R (3 I - R^T R) / 2``, which squares the
     error of a nearly orthonormal ``R`` (cheap and differentiable; the SVD projection is exact but costlier).
 
-    A fit composes thousands of small float32 updates (and kornia's small-angle branch is first order only): left
-    alone, the 64^3 arm's hand drifted 4e-4 off orthonormal over 201 frames; the M-step applies this step to its
+    A fit composes thousands of small float32 updates: left alone (with kornia's exponential map, whose small-angle
+    branch was first order then), the 64^3 arm's hand drifted 4e-4 off orthonormal over 201 frames; the M-step applies this step to its
     start, which holds the drift at float32 rounding."""
     gram = rotation.transpose(-1, -2) @ rotation
     eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device)

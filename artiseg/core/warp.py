@@ -16,19 +16,23 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .grid import grid_from_world, voxel_from_world, world_from_voxel
+from .grid import grid_affine, grid_from_world, voxel_from_world, world_from_voxel
 from .poses import transform_points
 
 __all__ = ["sample_points", "distance_residuals", "warp_volume", "move_labels"]
 
 
-def sample_points(fields: Tensor, points: Tensor, spacing: Tensor, origin: Tensor) -> Tensor:
+def sample_points(
+    fields: Tensor, points: Tensor, spacing: Tensor, origin: Tensor, *, affine: tuple[Tensor, Tensor] | None = None
+) -> Tensor:
     """Trilinear samples of one field per batch element at world points.
 
     Args:
         fields: ``(B, D, H, W)`` (or ``(B, C, D, H, W)``).
         points: ``(B, ..., 3)`` world points.
         spacing, origin: ``(3,)``.
+        affine: ``grid_affine(fields.shape[-3:], spacing, origin)`` (:func:`~artiseg.core.grid.grid_affine`), for a
+            caller that samples the same grid many times (computed here when not given).
 
     Returns:
         ``(B, ...)`` (or ``(B, C, ...)``) sampled values; differentiable in ``points`` and ``fields``.
@@ -36,8 +40,10 @@ def sample_points(fields: Tensor, points: Tensor, spacing: Tensor, origin: Tenso
     vol = fields if fields.ndim == 5 else fields.unsqueeze(1)
     batch = points.shape[0]
     rest = points.shape[1:-1]
-    grid = grid_from_world(points.reshape(batch, 1, 1, -1, 3), vol.shape[-3:], spacing, origin)
-    out = F.grid_sample(vol, grid.to(vol.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+    matrix, offset = grid_affine(vol.shape[-3:], spacing, origin) if affine is None else affine
+    grid = torch.addmm(offset.to(points.dtype), points.reshape(-1, 3), matrix.to(points.dtype))
+    out = F.grid_sample(vol, grid.reshape(batch, 1, 1, -1, 3).to(vol.dtype), mode="bilinear", padding_mode="border",
+                        align_corners=True)  # fmt: skip
     out = out.reshape(batch, vol.shape[1], *rest)
     return out if fields.ndim == 5 else out.squeeze(1)
 
