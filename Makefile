@@ -18,7 +18,7 @@ STAMP := $(VENV)/.artiseg-installed-torch-$(TORCH_VERSION)
 # (tests/test_properties.py, whole fits of random scenes, runs once, in the suite: half the time of these again.)
 NUMERICAL := tests/test_grid.py tests/test_distance.py tests/test_warp.py tests/test_likelihood.py tests/test_mrf.py \
 	tests/test_mstep.py tests/test_start.py tests/test_fit.py tests/test_metrics.py tests/test_kinematics.py \
-	tests/test_articulate.py tests/test_confidence.py tests/test_refine.py
+	tests/test_articulate.py tests/test_confidence.py tests/test_refine.py tests/test_moves.py
 # pytest-xdist: one worker a core (CI has 2), each file on one worker (module fixtures are fitted once)
 PARALLEL ?= -n 2 --dist loadfile
 CAPABILITIES := default $(shell grep -qw avx2 /proc/cpuinfo 2>/dev/null && echo avx2) \
@@ -55,7 +55,7 @@ test-fast: setup
 # run one torch thread a worker (PARALLEL); the unit-level numerical tests run once more on 2 threads (the
 # reductions' other order), so every kernel set and both thread counts run.
 UNIT := tests/test_grid.py tests/test_distance.py tests/test_warp.py tests/test_likelihood.py tests/test_mrf.py \
-	tests/test_mstep.py tests/test_metrics.py
+	tests/test_mstep.py tests/test_metrics.py tests/test_moves.py
 test-cpus: setup
 	@set -e; for cap in $(CAPABILITIES); do \
 		if [ "$$cap" = "$(SKIP_CAPABILITY)" ]; then echo "== ATEN_CPU_CAPABILITY=$$cap: the suite above ran with it"; continue; fi; \

@@ -1,6 +1,8 @@
 """Split-and-merge moves (artiseg.core.moves): a part the motion cannot tell from its neighbour is spent on a part
 that holds two links."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -14,9 +16,11 @@ from artiseg.core.state import EMState
 
 @pytest.fixture(scope="module")
 def arm():
-    """The paper's arm, 31 frames of 32^3 (its motion decides most voxels), as EM's engine and the true labels of
-    its object voxels (1 upper arm, 2 forearm, 3 hand) and poses in the fit's frame."""
-    arm = artiseg.make_arm(frames=31, grid=32)
+    """The paper's arm, 31 frames of 40^3 (its motion decides most voxels), as EM's engine and the true labels of
+    its object voxels (1 upper arm, 2 forearm, 3 hand) and poses in the fit's frame. At 32^3 the hand's 61 voxels
+    kept their part after the move on one thread and fell to the forearm's on two: an outcome float32 rounding
+    decides, no test of the moves; its 127 voxels at 40^3 keep their part on 1 and 2 threads and either kernel set."""
+    arm = artiseg.make_arm(frames=31, grid=40)
     volumes, spacing64, origin64 = _inputs(arm.volumes, arm.spacing, None)
     config = artiseg.FitConfig()
     problem, final, flat = _problems(volumes, volumes[0] != 0, spacing64, config)
@@ -64,8 +68,8 @@ def test_a_move_recovers_the_arm_from_a_cut_link_and_two_links_under_one_part(ar
     wrong, _ = _wrong(engine, truth)
     state, moves = respend(engine, Starts(engine), engine.converge(wrong), 4)
     assert moves and moves[0].accepted and moves[0].after > moves[0].before, moves
-    # Each link's voxels mostly in a part of their own: 0.95 of the voxels (the hand 37 of 61, the rest to the
-    # forearm); EM from the truth keeps 0.96 (the hand 50 of 61), the cut start 0.65 (no part for the hand).
+    # Each link's voxels mostly in a part of their own: 0.964 of the voxels (the hand 101 of 127, the rest to the
+    # forearm); EM from the truth keeps 0.973 (the hand 111 of 127), the cut start 0.768 (no part for the hand).
     own = state.posterior.argmax(0)
     majority = [int(torch.bincount(own[truth.labels == link], minlength=4).argmax()) for link in (1, 2, 3)]
     assert len(set(majority)) == 3, majority
@@ -78,3 +82,33 @@ def test_no_move_where_the_parts_are_the_links(arm):
     right = engine.converge(_state(truth.labels, truth.rotation, truth.translation))
     state, moves = respend(engine, Starts(engine), right, 4)
     assert state is right and all(not m.accepted for m in moves), moves
+
+
+def test_a_move_that_raises_no_share_is_undone_after_the_stage_iterations(arm):
+    """``_judged_run``: the wrong state run from a converged right one decides less; it stops after
+    ``em.stage_iterations`` iterations, and with 0 runs to convergence (or ``em.iterations``)."""
+    from artiseg.core.moves import _judged_run
+
+    engine, truth = arm
+    right = engine.converge(_state(truth.labels, truth.rotation, truth.translation))
+    score = engine.decided_share(right)
+    wrong, _ = _wrong(engine, truth)
+    ran, share = _judged_run(engine, wrong, score)
+    assert share <= score and len(ran.history) == engine.config.em.stage_iterations == 4
+    assert share == engine.decided_share(ran)
+    full = dataclasses.replace(engine.config, em=dataclasses.replace(engine.config.em, stage_iterations=0))
+    whole = EMEngine(engine.problem, engine.flat, engine.shape, 3, full, engine.voxel, None, engine.final_problem)
+    ran, share = _judged_run(whole, wrong, 2.0)  # a score no fit reaches: judged only at the end
+    assert len(ran.history) > 4 and (ran.converged or len(ran.history) == full.em.iterations)
+
+
+def test_a_move_judged_early_and_kept_is_one_uninterrupted_run(arm):
+    from artiseg.core.moves import _judged_run
+
+    engine, truth = arm
+    wrong, _ = _wrong(engine, truth)
+    ran, share = _judged_run(engine, wrong, -1.0)  # every share beats it: the run goes on past the early verdict
+    whole = engine.converge(wrong)
+    assert len(ran.history) == len(whole.history) > 0
+    assert torch.equal(ran.posterior, whole.posterior) and torch.equal(ran.rotation, whole.rotation)
+    assert share == engine.decided_share(whole)

@@ -257,7 +257,9 @@ class EMOptions:
     Attributes:
         iterations: most EM iterations once all parts are in.
         stage_iterations: EM iterations after each round of parts the staged start adds (a round seeds every
-            separate unexplained region at once, or one guess).
+            separate unexplained region at once, or one guess); also those after which a split-and-merge move
+            that has not raised the fit's decided share is undone (:mod:`artiseg.core.moves`; 0: judged only
+            after convergence).
         tol: stop when fewer than this fraction of voxels change label between iterations.
         frame_stride: EM runs on every ``frame_stride``-th frame (and the last); the poses of all frames are then
             refined with the final posterior. 1 uses every frame throughout.

@@ -106,9 +106,10 @@ class EMEngine:
         p = problem or self.problem
         return p.frames(slice(1, None) if len(frames) == self.frames - 1 else frames)
 
-    def converge(self, state: EMState) -> EMState:
-        """EM iterations from ``state`` until the labels stop changing (``em.tol``) or ``em.iterations`` ran out."""
-        for it in range(self.config.em.iterations):
+    def converge(self, state: EMState, iterations: int | None = None) -> EMState:
+        """EM iterations from ``state`` until the labels stop changing (``em.tol``) or ``iterations`` (default
+        ``em.iterations``) ran out."""
+        for it in range(self.config.em.iterations if iterations is None else iterations):
             state = self.iterate(state)
             record = state.history[-1]
             self.progress(f"EM {it + 1}: {record.label_change:.2e} of labels changed")
