@@ -85,7 +85,7 @@ def test_no_move_where_the_parts_are_the_links(arm):
 
 
 def test_a_move_that_raises_no_share_is_undone_after_the_stage_iterations(arm):
-    """``_judged_run``: the wrong state run from a converged right one decides less; it stops after
+    """``_judged_run``: the wrong state run from a converged right one decides far less; it stops after
     ``em.stage_iterations`` iterations, and with 0 runs to convergence (or ``em.iterations``)."""
     from artiseg.core.moves import _judged_run
 
@@ -94,7 +94,7 @@ def test_a_move_that_raises_no_share_is_undone_after_the_stage_iterations(arm):
     score = engine.decided_share(right)
     wrong, _ = _wrong(engine, truth)
     ran, share = _judged_run(engine, wrong, score)
-    assert share <= score and len(ran.history) == engine.config.em.stage_iterations == 4
+    assert share < score - 0.02 and len(ran.history) == engine.config.em.stage_iterations == 4
     assert share == engine.decided_share(ran)
     full = dataclasses.replace(engine.config, em=dataclasses.replace(engine.config.em, stage_iterations=0))
     whole = EMEngine(engine.problem, engine.flat, engine.shape, 3, full, engine.voxel, None, engine.final_problem)

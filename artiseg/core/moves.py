@@ -20,10 +20,12 @@ EM does not leave it: carrying the spare part across the object passes through s
    (:meth:`~artiseg.core.starts.Starts.add_part`);
 3. run EM to convergence from there, and **keep the move only if the fit then decides a larger share of the
    object's voxels** (:meth:`~artiseg.core.engine.EMEngine.decided_share`, the judge between the starts). A move
-   whose share is still no more than before after ``em.stage_iterations`` (4) iterations is undone there, without
-   the rest of its EM: on the 38 scenes the share after 4 iterations gave the final verdict on 33 of 36 moves, and
-   the three others were ties (final shares within 0.003 of the fit's before the move); a move undone, which ends
-   every search that proposes one, ran all 12 of ``em.iterations`` in 15 of 29 cases.
+   whose share after ``em.stage_iterations`` (4) iterations is more than 0.02 below the fit's before it is undone
+   there, without the rest of its EM. A move undone, which ends every search that proposes one, ran all 12 of
+   ``em.iterations`` in 15 of 29 cases on the 38 scenes; 11 of the 29 are cut short so, and no move that EM to the
+   end would keep (10.3 of the 77 s the moves' EM took there). Cutting every move whose share has not risen after
+   4 iterations cut 27 and saved 41 s, but undid two moves kept at the end: their shares rose by 0.002 and 0.003
+   over the last 8 iterations, and one of them took the carved a1 from 0.662 to 0.726 of its decided voxels.
 
 The first move not kept (or not proposed) ends the search; ``parts.moves`` (4) moves at most, 0 turns them off.
 They run after the choice of start, on the winner, for every automatic start (not from ``init_labels``), with three
@@ -211,14 +213,18 @@ def _misfit(starts: Starts, state: EMState, own: Tensor, part: int) -> Tensor:
     return starts.zscore(state.rotation[:, part], state.translation[:, part], mine.to(state.posterior.dtype))
 
 
+_EARLY_MARGIN = 0.02  # a move's decided share this far below the fit's after em.stage_iterations: undone there
+
+
 def _judged_run(engine: EMEngine, state: EMState, score: float) -> tuple[EMState, float]:
-    """EM from a moved ``state`` and its decided share; a run whose share is still no more than ``score`` (the fit's
-    before the move) after ``em.stage_iterations`` iterations is given up there (module docstring)."""
+    """EM from a moved ``state`` and its decided share; a run whose share is more than :data:`_EARLY_MARGIN` below
+    ``score`` (the fit's before the move) after ``em.stage_iterations`` iterations is given up there (module
+    docstring)."""
     early, total = engine.config.em.stage_iterations, engine.config.em.iterations
     if 0 < early < total:
         state = engine.converge(state, early)
         share = engine.decided_share(state)
-        if share <= score or state.converged:
+        if share < score - _EARLY_MARGIN or state.converged:
             return state, share
         # the rest of the iteration budget, from where the early run stopped: the same fit as one uninterrupted run
         state = engine.converge(state, total - early)
