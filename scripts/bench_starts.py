@@ -164,8 +164,13 @@ def main() -> int:
     parser.add_argument("--jobs", type=int, default=2, help="processes at once (each one thread)")
     parser.add_argument("--json", help="write the rows here")
     parser.add_argument("--markdown", help="write the tables here")
-    parser.add_argument("--set", action="append", default=[], metavar="SECTION.OPTION=VALUE",
-                        help="an option override for every fit (e.g. parts.moves=0: without the split-and-merge moves)")
+    parser.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.OPTION=VALUE",
+        help="an option override for every fit (e.g. parts.moves=0: without the split-and-merge moves)",
+    )
     args = parser.parse_args()
     for name in args.cases:
         key = name.removesuffix("_c").partition("@")[0]

@@ -35,7 +35,9 @@ marred another, 0.928 -> 0.899).
 
 Measured on the 38 scenes of ``scripts/bench_starts.py`` (one thread a process; robots with motion seeds 0-2,
 trees of 3 to 31 links, arms and chains, exact and carved), the accuracy on the voxels the true motions decide, mean
-over the scenes: 0.896 without moves, 0.905 with them. Moves were kept on 10 scenes: chain8 0.781 -> 0.937, panda
+over the scenes: 0.896 without moves, 0.905 with them (each one rounding draw: with the other CPU kernel set,
+``ATEN_CPU_CAPABILITY=default``, the same code with moves gave 0.891; README, **How much rounding alone moves these
+figures**). Moves were kept on 10 scenes: chain8 0.781 -> 0.937, panda
 0.855 -> 0.927, a1 0.808 -> 0.838, the carved 20-link creature 0.779 -> 0.816, the carved mini cheetah 0.688 ->
 0.716, the carved a1 0.656 -> 0.677, the quadruped of 7 0.972 -> 0.982, panda (motion seed 1) 0.928 -> 0.936; they
 cost panda (seed 2) 0.965 -> 0.952 and the hand of 16 0.903 -> 0.901. Two earlier designs, measured and left: the

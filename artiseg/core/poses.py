@@ -87,7 +87,11 @@ def rotation_from_axis_angle(axis_angle: Tensor) -> Tensor:
     zero = torch.zeros_like(x)
     cross = torch.stack([zero, -z, y, z, zero, -x, -y, x, zero], dim=-1).unflatten(-1, (3, 3))
     eye = torch.eye(3, dtype=axis_angle.dtype, device=axis_angle.device)
-    return (1.0 - b * theta2[..., None, None]) * eye + a * cross + b * (axis_angle.unsqueeze(-1) * axis_angle.unsqueeze(-2))
+    return (
+        (1.0 - b * theta2[..., None, None]) * eye
+        + a * cross
+        + b * (axis_angle.unsqueeze(-1) * axis_angle.unsqueeze(-2))
+    )
 
 
 def reorthonormalize(rotation: Tensor) -> Tensor:
