@@ -18,7 +18,7 @@ STAMP := $(VENV)/.artiseg-installed-torch-$(TORCH_VERSION)
 # (tests/test_properties.py, whole fits of random scenes, runs once, in the suite: half the time of these again.)
 NUMERICAL := tests/test_grid.py tests/test_distance.py tests/test_warp.py tests/test_likelihood.py tests/test_mrf.py \
 	tests/test_mstep.py tests/test_start.py tests/test_fit.py tests/test_metrics.py tests/test_kinematics.py \
-	tests/test_articulate.py tests/test_confidence.py tests/test_refine.py tests/test_moves.py
+	tests/test_articulate.py tests/test_confidence.py tests/test_refine.py tests/test_moves.py tests/test_memory.py
 # pytest-xdist: one worker a core (CI has 2), each file on one worker (module fixtures are fitted once)
 PARALLEL ?= -n 2 --dist loadfile
 CAPABILITIES := default $(shell grep -qw avx2 /proc/cpuinfo 2>/dev/null && echo avx2) \
