@@ -72,7 +72,10 @@ def voxel_from_world(points: Tensor, spacing: Tensor, origin: Tensor) -> Tensor:
     return (points - origin) / spacing
 
 
-def grid_from_world(points: Tensor, shape: Sequence[int], spacing: Tensor, origin: Tensor) -> Tensor:
+def grid_from_world(
+    points: Tensor, shape: Sequence[int], spacing: Tensor, origin: Tensor, *,
+    affine: tuple[Tensor, Tensor] | None = None,
+) -> Tensor:  # fmt: skip
     """Map world points ``(..., 3)`` to ``grid_sample`` coordinates ``(..., 3)`` in ``(x, y, z)`` order.
 
     Args:
@@ -80,14 +83,19 @@ def grid_from_world(points: Tensor, shape: Sequence[int], spacing: Tensor, origi
         shape: the grid size ``(D, H, W)``.
         spacing: ``(3,)`` voxel size.
         origin: ``(3,)`` world point of voxel ``(0, 0, 0)``.
+        affine: ``grid_affine(shape, spacing, origin)``, for a caller that maps points to the same grid many times
+            (computed here when not given).
 
     Returns:
         ``(..., 3)`` normalised coordinates for ``grid_sample(..., align_corners=True)``.
     """
-    matrix, offset = grid_affine(shape, spacing.to(points.dtype), origin.to(points.dtype))
+    if affine is None:
+        affine = grid_affine(shape, spacing.to(points.dtype), origin.to(points.dtype))
+    matrix, offset = affine
     # One fused multiply-add (and one product in the backward); the subtraction, division, scaling and flip written
     # out took the pose solver's sampling of the fit's points as long as the trilinear sampling itself
-    return torch.addmm(offset, points.reshape(-1, 3), matrix).reshape(points.shape)
+    out = torch.addmm(offset.to(points.dtype), points.reshape(-1, 3), matrix.to(points.dtype))
+    return out.reshape(points.shape)
 
 
 def grid_affine(shape: Sequence[int], spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor]:

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from .grid import grid_affine, grid_from_world, voxel_from_world, world_from_voxel
+from .grid import grid_from_world, voxel_from_world, world_from_voxel
 from .poses import transform_points
 
 __all__ = ["sample_points", "distance_residuals", "warp_volume", "move_labels"]
@@ -40,10 +40,8 @@ def sample_points(
     vol = fields if fields.ndim == 5 else fields.unsqueeze(1)
     batch = points.shape[0]
     rest = points.shape[1:-1]
-    matrix, offset = grid_affine(vol.shape[-3:], spacing, origin) if affine is None else affine
-    grid = torch.addmm(offset.to(points.dtype), points.reshape(-1, 3), matrix.to(points.dtype))
-    out = F.grid_sample(vol, grid.reshape(batch, 1, 1, -1, 3).to(vol.dtype), mode="bilinear", padding_mode="border",
-                        align_corners=True)  # fmt: skip
+    grid = grid_from_world(points.reshape(batch, 1, 1, -1, 3), vol.shape[-3:], spacing, origin, affine=affine)
+    out = F.grid_sample(vol, grid.to(vol.dtype), mode="bilinear", padding_mode="border", align_corners=True)
     out = out.reshape(batch, vol.shape[1], *rest)
     return out if fields.ndim == 5 else out.squeeze(1)
 
