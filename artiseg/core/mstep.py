@@ -239,6 +239,7 @@ def _gauss_newton(
     r, q, g = _evaluate(problem, rot, trans, pts, ref, affine)
     cost = (w * cauchy_rho(r, robust_scale)).sum(-1)
     model = _linearise(w, r, q, g, robust_scale, rounding)
+    del r, q, g  # the model holds what the iterations read of them: one (T, R, P) set alive at a time, the trial's
     mu = torch.full_like(cost, damping)
     # A (frame, part) without weight has nothing to fit: leave it where it is.
     done = w.sum(-1) <= 1e-6
@@ -248,7 +249,7 @@ def _gauss_newton(
         lm = model.hess + (mu.double().unsqueeze(-1) * diag + 1e-9 * diag.sum(-1, keepdim=True) + 1e-12).diag_embed()
         # a failed solve: not finite, no step
         step = -torch.linalg.solve_ex(lm, model.grad.unsqueeze(-1))[0].squeeze(-1)
-        hess, grad, step = model.hess.to(r.dtype), model.grad.to(r.dtype), step.to(r.dtype)
+        hess, grad, step = model.hess.to(cost.dtype), model.grad.to(cost.dtype), step.to(cost.dtype)
         step = torch.where(done.unsqueeze(-1) | ~torch.isfinite(step), torch.zeros_like(step), step)
         # Trust region: no step moves a point by more than `max_step` (a few voxels).
         moved_by = step[..., :3].norm(dim=-1) * model.radius + step[..., 3:].norm(dim=-1)
@@ -275,6 +276,7 @@ def _gauss_newton(
             cost = torch.where(accept, new_cost, cost)
             if not last:  # the model at the new poses where the step was taken, else the old one
                 model = _linearise(w, new_r, new_q, new_g, robust_scale, rounding).where(accept, model)
+        del new_r, new_q, new_g
         if last:
             break
     return rot, trans, PoseStepInfo(its, done, cost)
