@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from artiseg.core.grid import grid_from_world, voxel_centres, voxel_from_world, world_from_voxel
+from artiseg.core.grid import grid_from_world, scatter_to_grid, voxel_centres, voxel_from_world, world_from_voxel
 from artiseg.core.warp import sample_points, warp_volume
 
 SPACING = torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64)
@@ -85,3 +85,14 @@ def test_rotation_warp_reads_the_input_at_rotation_times_x():
         out = warp_volume(vol, turn[None], t, spacing, ORIGIN, mode=mode)
         assert torch.nonzero(out[0] > 1e-9).tolist() == [[5, 2, 3]], mode
         assert out[0, 5, 2, 3] == pytest.approx(1.0, abs=1e-12)
+
+
+def test_scatter_to_grid_puts_each_value_at_its_flat_index():
+    mask = torch.zeros(3, 4, 5, dtype=torch.bool)
+    mask[0, 1, 2] = mask[2, 3, 4] = mask[1, 0, 0] = True
+    _, flat = voxel_centres(mask, torch.ones(3), torch.zeros(3))
+    labels = torch.tensor([7, 8, 9])
+    grid = scatter_to_grid(labels, flat, mask.shape)
+    assert grid.shape == (3, 4, 5) and grid.dtype == labels.dtype
+    assert grid[0, 1, 2] == 7 and grid[1, 0, 0] == 8 and grid[2, 3, 4] == 9  # voxel_centres' C order
+    assert int((grid != 0).sum()) == 3

@@ -47,6 +47,7 @@ __all__ = [
     "grid_from_world",
     "grid_affine",
     "unravel",
+    "scatter_to_grid",
     "voxel_centres",
     "as_vector3",
     "recentre",
@@ -115,6 +116,15 @@ def unravel(flat: Tensor, shape: Sequence[int]) -> Tensor:
     ``torch.unravel_index``, whose first call imports torch's symbolic shapes: a second in every process)."""
     _, h, w = shape
     return torch.stack([flat // (h * w), flat // w % h, flat % w], dim=-1)
+
+
+def scatter_to_grid(values: Tensor, flat: Tensor, shape: Sequence[int]) -> Tensor:
+    """The ``(D, H, W)`` grid holding ``values`` ``(P,)`` at the flat indices ``flat`` ``(P,)`` (C order, as
+    :func:`voxel_centres` gives them) and 0 elsewhere, in ``values``' dtype: the object voxels' labels as a label
+    grid."""
+    grid = values.new_zeros(int(shape[0]) * int(shape[1]) * int(shape[2]))
+    grid[flat] = values
+    return grid.reshape(tuple(int(n) for n in shape))
 
 
 def voxel_centres(mask: Tensor, spacing: Tensor, origin: Tensor) -> tuple[Tensor, Tensor]:

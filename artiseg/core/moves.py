@@ -56,11 +56,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from .confidence import _MERGE_FRAMES, _frame_sample, accumulate_squares, merge_tests, neighbour_parts
 from .engine import _EM_SAMPLES, EMEngine
+from .grid import scatter_to_grid
 from .mstep import optimize_poses, pack_points
 from .starts import Starts, kmeans, merge_clusters
 from .state import EMState
@@ -99,9 +101,7 @@ def cheapest_merge(engine: EMEngine, state: EMState) -> tuple[int, int, float] |
     every pair is told apart."""
     own = state.posterior.argmax(0)
     parts = state.posterior.shape[0] - 1
-    grid = own.new_zeros(engine.shape[0] * engine.shape[1] * engine.shape[2])
-    grid[engine.flat] = own
-    pairs = torch.nonzero(torch.triu(neighbour_parts(grid.reshape(engine.shape), parts), 1))
+    pairs = torch.nonzero(torch.triu(neighbour_parts(scatter_to_grid(own, engine.flat, engine.shape), parts), 1))
     if pairs.shape[0] == 0:
         return None
     sample = _frame_sample(len(engine.em_frames), _MERGE_FRAMES, own.device)  # a cost per frame: a sample
@@ -184,15 +184,15 @@ def best_split(engine: EMEngine, state: EMState) -> tuple[Tensor, int, float] | 
     cost = cost[:, 1:]  # (motion, piece): the piece's voxels under the motion
     touch = engine.counts.touching(piece, pieces)  # voxels of no piece (-1) touch nothing
     sizes = onehot.sum(1).double()
-    best: tuple[Tensor, int, float] | None = None
+    best: tuple[np.ndarray, int, float] | None = None
     frames = len(fr)
+    # the pieces' merges run on the host (merge_clusters): every table read back once, not once a part
+    cost_np, touch_np, sizes_np = cost.cpu().numpy(), touch.cpu().numpy(), sizes.cpu().numpy()
     for k in sorted(set(owner)):
-        ids = torch.nonzero(of == k).squeeze(1)
-        block = cost[ids][:, ids].cpu().numpy()
-        label, pick = merge_clusters(block, touch[ids][:, ids].cpu().numpy(), 2, sizes[ids].cpu().numpy())
-        group = torch.from_numpy(label).to(ids.device)
-        a, b = (group == 0), (group == 1)
-        size_a, size_b = float(sizes[ids][a].sum()), float(sizes[ids][b].sum())
+        ids = np.flatnonzero(np.asarray(owner) == k)
+        block = cost_np[np.ix_(ids, ids)]
+        label, pick = merge_clusters(block, touch_np[np.ix_(ids, ids)], 2, sizes_np[ids])
+        size_a, size_b = float(sizes_np[ids][label == 0].sum()), float(sizes_np[ids][label == 1].sum())
         if min(size_a, size_b) < 8:
             continue
         # the two groups under their own motions, and both under the better of the two
@@ -201,9 +201,11 @@ def best_split(engine: EMEngine, state: EMState) -> tuple[Tensor, int, float] | 
         joint = min(float(block[pa].sum()), float(block[pb].sum()))
         gain = (joint - apart) / (frames * min(size_a, size_b))
         if best is None or gain > best[2]:
-            small = ids[a] if size_a <= size_b else ids[b]
-            best = ((piece[:, None] == small[None]).any(1), k, gain)
-    return best
+            best = (ids[label == (0 if size_a <= size_b else 1)], k, gain)
+    if best is None:
+        return None
+    small = torch.as_tensor(best[0], device=piece.device)
+    return (piece[:, None] == small[None]).any(1), best[1], best[2]
 
 
 def _misfit(starts: Starts, state: EMState, own: Tensor, part: int) -> Tensor:

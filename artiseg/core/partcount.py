@@ -99,6 +99,7 @@ from torch import Tensor
 from ..config.fit import FitConfig
 from .confidence import PartEvidence, decided_shares, merge_targets, part_evidence, share_lower_bound
 from .em import run_em
+from .grid import scatter_to_grid
 from .likelihood import frame_weights
 from .mstep import PoseProblem
 from .state import EMState, InitialGuess, PoseStepInfo
@@ -139,12 +140,10 @@ def evidence_of(
     """The :class:`~artiseg.core.confidence.PartEvidence` of a finished state (``state.squares`` set)."""
     assert state.squares is not None  # set by EMEngine.finish
     own = _own(state)
-    grid = own.new_zeros(shape[0] * shape[1] * shape[2])
-    grid[flat] = own
     opts = config.parts
     later = problem.frames(slice(1, None))
     return part_evidence(
-        later, state.rotation[1:], state.translation[1:], state.squares, own, grid.reshape(shape), voxel,
+        later, state.rotation[1:], state.translation[1:], state.squares, own, scatter_to_grid(own, flat, shape), voxel,
         decided_margin=opts.decided_margin, merge_cost=opts.merge_cost, merge_ratio=opts.merge_ratio,
         iterations=config.pose.final_iterations,
     )  # fmt: skip
