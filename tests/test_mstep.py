@@ -90,6 +90,65 @@ def test_optimize_poses_returns_rotations_from_a_drifted_start(optimizer):
     assert float((r.transpose(-1, -2) @ r - torch.eye(3)).abs().max()) < 1e-6
 
 
+def _set_partitions(items):
+    """Every partition of the list ``items`` into non-empty groups."""
+    if not items:
+        yield []
+        return
+    first, rest = items[0], items[1:]
+    for part in _set_partitions(rest):
+        yield [[first], *part]
+        for i in range(len(part)):
+            yield [*part[:i], [first, *part[i]], *part[i + 1 :]]
+
+
+def test_part_groups_partition_the_parts_at_the_least_cost():
+    from artiseg.core.mstep import part_groups
+
+    g = torch.Generator().manual_seed(0)
+    for trial in range(30):
+        parts = int(torch.randint(1, 7, (1,), generator=g))
+        sizes = torch.randint(0, 3000, (parts,), generator=g).tolist()
+        frames, overhead = 1 + trial, [0, 5000, 10**9][trial % 3]
+
+        def cost(groups, sizes=sizes, frames=frames, overhead=overhead):
+            return sum(frames * len(k) * max(max(sizes[i], 1) for i in k) + overhead for k in groups)
+
+        groups = part_groups(sizes, frames, overhead)
+        assert sorted(i for k in groups for i in k) == list(range(parts))
+        assert cost(groups) == min(cost(p) for p in _set_partitions(list(range(parts))))  # every partition tried
+    assert part_groups([500] * 4, 10) == [[0, 1, 2, 3]]  # alike: one batch
+    assert part_groups([1200, 50, 60, 40], 40, 1000) == [[0], [2, 1, 3]]  # a body among small links: apart
+
+
+@pytest.mark.parametrize("per_frame_weights", [False, True])
+def test_parts_solved_in_groups_reach_the_poses_of_one_batch(monkeypatch, per_frame_weights):
+    import artiseg.core.mstep as mstep
+
+    problem, weights = phantom_problem(lambda sdf: torch.cat([sdf[1:], sdf[1:].flip(1)]))  # 2 frames
+    pts = problem.points
+    assert int((weights[0] > 0).sum()) != int((weights[1] > 0).sum())  # parts of unlike size
+    g = torch.Generator().manual_seed(5)
+    frame_weights = torch.rand(2, 2, len(pts), generator=g) if per_frame_weights else None
+    rot, trans = identity_poses(2, 2, like=pts)
+    trans = trans + torch.randn(2, 2, 3, generator=g)
+
+    def solve():
+        return optimize_poses(problem, rot, trans, weights, iterations=30, frame_weights=frame_weights)
+
+    monkeypatch.setattr(mstep, "_GROUP_OVERHEAD", 10**12)  # one batch, padded to the larger part
+    whole = solve()
+    monkeypatch.setattr(mstep, "_GROUP_OVERHEAD", 0)  # each part alone
+    assert len(mstep.part_groups(mstep.pack_sizes(weights, 1e-3).tolist(), 2, 0)) == 2
+    grouped = solve()
+    # each (frame, part) is its own problem: the same poses up to the float32 sums over the padded points
+    moved = [transform_points(r, t, pts) for r, t in (whole[:2], grouped[:2])]
+    assert float((moved[0] - moved[1]).norm(dim=-1).max()) < 1e-3, "voxel"
+    assert torch.allclose(whole[2].cost, grouped[2].cost, rtol=1e-4, atol=1e-6)
+    assert torch.equal(whole[2].converged, grouped[2].converged)
+    assert float((whole[1] - trans).abs().max()) > 0.1  # the solver moved: the comparison is not of two starts
+
+
 @pytest.mark.parametrize("per_frame_weights", [False, True])
 def test_gauss_newton_solves_frames_in_chunks_with_the_same_result(monkeypatch, per_frame_weights):
     import artiseg.core.mstep as mstep

@@ -33,7 +33,7 @@ from .estep import e_step
 from .likelihood import EvidenceSum, outlier_loglik, robust_loglik
 from .memory import release_freed
 from .mrf import NeighbourCounts
-from .mstep import PoseProblem, cheapest_starts, optimize_poses, pack_points, pack_size, update_mrf, update_sigma
+from .mstep import PoseProblem, cheapest_starts, optimize_poses, pack_points, pack_sizes, update_mrf, update_sigma
 from .poses import interpolate_poses, neighbour_poses
 from .robust import mad_sigma
 from .state import EMState, IterationRecord, PoseStepInfo, select_frames
@@ -131,17 +131,19 @@ class EMEngine:
                 evidence, state.alpha, state.beta, self.counts, state.posterior, sweeps=cfg.model.mrf_sweeps
             )
         alpha, beta = update_mrf(lam, kappa, state.alpha, state.beta, beta_max=cfg.model.beta_max)
-        # The iteration's one read back to the host: its record and the length the pose solver packs points to.
+        # The iteration's one read back to the host: its record and how many points the pose solver packs a part.
         with torch.no_grad():
             change = (lam.argmax(0) != state.posterior.argmax(0)).double().mean()
             expected = (lam * evidence).sum().double()
-            size = pack_size(lam[1:], cfg.pose.min_weight).double()
-            change_, beta_, expected_, size_ = torch.stack([change, beta.double(), expected, size]).tolist()
+            sizes = pack_sizes(lam[1:], cfg.pose.min_weight).double()
+            change_, beta_, expected_, *sizes_ = torch.cat(
+                [torch.stack([change, beta.double(), expected]), sizes]
+            ).tolist()
         new_rot, new_trans, _ = optimize_poses(
             self.em_problem, rot, trans, lam[1:],
             optimizer=cfg.pose.optimizer, iterations=cfg.pose.iterations,
             min_weight=cfg.pose.min_weight, damping=cfg.pose.damping, lr=cfg.pose.lr,
-            tol=cfg.pose.tol * self.voxel, frame_weights=inlier if eps > 0 else None, pack=int(size_),
+            tol=cfg.pose.tol * self.voxel, frame_weights=inlier if eps > 0 else None, pack=[int(v) for v in sizes_],
         )  # fmt: skip
         rotation, translation = state.rotation.clone(), state.translation.clone()
         rotation[fr], translation[fr] = new_rot, new_trans
@@ -273,7 +275,7 @@ class EMEngine:
         margin, penalty, _ = self._hull_terms(final=True)
         total = EvidenceSum(margin)
         squares = post.new_zeros(post.shape, dtype=torch.float64)
-        pack = int(pack_size(post, cfg.pose.min_weight))
+        pack = pack_sizes(post, cfg.pose.min_weight).tolist()
         spans = sub.chunks(post.numel(), _FINISH_SAMPLES)
         solved, sigmas = [], []
         for span in spans:

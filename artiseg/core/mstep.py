@@ -8,7 +8,7 @@ splits into independent pieces:
 
 * **motions** -- for each frame ``t`` and part ``i``, a weighted non-linear least squares
   :math:`\min \sum_y \lambda_i(y)\, r_{ti}(y)^2` over the 6 parameters of :math:`F_{ti}`. The default solver is
-  Levenberg-Marquardt, batched over every (frame, part): with the spatial gradient :math:`g` of :math:`S_t` at
+  Levenberg-Marquardt, batched over every (frame, part) (the parts in groups of like size, :func:`part_groups`): with the spatial gradient :math:`g` of :math:`S_t` at
   the moved point :math:`q` (from autograd through ``grid_sample``) and a left twist
   :math:`(\omega, v)` about the pivot :math:`c`, the Jacobian row is :math:`[(q - c) \times g,\; g]` and the step
   solves :math:`(H + \mu\,\mathrm{diag} H)\,\delta = -J^\top W r` (summed in float64). A step that raises the cost
@@ -27,6 +27,7 @@ For tracking (no posterior yet) the pose solver takes Cauchy weights
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor
@@ -42,7 +43,8 @@ from .warp import distance_residuals, sample_points
 __all__ = [
     "PoseProblem",
     "pack_points",
-    "pack_size",
+    "pack_sizes",
+    "part_groups",
     "frame_chunks",
     "reads_are_free",
     "cheapest_starts",
@@ -119,10 +121,40 @@ def frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22, voxels: int
     return [slice(s, min(s + step, frames)) for s in range(0, frames, step)]
 
 
-def pack_size(weights: Tensor, min_weight: float) -> Tensor:
-    """The number of points :func:`pack_points` keeps for its fullest part (a 0-d long tensor, at least 1): read it
-    with the other values an EM iteration reads back, and the packing itself waits on nothing."""
-    return _kept(weights, min_weight).sum(1).max().clamp(min=1)
+def pack_sizes(weights: Tensor, min_weight: float) -> Tensor:
+    """``(R,)`` long: the number of points :func:`pack_points` keeps for each part. Read them with the other values
+    an EM iteration reads back, and the packing itself waits on nothing."""
+    return _kept(weights, min_weight).sum(1)
+
+
+_GROUP_OVERHEAD = 1 << 14  # a pose solve's fixed cost, in (frame, part, point) samples: about 10 ms on a 2-core CPU
+
+
+def part_groups(sizes: Sequence[int], frames: int, overhead: int = _GROUP_OVERHEAD) -> list[list[int]]:
+    """The parts ``0..R-1`` in groups that the pose solver packs and solves apart, each padded to its largest part's
+    ``sizes`` (points kept, :func:`pack_sizes`), the largest parts first.
+
+    One batch pads every part's points to the largest part's: a tree's body of 1,200 voxels among links of 50 to 500
+    made the 30-link creature's batches 5.4 times its points. Each group instead costs ``frames`` times its parts
+    times its largest size, plus ``overhead`` samples (the operations of a solve, whatever its size); the partition
+    of the parts sorted by size into runs that costs least is found by dynamic programming (R^2 steps). Each (frame,
+    part) is its own problem, so a part solved in any group reaches the same poses up to the rounding of the float32
+    sums over its padded points."""
+    order = sorted(range(len(sizes)), key=lambda k: -max(int(sizes[k]), 1))
+    big = [max(int(sizes[k]), 1) for k in order]
+    n = len(order)
+    best = [0.0] + [float("inf")] * n  # best[i]: the cheapest partition of the i largest parts
+    cut = [0] * (n + 1)
+    for i in range(1, n + 1):
+        for j in range(i):  # the last group: sorted parts j..i-1, padded to big[j]
+            c = best[j] + frames * (i - j) * big[j] + overhead
+            if c < best[i]:
+                best[i], cut[i] = c, j
+    groups, i = [], n
+    while i > 0:
+        groups.append(order[cut[i] : i])
+        i = cut[i]
+    return groups[::-1]
 
 
 def _kept(weights: Tensor, min_weight: float) -> Tensor:
@@ -135,7 +167,7 @@ def pack_points(weights: Tensor, min_weight: float, size: int | None = None) -> 
 
     Args:
         weights: ``(R, P)`` non-negative.
-        size: the padded length, ``int(pack_size(weights, min_weight))`` (read here when not given: a host read).
+        size: the padded length, at least the largest of :func:`pack_sizes` (read here when not given: a host read).
 
     Returns:
         ``index`` ``(R, P')`` long and ``w`` ``(R, P')``: each part's points padded to the longest list; the
@@ -381,39 +413,51 @@ def optimize_poses(
             gain of a step is below the rounding of the float32 cost).
         robust_scale: Cauchy scale (world units) of reweighting, or None for plain least squares.
         frame_weights: optional ``(T, R, P)`` per-frame factors of the weights (inlier responsibilities).
-        pack: ``int(pack_size(weights, min_weight))`` when the caller has read it (else it is read here).
+        pack: the parts' :func:`pack_sizes` ``(R,)`` as ints when the caller has read them (else they are read
+            here). Gauss-Newton solves the parts in groups of like size (:func:`part_groups`), each padded to its
+            largest part's points.
 
     Returns:
         The new rotation ``(T, R, 3, 3)``, translation ``(T, R, 3)`` and a :class:`PoseStepInfo`.
     """
     rotation = reorthonormalize(rotation)  # the updates' float32 drift, once per call (not per trial step)
-    index, w = pack_points(weights, min_weight, pack)
-    if frame_weights is not None:
-        w = w * torch.gather(frame_weights, 2, index.expand(frame_weights.shape[0], -1, -1))
-    if optimizer is PoseOptimizer.GAUSS_NEWTON:
-        # Each (frame, part) is its own problem: solving the frames a chunk at a time gives the same poses (the
-        # normal equations are summed in float64, which float32 batched reductions, rounding with the batch size,
-        # would not) and bounds the solver's working memory (some 50 floats per frame, part and point: about 50 MB
-        # for a batch of _GAUSS_NEWTON_POINTS; all of the 128^3 arm's 201 frames at once took 1.2 GB). A batch of
-        # 2^18 rather than 2^20 took the 19-link hexapod's peak from 920 to 760 MB at the same speed.
-        solved = [
-            _gauss_newton(
-                problem.frames(s), rotation[s], translation[s], index, w[s] if w.ndim == 3 else w,
-                iterations=iterations, damping=damping, tol=tol, robust_scale=robust_scale,
-            )
-            for s in problem.chunks(int(index.numel()), _GAUSS_NEWTON_POINTS)
-        ]  # fmt: skip
-        if len(solved) == 1:
-            return solved[0]
-        rots, transl, infos = zip(*solved, strict=True)
-        return torch.cat(rots), torch.cat(transl), PoseStepInfo(
-            torch.cat([i.iterations for i in infos]), torch.cat([i.converged for i in infos]),
-            torch.cat([i.cost for i in infos]),
+    if optimizer is not PoseOptimizer.GAUSS_NEWTON:
+        index, w = pack_points(weights, min_weight, None if pack is None else max(max(pack), 1))
+        if frame_weights is not None:
+            w = w * torch.gather(frame_weights, 2, index.expand(frame_weights.shape[0], -1, -1))
+        return _torch_optimizer(
+            problem, rotation, translation, index, w,
+            optimizer=optimizer, iterations=iterations, lr=lr, tol=tol, robust_scale=robust_scale,
         )  # fmt: skip
-    return _torch_optimizer(
-        problem, rotation, translation, index, w,
-        optimizer=optimizer, iterations=iterations, lr=lr, tol=tol, robust_scale=robust_scale,
-    )  # fmt: skip
+    sizes = pack_sizes(weights, min_weight).tolist() if pack is None else list(pack)
+    groups = []  # (parts, index, w) of each group of parts packed alike
+    for group in part_groups(sizes, rotation.shape[0], _GROUP_OVERHEAD):
+        k = torch.tensor(group, device=rotation.device)
+        index, w = pack_points(weights[k], min_weight, max(max(sizes[g] for g in group), 1))
+        if frame_weights is not None:
+            w = w * torch.gather(frame_weights[:, k], 2, index.expand(frame_weights.shape[0], -1, -1))
+        groups.append((k, index, w))
+    # Each (frame, part) is its own problem: solving the frames a chunk at a time gives the same poses (the
+    # normal equations are summed in float64, which float32 batched reductions, rounding with the batch size,
+    # would not) and bounds the solver's working memory (some 50 floats per frame, part and point: about 50 MB
+    # for a batch of _GAUSS_NEWTON_POINTS; all of the 128^3 arm's 201 frames at once took 1.2 GB). A batch of
+    # 2^18 rather than 2^20 took the 19-link hexapod's peak from 920 to 760 MB at the same speed. A chunk's fields
+    # are read once for all its groups.
+    solve = dict(iterations=iterations, damping=damping, tol=tol, robust_scale=robust_scale)
+    rot, trans = torch.empty_like(rotation), torch.empty_like(translation)
+    its = torch.empty(rotation.shape[:2], dtype=torch.long, device=rotation.device)
+    converged = torch.empty(rotation.shape[:2], dtype=torch.bool, device=rotation.device)
+    cost = rotation.new_empty(rotation.shape[:2])
+    for s in problem.chunks(sum(int(index.numel()) for _, index, _ in groups), _GAUSS_NEWTON_POINTS):
+        sub = problem.frames(s).dense()
+        for k, index, w in groups:
+            r, t, info = _gauss_newton(
+                sub, rotation[s][:, k], translation[s][:, k], index, w[s] if w.ndim == 3 else w, **solve
+            )  # type: ignore[arg-type]
+            rot[s, k], trans[s, k], its[s, k], converged[s, k], cost[s, k] = (
+                r, t, info.iterations, info.converged, info.cost
+            )  # fmt: skip
+    return rot, trans, PoseStepInfo(its, converged, cost)
 
 
 def cheapest_starts(
