@@ -119,3 +119,24 @@ def test_neighbour_counts_a_few_labels_at_a_time_are_the_counts_of_all(monkeypat
     whole = neighbour_counts(prob, flat, (6, 7, 8))
     monkeypatch.setattr(mrf, "_GRID_VOXELS", 1)  # one label a batch
     assert torch.equal(neighbour_counts(prob, flat, (6, 7, 8)), whole)
+
+
+def test_sparse_counts_are_the_box_sums_to_the_bit():
+    # the module's gathered passes add what the box sums add, in their order: equal, not merely close, on objects
+    # that touch their box's faces, thin ones, a single voxel, float32 and float64
+    from artiseg.core.grid import unravel
+    from artiseg.core.mrf import neighbour_tables, sparse_box_counts
+
+    g = torch.Generator().manual_seed(7)
+    shapes = [((9, 7, 8), 0.5), ((12, 5, 16), 0.15), ((4, 4, 4), 1.0), ((6, 1, 9), 0.6)]
+    for (shape, density), dtype in itertools.product(shapes, (torch.float32, torch.float64)):
+        mask = torch.rand(shape, generator=g) < density
+        flat = torch.nonzero(mask.flatten()).squeeze(1)
+        prob = torch.softmax(torch.randn(6, len(flat), generator=g, dtype=dtype), 0)
+        expected = neighbour_counts(prob, flat, shape)
+        assert torch.equal(NeighbourCounts(flat, shape)(prob), expected)
+        assert torch.equal(sparse_box_counts(prob, neighbour_tables(unravel(flat, shape), shape)), expected)
+    one = torch.tensor([40])
+    assert torch.equal(NeighbourCounts(one, (4, 4, 4))(torch.ones(2, 1)), torch.zeros(2, 1))  # no neighbours
+    counts = NeighbourCounts(flat, shapes[-1][0])
+    assert {"flat", "first", "second", "third"} <= set(dict(counts.named_buffers()))  # they move with .to()

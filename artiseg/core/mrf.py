@@ -5,8 +5,15 @@ r"""The Markov random field prior on labels (the paper's eq. 1).
 where :math:`\kappa_i(y)` is the expected number of the 26 neighbours of :math:`y` labelled :math:`i`: a
 3x3x3 convolution (centre 0) of the posteriors scattered on the grid, computed as a box sum along the three axes in
 turn less the centre (the same sum; ``conv3d`` with one channel a label built a 27-fold copy of the grids for its
-matrix product: 0.8 GB for 110 labels at 48^3, several GB for 30 parts at 128^3), on the object's bounding box. Voxels outside the frame-0 object carry
-no posterior and so do not vote: a surface voxel is not pulled towards label 0 by the empty space around it.
+matrix product: 0.8 GB for 110 labels at 48^3, several GB for 30 parts at 128^3). Voxels outside the frame-0 object
+carry no posterior and so do not vote: a surface voxel is not pulled towards label 0 by the empty space around it.
+
+:class:`NeighbourCounts`, which EM uses, runs the same three passes on the voxels that each pass's result is read at
+only (:func:`neighbour_tables`, :func:`sparse_box_counts`): the object's voxels, those one step from them along the
+last axis, and those one step from these along the middle one, each a sum of three gathered values in the order the
+box sums add them, so the counts are the box sums' to the bit. A thin tree's bounding box holds 20 to 40 times its
+voxels: the 30-link creature at 128^3 (19,816 voxels in a box of 772,540) took 156 ms for 31 labels on the box,
+3-7 ms so.
 """
 
 from __future__ import annotations
@@ -22,6 +29,8 @@ __all__ = [
     "box_sum",
     "grid_neighbour_counts",
     "neighbour_counts",
+    "neighbour_tables",
+    "sparse_box_counts",
     "mrf_log_prior",
     "NeighbourCounts",
 ]
@@ -85,6 +94,59 @@ def neighbour_counts(
     return out[0] if len(out) == 1 else torch.cat(out)
 
 
+def neighbour_tables(index: Tensor, shape: tuple[int, int, int]) -> tuple[Tensor, Tensor, Tensor]:
+    """The gathers of :func:`sparse_box_counts` for the voxels ``index`` ``(P, 3)`` (long, distinct) of a
+    ``(D, H, W)`` grid: three ``(3, N_k)`` long tables, pass ``k`` reading its input at ``N_k`` voxels' steps
+    ``-1, 0, +1`` along axis ``k``. Pass 3 yields the ``P`` voxels; pass 2 the voxels one step or none from them
+    along the last axis; pass 1 the voxels one step or none from those along the middle axis. An entry past the
+    input's length (its last index + 1) stands for a voxel beyond the grid or outside the object: zero."""
+    dev = index.device
+    size = torch.tensor(shape, device=dev)
+    strides = torch.tensor([shape[1] * shape[2], shape[2], 1], device=dev)
+
+    def step(axis: int) -> Tensor:
+        e = torch.zeros(3, dtype=torch.long, device=dev)
+        e[axis] = 1
+        return e
+
+    def around(coords: Tensor, axis: int) -> Tensor:  # the voxels one step or none from ``coords`` along ``axis``
+        c = torch.cat([coords - step(axis), coords, coords + step(axis)])
+        c = c[((c >= 0) & (c < size)).all(-1)]
+        flat = torch.unique(c @ strides)  # sorted: the voxels in grid order
+        return torch.stack([flat // strides[0], (flat // strides[1]) % shape[1], flat % shape[2]], -1)
+
+    def lookup(coords: Tensor) -> Tensor:  # (V,) grid -> place of each voxel of ``coords``, -1 elsewhere
+        table = torch.full((shape[0] * shape[1] * shape[2],), -1, dtype=torch.long, device=dev)
+        table[coords @ strides] = torch.arange(len(coords), device=dev)
+        return table
+
+    def gathers(coords: Tensor, axis: int, source: Tensor) -> Tensor:
+        places = lookup(source)
+        out = []
+        for sign in (-1, 0, 1):
+            c = coords + sign * step(axis)
+            inside = ((c >= 0) & (c < size)).all(-1)
+            got = places[(c.clamp(min=0) @ strides).clamp(max=len(places) - 1)]
+            out.append(torch.where(inside & (got >= 0), got, torch.full_like(got, len(source))))
+        return torch.stack(out)
+
+    second = around(index, 2)
+    first = around(second, 1)
+    return gathers(first, 0, index), gathers(second, 1, first), gathers(index, 2, second)
+
+
+def sparse_box_counts(prob: Tensor, tables: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+    """``(C, P)``: the 26-neighbour sums of ``prob`` ``(C, P)`` over the voxels of :func:`neighbour_tables` (the
+    values of :func:`neighbour_counts` to the bit: each pass adds the same three values in the same order)."""
+    out = prob
+    for table in tables:
+        padded = torch.cat([out, out.new_zeros(out.shape[0], 1)], 1)  # the last column: zero
+        summed = padded.index_select(1, table[0]) + padded.index_select(1, table[1])
+        summed += padded.index_select(1, table[2])
+        out = summed
+    return out - prob
+
+
 _GRID_VOXELS = 1 << 23  # label grid voxels counted at once (the box sums hold about 3 copies: some 100 MB)
 
 
@@ -101,8 +163,8 @@ def mrf_log_prior(alpha: Tensor, beta: Tensor, counts: Tensor) -> Tensor:
 
 
 class NeighbourCounts(nn.Module):
-    """Module form of :func:`neighbour_counts` for one object, on the object's bounding box (the voxels beyond it
-    hold no posterior, so they count 0 either way): the voxel indices are a buffer, so ``.to(device)`` moves them.
+    """Module form of :func:`neighbour_counts` for one object, by :func:`sparse_box_counts` (the same values): the
+    voxel indices on the object's bounding box and the gathers are buffers, so ``.to(device)`` moves them.
 
     Shape:
         - Input: ``(C, P)``. Output: ``(C, P)``.
@@ -116,9 +178,11 @@ class NeighbourCounts(nn.Module):
         self.shape = tuple(int(s) for s in box)
         local = index - lo
         self.register_buffer("flat", (local[:, 0] * self.shape[1] + local[:, 1]) * self.shape[2] + local[:, 2])
+        for name, table in zip(("first", "second", "third"), neighbour_tables(local, self.shape), strict=True):
+            self.register_buffer(name, table)
 
     def forward(self, prob: Tensor) -> Tensor:
-        return neighbour_counts(prob, self.flat, self.shape)  # type: ignore[arg-type]
+        return sparse_box_counts(prob, (self.first, self.second, self.third))  # type: ignore[arg-type]
 
     def touching(self, labels: Tensor, count: int) -> Tensor:
         """``(C, C)`` bool: the labels ``0..C-1`` of the object voxels ``labels`` ``(P,)`` that are 26-neighbours
