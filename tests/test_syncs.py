@@ -102,6 +102,7 @@ def test_the_pose_solver_gives_the_same_poses_with_and_without_its_early_exit(st
     full = engine.iterate(state)
     assert torch.equal(early.rotation, full.rotation) and torch.equal(early.translation, full.translation)
     assert torch.equal(early.posterior, full.posterior)
+    assert torch.equal(early.alpha, full.alpha) and torch.equal(early.beta, full.beta)  # update_mrf's early exit too
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")

@@ -516,6 +516,7 @@ def update_sigma(residual: Tensor, weights: Tensor, sigma_min: float) -> Tensor:
 
 
 _MRF_STEPS = (1.0, 0.5, 0.25, 0.0625, 0.0)  # the step lengths each Newton iteration of update_mrf tries at once
+_MRF_CONVERGED = 1e-12  # update_mrf stops on the CPU once a step moves theta by less (relative): 1e-5 of float32's
 _MRF_RIDGE = 1e-6  # the objective's ridge on alpha (it keeps alpha finite for a label no voxel takes)
 
 
@@ -559,8 +560,10 @@ def update_mrf(
     The objective is the log-likelihood of a multinomial logistic model, concave in ``(alpha, beta)``: a fixed number
     of projected Newton iterations (float64), each trying the step lengths :data:`_MRF_STEPS` at once and keeping the
     best (the length 0 among them, so the objective never falls), from the given start. No value is read back to
-    the host: the step is chosen on the tensors' device, so the E-M loop does not wait on it (a LBFGS line search
-    read its values some 60 times an iteration).
+    the host on an accelerator: the step is chosen on the tensors' device, so the E-M loop does not wait on it (a
+    LBFGS line search read its values some 60 times an iteration). On the CPU (:func:`reads_are_free`) it stops once
+    a step moves theta by less than :data:`_MRF_CONVERGED` (relative): Newton's steps shrink quadratically, the
+    later ones would move it by float64 rounding, and the result is float32 (3-4 of the 8 iterations, typically).
 
     Args:
         posterior: ``(C, P)``; counts: ``(C, P)`` the neighbour counts the prior is computed from.
@@ -577,12 +580,17 @@ def update_mrf(
     lengths = lam.new_tensor(_MRF_STEPS)
     linear = torch.cat([lam[1:].sum(1), (lam * kappa).sum().reshape(1)])
     value = _mrf_objective(lam, kappa, linear, theta)
+    early_exit = reads_are_free(lam.device)
     for _ in range(iterations):
         step = _mrf_newton_step(lam, kappa, theta, top)
         trials = theta + lengths[:, None] * step
         trials[:, -1] = trials[:, -1].clamp(0.0, top)
         values = torch.stack([_mrf_objective(lam, kappa, linear, t) for t in trials[:-1]] + [value])
         best = torch.nan_to_num(values, nan=float("inf")).argmin().reshape(1)  # picked on the device: no read
-        theta, value = trials.index_select(0, best)[0], values.index_select(0, best)[0]
+        new_theta, value = trials.index_select(0, best)[0], values.index_select(0, best)[0]
+        moved = (new_theta - theta).abs().max() / (1.0 + theta.abs().max())
+        theta = new_theta
+        if early_exit and float(moved) < _MRF_CONVERGED:  # converged far below float32 (alpha's type): stop here
+            break
     new_alpha = torch.cat([theta.new_zeros(1), theta[:-1]]).to(alpha.dtype)
     return new_alpha, theta[-1].to(alpha.dtype)
