@@ -260,3 +260,29 @@ def test_a_region_under_the_floor_is_seeded_before_a_part_is_split():
     post[1] = 1 - post[0]
     (seed, parent, guess), *rest = starts.seeds(dataclasses.replace(state, posterior=post), limit=1)
     assert not rest and guess and bool((seed & ~arm).any())  # nothing of 8 voxels left: the body split
+
+
+@pytest.mark.parametrize("corner", [False, True])
+def test_seed_grids_on_the_objects_box_are_the_whole_grids(corner):
+    # _compact's distance transform and _components' labels run on the object's box and one voxel more within the
+    # grid: the same as on the whole grid, for an object in the middle and one touching the grid's faces
+    import numpy as np
+    from scipy import ndimage
+
+    g = torch.Generator().manual_seed(2)
+    occ = torch.zeros(3, 14, 12, 16, dtype=torch.bool)
+    where = (slice(0, 9), slice(4, 12), slice(9, 16)) if corner else (slice(3, 10), slice(2, 9), slice(4, 12))
+    occ[(slice(None), *where)] = torch.rand(3, *[s.stop - s.start for s in where], generator=g) < 0.7
+    starts, _ = _starts(occ.float(), 2)
+    shape, flat = tuple(occ.shape[1:]), starts.engine.flat.numpy()
+    region = torch.rand(len(flat), generator=g) < 0.6
+    whole = np.zeros(int(np.prod(shape)), dtype=bool)
+    whole[flat] = region.numpy()
+    whole = whole.reshape(shape)
+    box, local = starts._grid(region)
+    assert box.size < whole.size
+    assert np.array_equal(ndimage.distance_transform_edt(box).ravel()[local],
+                          ndimage.distance_transform_edt(whole).ravel()[flat])  # fmt: skip
+    structure = np.ones((3, 3, 3), dtype=bool)
+    assert np.array_equal(ndimage.label(box, structure)[0].ravel()[local],
+                          ndimage.label(whole, structure)[0].ravel()[flat])  # fmt: skip

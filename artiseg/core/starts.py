@@ -41,6 +41,7 @@ from torch import Tensor
 
 from ..config.fit import FitConfig, InitMethod
 from .engine import EMEngine
+from .grid import unravel
 from .memory import release_freed
 from .mstep import optimize_poses
 from .poses import identity_poses, interpolate_poses
@@ -192,6 +193,7 @@ class Starts:
 
     def __init__(self, engine: EMEngine) -> None:
         self.engine = engine
+        self._box: tuple[tuple[int, int, int], np.ndarray] | None = None  # see _grid
 
     def track(
         self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None, stride: int | None = None
@@ -243,11 +245,23 @@ class Starts:
         return scaled.mean(0).sqrt()
 
     def _grid(self, mask: Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """A mask ``(P,)`` over the object's voxels as a ``(D, H, W)`` numpy grid, and the voxels' flat indices."""
-        grid = np.zeros(self.engine.shape[0] * self.engine.shape[1] * self.engine.shape[2], dtype=bool)
-        flat = self.engine.flat.cpu().numpy()
+        """A mask ``(P,)`` over the object's voxels as a numpy grid of the object's bounding box and one voxel more
+        on each side within the grid, and the voxels' flat indices in it. The distance transform and the connected
+        components of :meth:`_compact` and :meth:`_components` are those of the whole grid there: the nearest voxel
+        outside a region is no farther than the margin (clamp it to the box), and the components keep their grid
+        order. A thin tree's box is a small share of its grid (the 30-link creature at 96^3: 3 %)."""
+        if self._box is None:
+            index = unravel(self.engine.flat, self.engine.shape).cpu().numpy()
+            shape = np.array(self.engine.shape)
+            lo = np.maximum(index.min(0) - 1, 0) if len(index) else np.zeros(3, dtype=np.int64)
+            hi = np.minimum(index.max(0) + 2, shape) if len(index) else np.ones(3, dtype=np.int64)
+            size = tuple(int(v) for v in hi - lo)
+            local = index - lo
+            self._box = size, (local[:, 0] * size[1] + local[:, 1]) * size[2] + local[:, 2]
+        box, flat = self._box
+        grid = np.zeros(box[0] * box[1] * box[2], dtype=bool)
         grid[flat] = mask.cpu().numpy()
-        return grid.reshape(self.engine.shape), flat
+        return grid.reshape(box), flat
 
     def _compact(self, region: Tensor) -> Tensor:
         """A compact seed inside ``region`` ``(P,)`` bool: the ball around its deepest voxel (farthest from the
