@@ -430,9 +430,11 @@ def optimize_poses(
             optimizer=optimizer, iterations=iterations, lr=lr, tol=tol, robust_scale=robust_scale,
         )  # fmt: skip
     sizes = pack_sizes(weights, min_weight).tolist() if pack is None else list(pack)
-    groups = []  # (parts, index, w) of each group of parts packed alike
-    for group in part_groups(sizes, rotation.shape[0], _GROUP_OVERHEAD):
-        k = torch.tensor(group, device=rotation.device)
+    groups: list[tuple[Tensor | slice, Tensor, Tensor]] = []  # (parts, index, w) of each group packed alike
+    found = part_groups(sizes, rotation.shape[0], _GROUP_OVERHEAD)
+    for group in found:
+        # the parts' places: all of them in order for one group; else copied to the device without waiting on it
+        k = slice(None) if len(found) == 1 else torch.tensor(group).to(rotation.device, non_blocking=True)
         index, w = pack_points(weights[k], min_weight, max(max(sizes[g] for g in group), 1))
         if frame_weights is not None:
             w = w * torch.gather(frame_weights[:, k], 2, index.expand(frame_weights.shape[0], -1, -1))
