@@ -1,5 +1,5 @@
-"""Host reads inside the EM loop: an EM iteration reads back once (its record and the pose solver's packing length),
-so that on an accelerator the loop never waits on the device more than that.
+"""Host reads inside the EM loop: an EM iteration reads back once (its record and how many points the pose solver
+packs for each part), so that on an accelerator the loop never waits on the device more than that.
 
 On the CPU a read costs nothing and the pose solver stops early on it (``artiseg.core.mstep.reads_are_free``);
 these tests turn that off, as on an accelerator, and count the reads with a dispatch mode: every op that makes the
