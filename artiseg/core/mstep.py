@@ -6,15 +6,15 @@ r"""The M-step: maximise the expected complete-data log-likelihood (the paper's 
 
 splits into independent pieces:
 
-* **motions** -- for each frame ``t`` and part ``i``, a weighted non-linear least squares
-  :math:`\min \sum_y \lambda_i(y)\, r_{ti}(y)^2` over the 6 parameters of :math:`F_{ti}`. The default solver is
-  Levenberg-Marquardt, batched over every (frame, part) (the parts in groups of like size, :func:`part_groups`): with the spatial gradient :math:`g` of :math:`S_t` at
-  the moved point :math:`q` (from autograd through ``grid_sample``) and a left twist
-  :math:`(\omega, v)` about the pivot :math:`c`, the Jacobian row is :math:`[(q - c) \times g,\; g]` and the step
-  solves :math:`(H + \mu\,\mathrm{diag} H)\,\delta = -J^\top W r` (summed in float64). A step that raises the cost
-  is refused and :math:`\mu` grows tenfold, to 1 at least. A step below ``tol``, or whose predicted gain is below
-  the float32 rounding of the cost, has converged. Adam and LBFGS on the same objective are selectable (:class:`~artiseg.config.
-  PoseOptimizer`).
+* **motions** -- for each frame ``t`` and part ``i``, a weighted non-linear least squares :math:`\min \sum_y
+  \lambda_i(y)\, r_{ti}(y)^2` over the 6 parameters of :math:`F_{ti}`. The default solver is Levenberg-Marquardt,
+  batched over every (frame, part) (the parts in groups of like size, :func:`part_groups`): with the spatial
+  gradient :math:`g` of :math:`S_t` at the moved point :math:`q` (from autograd through ``grid_sample``) and a left
+  twist :math:`(\omega, v)` about the pivot :math:`c`, the Jacobian row is :math:`[(q - c) \times g,\; g]` and the
+  step solves :math:`(H + \mu\,\mathrm{diag} H)\,\delta = -J^\top W r` (summed in float64). A step that raises the
+  cost is refused and :math:`\mu` grows tenfold, to 1 at least. A step below ``tol``, or whose predicted gain is
+  below the float32 rounding of the cost, has converged. Adam and LBFGS on the same objective are selectable
+  (:class:`~artiseg.config.PoseOptimizer`).
 * **noise** -- closed form, :math:`\sigma_{ti}^2 = \sum_y \lambda_i r_{ti}^2 / \sum_y \lambda_i`, floored.
 * **MRF** -- :math:`\alpha, \beta` maximise :math:`\sum_{y,i} \lambda_i \log \pi_i`, a concave multinomial
   logistic likelihood, solved by projected Newton with :math:`0 \le \beta \le \beta_{max}` and
@@ -422,7 +422,7 @@ def optimize_poses(
     """
     rotation = reorthonormalize(rotation)  # the updates' float32 drift, once per call (not per trial step)
     if optimizer is not PoseOptimizer.GAUSS_NEWTON:
-        index, w = pack_points(weights, min_weight, None if pack is None else max(max(pack), 1))
+        index, w = pack_points(weights, min_weight, None if pack is None else max([*pack, 1]))
         if frame_weights is not None:
             w = w * torch.gather(frame_weights, 2, index.expand(frame_weights.shape[0], -1, -1))
         return _torch_optimizer(
@@ -435,7 +435,7 @@ def optimize_poses(
     for group in found:
         # the parts' places: all of them in order for one group; else copied to the device without waiting on it
         k = slice(None) if len(found) == 1 else torch.tensor(group).to(rotation.device, non_blocking=True)
-        index, w = pack_points(weights[k], min_weight, max(max(sizes[g] for g in group), 1))
+        index, w = pack_points(weights[k], min_weight, max([*(sizes[g] for g in group), 1]))
         if frame_weights is not None:
             w = w * torch.gather(frame_weights[:, k], 2, index.expand(frame_weights.shape[0], -1, -1))
         groups.append((k, index, w))
