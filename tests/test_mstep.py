@@ -121,58 +121,56 @@ def test_part_groups_partition_the_parts_at_the_least_cost():
     assert part_groups([1200, 50, 60, 40], 40, 1000) == [[0], [2, 1, 3]]  # a body among small links: apart
 
 
-@pytest.mark.parametrize("per_frame_weights", [False, True])
-def test_parts_solved_in_groups_reach_the_poses_of_one_batch(monkeypatch, per_frame_weights):
-    import artiseg.core.mstep as mstep
-
-    problem, weights = phantom_problem(lambda sdf: torch.cat([sdf[1:], sdf[1:].flip(1)]))  # 2 frames
+def _random_starts(frames, seed, per_frame_weights):
+    """The phantom on ``frames`` (a function of its fields), random starts and, optionally, per-frame weights: the
+    problem, its points, the start's translation and a solver run from there."""
+    problem, weights = phantom_problem(frames)
     pts = problem.points
-    assert int((weights[0] > 0).sum()) != int((weights[1] > 0).sum())  # parts of unlike size
-    g = torch.Generator().manual_seed(5)
-    frame_weights = torch.rand(2, 2, len(pts), generator=g) if per_frame_weights else None
-    rot, trans = identity_poses(2, 2, like=pts)
-    trans = trans + torch.randn(2, 2, 3, generator=g)
+    n = len(problem.fields)
+    g = torch.Generator().manual_seed(seed)
+    frame_weights = torch.rand(n, 2, len(pts), generator=g) if per_frame_weights else None
+    rot, trans = identity_poses(n, 2, like=pts)
+    trans = trans + torch.randn(n, 2, 3, generator=g)
 
     def solve():
         return optimize_poses(problem, rot, trans, weights, iterations=30, frame_weights=frame_weights)
 
+    return problem, weights, pts, trans, solve
+
+
+def _assert_same_solution(one, other, pts, start):
+    """Two solves of the same problems agree (batched float32 reductions round differently with the batch's size and
+    padding, which can change when a (frame, part) meets the convergence test, hence not its iteration count)."""
+    moved = [transform_points(r, t, pts) for r, t in (one[:2], other[:2])]
+    assert float((moved[0] - moved[1]).norm(dim=-1).max()) < 1e-3, "voxel"
+    assert torch.allclose(one[2].cost, other[2].cost, rtol=1e-4, atol=1e-6)
+    assert one[2].iterations.shape == other[2].iterations.shape == one[2].converged.shape == start.shape[:2]
+    assert float((one[1] - start).abs().max()) > 0.1  # the solver moved: the comparison is not of two starts
+
+
+@pytest.mark.parametrize("per_frame_weights", [False, True])
+def test_parts_solved_in_groups_reach_the_poses_of_one_batch(monkeypatch, per_frame_weights):
+    import artiseg.core.mstep as mstep
+
+    fields = lambda sdf: torch.cat([sdf[1:], sdf[1:].flip(1)])  # noqa: E731  (2 frames)
+    problem, weights, pts, start, solve = _random_starts(fields, 5, per_frame_weights)
+    assert int((weights[0] > 0).sum()) != int((weights[1] > 0).sum())  # parts of unlike size
     monkeypatch.setattr(mstep, "_GROUP_OVERHEAD", 10**12)  # one batch, padded to the larger part
     whole = solve()
     monkeypatch.setattr(mstep, "_GROUP_OVERHEAD", 0)  # each part alone
     assert len(mstep.part_groups(mstep.pack_sizes(weights, 1e-3).tolist(), 2, 0)) == 2
-    grouped = solve()
-    # each (frame, part) is its own problem: the same poses up to the float32 sums over the padded points
-    moved = [transform_points(r, t, pts) for r, t in (whole[:2], grouped[:2])]
-    assert float((moved[0] - moved[1]).norm(dim=-1).max()) < 1e-3, "voxel"
-    assert torch.allclose(whole[2].cost, grouped[2].cost, rtol=1e-4, atol=1e-6)
-    assert torch.equal(whole[2].converged, grouped[2].converged)
-    assert float((whole[1] - trans).abs().max()) > 0.1  # the solver moved: the comparison is not of two starts
+    _assert_same_solution(whole, solve(), pts, start)
 
 
 @pytest.mark.parametrize("per_frame_weights", [False, True])
 def test_gauss_newton_solves_frames_in_chunks_with_the_same_result(monkeypatch, per_frame_weights):
     import artiseg.core.mstep as mstep
 
-    problem, weights = phantom_problem(lambda sdf: torch.cat([sdf[1:], sdf[1:].flip(1), sdf[:1]]))  # 3 frames
-    pts = problem.points
-    g = torch.Generator().manual_seed(3)
-    frame_weights = torch.rand(3, 2, len(pts), generator=g) if per_frame_weights else None
-    rot, trans = identity_poses(3, 2, like=pts)
-    trans = trans + torch.randn(3, 2, 3, generator=g)
-
-    def solve():
-        return optimize_poses(problem, rot, trans, weights, iterations=30, frame_weights=frame_weights)
-
+    fields = lambda sdf: torch.cat([sdf[1:], sdf[1:].flip(1), sdf[:1]])  # noqa: E731  (3 frames)
+    problem, weights, pts, start, solve = _random_starts(fields, 3, per_frame_weights)
     whole = solve()
     monkeypatch.setattr(mstep, "_GAUSS_NEWTON_POINTS", 1)  # one frame a chunk
-    chunked = solve()
-    # the same problems; batched float32 reductions round differently with the batch size (which can change when
-    # a (frame, part) meets the convergence test, hence not its iteration count)
-    moved = [transform_points(r, t, pts) for r, t in (whole[:2], chunked[:2])]
-    assert float((moved[0] - moved[1]).norm(dim=-1).max()) < 1e-3, "voxel"
-    assert torch.allclose(whole[2].cost, chunked[2].cost, rtol=1e-4, atol=1e-6)
-    assert whole[2].iterations.shape == chunked[2].iterations.shape == whole[2].converged.shape == (3, 2)
-    assert float((whole[1] - trans).abs().max()) > 0.1  # the solver moved: the comparison is not of two starts
+    _assert_same_solution(whole, solve(), pts, start)
 
 
 def test_pack_points_leaves_out_the_points_below_the_relative_weight():
