@@ -565,7 +565,8 @@ def update_mrf(
     the host on an accelerator: the step is chosen on the tensors' device, so the E-M loop does not wait on it (a
     LBFGS line search read its values some 60 times an iteration). On the CPU (:func:`reads_are_free`) it stops once
     a step moves theta by less than :data:`_MRF_CONVERGED` (relative): Newton's steps shrink quadratically, the
-    later ones would move it by float64 rounding, and the result is float32 (3-4 of the 8 iterations, typically).
+    later ones would move it by float64 rounding, and the result is float32 (5.3 of the 8 iterations, on average,
+    over the fits of a 12- and a 30-link tree).
 
     Args:
         posterior: ``(C, P)``; counts: ``(C, P)`` the neighbour counts the prior is computed from.
@@ -590,9 +591,9 @@ def update_mrf(
         values = torch.stack([_mrf_objective(lam, kappa, linear, t) for t in trials[:-1]] + [value])
         best = torch.nan_to_num(values, nan=float("inf")).argmin().reshape(1)  # picked on the device: no read
         new_theta, value = trials.index_select(0, best)[0], values.index_select(0, best)[0]
-        moved = (new_theta - theta).abs().max() / (1.0 + theta.abs().max())
+        moved = (new_theta - theta).abs().max() / (1.0 + theta.abs().max()) if early_exit else None
         theta = new_theta
-        if early_exit and float(moved) < _MRF_CONVERGED:  # converged far below float32 (alpha's type): stop here
+        if moved is not None and float(moved) < _MRF_CONVERGED:  # far below float32 (alpha's type): stop here
             break
     new_alpha = torch.cat([theta.new_zeros(1), theta[:-1]]).to(alpha.dtype)
     return new_alpha, theta[-1].to(alpha.dtype)
