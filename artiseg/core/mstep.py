@@ -92,11 +92,12 @@ class PoseProblem:
         copied until the fields are read."""
         return PoseProblem(self.fields.frames(index), self.points, self.ref_values, self.spacing, self.origin)
 
-    def chunks(self, per_frame: int, budget: int = 1 << 22) -> list[slice]:
+    def chunks(self, per_frame: int, budget: int = 1 << 22, copied: int = CHUNK_VOXELS) -> list[slice]:
         """The problem's frames a chunk at a time (:func:`frame_chunks`): at most ``budget`` of ``per_frame``
-        samples, and, where reading the fields copies them (:attr:`FrameFields.copies`), a bounded float32 copy."""
+        samples, and, where reading the fields copies them (:attr:`FrameFields.copies`), a float32 copy of at most
+        ``copied`` voxels (one frame at least)."""
         return frame_chunks(
-            len(self.fields), per_frame, budget, self.fields.shape[1:].numel() if self.fields.copies else 0
+            len(self.fields), per_frame, budget, self.fields.shape[1:].numel() if self.fields.copies else 0, copied
         )
 
     def dense(self) -> PoseProblem:
@@ -111,13 +112,19 @@ class PoseProblem:
 
 
 _GAUSS_NEWTON_POINTS = 1 << 18  # (frame, part, point) triples Gauss-Newton solves (or costs are taken) at once
+# Field voxels a Gauss-Newton chunk copies where the fields are kept compact (2 frames at 128^3, 16 at 64^3): packed in
+# groups, a chunk's samples allow more frames than one padded batch did, and at 128^3 x 200 the 8 frames that
+# CHUNK_VOXELS allows took the EM's pose solves from 8-11 MB over the fit's memory to 134-147 MB (2 frames: 6-8 MB).
+_GAUSS_NEWTON_COPIED = 1 << 22
 
 
-def frame_chunks(frames: int, per_frame: int, budget: int = 1 << 22, voxels: int = 0) -> list[slice]:
-    """The frames ``0..frames-1`` a chunk at a time, each at most ``budget`` of ``per_frame`` samples and
-    :data:`~artiseg.core.distance.CHUNK_VOXELS` of ``voxels`` field voxels a frame (one frame at least): bounded
-    working memory where each frame is computed alone."""
-    step = max(1, min(budget // max(per_frame, 1), CHUNK_VOXELS // max(voxels, 1)))
+def frame_chunks(
+    frames: int, per_frame: int, budget: int = 1 << 22, voxels: int = 0, copied: int = CHUNK_VOXELS
+) -> list[slice]:  # fmt: skip
+    """The frames ``0..frames-1`` a chunk at a time, each at most ``budget`` of ``per_frame`` samples and ``copied``
+    (default :data:`~artiseg.core.distance.CHUNK_VOXELS`) of ``voxels`` field voxels a frame (one frame at least):
+    bounded working memory where each frame is computed alone."""
+    step = max(1, min(budget // max(per_frame, 1), copied // max(voxels, 1)))
     return [slice(s, min(s + step, frames)) for s in range(0, frames, step)]
 
 
@@ -450,7 +457,8 @@ def optimize_poses(
     its = torch.empty(rotation.shape[:2], dtype=torch.long, device=rotation.device)
     converged = torch.empty(rotation.shape[:2], dtype=torch.bool, device=rotation.device)
     cost = rotation.new_empty(rotation.shape[:2])
-    for s in problem.chunks(sum(int(index.numel()) for _, index, _ in groups), _GAUSS_NEWTON_POINTS):
+    for s in problem.chunks(sum(int(index.numel()) for _, index, _ in groups), _GAUSS_NEWTON_POINTS,
+                            _GAUSS_NEWTON_COPIED):  # fmt: skip
         sub = problem.frames(s).dense()
         for k, index, w in groups:
             r, t, info = _gauss_newton(
