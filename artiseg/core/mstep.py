@@ -443,8 +443,9 @@ def optimize_poses(
         # the parts' places: all of them in order for one group; else copied to the device without waiting on it
         k = slice(None) if len(found) == 1 else torch.tensor(group).to(rotation.device, non_blocking=True)
         index, w = pack_points(weights[k], min_weight, max([*(sizes[g] for g in group), 1]))
-        if frame_weights is not None:
-            w = w * torch.gather(frame_weights[:, k], 2, index.expand(frame_weights.shape[0], -1, -1))
+        if frame_weights is not None:  # the group's (T, R_g, P'_g) factors, gathered without copying its (T, R_g, P)
+            w = w * (frame_weights[:, k[:, None], index] if isinstance(k, Tensor)
+                     else torch.gather(frame_weights, 2, index.expand(frame_weights.shape[0], -1, -1)))  # fmt: skip
         groups.append((k, index, w))
     # Each (frame, part) is its own problem: solving the frames a chunk at a time gives the same poses (the
     # normal equations are summed in float64, which float32 batched reductions, rounding with the batch size,
