@@ -286,3 +286,57 @@ def test_seed_grids_on_the_objects_box_are_the_whole_grids(corner):
     structure = np.ones((3, 3, 3), dtype=bool)
     assert np.array_equal(ndimage.label(box, structure)[0].ravel()[local],
                           ndimage.label(whole, structure)[0].ravel()[flat])  # fmt: skip
+
+
+def _turning_ell(frames: int, rate: float):
+    """An L of voxels (a 16-voxel bar and a 6-voxel foot) turning about the world z axis through the bar's end by
+    ``rate`` radians a frame: its volumes ``(T, 16, 28, 28)`` and true rotations ``(T, 3, 3)``."""
+    import math
+
+    centre = torch.tensor([8.0, 13.5, 13.5])
+    idx = torch.stack(torch.meshgrid(*(torch.arange(n, dtype=torch.float64) for n in (16, 28, 28)), indexing="ij"), -1)
+    rel = idx.reshape(-1, 3) - centre.double()
+    vol, rots = [], []
+    for t in range(frames):
+        a = rate * t
+        rot = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        rots.append(rot.float())
+        q = rel @ rot.double()  # the inverse rotation of each voxel centre (rows times R = R^T applied)
+        bar = (q[:, 0].abs() <= 2.5) & (q[:, 1].abs() <= 1.5) & (q[:, 2] >= -0.5) & (q[:, 2] <= 13.5)
+        foot = (q[:, 0].abs() <= 2.5) & (q[:, 1] >= -1.5) & (q[:, 1] <= 6.5) & (q[:, 2] >= 10.5) & (q[:, 2] <= 13.5)
+        vol.append((bar | foot).reshape(16, 28, 28))
+    return torch.stack(vol), torch.stack(rots), centre
+
+
+@pytest.mark.parametrize(("step", "kept"), [(0.0, "all"), (4.0, "all"), (4.0, "strides")])
+def test_tracking_takes_more_frames_where_the_motion_outruns_the_stride(caplog, step, kept):
+    # The foot's far end (7 voxels from the axis) moves 2.1 voxels a frame, 8.4 between tracked frames
+    # (init.track_stride = 4): too far for one step, so frames between are tracked first (init.track_step), and the
+    # motion is followed to the last frame. Tracked well, a frame is off by the voxelisation's 0.4-0.6 voxel. Where
+    # the EM fields hold only the strides' frames (kept="strides", as a fit keeps them), the frames between are
+    # solved on the final fields.
+    import logging
+
+    from artiseg.core.distance import FrameFields
+
+    vol, rots, centre = _turning_ell(13, 0.3)
+    fields = signed_distance(vol, torch.ones(3, dtype=torch.float64), smooth=0.0)
+    pts, flat = voxel_centres(vol[0], torch.ones(3), torch.zeros(3))
+    final = PoseProblem(fields, pts, fields[0].flatten()[flat], torch.ones(3), torch.zeros(3))
+    problem = final
+    if kept == "strides":
+        stored = [0, 4, 8, 12]
+        rows = tuple(stored.index(t) if t in stored else -1 for t in range(13))
+        problem = PoseProblem(FrameFields(fields[stored], rows), pts, final.ref_values, torch.ones(3), torch.zeros(3))
+    cfg = artiseg.config_from_dict({"init": {"track_step": step}})
+    starts = Starts(EMEngine(problem, flat, tuple(vol.shape[1:]), 1, cfg, 1.0, None, final))
+    eye = torch.eye(3).expand(13, 0, 3, 3)
+    with caplog.at_level(logging.DEBUG, logger="artiseg"):
+        rot, trans = starts.track(eye, torch.zeros(13, 0, 3), torch.ones(1, len(pts)), None)
+    true = (pts - centre) @ rots.transpose(-1, -2) + centre  # (T, P, 3)
+    error = ((pts @ rot[:, 0].transpose(-1, -2) + trans[:, 0, None]) - true).norm(dim=-1).mean(-1)  # (T,) voxels
+    subdivided = sum("moved by over" in r.getMessage() for r in caplog.records)
+    if step == 0:  # one solve per stride: the step is too long and the track is lost (the contrast)
+        assert subdivided == 0 and float(error.max()) > 3.0
+    else:
+        assert subdivided > 0 and float(error.max()) < 1.0

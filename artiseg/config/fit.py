@@ -325,6 +325,12 @@ class InitOptions:
             labels), ``"clusters"``, ``"kmeans"``.
         track_stride: initial motions are tracked frame to frame on every ``track_stride``-th frame, each
             warm-started from the last, and interpolated in between.
+        track_step: a tracked frame whose solve moves some voxel by more than this many voxels from its warm start
+            is tracked again after the frame halfway back to the last tracked one
+            (:meth:`~artiseg.core.starts.Starts.track`): a motion too fast for ``track_stride`` is tracked on more
+            frames where it is fast. 4 is the pose solver's trust region (the most one Gauss-Newton step moves a
+            voxel): a solve that went further took several capped steps from where the warm start put the part.
+            0: never (one solve per stride, as before 2026-12-18).
         track_iterations: Gauss-Newton iterations per tracked frame.
         robust_scale: scale, in voxels, of the Cauchy weights that let tracking lock onto the dominant motion.
         inlier_threshold: after tracking, a voxel starts in the tracked part if its RMS residual is below this many
@@ -348,6 +354,7 @@ class InitOptions:
 
     method: InitMethod = InitMethod.BEST
     track_stride: int = 4
+    track_step: float = 4.0
     track_iterations: int = 6
     robust_scale: float = 1.0
     inlier_threshold: float = 3.0
@@ -362,7 +369,7 @@ class InitOptions:
         object.__setattr__(self, "method", _enum(InitMethod, self.method, "init.method"))
         _check(
             "init", self,
-            track_stride=(_at_least_one, ">= 1"), track_iterations=(_count, f"1..{MAX_ITERATIONS}"),
+            track_stride=(_at_least_one, ">= 1"), track_step=(_non_negative, ">= 0"), track_iterations=(_count, f"1..{MAX_ITERATIONS}"),
             robust_scale=(_positive, "> 0"), inlier_threshold=(_positive, "> 0"), seed_radius=(_positive, "> 0"),
             split_fraction=(_open_fraction, "in (0, 1)"), min_part_voxels=(_open_fraction, "in (0, 1)"),
             clusters_per_part=(_count, f"1..{MAX_ITERATIONS}"), seed=(_seed, "a whole number in [0, 2^63)"),

@@ -201,15 +201,25 @@ class Starts:
         """Track new parts ``(T, R', 3, 3)``, ``(T, R', 3)`` over every ``track_stride``-th frame, each frame
         warm-started from the last; ``weights`` ``(R', P)`` are their voxels, ``rotation`` holds the parts
         ``(T, R, 3, 3)`` so far and ``parent`` the part whose motion carries the warm start (None: none);
-        ``stride`` overrides ``init.track_stride``."""
+        ``stride`` overrides ``init.track_stride``.
+
+        A frame whose solve moves some voxel of a part by more than ``init.track_step`` voxels from its warm start
+        moved too far for one step to be trusted: the frame halfway back to the last tracked one is tracked first,
+        and the frame again from there, until the steps are short or the frames adjacent. A fast motion is tracked
+        frame by frame where it is fast; a slow one costs one solve per stride, as before. A frame between the
+        strides has no EM field (:func:`frames_read`): it is solved on the final field, which every frame has."""
         cfg = self.engine.config.init
-        p = self.engine.problem
-        frames = select_frames(self.engine.frames, stride or cfg.track_stride, device=p.points.device)
+        p, final = self.engine.problem, self.engine.final_problem
+        targets = select_frames(self.engine.frames, stride or cfg.track_stride).tolist()
         count = weights.shape[0]
         rot_k = [torch.eye(3, dtype=rotation.dtype, device=rotation.device).expand(count, 3, 3)]
         trans_k = [rotation.new_zeros(count, 3)]
-        prev = 0
-        for t in frames.tolist():
+        known = [0]
+        inside = weights > 0
+        limit = cfg.track_step * self.engine.voxel
+        pending = targets[::-1]  # a stack: the next frame to track last
+        while pending:
+            t, prev = pending[-1], known[-1]
             r0, t0 = rot_k[-1], trans_k[-1]
             if parent is not None:  # carry the last pose along with the parent's motion since the last frame
                 pr1, pt1 = rotation[t, parent], translation[t, parent]
@@ -217,19 +227,25 @@ class Starts:
                 step_r = pr1 @ pr0.T
                 step_t = pt1 - step_r @ pt0
                 r0, t0 = step_r @ r0, t0 @ step_r.T + step_t
-            sub = p.frame(t)
+            sub = (p if p.fields.rows[t] >= 0 else final).frame(t)
             r, tr, _ = optimize_poses(
                 sub, r0[None], t0[None], weights,
                 iterations=cfg.track_iterations, min_weight=self.engine.config.pose.min_weight,
                 damping=self.engine.config.pose.damping, tol=self.engine.config.pose.tol * self.engine.voxel,
                 robust_scale=cfg.robust_scale * self.engine.voxel,
             )  # fmt: skip
+            if t - prev > 1 and limit > 0 and _largest_move(r0, t0, r[0], tr[0], p.points, inside) > limit:
+                log.debug("tracked frame %d moved by over %.3g voxels from its warm start: frame %d first",
+                          t, cfg.track_step, (prev + t) // 2)  # fmt: skip
+                pending.append((prev + t) // 2)
+                continue
+            pending.pop()
             rot_k.append(r[0])
             trans_k.append(tr[0])
-            prev = t
-        known = torch.cat([frames.new_zeros(1), frames])
+            known.append(t)
+        frames = torch.tensor(known, dtype=torch.long, device=p.points.device)
         release_freed()  # the tracked frames' solver batches (artiseg.core.memory)
-        return interpolate_poses(known, torch.stack(rot_k), torch.stack(trans_k), self.engine.frames)
+        return interpolate_poses(frames, torch.stack(rot_k), torch.stack(trans_k), self.engine.frames)
 
     def zscore(self, rotation: Tensor, translation: Tensor, weights: Tensor) -> Tensor:
         """How badly a tracked motion ``(T, 3, 3)``, ``(T, 3)`` explains each voxel: the RMS over the EM frames of
@@ -470,6 +486,13 @@ class Starts:
         idx = torch.from_numpy(pick).to(rot.device)
         log.info("cluster start: %d clusters merged into %d parts", clusters, self.engine.parts)
         return self._all_parts(rot[:, idx], trans[:, idx], lam)
+
+
+def _largest_move(rot0: Tensor, trans0: Tensor, rot1: Tensor, trans1: Tensor, points: Tensor, inside: Tensor) -> float:
+    """How far two poses of each part ``(R', 3, 3)``, ``(R', 3)`` put its voxels apart: the largest distance over
+    the points ``(P, 3)`` that ``inside`` ``(R', P)`` gives each part (world units; a host read)."""
+    apart = (points @ (rot1 - rot0).transpose(-1, -2) + (trans1 - trans0).unsqueeze(-2)).norm(dim=-1)  # (R', P)
+    return float(torch.where(inside, apart, torch.zeros_like(apart)).amax()) if apart.numel() else 0.0
 
 
 def _cluster_stride(frames: int, config: FitConfig) -> int:
