@@ -463,3 +463,59 @@ def test_an_em_iteration_a_frame_at_a_time_gives_the_iteration_of_all_frames_at_
     # poses: Gauss-Newton on weights that differ by that much (translations in voxels)
     assert torch.allclose(whole.rotation, chunked.rotation, atol=1e-4)
     assert torch.allclose(whole.translation, chunked.translation, atol=1e-3)
+
+
+def _fast_three_links(frames: int = 30):
+    """A body (a box), an arm (a capsule) and a claw (an ellipsoid) on a 36 x 28 x 44 grid of spacing (1, 1.4, 0.8)
+    and origin (-3, 2, 10), built here rather than by artiseg.scenes: the body turns and slides, the arm swings on a
+    hinge, the claw on another. The claw moves up to 0.9 voxel a frame, 3.7 between the staged start's tracked frames.
+    Returns the volumes ``(T, D, H, W)``, frame 0's labels, the true poses ``(T, 3, 4, 4)``, spacing and origin."""
+    import numpy as np
+
+    shape, sp, org = (36, 28, 44), np.array([1.0, 1.4, 0.8]), np.array([-3.0, 2.0, 10.0])
+    world = org + np.stack(np.meshgrid(*map(np.arange, shape), indexing="ij"), -1).reshape(-1, 3) * sp
+    centre = org + np.array(shape) * sp / 2
+    j1, j2 = centre + [0.0, 0.0, -1.0], centre + [0.0, 0.0, 11.0]
+
+    def rot(axis, a):
+        k = np.asarray(axis, float) / np.linalg.norm(axis)
+        kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        return np.eye(3) + np.sin(a) * kx + (1 - np.cos(a)) * kx @ kx
+
+    def about(r, c):  # the pose x -> r (x - c) + c, as a 4 x 4
+        m = np.eye(4)
+        m[:3, :3], m[:3, 3] = r, c - r @ c
+        return m
+
+    def capsule(p):
+        u = np.clip((p - j1) @ (j2 - j1) / ((j2 - j1) @ (j2 - j1)), 0, 1)
+        return np.linalg.norm(p - (j1 + u[:, None] * (j2 - j1)), axis=-1) <= 2.6
+
+    shapes = [lambda p: (np.abs(p - centre - [0, 0, -8]) <= [6, 5, 7]).all(-1), capsule,
+              lambda p: (((p - j2 - [3.0, 0, 4.0]) / [5.0, 3.0, 4.0]) ** 2).sum(-1) <= 1]  # fmt: skip
+    vols, poses = [], np.zeros((frames, 3, 4, 4))
+    for t in range(frames):
+        s = t / (frames - 1)
+        body = about(rot([0, 0, 1], 0.3 * s), centre)
+        body[:3, 3] += [1.5 * s, -1.0 * s, 0.5 * s]
+        arm = body @ about(rot([1, 0.2, 0], 0.9 * np.sin(2.2 * s)), j1)
+        claw = arm @ about(rot([0, 1, 0], -0.8 * s), j2)
+        poses[t] = [body, arm, claw]
+        inside = [f((world - m[:3, 3]) @ m[:3, :3]) for f, m in zip(shapes, poses[t], strict=True)]  # rest shapes
+        vols.append((inside[0] | inside[1] | inside[2]).reshape(shape))
+    rest = [f(world) for f in shapes]
+    labels = np.where(rest[2], 3, np.where(rest[1], 2, np.where(rest[0], 1, 0))).reshape(shape)
+    return (torch.from_numpy(np.stack(vols)), torch.from_numpy(labels), torch.from_numpy(poses), torch.from_numpy(sp),
+            torch.from_numpy(org))  # fmt: skip
+
+
+@pytest.mark.slow
+def test_a_fast_object_on_an_anisotropic_grid_keeps_every_parts_motion():
+    # A case unlike the built-in scenes: a non-cubic grid, unequal spacing, an origin off zero, 30 frames of a motion
+    # fast enough that one solve per tracked frame lost the claw after frame 10 (EPE 2.70 voxels, 8.1 at worst).
+    vol, labels, poses, sp, org = _fast_three_links()
+    result = artiseg.fit(vol, 3, spacing=sp, origin=org)
+    s = artiseg.evaluate(result.labels, labels, poses=result.poses, true_poses=poses, spacing=sp, origin=org)
+    assert s.object_accuracy > 0.85
+    body, arm, claw = s.epe_per_part
+    assert body < 0.5 and claw < 1.0  # the arm, a capsule, may turn about its own axis unseen (1-1.6 voxels)

@@ -149,3 +149,14 @@ def test_bench_starts_scores_both_starts_and_every_rule(tmp_path):
     bad = subprocess.run([sys.executable, str(SCRIPTS / "bench_starts.py"), "--cases", "nothing"],
                          capture_output=True, text=True)  # fmt: skip
     assert bad.returncode == 2 and "unknown scene 'nothing'" in bad.stderr
+
+
+def test_bench_fast_fits_every_case_at_every_track_step(tmp_path):
+    js = tmp_path / "fast.json"
+    run("bench_fast.py", "--cases", "armx9", "--grid", "24", "--steps", "0", "4", "--jobs", "1", "--json", str(js))
+    rows = json.loads(js.read_text())
+    assert [(r["case"], r["step"]) for r in rows] == [("armx9", 0.0), ("armx9", 4.0)]
+    assert all(0 < r["accuracy"] <= 1 and 0 <= r["decided_accuracy"] <= 1 and r["epe"] >= 0 for r in rows)
+    bad = subprocess.run([sys.executable, str(SCRIPTS / "bench_fast.py"), "--cases", "armxx"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 2 and "case 'armxx'" in bad.stderr

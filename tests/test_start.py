@@ -335,8 +335,40 @@ def test_tracking_takes_more_frames_where_the_motion_outruns_the_stride(caplog, 
         rot, trans = starts.track(eye, torch.zeros(13, 0, 3), torch.ones(1, len(pts)), None)
     true = (pts - centre) @ rots.transpose(-1, -2) + centre  # (T, P, 3)
     error = ((pts @ rot[:, 0].transpose(-1, -2) + trans[:, 0, None]) - true).norm(dim=-1).mean(-1)  # (T,) voxels
-    subdivided = sum("moved by over" in r.getMessage() for r in caplog.records)
+    subdivided = sum(r.getMessage().endswith("(kept)") for r in caplog.records if "moved by over" in r.getMessage())
     if step == 0:  # one solve per stride: the step is too long and the track is lost (the contrast)
         assert subdivided == 0 and float(error.max()) > 3.0
     else:
         assert subdivided > 0 and float(error.max()) < 1.0
+
+
+def test_a_long_step_that_one_solve_gets_right_is_kept_as_it_was(caplog):
+    # A notched block sliding 1.25 voxels a frame, 5 between tracked frames: each solve moves it by more than the
+    # trust region (init.track_step = 4), but reaches the same pose as the track through the frame halfway (costs
+    # of 1e-10 to 4e-7, under the floor of a 0.01-voxel residual at every voxel): the one solve is kept, and the
+    # track is the one of track_step = 0.
+    import logging
+
+    idx = torch.stack(torch.meshgrid(*(torch.arange(n, dtype=torch.float64) for n in (16, 20, 44)), indexing="ij"), -1)
+    vol = []
+    for t in range(13):
+        q = idx.reshape(-1, 3) - torch.tensor([0.0, 0.0, 1.25 * t], dtype=torch.float64)
+        box = (q[:, 0] >= 4) & (q[:, 0] <= 11) & (q[:, 1] >= 5) & (q[:, 1] <= 14) & (q[:, 2] >= 4) & (q[:, 2] <= 12)
+        notch = (q[:, 0] >= 8) & (q[:, 1] >= 10) & (q[:, 2] >= 9)
+        vol.append((box & ~notch).reshape(16, 20, 44))
+    vol = torch.stack(vol)
+    fields = signed_distance(vol, torch.ones(3, dtype=torch.float64), smooth=0.0)
+    pts, flat = voxel_centres(vol[0], torch.ones(3), torch.zeros(3))
+    problem = PoseProblem(fields, pts, fields[0].flatten()[flat], torch.ones(3), torch.zeros(3))
+    tracks = {}
+    for step in (0.0, 4.0):
+        cfg = artiseg.config_from_dict({"init": {"track_step": step}})
+        starts = Starts(EMEngine(problem, flat, tuple(vol.shape[1:]), 1, cfg, 1.0, None))
+        with caplog.at_level(logging.DEBUG, logger="artiseg"):
+            tracks[step] = starts.track(torch.eye(3).expand(13, 0, 3, 3), torch.zeros(13, 0, 3),
+                                        torch.ones(1, len(pts)), None)  # fmt: skip
+    said = [r.getMessage() for r in caplog.records if "moved by over" in r.getMessage()]
+    assert said and all(m.endswith("(not kept)") for m in said)
+    assert torch.equal(tracks[0.0][0], tracks[4.0][0]) and torch.equal(tracks[0.0][1], tracks[4.0][1])
+    true = 1.25 * torch.arange(13.0)
+    assert float((tracks[4.0][1][:, 0, 2] - true).abs().max()) < 0.1

@@ -50,6 +50,14 @@ from .state import EMState, InitialGuess, select_frames
 
 __all__ = ["Start", "Starts", "farthest_points", "frames_read", "kmeans", "merge_clusters"]
 
+# A track through the frame halfway back (Starts.track) is kept when it fits its last frame better by more than this
+# share of the cost, and by more than a residual of _TRACK_FLOOR voxels at every voxel would. Two tracks to the same
+# poses differ by rounding: on a 7-link hexapod the body's step of over 4 voxels cost 0.00990724 through the frame
+# halfway and 0.00990731 in one solve; a leg's, 0.000171 against 0.000404. The floor keeps the one solve where both
+# fit to rounding (a block sliding 5 voxels a stride: 1e-10 against 4e-7, tests/test_start.py).
+_TRACK_GAIN = 1e-3
+_TRACK_FLOOR = 1e-2
+
 log = logging.getLogger("artiseg")
 
 # When the staged start's unexplained regions would take every part left, a round seeds only those of this share of
@@ -204,48 +212,61 @@ class Starts:
         ``stride`` overrides ``init.track_stride``.
 
         A frame whose solve moves some voxel of a part by more than ``init.track_step`` voxels from its warm start
-        moved too far for one step to be trusted: the frame halfway back to the last tracked one is tracked first,
-        and the frame again from there, until the steps are short or the frames adjacent. A fast motion is tracked
-        frame by frame where it is fast; a slow one costs one solve per stride, as before. A frame between the
-        strides has no EM field (:func:`frames_read`): it is solved on the final field, which every frame has."""
+        may have moved too far for one step: it is solved again through the frame halfway back to the last tracked
+        one (and so on down, :meth:`_reach`), and that track is kept if the parts fit its last frame better (the
+        solver's robust cost summed over the parts, lower beyond rounding: :data:`_TRACK_GAIN`); else the one solve.
+        A slow motion costs one solve per stride, as before. A frame between the strides has no EM field
+        (:func:`frames_read`): it is solved on the final field, which every frame has."""
         cfg = self.engine.config.init
-        p, final = self.engine.problem, self.engine.final_problem
         targets = select_frames(self.engine.frames, stride or cfg.track_stride).tolist()
         count = weights.shape[0]
-        rot_k = [torch.eye(3, dtype=rotation.dtype, device=rotation.device).expand(count, 3, 3)]
-        trans_k = [rotation.new_zeros(count, 3)]
-        known = [0]
-        inside = weights > 0
-        limit = cfg.track_step * self.engine.voxel
-        pending = targets[::-1]  # a stack: the next frame to track last
-        while pending:
-            t, prev = pending[-1], known[-1]
-            r0, t0 = rot_k[-1], trans_k[-1]
-            if parent is not None:  # carry the last pose along with the parent's motion since the last frame
-                pr1, pt1 = rotation[t, parent], translation[t, parent]
-                pr0, pt0 = rotation[prev, parent], translation[prev, parent]
-                step_r = pr1 @ pr0.T
-                step_t = pt1 - step_r @ pt0
-                r0, t0 = step_r @ r0, t0 @ step_r.T + step_t
-            sub = (p if p.fields.rows[t] >= 0 else final).frame(t)
-            r, tr, _ = optimize_poses(
-                sub, r0[None], t0[None], weights,
-                iterations=cfg.track_iterations, min_weight=self.engine.config.pose.min_weight,
-                damping=self.engine.config.pose.damping, tol=self.engine.config.pose.tol * self.engine.voxel,
-                robust_scale=cfg.robust_scale * self.engine.voxel,
-            )  # fmt: skip
-            if t - prev > 1 and limit > 0 and _largest_move(r0, t0, r[0], tr[0], p.points, inside) > limit:
-                log.debug("tracked frame %d moved by over %.3g voxels from its warm start: frame %d first",
-                          t, cfg.track_step, (prev + t) // 2)  # fmt: skip
-                pending.append((prev + t) // 2)
-                continue
-            pending.pop()
-            rot_k.append(r[0])
-            trans_k.append(tr[0])
-            known.append(t)
-        frames = torch.tensor(known, dtype=torch.long, device=p.points.device)
+        eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device).expand(count, 3, 3)
+        path = [(0, eye, rotation.new_zeros(count, 3))]
+        for t in targets:
+            prev, r0, t0 = path[-1]
+            path += self._reach(rotation, translation, weights, parent, (prev, r0, t0), t)[0]
+        frames = torch.tensor([f for f, _, _ in path], dtype=torch.long, device=rotation.device)
         release_freed()  # the tracked frames' solver batches (artiseg.core.memory)
-        return interpolate_poses(frames, torch.stack(rot_k), torch.stack(trans_k), self.engine.frames)
+        return interpolate_poses(
+            frames, torch.stack([r for _, r, _ in path]), torch.stack([tr for _, _, tr in path]), self.engine.frames
+        )
+
+    def _reach(
+        self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None,
+        last: tuple[int, Tensor, Tensor], t: int,
+    ) -> tuple[list[tuple[int, Tensor, Tensor]], float]:  # fmt: skip
+        """Track ``weights``' parts from ``last`` (a frame and its poses ``(R', 3, 3)``, ``(R', 3)``) to frame ``t``
+        (:meth:`track`): the frames solved on the way, each with its poses, and the cost of frame ``t``'s solve."""
+        cfg = self.engine.config.init
+        p, final = self.engine.problem, self.engine.final_problem
+        prev, r0, t0 = last
+        if parent is not None:  # carry the last pose along with the parent's motion since the last frame
+            pr1, pt1 = rotation[t, parent], translation[t, parent]
+            pr0, pt0 = rotation[prev, parent], translation[prev, parent]
+            step_r = pr1 @ pr0.T
+            step_t = pt1 - step_r @ pt0
+            r0, t0 = step_r @ r0, t0 @ step_r.T + step_t
+        sub = (p if p.fields.rows[t] >= 0 else final).frame(t)
+        r, tr, info = optimize_poses(
+            sub, r0[None], t0[None], weights,
+            iterations=cfg.track_iterations, min_weight=self.engine.config.pose.min_weight,
+            damping=self.engine.config.pose.damping, tol=self.engine.config.pose.tol * self.engine.voxel,
+            robust_scale=cfg.robust_scale * self.engine.voxel,
+        )  # fmt: skip
+        direct = [(t, r[0], tr[0])]
+        cost = float(info.cost.sum())
+        limit = cfg.track_step * self.engine.voxel
+        if t - prev < 2 or limit <= 0 or _largest_move(r0, t0, r[0], tr[0], p.points, weights > 0) <= limit:
+            return direct, cost
+        mid = (prev + t) // 2
+        first, _ = self._reach(rotation, translation, weights, parent, last, mid)
+        second, through = self._reach(rotation, translation, weights, parent, first[-1], t)
+        floor = max(_TRACK_GAIN * cost, 0.5 * float(weights.sum()) * (_TRACK_FLOOR * self.engine.voxel) ** 2)
+        kept = cost - through > floor
+        log.debug("tracked frame %d moved by over %.3g voxels from its warm start: through frame %d, cost %.6g "
+                  "against %.6g, floor %.3g (%s)", t, cfg.track_step, mid, through, cost, floor,
+                  "kept" if kept else "not kept")  # fmt: skip
+        return (first + second, through) if kept else (direct, cost)
 
     def zscore(self, rotation: Tensor, translation: Tensor, weights: Tensor) -> Tensor:
         """How badly a tracked motion ``(T, 3, 3)``, ``(T, 3)`` explains each voxel: the RMS over the EM frames of
