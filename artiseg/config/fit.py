@@ -326,11 +326,11 @@ class InitOptions:
         track_stride: initial motions are tracked frame to frame on every ``track_stride``-th frame, each
             warm-started from the last, and interpolated in between.
         track_step: a tracked frame whose solve moves some voxel by more than this many voxels from its warm start
-            is tracked again after the frame halfway back to the last tracked one
-            (:meth:`~artiseg.core.starts.Starts.track`): a motion too fast for ``track_stride`` is tracked on more
-            frames where it is fast. 4 is the pose solver's trust region (the most one Gauss-Newton step moves a
-            voxel): a solve that went further took several capped steps from where the warm start put the part.
-            0: never (one solve per stride, as before 2026-12-18).
+            is solved again through the frame halfway back to the last tracked one, and that track is kept if it
+            fits the frame better (:meth:`~artiseg.core.starts.Starts.track`): a motion too fast for
+            ``track_stride`` is tracked on more frames where it is fast. 4 is the pose solver's trust region (the
+            most one Gauss-Newton step moves a voxel): a solve that went further took several capped steps from
+            where the warm start put the part. 0: never (one solve per stride, as before 2026-12-18).
         track_iterations: Gauss-Newton iterations per tracked frame.
         robust_scale: scale, in voxels, of the Cauchy weights that let tracking lock onto the dominant motion.
         inlier_threshold: after tracking, a voxel starts in the tracked part if its RMS residual is below this many
