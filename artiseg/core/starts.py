@@ -57,6 +57,7 @@ __all__ = ["Start", "Starts", "farthest_points", "frames_read", "kmeans", "merge
 # fit to rounding (a block sliding 5 voxels a stride: 1e-10 against 4e-7, tests/test_start.py).
 _TRACK_GAIN = 1e-3
 _TRACK_FLOOR = 1e-2
+_MOVE_CHUNK = 1 << 20  # (parts x points) distances at a time in _largest_move: 16 MB of float32 with their vectors
 
 log = logging.getLogger("artiseg")
 
@@ -223,8 +224,7 @@ class Starts:
         eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device).expand(count, 3, 3)
         path = [(0, eye, rotation.new_zeros(count, 3))]
         for t in targets:
-            prev, r0, t0 = path[-1]
-            path += self._reach(rotation, translation, weights, parent, (prev, r0, t0), t)[0]
+            path += self._reach(rotation, translation, weights, parent, path[-1], t)[0]
         frames = torch.tensor([f for f, _, _ in path], dtype=torch.long, device=rotation.device)
         release_freed()  # the tracked frames' solver batches (artiseg.core.memory)
         return interpolate_poses(
@@ -234,9 +234,10 @@ class Starts:
     def _reach(
         self, rotation: Tensor, translation: Tensor, weights: Tensor, parent: int | None,
         last: tuple[int, Tensor, Tensor], t: int,
-    ) -> tuple[list[tuple[int, Tensor, Tensor]], float]:  # fmt: skip
+    ) -> tuple[list[tuple[int, Tensor, Tensor]], Tensor]:  # fmt: skip
         """Track ``weights``' parts from ``last`` (a frame and its poses ``(R', 3, 3)``, ``(R', 3)``) to frame ``t``
-        (:meth:`track`): the frames solved on the way, each with its poses, and the cost of frame ``t``'s solve."""
+        (:meth:`track`): the frames solved on the way, each with its poses, and the cost of frame ``t``'s solve (a
+        0-d tensor: read only where two tracks are compared). The check of a step is one host read."""
         cfg = self.engine.config.init
         p, final = self.engine.problem, self.engine.final_problem
         prev, r0, t0 = last
@@ -254,17 +255,18 @@ class Starts:
             robust_scale=cfg.robust_scale * self.engine.voxel,
         )  # fmt: skip
         direct = [(t, r[0], tr[0])]
-        cost = float(info.cost.sum())
+        cost = info.cost.sum()
         limit = cfg.track_step * self.engine.voxel
         if t - prev < 2 or limit <= 0 or _largest_move(r0, t0, r[0], tr[0], p.points, weights > 0) <= limit:
             return direct, cost
         mid = (prev + t) // 2
         first, _ = self._reach(rotation, translation, weights, parent, last, mid)
         second, through = self._reach(rotation, translation, weights, parent, first[-1], t)
-        floor = max(_TRACK_GAIN * cost, 0.5 * float(weights.sum()) * (_TRACK_FLOOR * self.engine.voxel) ** 2)
-        kept = cost - through > floor
+        one, two = float(cost), float(through)
+        floor = max(_TRACK_GAIN * one, 0.5 * float(weights.sum()) * (_TRACK_FLOOR * self.engine.voxel) ** 2)
+        kept = one - two > floor
         log.debug("tracked frame %d moved by over %.3g voxels from its warm start: through frame %d, cost %.6g "
-                  "against %.6g, floor %.3g (%s)", t, cfg.track_step, mid, through, cost, floor,
+                  "against %.6g, floor %.3g (%s)", t, cfg.track_step, mid, two, one, floor,
                   "kept" if kept else "not kept")  # fmt: skip
         return (first + second, through) if kept else (direct, cost)
 
@@ -511,9 +513,15 @@ class Starts:
 
 def _largest_move(rot0: Tensor, trans0: Tensor, rot1: Tensor, trans1: Tensor, points: Tensor, inside: Tensor) -> float:
     """How far two poses of each part ``(R', 3, 3)``, ``(R', 3)`` put its voxels apart: the largest distance over
-    the points ``(P, 3)`` that ``inside`` ``(R', P)`` gives each part (world units; a host read)."""
-    apart = (points @ (rot1 - rot0).transpose(-1, -2) + (trans1 - trans0).unsqueeze(-2)).norm(dim=-1)  # (R', P)
-    return float(torch.where(inside, apart, torch.zeros_like(apart)).amax()) if apart.numel() else 0.0
+    the points ``(P, 3)`` that ``inside`` ``(R', P)`` gives each part (world units; one host read). The parts are
+    taken :data:`_MOVE_CHUNK` points at a time: the cluster start tracks some 5 R clusters at once."""
+    largest = points.new_zeros(())
+    step = max(1, _MOVE_CHUNK // max(points.shape[0], 1))
+    for k in range(0, rot0.shape[0], step):
+        turn, shift = rot1[k : k + step] - rot0[k : k + step], trans1[k : k + step] - trans0[k : k + step]
+        apart = (points @ turn.transpose(-1, -2) + shift.unsqueeze(-2)).norm(dim=-1)  # (chunk, P)
+        largest = torch.maximum(largest, torch.where(inside[k : k + step], apart, torch.zeros_like(apart)).amax())
+    return float(largest)
 
 
 def _cluster_stride(frames: int, config: FitConfig) -> int:
