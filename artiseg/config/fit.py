@@ -369,7 +369,8 @@ class InitOptions:
         object.__setattr__(self, "method", _enum(InitMethod, self.method, "init.method"))
         _check(
             "init", self,
-            track_stride=(_at_least_one, ">= 1"), track_step=(_non_negative, ">= 0"), track_iterations=(_count, f"1..{MAX_ITERATIONS}"),
+            track_stride=(_at_least_one, ">= 1"), track_step=(_non_negative, ">= 0"),
+            track_iterations=(_count, f"1..{MAX_ITERATIONS}"),
             robust_scale=(_positive, "> 0"), inlier_threshold=(_positive, "> 0"), seed_radius=(_positive, "> 0"),
             split_fraction=(_open_fraction, "in (0, 1)"), min_part_voxels=(_open_fraction, "in (0, 1)"),
             clusters_per_part=(_count, f"1..{MAX_ITERATIONS}"), seed=(_seed, "a whole number in [0, 2^63)"),
